@@ -1,0 +1,247 @@
+"""Hungarian matching and the perception loss L_perc of the paper's Eq. (1), as BEVFormer does them.
+
+    q_pred = Match(Head(q'_dec), y),   L = L_perc(q_pred, y)          Eq. (1)
+
+Match is fundamentalvision/BEVFormer projects/mmdet3d_plugin/core/bbox/assigners/hungarian_assigner_3d.py
+HungarianAssigner3D (mmdet FocalLossCost + BBox3DL1Cost, scipy linear_sum_assignment); L_perc is
+BEVFormerHead.loss_single / loss (sigmoid focal classification + weighted L1 on the box code, every decoder
+layer, all layers weighted equally). GT-QI (gt_qi.py, Eq. 5) reuses the same loss with a fixed assignment,
+which is why the assignment is an argument of the loss and not computed inside it.
+
+Shape legend: L decoder layers, B batch, Q queries, K classes, G (G_b) GT boxes (of sample b).
+Box code (..., 10) = (cx, cy, log w, log l, cz, log h, sin yaw, cos yaw, vx, vy), centres in metres
+(bevformer.encode_boxes). Predictions and GT targets are both given in this code.
+"""
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+
+CODE_WEIGHTS = (1.0,) * 8 + (0.2, 0.2)  # BEVFormer code_weights: velocity counts 0.2 in the L1 loss
+
+#### Checks ####
+
+
+def _check_preds(cls_logits, box_preds, batched):
+    dims = 3 if batched else 2
+    shape = '(B, Q, K)' if batched else '(Q, K)'
+    if not isinstance(cls_logits, torch.Tensor) or cls_logits.dim() != dims or not cls_logits.is_floating_point():
+        raise ValueError(f'cls_logits must be a float tensor of shape {shape}, got '
+                         f'{getattr(cls_logits, "shape", type(cls_logits).__name__)}')
+    if (not isinstance(box_preds, torch.Tensor) or box_preds.shape != cls_logits.shape[:-1] + (10,)
+            or not box_preds.is_floating_point()):
+        raise ValueError(f'box_preds must be a float tensor of shape {shape[:-2]}10), matching cls_logits '
+                         f'{tuple(cls_logits.shape)}, got {getattr(box_preds, "shape", type(box_preds).__name__)}')
+
+
+def _check_gt(gt_labels, gt_boxes, num_classes, name='gt_labels'):
+    """One sample's GT: labels (G,) integer in [0, K), boxes (G, 10) code."""
+    if not isinstance(gt_labels, torch.Tensor) or gt_labels.dim() != 1 or gt_labels.is_floating_point():
+        raise ValueError(f'{name} must be an integer tensor of shape (G,), got '
+                         f'{getattr(gt_labels, "shape", type(gt_labels).__name__)}')
+    if not isinstance(gt_boxes, torch.Tensor) or gt_boxes.shape != (gt_labels.shape[0], 10):
+        raise ValueError(f'gt_boxes must be a tensor of shape (G, 10) with G = {gt_labels.shape[0]} '
+                         f'({name}), got {getattr(gt_boxes, "shape", type(gt_boxes).__name__)}')
+    if gt_labels.numel() and (int(gt_labels.min()) < 0 or int(gt_labels.max()) >= num_classes):
+        raise ValueError(f'{name} must lie in [0, {num_classes}), got values in '
+                         f'[{int(gt_labels.min())}, {int(gt_labels.max())}]')
+
+
+def _check_lists(gt_labels, gt_boxes, batch_size):
+    for name, v in (('gt_labels', gt_labels), ('gt_boxes', gt_boxes)):
+        if not isinstance(v, (list, tuple)) or len(v) != batch_size:
+            raise ValueError(f'{name} must be a list of {batch_size} tensors (one per sample), got '
+                             f'{len(v) if isinstance(v, (list, tuple)) else type(v).__name__}')
+
+
+#### Matching cost (HungarianAssigner3D) ####
+
+
+def focal_cost(cls_logits, gt_labels, alpha=0.25, gamma=2.0, eps=1e-12):
+    """(Q, K) logits, (G,) labels -> (Q, G) classification cost (mmdet FocalLossCost, before its weight).
+
+    p = σ(x); pos = −log(p + eps)·α·(1 − p)^γ; neg = −log(1 − p + eps)·(1 − α)·p^γ; cost = pos − neg at each
+    GT's class.
+    """
+    p = cls_logits.sigmoid()
+    neg = -(1 - p + eps).log() * (1 - alpha) * p.pow(gamma)
+    pos = -(p + eps).log() * alpha * (1 - p).pow(gamma)
+    return pos[:, gt_labels] - neg[:, gt_labels]
+
+
+class HungarianMatcher:
+    """One-to-one assignment of queries to GT boxes (DETR-style; BEVFormer HungarianAssigner3D).
+
+    cost = cost_class · FocalLossCost(cls_logits, gt_labels) + cost_bbox · L1(box_preds[:, :8], gt_boxes[:, :8])
+    (velocity excluded from the cost; the IoU cost of the official config has weight 0 and is not built).
+    Returns (pred_idx, gt_idx), int64 tensors of length min(Q, G) on the logits' device: query pred_idx[k] is
+    matched to GT gt_idx[k]; pred_idx is increasing. Every other query is background.
+    """
+
+    def __init__(self, cost_class=2.0, cost_bbox=0.25, alpha=0.25, gamma=2.0):
+        self.cost_class, self.cost_bbox, self.alpha, self.gamma = cost_class, cost_bbox, alpha, gamma
+
+    @torch.no_grad()
+    def cost(self, cls_logits, box_preds, gt_labels, gt_boxes):
+        """(Q, K), (Q, 10), (G,), (G, 10) -> (Q, G) matching cost."""
+        c_cls = focal_cost(cls_logits, gt_labels, self.alpha, self.gamma)
+        c_box = torch.cdist(box_preds[:, :8], gt_boxes[:, :8].to(box_preds.dtype), p=1)
+        return self.cost_class * c_cls + self.cost_bbox * c_box
+
+    @staticmethod
+    def _assign(cost, device, what):
+        """(Q, G) cost on the CPU -> (pred_idx, gt_idx) by scipy's linear_sum_assignment."""
+        if cost.shape[1] == 0 or cost.shape[0] == 0:
+            empty = torch.zeros(0, dtype=torch.int64, device=device)
+            return empty, empty.clone()
+        c = cost.numpy()
+        if not np.isfinite(c).all():
+            raise ValueError(f'{what} give a non-finite matching cost (NaN/inf in cls_logits or box_preds)')
+        rows, cols = linear_sum_assignment(c)
+        return (torch.as_tensor(rows, dtype=torch.int64, device=device),
+                torch.as_tensor(cols, dtype=torch.int64, device=device))
+
+    @torch.no_grad()
+    def __call__(self, cls_logits, box_preds, gt_labels, gt_boxes):
+        _check_preds(cls_logits, box_preds, batched=False)
+        _check_gt(gt_labels, gt_boxes, cls_logits.shape[1])
+        cost = self.cost(cls_logits, box_preds, gt_labels, gt_boxes)
+        return self._assign(cost.float().cpu(), cls_logits.device, 'cls_logits/box_preds')
+
+    @torch.no_grad()
+    def match_batch(self, cls_logits, box_preds, gt_labels, gt_boxes):
+        """(B, Q, K), (B, Q, 10), lists of B (G_b,) / (G_b, 10) -> list of B (pred_idx, gt_idx).
+
+        One cost over all queries × all GT of the batch, one copy to the CPU, then one assignment per sample
+        on its diagonal block (DETR models/matcher.py); identical to calling the matcher per sample.
+        """
+        _check_preds(cls_logits, box_preds, batched=True)
+        B, Q, K = cls_logits.shape
+        _check_lists(gt_labels, gt_boxes, B)
+        for b in range(B):
+            _check_gt(gt_labels[b], gt_boxes[b], K, name=f'gt_labels[{b}]')
+        sizes = [int(t.shape[0]) for t in gt_labels]
+        if sum(sizes) == 0:
+            return [self._assign(torch.zeros(Q, 0), cls_logits.device, '') for _ in range(B)]
+        labels = torch.cat([t.to(cls_logits.device) for t in gt_labels])
+        boxes = torch.cat([t.to(box_preds.device) for t in gt_boxes])
+        cost = self.cost(cls_logits.flatten(0, 1), box_preds.flatten(0, 1), labels, boxes)  # (B·Q, ΣG)
+        cost = cost.float().cpu().view(B, Q, -1).split(sizes, dim=-1)  # B chunks (B, Q, G_b); keep block b of chunk b
+        return [self._assign(c[b], cls_logits.device, f'sample {b}: cls_logits/box_preds')
+                for b, c in enumerate(cost)]
+
+
+#### Perception loss (BEVFormerHead.loss_single) ####
+
+
+def sigmoid_focal_loss(logits, targets, alpha=0.25, gamma=2.0):
+    """Element-wise sigmoid focal loss (mmdet py_sigmoid_focal_loss, reduction='none').
+
+    pt = (1 − p)·t + p·(1 − t);  loss = BCE(x, t) · (α·t + (1 − α)·(1 − t)) · pt^γ.
+    """
+    p = logits.sigmoid()
+    pt = (1 - p) * targets + p * (1 - targets)
+    weight = (alpha * targets + (1 - alpha) * (1 - targets)) * pt.pow(gamma)
+    return F.binary_cross_entropy_with_logits(logits, targets, reduction='none') * weight
+
+
+def _check_indices(indices, batch_size, num_query, gt_labels, query_valid):
+    if not isinstance(indices, (list, tuple)) or len(indices) != batch_size:
+        raise ValueError(f'indices must be a list of {batch_size} (pred_idx, gt_idx) pairs, got '
+                         f'{len(indices) if isinstance(indices, (list, tuple)) else type(indices).__name__}')
+    for b, pair in enumerate(indices):
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+            raise ValueError(f'indices[{b}] must be a (pred_idx, gt_idx) pair')
+        p, g = pair
+        if p.dim() != 1 or p.shape != g.shape:
+            raise ValueError(f'indices[{b}]: pred_idx and gt_idx must be 1-d of equal length, got '
+                             f'{tuple(p.shape)} and {tuple(g.shape)}')
+        if p.numel() == 0:
+            continue
+        G = gt_labels[b].shape[0]
+        if int(p.min()) < 0 or int(p.max()) >= num_query or int(g.min()) < 0 or int(g.max()) >= G:
+            raise ValueError(f'indices[{b}] out of range (Q = {num_query}, G = {G})')
+        if query_valid is not None and not bool(query_valid[b, p.to(query_valid.device)].all()):
+            raise ValueError(f'indices[{b}] selects a query that query_valid marks invalid')
+
+
+def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_norm=None, query_valid=None,
+                    weight_cls=2.0, weight_bbox=0.25, alpha=0.25, gamma=2.0, code_weights=CODE_WEIGHTS):
+    """L_perc of Eq. (1) for one decoder layer, given the assignment -> {'loss_cls', 'loss_bbox'}.
+
+    cls_logits (B, Q, K), box_preds (B, Q, 10); gt_labels / gt_boxes lists of B (G_b,) / (G_b, 10) code;
+    indices list of B (pred_idx, gt_idx); query_valid (B, Q) bool or None (False rows contribute nothing).
+    - loss_cls = weight_cls · Σ_{valid q, c} focal(q, c) / n: matched queries target their GT's one-hot
+      class, every other valid query is background (all-zero target).
+    - loss_bbox = weight_bbox · Σ_{matched q} Σ_d code_weights[d]·|pred − target| / n.
+      Matched rows only (official: background rows leave through the isfinite filter on log 0); like the
+      official filter, a matched GT whose code is not finite (e.g. a zero size) is left out of the L1.
+    - n = max(num_norm, 1), num_norm defaulting to the number of matched queries (official cls_avg_factor and
+      num_total_pos, which train.py replaces by the DDP-averaged count).
+    Deviation: no nan_to_num on the losses (official does it), so a diverging run is caught by train.py.
+    """
+    _check_preds(cls_logits, box_preds, batched=True)
+    B, Q, K = cls_logits.shape
+    _check_lists(gt_labels, gt_boxes, B)
+    for b in range(B):
+        _check_gt(gt_labels[b], gt_boxes[b], K, name=f'gt_labels[{b}]')
+    if query_valid is not None and (not isinstance(query_valid, torch.Tensor) or query_valid.shape != (B, Q)
+                                    or query_valid.dtype != torch.bool):
+        raise ValueError(f'query_valid must be a bool tensor of shape ({B}, {Q}), got '
+                         f'{getattr(query_valid, "shape", type(query_valid).__name__)}')
+    _check_indices(indices, B, Q, gt_labels, query_valid)
+    dev = cls_logits.device
+
+    # flat positions of the matched queries in (B·Q) and their targets
+    rows = torch.cat([p.to(dev) + b * Q for b, (p, _) in enumerate(indices)])                    # (M,)
+    labels = torch.cat([gt_labels[b].to(dev)[g.to(dev)] for b, (_, g) in enumerate(indices)])   # (M,)
+    targets = torch.cat([gt_boxes[b].to(box_preds)[g.to(dev)] for b, (_, g) in enumerate(indices)])  # (M, 10)
+    num_matched = rows.numel()
+    n = float(num_matched) if num_norm is None else num_norm
+    n = torch.clamp(torch.as_tensor(n, dtype=cls_logits.dtype, device=dev), min=1.0)
+
+    # classification: one-hot at matched rows, zeros (background) elsewhere
+    onehot = torch.zeros(B * Q, K, dtype=cls_logits.dtype, device=dev)
+    onehot[rows, labels] = 1.0
+    focal = sigmoid_focal_loss(cls_logits.reshape(B * Q, K), onehot, alpha, gamma)              # (B·Q, K)
+    if query_valid is not None:
+        focal = torch.where(query_valid.reshape(B * Q, 1), focal, focal.new_zeros(()))
+    loss_cls = weight_cls * focal.sum() / n
+
+    # regression: matched rows with a finite target code
+    keep = torch.isfinite(targets).all(-1)                                                       # (M,)
+    w = torch.as_tensor(code_weights, dtype=box_preds.dtype, device=dev)
+    diff = (box_preds.reshape(B * Q, 10)[rows[keep]] - targets[keep]).abs() * w                 # (M', 10)
+    loss_bbox = weight_bbox * diff.sum() / n
+    return {'loss_cls': loss_cls, 'loss_bbox': loss_bbox}
+
+
+def detection_losses(all_cls, all_box, gt_labels, gt_boxes, matcher=None, indices=None, num_norm=None,
+                     query_valid=None, prefix='', **loss_kwargs):
+    """L_perc on every decoder layer, summed with equal weights by the caller (BEVFormerHead.loss).
+
+    all_cls (L, B, Q, K), all_box (L, B, Q, 10). Either `indices` (one fixed assignment for all layers, as
+    GT-QI uses) or a `matcher` (matched again on every layer, as BEVFormer does; default HungarianMatcher()).
+    Keys: f'{prefix}loss_cls', f'{prefix}loss_bbox' for the last layer and f'{prefix}d{i}.loss_cls',
+    f'{prefix}d{i}.loss_bbox' for layers i = 0..L-2 (mmdet DETRHead naming). loss_kwargs go to perception_loss.
+    """
+    if not isinstance(all_cls, torch.Tensor) or all_cls.dim() != 4:
+        raise ValueError(f'all_cls must be a tensor of shape (L, B, Q, K), got '
+                         f'{getattr(all_cls, "shape", type(all_cls).__name__)}')
+    if not isinstance(all_box, torch.Tensor) or all_box.shape != all_cls.shape[:-1] + (10,):
+        raise ValueError(f'all_box must be a tensor of shape (L, B, Q, 10) matching all_cls '
+                         f'{tuple(all_cls.shape)}, got {getattr(all_box, "shape", type(all_box).__name__)}')
+    if matcher is not None and indices is not None:
+        raise ValueError('give either matcher or indices, not both')
+    if indices is None and matcher is None:
+        matcher = HungarianMatcher()
+    L = all_cls.shape[0]
+    losses = {}
+    for i in range(L):
+        idx = indices if indices is not None else matcher.match_batch(all_cls[i].detach(), all_box[i].detach(),
+                                                                      gt_labels, gt_boxes)
+        terms = perception_loss(all_cls[i], all_box[i], gt_labels, gt_boxes, idx, num_norm=num_norm,
+                                query_valid=query_valid, **loss_kwargs)
+        tag = prefix if i == L - 1 else f'{prefix}d{i}.'
+        losses.update({tag + k: v for k, v in terms.items()})
+    return losses
