@@ -36,6 +36,41 @@ def median_time(fn, repeats=5, warmup=1):
 #### Model (bevformer.py) ####
 
 
+#### Matcher and GT flow (matcher.py, gt_bev.py, gt_qi.py) ####
+
+
+@bench
+def matcher_gt_flow():
+    """Tiny sizes: Q = 900 queries, K = 10, 6 decoder layers, B = 2 samples with 40 GT each, C = 256, 50×50 BEV."""
+    import torch
+    import matcher
+    import gt_bev
+    import gt_qi
+    from bevformer import encode_boxes
+    torch.manual_seed(0)
+    L, B, Q, K, G, C = 6, 2, 900, 10, 40, 256
+    cls, box = torch.randn(L, B, Q, K), torch.randn(L, B, Q, 10)
+    labels = [torch.randint(0, K, (G,)) for _ in range(B)]
+    raw = [torch.cat([torch.rand(G, 3) * 80 - 40, torch.rand(G, 3) * 4 + 0.5, torch.rand(G, 3)], 1) for _ in range(B)]
+    codes = [encode_boxes(r) for r in raw]
+    m = matcher.HungarianMatcher()
+    t = median_time(lambda: m.match_batch(cls[-1], box[-1], labels, codes))
+    print(f'match_batch, one layer (B={B}, Q={Q}, G={G}/sample): {t * 1e3:.2f} ms')
+    t = median_time(lambda: matcher.detection_losses(cls, box, labels, codes, matcher=m))
+    print(f'detection_losses, {L} layers incl. matching: {t * 1e3:.2f} ms')
+    gtb = gt_bev.GTBEV(K, C)
+    bev = torch.randn(B, C, 50, 50, requires_grad=True)
+    beta, bidx, bcat, _ = gtb.encode(labels, raw)
+
+    def gt_bev_step():
+        gtb.loss(bev, bcat, bidx, beta).backward(retain_graph=True)
+    t = median_time(gt_bev_step)
+    print(f'GT-BEV loss forward+backward (N={B * G}, grid 4): {t * 1e3:.2f} ms')
+    valid = gt_qi.GTQueries(C)(beta, bidx, bcat, B)['valid']
+    t = median_time(lambda: gt_qi.build_self_attn_mask(Q, valid))
+    print(f'GT-QI mask (B={B}, T={Q + G}): {t * 1e3:.2f} ms')
+
+
 #### Training (train.py) ####
 
 
