@@ -1,9 +1,37 @@
-"""BEVFormer in one file (being written: this section holds the box coder that every module shares).
+"""BEVFormer in one file: multi-camera images -> BEV features -> 3D boxes, in plain PyTorch.
 
-Shape legend: N boxes. Boxes (..., 9) = (cx, cy, cz, w, l, h, yaw, vx, vy) in the LIDAR_TOP frame
-(devkit convention); box code (..., 10) = (cx, cy, log w, log l, cz, log h, sin yaw, cos yaw, vx, vy).
+CLIP-BEVFormer's baseline detector, Eq. (1): z_bev = BEVEnc(X_views), q'_dec = Dec(z_bev, q_dec),
+q_pred = Match(Head(q'_dec), y). This file is BEVEnc, Dec and Head (Match and L_perc are matcher.py).
+It follows fundamentalvision/BEVFormer (BF; P/ = projects/mmdet3d_plugin/) number by number as recorded in
+shared/spec/bevformer.md (§n below); the banners follow that spec's section order. No compiled ops, no mm*
+packages: the deformable attention is the grid_sample form of mmcv's multi_scale_deformable_attn_pytorch,
+on CPU and GPU alike. Project decisions (a)-(f) of spec §22 are marked where they act.
+
+Shape legend
+  B   batch size                        N   cameras (6, order FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT)
+  C   embedding width                   nH  attention heads, Ch = C / nH
+  H, W  BEV rows (<-> lidar y), BEV columns (<-> lidar x); Q = H·W BEV queries, q = i·W + j
+  D   Z anchors per pillar              h, w  image feature map of one level; S = Σ h·w over L levels
+  L   feature levels                    P   sampling points per head and level
+  Nq  learned object queries            G   extra (GT) queries; T = Nq + G decoder queries
+  Ld  decoder layers                    K   classes
+  T'  history frames                    M   rebatched (sample, camera) pairs = B·N
+Boxes (..., 9) = (cx, cy, cz, w, l, h, yaw, vx, vy) in the LIDAR_TOP frame (devkit convention: cz the centre,
+l along the heading, yaw of the length axis from lidar +x, counter-clockwise); box code (..., 10) =
+(cx, cy, log w, log l, cz, log h, sin yaw, cos yaw, vx, vy) with centres in metres.
+The BEV map is (B, C, H, W); the centre of cell (i, j) is (x_min + (j + .5)·Δx, y_min + (i + .5)·Δy).
+Images enter normalized and zero-padded at the bottom/right to img_size = (H_pad, W_pad), a multiple of the
+backbone stride; projected pixels are normalized by that padded size (spec §4.3).
 """
+import ast
+import math
+import sys
+from dataclasses import dataclass, fields, replace
+from typing import Optional
+
 import torch
+import torch.nn as nn
+import torch.nn.functional as F
 
 #### Box coder ####
 
@@ -18,3 +46,1152 @@ def decode_boxes(code):
     """(..., 10) code -> (..., 9) boxes (BEVFormer denormalize_bbox: yaw = atan2(sin, cos))."""
     cx, cy, lw, ll, cz, lh, s, c, vx, vy = code.unbind(-1)
     return torch.stack([cx, cy, cz, lw.exp(), ll.exp(), lh.exp(), torch.atan2(s, c), vx, vy], -1)
+
+
+#### Config and presets (spec §1-3) ####
+
+
+@dataclass
+class BEVFormerConfig:
+    """Every size of the model. Defaults = BEVFormer-tiny (BF projects/configs/bevformer/bevformer_tiny.py)."""
+    # BEV grid and classes
+    num_classes: int = 10
+    pc_range: tuple = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    bev_h: int = 50
+    bev_w: int = 50
+    num_z_anchors: int = 4               # D: pillar heights for SCA (num_points_in_pillar)
+    # widths
+    embed_dims: int = 256
+    num_heads: int = 8
+    ffn_dims: int = 512
+    dropout: float = 0.1
+    # encoder: TSA -> LN -> SCA -> LN -> FFN -> LN
+    num_encoder_layers: int = 3
+    tsa_points: int = 4
+    sca_points: int = 8                  # a multiple of num_z_anchors: point p uses anchor p mod D
+    # decoder: MHA -> LN -> deformable cross-attn over the BEV -> LN -> FFN -> LN
+    num_decoder_layers: int = 6
+    num_query: int = 900
+    dec_points: int = 4
+    # images
+    num_cams: int = 6
+    img_size: tuple = (480, 800)         # (H_pad, W_pad) of random inputs and benchmarks
+    backbone: str = 'resnet50'           # 'tiny_cnn' | 'resnet50' | 'resnet101' (no DCN)
+    out_indices: tuple = (3,)            # ResNet stages fed to the FPN: 0..3 = C2..C5
+    num_fpn_levels: int = 1              # L; outputs beyond len(out_indices) come from stride-2 convs
+    num_level_embeds: int = 4            # official keeps 4 rows even with 1 level (quirk 11: parameter parity)
+    frozen_stages: int = 1               # stem + layer1 frozen (ResNet only)
+    frozen_bn: bool = True               # BN affine requires_grad=False and BN always in eval (norm_eval)
+    tiny_cnn_channels: tuple = (16, 32, 64, 128)  # one stride-2 stage per entry (backbone='tiny_cnn')
+    # temporal
+    queue_length: int = 3                # frames per training sample: queue_length - 1 history frames
+    use_can_bus: bool = True
+    use_shift: bool = True
+    rotate_prev_bev: bool = True
+    # NMS-free decoding (BF NMSFreeCoder)
+    max_num: int = 300
+    score_threshold: Optional[float] = None
+    post_center_range: tuple = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
+    # loss side (train.py / matcher.py); not a parameter of the model (the official head keeps it as a frozen
+    # nn.Parameter, 10 more values in its state dict)
+    code_weights: tuple = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+
+    def __post_init__(self):
+        def need(ok, name, what):
+            if not ok:
+                raise ValueError(f'BEVFormerConfig.{name} {what}, got {getattr(self, name)!r}')
+        for name in ('pc_range', 'img_size', 'out_indices', 'tiny_cnn_channels', 'post_center_range', 'code_weights'):
+            setattr(self, name, tuple(getattr(self, name)))
+        need(len(self.pc_range) == 6 and self.pc_range[3] > self.pc_range[0] and self.pc_range[4] > self.pc_range[1]
+             and self.pc_range[5] > self.pc_range[2], 'pc_range', 'must be (x0, y0, z0, x1, y1, z1) with x1>x0, y1>y0, z1>z0')
+        need(len(self.post_center_range) == 6, 'post_center_range', 'must have 6 entries')
+        need(len(self.code_weights) == 10, 'code_weights', 'must have 10 entries')
+        need(len(self.img_size) == 2 and min(self.img_size) > 0, 'img_size', 'must be (H_pad, W_pad)')
+        need(self.embed_dims % self.num_heads == 0, 'embed_dims', 'must be divisible by num_heads')
+        need(self.embed_dims % 2 == 0, 'embed_dims', 'must be even (half x, half y positional embedding)')
+        need(self.sca_points % self.num_z_anchors == 0, 'sca_points', 'must be a multiple of num_z_anchors')
+        need(self.backbone in ('tiny_cnn', 'resnet50', 'resnet101'), 'backbone', "must be 'tiny_cnn', 'resnet50' or 'resnet101'")
+        if self.backbone == 'tiny_cnn':
+            need(len(self.out_indices) == 1, 'out_indices', 'must have one entry for tiny_cnn (its last stage)')
+            need(len(self.tiny_cnn_channels) >= 1, 'tiny_cnn_channels', 'must not be empty')
+        else:
+            need(len(self.out_indices) >= 1 and all(0 <= i <= 3 for i in self.out_indices)
+                 and list(self.out_indices) == sorted(set(self.out_indices)), 'out_indices', 'must be increasing stages in 0..3')
+        need(self.num_fpn_levels >= len(self.out_indices), 'num_fpn_levels', 'must be >= len(out_indices)')
+        need(self.num_level_embeds >= self.num_fpn_levels, 'num_level_embeds', 'must be >= num_fpn_levels')
+        for name in ('num_classes', 'bev_h', 'bev_w', 'num_z_anchors', 'num_heads', 'ffn_dims', 'num_encoder_layers',
+                     'num_decoder_layers', 'num_query', 'tsa_points', 'sca_points', 'dec_points', 'num_cams', 'max_num',
+                     'queue_length'):
+            need(getattr(self, name) >= 1, name, 'must be >= 1')
+        need(0.0 <= self.dropout < 1.0, 'dropout', 'must be in [0, 1)')
+
+
+PRESETS = {
+    # CPU preset: the paper's BEV geometry (50×50 over ±51.2 m, 4 Z anchors), narrow widths, 320×192 images
+    # (scenes.py renders 1600×900 × 0.2 = 320×180, padded to 192), a stride-16 CNN (12×20 features).
+    'tiny': BEVFormerConfig(embed_dims=128, num_heads=4, ffn_dims=256, num_encoder_layers=2, num_decoder_layers=3,
+                            num_query=300, img_size=(192, 320), backbone='tiny_cnn', frozen_stages=0, frozen_bn=False),
+    # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).
+    'bevformer-tiny': BEVFormerConfig(),
+    # BF bevformer_base.py without DCN (the official R101 has DCNv2 in stages 3-4 and caffe style; here plain
+    # pytorch-style bottlenecks): 200×200 BEV, 6 encoder layers, FPN C3-C5 + 1 extra = 4 levels, 1600×928.
+    'bevformer-base': BEVFormerConfig(bev_h=200, bev_w=200, num_encoder_layers=6, backbone='resnet101',
+                                      out_indices=(1, 2, 3), num_fpn_levels=4, img_size=(928, 1600), queue_length=4),
+}
+
+
+def get_config(name, **overrides):
+    """A copy of preset `name` with keyword overrides, each type-checked against the preset's value."""
+    if name not in PRESETS:
+        raise ValueError(f'unknown preset {name!r}; choose from {", ".join(PRESETS)}')
+    base = PRESETS[name]
+    known = {f.name for f in fields(BEVFormerConfig)}
+    for key, value in overrides.items():
+        if key not in known:
+            raise ValueError(f'unknown config key {key!r}')
+        old = getattr(base, key)
+        if old is None or value is None:
+            if key != 'score_threshold':
+                raise TypeError(f'config key {key!r} cannot be None')
+            if value is not None and not isinstance(value, (int, float)):
+                raise TypeError(f'config key {key!r} must be a number or None, got {type(value).__name__}')
+            continue
+        ok = (isinstance(value, bool) == isinstance(old, bool)) and (
+            isinstance(value, type(old)) or (isinstance(old, float) and isinstance(value, int))
+            or (isinstance(old, tuple) and isinstance(value, list)))
+        if not ok:
+            raise TypeError(f'config key {key!r} must be {type(old).__name__}, got {type(value).__name__}')
+    return replace(base, **overrides)
+
+
+#### Image backbone and neck (spec §1, §5 extract_img_feat) ####
+
+
+class Bottleneck(nn.Module):
+    """ResNet v1.5 bottleneck (pytorch style: the stride sits in the 3×3 conv), torchvision parameter names."""
+    expansion = 4
+
+    def __init__(self, inplanes, planes, stride=1, downsample=None):
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, stride, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.conv3 = nn.Conv2d(planes, planes * 4, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(planes * 4)
+        self.relu = nn.ReLU(inplace=True)
+        self.downsample = downsample
+
+    def forward(self, x):
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.relu(self.bn2(self.conv2(out)))
+        out = self.bn3(self.conv3(out))
+        return self.relu(out + (x if self.downsample is None else self.downsample(x)))
+
+
+class ResNet(nn.Module):
+    """Bottleneck ResNet-50/101 without fc (mmdet ResNet, style pytorch). Returns the stages in out_indices.
+
+    frozen_stages: stem + layer1..layer{k} get requires_grad=False and stay in eval mode (mmdet _freeze_stages).
+    frozen_bn: all BN affine parameters frozen and BN kept in eval mode (norm_cfg requires_grad=False,
+    norm_eval=True). Names match torchvision's, so its weights load with strict=False (fc keys unused).
+    Nothing is downloaded: the weights start from torchvision's random init.
+    """
+    out_strides = (4, 8, 16, 32)
+
+    def __init__(self, depth=50, out_indices=(3,), frozen_stages=1, frozen_bn=True):
+        super().__init__()
+        blocks = {50: (3, 4, 6, 3), 101: (3, 4, 23, 3)}[depth]
+        self.out_indices, self.frozen_stages, self.frozen_bn = tuple(out_indices), frozen_stages, frozen_bn
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        inplanes, layers = 64, []
+        for i, n in enumerate(blocks):
+            planes, stride = 64 * 2 ** i, 1 if i == 0 else 2
+            down = nn.Sequential(nn.Conv2d(inplanes, planes * 4, 1, stride, bias=False), nn.BatchNorm2d(planes * 4))
+            mods = [Bottleneck(inplanes, planes, stride, down)] + [Bottleneck(planes * 4, planes) for _ in range(n - 1)]
+            layers.append(nn.Sequential(*mods))
+            inplanes = planes * 4
+        self.layer1, self.layer2, self.layer3, self.layer4 = layers
+        self.out_channels = [256 * 2 ** i for i in self.out_indices]
+        self.stride = self.out_strides[self.out_indices[-1]]
+        for m in self.modules():  # torchvision init
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode='fan_out', nonlinearity='relu')
+        for p in self._frozen_params():
+            p.requires_grad_(False)
+
+    def _frozen_modules(self):  # frozen_stages = -1: nothing, 0: the stem, k: the stem + layer1..layer{k}
+        if self.frozen_stages < 0:
+            return []
+        return [self.conv1, self.bn1] + [getattr(self, f'layer{i}') for i in range(1, self.frozen_stages + 1)]
+
+    def _frozen_params(self):
+        ps = [p for m in self._frozen_modules() for p in m.parameters()]
+        if self.frozen_bn:
+            ps += [p for m in self.modules() if isinstance(m, nn.BatchNorm2d) for p in m.parameters()]
+        return ps
+
+    def train(self, mode=True):
+        super().train(mode)
+        if mode:  # frozen parts never leave eval mode (their BN statistics stay fixed)
+            for m in self._frozen_modules():
+                m.eval()
+            if self.frozen_bn:
+                for m in self.modules():
+                    if isinstance(m, nn.BatchNorm2d):
+                        m.eval()
+        return self
+
+    def forward(self, x):
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        outs = []
+        for i, layer in enumerate((self.layer1, self.layer2, self.layer3, self.layer4)):
+            x = layer(x)
+            if i in self.out_indices:
+                outs.append(x)
+            if i == self.out_indices[-1]:
+                break
+        return outs
+
+
+class TinyCNN(nn.Module):
+    """CPU backbone of the `tiny` preset: per entry of `channels` one 3×3 stride-2 conv + BN + ReLU.
+
+    Output stride 2^len(channels); returns [last stage]. BN is trained (there are no pretrained weights).
+    """
+
+    def __init__(self, channels=(16, 32, 64, 128)):
+        super().__init__()
+        mods, cin = [], 3
+        for c in channels:
+            mods += [nn.Conv2d(cin, c, 3, 2, 1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
+            cin = c
+        self.body = nn.Sequential(*mods)
+        self.out_channels, self.stride = [cin], 2 ** len(channels)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode='fan_out', nonlinearity='relu')
+
+    def forward(self, x):
+        return [self.body(x)]
+
+
+class FPN(nn.Module):
+    """mmdet FPN: 1×1 lateral convs, top-down nearest upsampling + add, 3×3 output convs (bias, no norm, no
+    activation); extra levels by stride-2 3×3 convs on the last output (add_extra_convs='on_output'; with
+    relu_before_extra_convs only the second and later extra convs see a ReLU). Xavier-uniform init, bias 0.
+    """
+
+    def __init__(self, in_channels, out_channels, num_outs):
+        super().__init__()
+        self.lateral_convs = nn.ModuleList(nn.Conv2d(c, out_channels, 1) for c in in_channels)
+        self.fpn_convs = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, 1, 1) for _ in in_channels)
+        self.extra_convs = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, 2, 1)
+                                         for _ in range(num_outs - len(in_channels)))
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, feats):
+        lat = [conv(f) for conv, f in zip(self.lateral_convs, feats)]
+        for i in range(len(lat) - 1, 0, -1):
+            lat[i - 1] = lat[i - 1] + F.interpolate(lat[i], size=lat[i - 1].shape[2:], mode='nearest')
+        outs = [conv(x) for conv, x in zip(self.fpn_convs, lat)]
+        for k, conv in enumerate(self.extra_convs):
+            outs.append(conv(F.relu(outs[-1]) if k > 0 else outs[-1]))
+        return outs
+
+
+#### Detector (spec §5) ####
+
+
+class BEVFormer(nn.Module):
+    """BEVFormer (BF P/bevformer/detectors/bevformer.py + PerceptionTransformer + BEVFormerHead), flat.
+
+    No GridMask (decision (e)). Nothing is placed on a device in __init__; float32 and float64 both work.
+    """
+
+    def __init__(self, cfg: BEVFormerConfig):
+        super().__init__()
+        if not isinstance(cfg, BEVFormerConfig):
+            raise TypeError(f'cfg must be a BEVFormerConfig, got {type(cfg).__name__}')
+        self.cfg = cfg
+        C, nH, Q = cfg.embed_dims, cfg.num_heads, cfg.bev_h * cfg.bev_w
+        # image backbone + neck
+        if cfg.backbone == 'tiny_cnn':
+            self.img_backbone = TinyCNN(cfg.tiny_cnn_channels)
+        else:
+            self.img_backbone = ResNet(50 if cfg.backbone == 'resnet50' else 101, cfg.out_indices,
+                                       cfg.frozen_stages, cfg.frozen_bn)
+        self.img_neck = FPN(self.img_backbone.out_channels, C, cfg.num_fpn_levels)
+        self.stride = self.img_backbone.stride  # padded image size must be a multiple (extra FPN levels round up)
+        # BEV queries and their embeddings (BEVFormerHead, PerceptionTransformer.init_layers §7.1)
+        self.bev_embedding = nn.Embedding(Q, C)
+        self.positional_encoding = LearnedPositionalEncoding(C // 2, cfg.bev_h, cfg.bev_w)
+        self.can_bus_mlp = nn.Sequential(nn.Linear(18, C // 2), nn.ReLU(inplace=True), nn.Linear(C // 2, C),
+                                         nn.ReLU(inplace=True))
+        self.can_bus_mlp.add_module('norm', nn.LayerNorm(C))
+        self.level_embeds = nn.Parameter(torch.empty(cfg.num_level_embeds, C))
+        self.cams_embeds = nn.Parameter(torch.empty(cfg.num_cams, C))
+        self.encoder = Encoder(cfg)
+        # decoder side
+        self.query_embedding = nn.Embedding(cfg.num_query, 2 * C)  # [query_pos ‖ content]
+        self.reference_points = nn.Linear(C, 3)
+        self.decoder = Decoder(cfg)
+        # one cls / reg branch per decoder layer (with_box_refine=True), BEVFormerHead._init_layers §12.1
+        self.cls_branches = nn.ModuleList(cls_branch(C, cfg.num_classes) for _ in range(cfg.num_decoder_layers))
+        self.reg_branches = nn.ModuleList(reg_branch(C, 10) for _ in range(cfg.num_decoder_layers))
+        init_bevformer_(self)
+
+    # ---- images ----
+
+    def extract_feats(self, img):
+        """img (B, N, 3, H, W) -> list over L levels of (B, N, C, h, w) (BF extract_img_feat, no GridMask)."""
+        _check_tensor('img', img, 5)
+        B, N, c, H, W = img.shape
+        if c != 3 or H % self.stride or W % self.stride:
+            raise ValueError(f'img must be (B, N, 3, H, W) with H and W multiples of the stride {self.stride} '
+                             f'(pad at the bottom/right), got {tuple(img.shape)}')
+        feats = self.img_neck(self.img_backbone(img.reshape(B * N, 3, H, W)))
+        return [f.view(B, N, *f.shape[1:]) for f in feats]
+
+    # ---- BEV encoder, Eq. (1) z_bev = BEVEnc(X_views) ----
+
+    def encode(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None):
+        """BEV features of one frame: (B, N, 3, H, W) -> bev (B, Q, C), q = i·W + j.
+
+        lidar2img (B, N, 4, 4) maps lidar points to padded-image pixels; can_bus (B, 18) in BEVFormer's delta
+        form ([0:3] Δ translation in the global frame, [16] absolute yaw in rad, [17] Δyaw in degrees);
+        prev_bev (B, Q, C) the previous frame's BEV in that frame, or None; prev_exists (B,) bool, per sample
+        (decision (c)): a sample with False (or any sample when prev_bev is None) uses the official
+        no-history rule for itself (TSA over [running query, running query], zero shift, no rotation).
+        prev_exists=None with a prev_bev means every sample has history.
+        """
+        return self._encode_feats(self.extract_feats(img), lidar2img, can_bus, img.shape[-2:], prev_bev, prev_exists)
+
+    def _encode_feats(self, feats, lidar2img, can_bus, img_shape, prev_bev, prev_exists):
+        cfg = self.cfg
+        B, N = feats[0].shape[:2]
+        C, H, W, Q = cfg.embed_dims, cfg.bev_h, cfg.bev_w, cfg.bev_h * cfg.bev_w
+        dtype, device = self.bev_embedding.weight.dtype, self.bev_embedding.weight.device
+        _check_tensor('lidar2img', lidar2img, 4, (B, N, 4, 4))
+        _check_tensor('can_bus', can_bus, 2, (B, 18))
+        if prev_bev is not None:
+            _check_tensor('prev_bev', prev_bev, 3, (B, Q, C))
+        if prev_exists is not None:
+            _check_tensor('prev_exists', prev_exists, 1, (B,))
+            if prev_exists.dtype != torch.bool:
+                raise TypeError(f'prev_exists must be a bool tensor, got {prev_exists.dtype}')
+            if prev_bev is None and bool(prev_exists.any()):
+                raise ValueError('prev_exists is True for a sample but prev_bev is None')
+        can_bus = can_bus.to(device)
+        exists = (torch.zeros(B, dtype=torch.bool, device=device) if prev_bev is None else
+                  torch.ones(B, dtype=torch.bool, device=device) if prev_exists is None else prev_exists.to(device))
+
+        # BEV queries + learned positional embedding + can_bus MLP (§7.2)
+        bev_query = self.bev_embedding.weight[None].expand(B, Q, C)                              # (B, Q, C)
+        bev_pos = self.positional_encoding(B).to(dtype)                                          # (B, Q, C)
+        if cfg.use_can_bus:
+            bev_query = bev_query + self.can_bus_mlp(can_bus.to(dtype))[:, None, :]
+        shift = bev_shift(can_bus, cfg.bev_h, cfg.bev_w, cfg.pc_range).to(dtype) * cfg.use_shift  # (B, 2)
+        prev = None
+        if prev_bev is not None:
+            prev_bev = prev_bev.to(dtype)
+            if cfg.rotate_prev_bev:
+                prev_bev = rotate_bev(prev_bev, can_bus[:, 17], H, W, cfg.pc_range)
+            prev = torch.stack([prev_bev, bev_query], 1)  # (B, 2, Q, C): the current half is the encoder input (d)
+
+        # image features: + camera and level embeddings, levels concatenated (§7.2 flattening)
+        flat, img_shapes = [], []
+        for lvl, f in enumerate(feats):                                                          # (B, N, C, h, w)
+            img_shapes.append(tuple(f.shape[-2:]))
+            f = f.flatten(3).transpose(2, 3)                                                     # (B, N, h·w, C)
+            flat.append(f + self.cams_embeds[None, :, None, :] + self.level_embeds[None, None, lvl:lvl + 1, :])
+        value = torch.cat(flat, 2).reshape(B * N, -1, C)                                        # (B·N, S, C)
+
+        ref_3d = reference_points_3d(H, W, cfg.num_z_anchors, B, device, dtype)                # (B, D, Q, 3)
+        ref_2d = reference_points_2d(H, W, B, device, dtype)                                   # (B, Q, 1, 2)
+        ref_cam, bev_mask = point_sampling(ref_3d, cfg.pc_range, lidar2img.to(device), img_shape)
+        return self.encoder(bev_query, bev_pos, prev, exists, ref_2d, shift, value, ref_cam.to(dtype), bev_mask,
+                            img_shapes)
+
+    def bev_map(self, bev):
+        """(B, Q, C) -> (B, C, H, W): row i <-> lidar y, column j <-> lidar x (q = i·W + j)."""
+        _check_tensor('bev', bev, 3, (None, self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims))
+        return bev.view(bev.shape[0], self.cfg.bev_h, self.cfg.bev_w, -1).permute(0, 3, 1, 2)
+
+    # ---- decoder + head, Eq. (1) q'_dec = Dec(z_bev, q_dec); Head ----
+
+    def decode(self, bev, extra_queries=None, self_attn_mask=None):
+        """Decoder + head over the BEV (B, Q, C) -> dict(cls_logits (Ld, B, T, K), box_code (Ld, B, T, 10)).
+
+        Per-layer outputs of iterative refinement; box_code (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy)
+        with cx, cy, cz = sigmoid(t + inverse_sigmoid(ref)) in metres (§12.2).
+        GT-flow hook (CLIP-BEVFormer Eq. (5)): extra_queries = dict(query (B, G, C), query_pos (B, G, C),
+        reference_points (B, G, 3) in (0, 1)) are appended after the Nq learned queries (T = Nq + G) and go
+        through the same layers; self_attn_mask (B, T, T) bool, True = blocked, repeated per head inside.
+        With a mask that blocks learned -> extra, the learned rows are attended over the learned keys only, so
+        their outputs are those of a decode without extra queries (every other op acts per query).
+        With neither: exactly official BEVFormer.
+        """
+        cfg = self.cfg
+        C, Nq = cfg.embed_dims, cfg.num_query
+        _check_tensor('bev', bev, 3, (None, cfg.bev_h * cfg.bev_w, C))
+        B = bev.shape[0]
+        query_pos, query = self.query_embedding.weight.split(C, dim=1)                          # (Nq, C) each
+        query_pos, query = query_pos[None].expand(B, Nq, C), query[None].expand(B, Nq, C)
+        ref = self.reference_points(query_pos).sigmoid()                                        # (B, Nq, 3)
+        if extra_queries is not None:
+            if not isinstance(extra_queries, dict) or not {'query', 'query_pos', 'reference_points'} <= set(extra_queries):
+                raise ValueError("extra_queries must be a dict with 'query', 'query_pos' and 'reference_points'")
+            eq = extra_queries['query']
+            _check_tensor("extra_queries['query']", eq, 3, (B, None, C))
+            G = eq.shape[1]
+            _check_tensor("extra_queries['query_pos']", extra_queries['query_pos'], 3, (B, G, C))
+            _check_tensor("extra_queries['reference_points']", extra_queries['reference_points'], 3, (B, G, 3))
+            query = torch.cat([query, eq.to(query.dtype)], 1)                                    # (B, T, C)
+            query_pos = torch.cat([query_pos, extra_queries['query_pos'].to(query.dtype)], 1)
+            ref = torch.cat([ref, extra_queries['reference_points'].to(ref.dtype)], 1)         # (B, T, 3)
+        T = query.shape[1]
+        if self_attn_mask is not None:
+            _check_tensor('self_attn_mask', self_attn_mask, 3, (B, T, T))
+            if self_attn_mask.dtype != torch.bool:
+                raise TypeError(f'self_attn_mask must be bool (True = blocked), got {self_attn_mask.dtype}')
+        return self.decoder(query, query_pos, ref, bev, self.reg_branches, self.cls_branches, self_attn_mask, Nq)
+
+    def forward(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None, extra_queries=None,
+                self_attn_mask=None):
+        """One frame: encode + decode -> dict(bev (B, Q, C), cls_logits (Ld, B, T, K), box_code (Ld, B, T, 10))."""
+        bev = self.encode(img, lidar2img, can_bus, prev_bev, prev_exists)
+        return dict(bev=bev, **self.decode(bev, extra_queries, self_attn_mask))
+
+    # ---- history (BF obtain_history_bev) ----
+
+    @torch.no_grad()
+    def history_bev(self, imgs, lidar2imgs, can_buses, exists):
+        """The training queue's history: BEV of the last history frame, (B, Q, C), or None if T' = 0.
+
+        imgs (B, T', N, 3, H, W), lidar2imgs (B, T', N, 4, 4), can_buses (B, T', 18) (delta form per frame),
+        exists (B, T') bool = prev_bev_exists of each history frame. In eval mode (dropout off) without grad,
+        the previous mode restored after. Frame 0 has no previous BEV; frame i > 0 is aligned to frame i-1 for
+        the samples with exists[:, i] and starts afresh (official no-history rule) for the others.
+        The current frame then runs forward(..., prev_bev=history_bev(...), prev_exists=<its own
+        prev_bev_exists>), as BF forward_train does with img_metas[-1]['prev_bev_exists'].
+        """
+        _check_tensor('imgs', imgs, 6)
+        B, Tp = imgs.shape[:2]
+        _check_tensor('lidar2imgs', lidar2imgs, 5, (B, Tp, imgs.shape[2], 4, 4))
+        _check_tensor('can_buses', can_buses, 3, (B, Tp, 18))
+        _check_tensor('exists', exists, 2, (B, Tp))
+        if exists.dtype != torch.bool:
+            raise TypeError(f'exists must be a bool tensor, got {exists.dtype}')
+        if Tp == 0:
+            return None
+        was_training = self.training
+        self.eval()
+        try:
+            feats = self.extract_feats(imgs.flatten(0, 1))                    # L × (B·T', N, C, h, w), one pass
+            feats = [f.view(B, Tp, *f.shape[1:]) for f in feats]
+            prev = None
+            for i in range(Tp):
+                prev = self._encode_feats([f[:, i] for f in feats], lidar2imgs[:, i], can_buses[:, i],
+                                          imgs.shape[-2:], prev, None if prev is None else exists[:, i])
+        finally:
+            self.train(was_training)
+        return prev
+
+    # ---- NMS-free decoding (§15) ----
+
+    @torch.no_grad()
+    def get_bboxes(self, cls_logits, box_code):
+        """Last-layer (B, Nq, K), (B, Nq, 10) -> list over B of dict(boxes (n, 9), scores (n,), labels (n,)).
+
+        Also accepts the (Ld, B, T, ·) decode outputs: the last layer is taken and only the Nq learned queries
+        are decoded (extra queries never are). Top-k (cfg.max_num) over the sigmoid scores of all
+        (query, class) pairs, decode_boxes, centres inside post_center_range (inclusive).
+        """
+        cfg = self.cfg
+        if isinstance(cls_logits, torch.Tensor) and cls_logits.dim() == 4:
+            cls_logits = cls_logits[-1]
+        if isinstance(box_code, torch.Tensor) and box_code.dim() == 4:
+            box_code = box_code[-1]
+        _check_tensor('cls_logits', cls_logits, 3, (None, None, cfg.num_classes))
+        _check_tensor('box_code', box_code, 3, (cls_logits.shape[0], cls_logits.shape[1], 10))
+        if cls_logits.shape[1] < cfg.num_query:
+            raise ValueError(f'cls_logits must hold at least the {cfg.num_query} learned queries, '
+                             f'got {cls_logits.shape[1]}')
+        Nq = cfg.num_query
+        return [nms_free_decode(c[:Nq], b[:Nq], cfg.max_num, cfg.post_center_range, cfg.score_threshold)
+                for c, b in zip(cls_logits, box_code)]
+
+
+class VideoInference:
+    """Test-time temporal inference (BF BEVFormer.forward_test, video_test_mode=True), per sample of a batch.
+
+    Carries the previous BEV across consecutive frames of a scene and resets it at a scene change.
+    Each call: img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18) in delta form against the
+    previous frame of the stream, scene_tokens (B hashable ids) -> (list of B result dicts, bev (B, Q, C)).
+    A sample whose token differs from the previous call's (or the first call) gets no history and its
+    can_bus [0:3] and [17] zeroed, as forward_test does. Runs in eval mode without grad, restoring the mode.
+    """
+
+    def __init__(self, model):
+        self.model = model
+        self.reset()
+
+    def reset(self):
+        self.prev_bev, self.scene_tokens = None, None
+
+    @torch.no_grad()
+    def __call__(self, img, lidar2img, can_bus, scene_tokens):
+        scene_tokens = list(scene_tokens)
+        B = img.shape[0]
+        if len(scene_tokens) != B:
+            raise ValueError(f'scene_tokens must have one token per sample ({B}), got {len(scene_tokens)}')
+        device = self.model.bev_embedding.weight.device
+        if self.prev_bev is None or self.prev_bev.shape[0] != B:
+            exists = torch.zeros(B, dtype=torch.bool, device=device)
+        else:
+            exists = torch.tensor([a == b for a, b in zip(scene_tokens, self.scene_tokens)], device=device)
+        can_bus = can_bus.clone().to(device)
+        can_bus[~exists, 0:3] = 0
+        can_bus[~exists, 17] = 0
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            out = self.model(img, lidar2img, can_bus, self.prev_bev if bool(exists.any()) else None,
+                             exists if bool(exists.any()) else None)
+        finally:
+            self.model.train(was_training)
+        self.prev_bev, self.scene_tokens = out['bev'], scene_tokens
+        return self.model.get_bboxes(out['cls_logits'], out['box_code']), out['bev']
+
+
+def _check_tensor(name, t, ndim, shape=None):
+    """Raise TypeError/ValueError naming `name` unless t is a tensor of ndim dims matching shape (None = any)."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f'{name} must be a torch.Tensor, got {type(t).__name__}')
+    if t.dim() != ndim or (shape is not None and any(s is not None and s != d for s, d in zip(shape, t.shape))):
+        want = '(' + ', '.join('·' if s is None else str(s) for s in shape) + ')' if shape else f'{ndim}-D'
+        raise ValueError(f'{name} must have shape {want}, got {tuple(t.shape)}')
+
+
+#### can_bus and temporal alignment (spec §6-7) ####
+
+
+class LearnedPositionalEncoding(nn.Module):
+    """mmdet LearnedPositionalEncoding: pos[:, :, i, j] = [col_embed[j] ‖ row_embed[i]] -> (B, Q, 2·F), U(0, 1) init.
+
+    Channels [0, F) encode x (column), [F, 2F) encode y (row); flattened row-major (q = i·W + j).
+    """
+
+    def __init__(self, num_feats, row_num_embed, col_num_embed):
+        super().__init__()
+        self.row_embed = nn.Embedding(row_num_embed, num_feats)
+        self.col_embed = nn.Embedding(col_num_embed, num_feats)
+        nn.init.uniform_(self.row_embed.weight)
+        nn.init.uniform_(self.col_embed.weight)
+
+    def forward(self, B):
+        H, W = self.row_embed.num_embeddings, self.col_embed.num_embeddings
+        x = self.col_embed.weight[None, :, :].expand(H, W, -1)                                  # (H, W, F)
+        y = self.row_embed.weight[:, None, :].expand(H, W, -1)                                  # (H, W, F)
+        return torch.cat([x, y], -1).reshape(1, H * W, -1).expand(B, -1, -1)                    # (B, Q, 2F)
+
+
+def bev_shift(can_bus, bev_h, bev_w, pc_range):
+    """Ego-motion shift of the previous BEV's reference points, (B, 18) -> (B, 2) = (shift_x, shift_y) in
+    normalized BEV units (BF PerceptionTransformer.get_bev_features, §7.2).
+
+    θ = yaw_cur - atan2(Δy, Δx): shift_y = ℓ·cos θ / 102.4 (forward displacement), shift_x = ℓ·sin θ / 102.4
+    (minus the leftward one), i.e. the ego displacement in the current lidar axes: a static point at current
+    lidar p was at R(Δyaw)·(p + shift·extent) in the previous frame.
+    """
+    cb = can_bus.to(torch.promote_types(can_bus.dtype, torch.float32))
+    dx, dy = cb[:, 0], cb[:, 1]
+    grid_y = (pc_range[4] - pc_range[1]) / bev_h
+    grid_x = (pc_range[3] - pc_range[0]) / bev_w
+    length = torch.sqrt(dx ** 2 + dy ** 2)
+    theta = cb[:, 16] - torch.atan2(dy, dx)          # official works in degrees; same angle in radians
+    shift_y = length * torch.cos(theta) / grid_y / bev_h
+    shift_x = length * torch.sin(theta) / grid_x / bev_w
+    return torch.stack([shift_x, shift_y], -1)
+
+
+def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range):
+    """Rotate each sample's previous BEV (B, Q, C) by Δyaw (B,) degrees -> (B, Q, C) (BF rotate_prev_bev).
+
+    Official sign (quirk 16): rotated(x, y) = prev(x·cos Δ - y·sin Δ, x·sin Δ + y·cos Δ) about the centre,
+    the right alignment for the row <-> y layout (ego turns left: static content turns clockwise).
+    Decision (a): about the true grid centre (lidar (0, 0) for a symmetric range), not BF's rotate_center
+    [100, 100]. Nearest interpolation, zero fill, as torchvision's rotate. The rotation is metric (cells of
+    unequal size along x and y are handled), which equals torchvision's pixel rotation for square cells.
+    """
+    B, Q, C = bev.shape
+    ang = torch.deg2rad(angle_deg.to(torch.promote_types(angle_deg.dtype, torch.float32)))
+    cos, sin = torch.cos(ang), torch.sin(ang)
+    ax, ay = (pc_range[3] - pc_range[0]) / 2, (pc_range[4] - pc_range[1]) / 2      # half extents (m)
+    zero = torch.zeros_like(cos)
+    theta = torch.stack([torch.stack([cos, -sin * ay / ax, zero], -1),
+                         torch.stack([sin * ax / ay, cos, zero], -1)], 1).to(bev.dtype)           # (B, 2, 3)
+    m = bev.view(B, bev_h, bev_w, C).permute(0, 3, 1, 2)                                      # (B, C, H, W)
+    grid = F.affine_grid(theta, (B, C, bev_h, bev_w), align_corners=False)                    # (B, H, W, 2)
+    out = F.grid_sample(m, grid, mode='nearest', padding_mode='zeros', align_corners=False)
+    return out.permute(0, 2, 3, 1).reshape(B, Q, C)
+
+
+#### Encoder (spec §8) ####
+
+
+def reference_points_3d(H, W, D, B, device, dtype):
+    """Pillar anchors for SCA, normalized (x, y, z) in [0, 1]: (B, D, Q, 3) (BF get_reference_points '3d').
+
+    Cell-centred x, y; z = linspace(0.5, Z - 0.5, D) / Z with Z = 8 (the official formula), i.e.
+    [-4.5, -2.1667, 0.1667, 2.5] m for [-5, 3] and D = 4.
+    """
+    Z = 8
+    zs = torch.linspace(0.5, Z - 0.5, D, dtype=dtype, device=device) / Z
+    xs = (torch.arange(W, dtype=dtype, device=device) + 0.5) / W
+    ys = (torch.arange(H, dtype=dtype, device=device) + 0.5) / H
+    ref = torch.stack([xs[None, None, :].expand(D, H, W), ys[None, :, None].expand(D, H, W),
+                       zs[:, None, None].expand(D, H, W)], -1)                                # (D, H, W, 3)
+    return ref.reshape(1, D, H * W, 3).expand(B, D, H * W, 3)
+
+
+def reference_points_2d(H, W, B, device, dtype):
+    """BEV cell centres, normalized (x, y): (B, Q, 1, 2) (BF get_reference_points '2d')."""
+    ys, xs = torch.meshgrid((torch.arange(H, dtype=dtype, device=device) + 0.5) / H,
+                            (torch.arange(W, dtype=dtype, device=device) + 0.5) / W, indexing='ij')
+    return torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)[None, :, None, :].expand(B, H * W, 1, 2)
+
+
+def point_sampling(ref_3d, pc_range, lidar2img, img_shape, eps=1e-5):
+    """Project the pillar anchors into every camera (BF BEVFormerEncoder.point_sampling, §8.2).
+
+    ref_3d (B, D, Q, 3) normalized, lidar2img (B, N, 4, 4), img_shape (H_pad, W_pad) ->
+    reference_points_cam (N, B, Q, D, 2) as (u, v) / padded size, bev_mask (N, B, Q, D) bool:
+    depth > eps and strictly inside (0, 1)² (quirk 10). At least float32 and without TF32 (an explicit
+    product, never a matmul), as officially.
+    """
+    dt = torch.promote_types(lidar2img.dtype, torch.float32)
+    ref = ref_3d.to(dt)
+    lo = ref.new_tensor(pc_range[:3])
+    size = ref.new_tensor([pc_range[3] - pc_range[0], pc_range[4] - pc_range[1], pc_range[5] - pc_range[2]])
+    pts = torch.cat([ref * size + lo, torch.ones_like(ref[..., :1])], -1)                    # (B, D, Q, 4)
+    cam = (lidar2img.to(dt)[:, :, None, None, :, :] * pts[:, None, :, :, None, :]).sum(-1)   # (B, N, D, Q, 4)
+    depth = cam[..., 2:3]
+    mask = depth > eps
+    uv = cam[..., 0:2] / torch.clamp(depth, min=eps)
+    uv = uv / uv.new_tensor([img_shape[1], img_shape[0]])
+    mask = mask & (uv > 0).all(-1, keepdim=True) & (uv < 1).all(-1, keepdim=True)
+    # invalid anchors (behind the camera) project to huge (u, v); bounded so grid_sample's pixel indices stay
+    # small integers on every backend. Anything beyond ±1e4 image widths samples zero either way.
+    uv = torch.nan_to_num(uv).clamp(-1e4, 1e4)
+    return uv.permute(1, 0, 3, 2, 4), mask[..., 0].permute(1, 0, 3, 2)                       # (N, B, Q, D, ·)
+
+
+class FFN(nn.Module):
+    """mmcv FFN: Linear(C, F) -> ReLU -> Dropout -> Linear(F, C) -> Dropout, plus the identity."""
+
+    def __init__(self, C, ffn_dims, dropout):
+        super().__init__()
+        self.layers = nn.Sequential(nn.Linear(C, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                    nn.Linear(ffn_dims, C), nn.Dropout(dropout))
+
+    def forward(self, x):
+        return x + self.layers(x)
+
+
+class EncoderLayer(nn.Module):
+    """BF BEVFormerLayer, post-norm: TSA -> LN -> SCA -> LN -> FFN -> LN (§8.4). SCA gets no positional
+    embedding (quirk 9)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        C = cfg.embed_dims
+        self.tsa = TemporalSelfAttention(C, cfg.num_heads, 1, cfg.tsa_points, cfg.dropout)
+        self.sca = SpatialCrossAttention(C, cfg.num_heads, cfg.num_fpn_levels, cfg.sca_points, cfg.num_z_anchors,
+                                         cfg.dropout)
+        self.ffn = FFN(C, cfg.ffn_dims, cfg.dropout)
+        self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
+
+    def forward(self, query, bev_pos, prev, exists, hybrid_ref, bev_shapes, value, ref_cam, bev_mask, img_shapes):
+        query = self.norms[0](self.tsa(query, bev_pos, prev, exists, hybrid_ref, bev_shapes))
+        query = self.norms[1](self.sca(query, value, ref_cam, bev_mask, img_shapes))
+        return self.norms[2](self.ffn(query))
+
+
+class Encoder(nn.Module):
+    """BF BEVFormerEncoder.forward (§8.3): the hybrid TSA references and the layer loop (no final norm)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.bev_h, self.bev_w = cfg.bev_h, cfg.bev_w
+        self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.num_encoder_layers))
+
+    def forward(self, bev_query, bev_pos, prev, exists, ref_2d, shift, value, ref_cam, bev_mask, img_shapes):
+        """bev_query, bev_pos (B, Q, C); prev (B, 2, Q, C) or None; exists (B,) bool; ref_2d (B, Q, 1, 2);
+        shift (B, 2); value (B·N, S, C); ref_cam (N, B, Q, D, 2); bev_mask (N, B, Q, D) -> (B, Q, C)."""
+        B, Q, _ = bev_query.shape
+        # queue 0 (previous BEV) samples at ref + shift, queue 1 (current) at ref: decision (b), the fixed code.
+        # A sample without history gets [ref, ref] (official no-history rule, decision (c)).
+        shift = shift * exists[:, None].to(shift.dtype)
+        hybrid_ref = torch.stack([ref_2d + shift[:, None, None, :], ref_2d], 1).reshape(2 * B, Q, 1, 2)
+        bev_shapes = [(self.bev_h, self.bev_w)]
+        x = bev_query
+        for layer in self.layers:
+            x = layer(x, bev_pos, prev, exists, hybrid_ref, bev_shapes, value, ref_cam, bev_mask, img_shapes)
+        return x
+
+
+#### Temporal self-attention (spec §9) ####
+
+
+class TemporalSelfAttention(nn.Module):
+    """BF TemporalSelfAttention: deformable attention over the 2-entry queue [previous BEV ‖ current query].
+
+    Offsets and weights of both entries come from [previous BEV (no pos) ‖ query + pos] (2C); softmax over
+    L·P per head and entry; the two sampled results are averaged, then output_proj, dropout, + identity.
+    """
+
+    def __init__(self, C, num_heads, num_levels=1, num_points=4, dropout=0.1, num_bev_queue=2):
+        super().__init__()
+        self.C, self.nH, self.L, self.P, self.nQ = C, num_heads, num_levels, num_points, num_bev_queue
+        self.sampling_offsets = nn.Linear(C * num_bev_queue, num_bev_queue * num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(C * num_bev_queue, num_bev_queue * num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(C, C)
+        self.output_proj = nn.Linear(C, C)
+        self.dropout = nn.Dropout(dropout)
+        init_deformable_(self, groups=num_levels * num_bev_queue)
+
+    def forward(self, query, query_pos, prev, exists, ref, spatial_shapes):
+        """query (B, Q, C) running layer query; query_pos (B, Q, C); prev (B, 2, Q, C) = [aligned previous BEV
+        ‖ encoder input query] or None; exists (B,) bool; ref (2B, Q, L, 2) hybrid references -> (B, Q, C)."""
+        B, Q, C = query.shape
+        nH, L, P = self.nH, self.L, self.P
+        cur = query[:, None].expand(B, 2, Q, C)
+        # no history: both queue entries are the running query (official value=None rule), per sample (c)
+        value = cur if prev is None else torch.where(exists[:, None, None, None], prev, cur)    # (B, 2, Q, C)
+        identity = query
+        q = torch.cat([value[:, 0], query + query_pos], -1)   # (B, Q, 2C); decision (c): not BF's value[:B]
+        v = self.value_proj(value.reshape(2 * B, Q, C)).view(2 * B, Q, nH, C // nH)              # (2B, Q, nH, Ch)
+        off = self.sampling_offsets(q).view(B, Q, nH, 2, L, P, 2)
+        off = off.permute(0, 3, 1, 2, 4, 5, 6).reshape(2 * B, Q, nH, L, P, 2)                    # (2B, Q, nH, L, P, 2)
+        aw = self.attention_weights(q).view(B, Q, nH, 2, L * P).softmax(-1)
+        aw = aw.view(B, Q, nH, 2, L, P).permute(0, 3, 1, 2, 4, 5).reshape(2 * B, Q, nH, L, P)   # (2B, Q, nH, L, P)
+        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])                              # (L, 2) = (w, h)
+        loc = ref[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]              # offsets in cells
+        out = ms_deform_attn(v, spatial_shapes, loc, aw)                                         # (2B, Q, C)
+        out = out.view(B, 2, Q, C).mean(1)                                                       # queue mean
+        return self.dropout(self.output_proj(out)) + identity
+
+
+#### Spatial cross-attention (spec §10) ####
+
+
+class SpatialCrossAttention(nn.Module):
+    """BF SpatialCrossAttention: each BEV query attends the cameras its pillar hits, averaged over them.
+
+    A query hits camera n when at least one of its D anchors is visible there. Only the hitting queries are
+    rebatched for a camera, with per-sample indices (decision (c): BF takes them from sample 0); the
+    outputs are scattered back, divided by the number of hit cameras, projected, dropout, + residual.
+    rebatch=False is the dense form (all queries × all cameras, masked), identical up to rounding.
+    """
+
+    def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors, dropout=0.1):
+        super().__init__()
+        self.deformable_attention = MSDeformableAttention3D(C, num_heads, num_levels, num_points, num_z_anchors)
+        self.output_proj = nn.Linear(C, C)
+        self.dropout = nn.Dropout(dropout)
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
+
+    def forward(self, query, value, ref_cam, bev_mask, spatial_shapes, rebatch=True):
+        """query (B, Q, C); value (B·N, S, C); ref_cam (N, B, Q, D, 2); bev_mask (N, B, Q, D) -> (B, Q, C)."""
+        B, Q, C = query.shape
+        N, D = ref_cam.shape[0], ref_cam.shape[3]
+        hit = bev_mask.any(-1).permute(1, 0, 2)                                                  # (B, N, Q)
+        ref = ref_cam.permute(1, 0, 2, 3, 4)                                                     # (B, N, Q, D, 2)
+        if rebatch:
+            counts = hit.sum(-1)                                                                 # (B, N)
+            max_len = max(int(counts.max()), 1)
+            # per (sample, camera): the hit queries first, in ascending order, then padding
+            order = torch.sort((~hit).to(torch.uint8), dim=-1, stable=True).indices[..., :max_len]  # (B, N, max_len)
+            valid = torch.arange(max_len, device=query.device) < counts[..., None]                # (B, N, max_len)
+            q_rb = torch.gather(query[:, None].expand(B, N, Q, C), 2, order[..., None].expand(B, N, max_len, C))
+            r_rb = torch.gather(ref, 2, order[..., None, None].expand(B, N, max_len, D, 2))
+            out = self.deformable_attention(q_rb.reshape(B * N, max_len, C), value,
+                                            r_rb.reshape(B * N, max_len, D, 2), spatial_shapes)
+            out = out.view(B, N, max_len, C) * valid[..., None].to(out.dtype)                  # padding adds 0
+            slots = query.new_zeros(B, Q, C).scatter_add_(
+                1, order.reshape(B, N * max_len, 1).expand(B, N * max_len, C), out.reshape(B, N * max_len, C))
+        else:
+            out = self.deformable_attention(query[:, None].expand(B, N, Q, C).reshape(B * N, Q, C), value,
+                                            ref.reshape(B * N, Q, D, 2), spatial_shapes)
+            slots = (out.view(B, N, Q, C) * hit[..., None].to(out.dtype)).sum(1)                # (B, Q, C)
+        count = hit.sum(1).clamp(min=1).to(slots.dtype)                                         # (B, Q) hit cameras
+        slots = slots / count[..., None]
+        return self.dropout(self.output_proj(slots)) + query
+
+
+class MSDeformableAttention3D(nn.Module):
+    """BF MSDeformableAttention3D: offsets in feature pixels around the projected anchors; point p = a·D + z
+    samples around anchor z = p mod D; softmax over all L·P points jointly. No output_proj, dropout or
+    residual (SCA owns them)."""
+
+    def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors):
+        super().__init__()
+        self.nH, self.L, self.P, self.D = num_heads, num_levels, num_points, num_z_anchors
+        self.sampling_offsets = nn.Linear(C, num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(C, num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(C, C)
+        init_deformable_(self, groups=num_levels)
+
+    def forward(self, query, value, ref, spatial_shapes):
+        """query (M, Lq, C); value (M, S, C); ref (M, Lq, D, 2) normalized (u, v) -> (M, Lq, C)."""
+        M, Lq, C = query.shape
+        nH, L, P, D = self.nH, self.L, self.P, self.D
+        v = self.value_proj(value).view(M, value.shape[1], nH, C // nH)                        # (M, S, nH, Ch)
+        off = self.sampling_offsets(query).view(M, Lq, nH, L, P, 2)
+        aw = self.attention_weights(query).view(M, Lq, nH, L * P).softmax(-1).view(M, Lq, nH, L, P)
+        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])                              # (L, 2) = (w, h)
+        off = (off / norm[None, None, None, :, None, :]).view(M, Lq, nH, L, P // D, D, 2)
+        loc = (ref[:, :, None, None, None, :, :] + off).view(M, Lq, nH, L, P, 2)
+        return ms_deform_attn(v, spatial_shapes, loc, aw)
+
+
+#### Decoder (spec §11) ####
+
+
+def inverse_sigmoid(x, eps=1e-5):
+    """BF inverse_sigmoid: log(clamp(x, eps) / clamp(1 - x, eps)) of x clamped to [0, 1]."""
+    x = x.clamp(0, 1)
+    return torch.log(x.clamp(min=eps) / (1 - x).clamp(min=eps))
+
+
+class CustomMSDeformableAttention(nn.Module):
+    """BF CustomMSDeformableAttention: the decoder's cross-attention over the BEV (value without pos),
+    offsets in BEV cells around the reference (x, y), softmax over L·P, output_proj, dropout, + identity."""
+
+    def __init__(self, C, num_heads, num_levels=1, num_points=4, dropout=0.1):
+        super().__init__()
+        self.nH, self.L, self.P = num_heads, num_levels, num_points
+        self.sampling_offsets = nn.Linear(C, num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(C, num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(C, C)
+        self.output_proj = nn.Linear(C, C)
+        self.dropout = nn.Dropout(dropout)
+        init_deformable_(self, groups=num_levels)
+
+    def forward(self, query, query_pos, value, ref, spatial_shapes):
+        """query, query_pos (B, T, C); value (B, Q, C) the BEV; ref (B, T, L, 2) -> (B, T, C)."""
+        B, T, C = query.shape
+        nH, L, P = self.nH, self.L, self.P
+        q = query + query_pos
+        v = self.value_proj(value).view(B, value.shape[1], nH, C // nH)                        # (B, Q, nH, Ch)
+        off = self.sampling_offsets(q).view(B, T, nH, L, P, 2)
+        aw = self.attention_weights(q).view(B, T, nH, L * P).softmax(-1).view(B, T, nH, L, P)
+        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])
+        loc = ref[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]
+        out = self.output_proj(ms_deform_attn(v, spatial_shapes, loc, aw))
+        return self.dropout(out) + query
+
+
+class DecoderLayer(nn.Module):
+    """mmdet DetrTransformerDecoderLayer as BEVFormer configures it: self-attn (q = k = x + pos, v = x;
+    attn dropout + output dropout) -> LN -> CustomMSDeformableAttention -> LN -> FFN -> LN."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        C = cfg.embed_dims
+        self.num_heads = cfg.num_heads
+        self.self_attn = nn.MultiheadAttention(C, cfg.num_heads, dropout=cfg.dropout, batch_first=True)
+        self.self_attn_drop = nn.Dropout(cfg.dropout)
+        self.cross_attn = CustomMSDeformableAttention(C, cfg.num_heads, 1, cfg.dec_points, cfg.dropout)
+        self.ffn = FFN(C, cfg.ffn_dims, cfg.dropout)
+        self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
+
+    def _mha(self, xq, pq, xk, pk, mask):
+        m = None if mask is None else mask.repeat_interleave(self.num_heads, 0)                # (B·nH, Tq, Tk)
+        return self.self_attn(xq + pq, xk + pk, xk, attn_mask=m, need_weights=False)[0]
+
+    def forward(self, query, query_pos, ref_xy, bev, bev_shapes, mask, split):
+        """query, query_pos (B, T, C); ref_xy (B, T, 1, 2); bev (B, Q, C); mask (B, T, T) or None;
+        split = (Nq, learned-learned mask or None) when the learned rows see no extra key, else None."""
+        if split is None:
+            sa = self._mha(query, query_pos, query, query_pos, mask)
+        else:  # learned rows over the learned keys only: the very op of a decode without extra queries
+            Nq, mask_ll = split
+            xl, pl = query[:, :Nq].contiguous(), query_pos[:, :Nq].contiguous()
+            sa = torch.cat([self._mha(xl, pl, xl, pl, mask_ll),
+                            self._mha(query[:, Nq:], query_pos[:, Nq:], query, query_pos, mask[:, Nq:])], 1)
+        query = self.norms[0](query + self.self_attn_drop(sa))
+        query = self.norms[1](self.cross_attn(query, query_pos, bev, ref_xy, bev_shapes))
+        return self.norms[2](self.ffn(query))
+
+
+class Decoder(nn.Module):
+    """BF DetectionTransformerDecoder with iterative refinement (§11.1) fused with the head (§12.2).
+
+    Layer lid samples the BEV at its input reference (x, y); t = reg_branches[lid](output) refines x, y
+    (code 0:2) and z (code 4) in logit space; the next reference is sigmoid(.) detached (quirk 13). The head's
+    centre is that same refined reference before the detach, in metres: computed once here (BF evaluates
+    the reg branch twice, in the decoder and in the head, with the same values and gradients).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
+        self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
+
+    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask, num_learned):
+        """query, query_pos (B, T, C); ref (B, T, 3) in (0, 1) -> dict(cls_logits (Ld, B, T, K),
+        box_code (Ld, B, T, 10))."""
+        pc = self.pc_range
+        T = query.shape[1]
+        split = None
+        if mask is not None and T > num_learned and bool(mask[:, :num_learned, num_learned:].all()):
+            mask_ll = mask[:, :num_learned, :num_learned]
+            split = (num_learned, mask_ll if bool(mask_ll.any()) else None)
+        lo = ref.new_tensor([pc[0], pc[1], pc[2]])
+        size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
+        bev_shapes = [(self.bev_h, self.bev_w)]
+        cls_all, code_all = [], []
+        for lid, layer in enumerate(self.layers):
+            query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask, split)  # (B, T, C)
+            t = reg_branches[lid](query)                                                         # (B, T, 10)
+            new = torch.cat([t[..., 0:2], t[..., 4:5]], -1) + inverse_sigmoid(ref)               # (B, T, 3) logits
+            xyz = new.sigmoid() * size + lo                                                      # metres
+            code_all.append(torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1))
+            cls_all.append(cls_branches[lid](query))
+            ref = new.sigmoid().detach()
+        return dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all))
+
+
+#### Head (spec §12) ####
+
+
+def cls_branch(C, num_classes):
+    """[Linear(C, C), LayerNorm, ReLU] × 2 -> Linear(C, K) (BEVFormerHead, Sequential indices 0-6)."""
+    return nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C), nn.ReLU(inplace=True), nn.Linear(C, C), nn.LayerNorm(C),
+                         nn.ReLU(inplace=True), nn.Linear(C, num_classes))
+
+
+def reg_branch(C, code_size):
+    """[Linear(C, C), ReLU] × 2 -> Linear(C, 10) (BEVFormerHead, Sequential indices 0-4)."""
+    return nn.Sequential(nn.Linear(C, C), nn.ReLU(), nn.Linear(C, C), nn.ReLU(), nn.Linear(C, code_size))
+
+
+#### NMS-free decoding (spec §15) ####
+
+
+def nms_free_decode(cls_logits, box_code, max_num, post_center_range, score_threshold=None):
+    """BF NMSFreeCoder.decode_single: (Nq, K) logits, (Nq, 10) code -> dict(boxes (n, 9), scores, labels).
+
+    Top-max_num over sigmoid scores of every (query, class) pair (a query may appear with several labels);
+    optional score threshold relaxed ×0.9 until something survives (below 0.01 keep all); centres inside
+    post_center_range, bounds inclusive.
+    """
+    K = cls_logits.shape[-1]
+    scores, idx = cls_logits.sigmoid().flatten().topk(min(max_num, cls_logits.numel()))
+    labels = idx % K
+    boxes = decode_boxes(box_code[torch.div(idx, K, rounding_mode='floor')])
+    pcr = boxes.new_tensor(post_center_range)
+    mask = (boxes[:, :3] >= pcr[:3]).all(1) & (boxes[:, :3] <= pcr[3:]).all(1)
+    if score_threshold is not None:
+        thr = score_threshold
+        keep = scores > thr
+        while not bool(keep.any()):
+            thr *= 0.9
+            if thr < 0.01:
+                keep = scores > -1
+                break
+            keep = scores >= thr
+        mask = mask & keep
+    return dict(boxes=boxes[mask], scores=scores[mask], labels=labels[mask])
+
+
+#### Multi-scale deformable attention (spec §16) ####
+
+
+def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights):
+    """mmcv multi_scale_deformable_attn_pytorch, the grid_sample form (used on CPU and GPU alike).
+
+    value (bs, S = Σ H_l·W_l, heads, C_h), levels concatenated; spatial_shapes (L, 2) as (H, W) (tensor or
+    sequence); sampling_locations (bs, Q, heads, L, P, 2) as (x, y) in [0, 1] of each level; attention_weights
+    (bs, Q, heads, L, P) -> (bs, Q, heads·C_h), channels head-major:
+        out[b, q, m·C_h + c] = Σ_l Σ_p A[b, q, m, l, p] · bilinear(V_l[b, :, m, c], x·W_l - 0.5, y·H_l - 0.5)
+    with pixel centres at integers, corners outside the map counted as 0 (align_corners=False, zero padding).
+    Levels are accumulated one at a time (the official code stacks them first: same sum, less memory).
+    """
+    _check_tensor('value', value, 4)
+    bs, S, nH, Ch = value.shape
+    shapes = spatial_shapes.tolist() if isinstance(spatial_shapes, torch.Tensor) else list(spatial_shapes)
+    if not shapes or any(len(s) != 2 for s in shapes):
+        raise ValueError(f'spatial_shapes must be (L, 2) rows of (H, W), got {spatial_shapes!r}')
+    shapes = [(int(h), int(w)) for h, w in shapes]
+    L = len(shapes)
+    if sum(h * w for h, w in shapes) != S:
+        raise ValueError(f'spatial_shapes {shapes} cover {sum(h * w for h, w in shapes)} cells but value has S = {S}')
+    _check_tensor('sampling_locations', sampling_locations, 6, (bs, None, nH, L, None, 2))
+    Q, P = sampling_locations.shape[1], sampling_locations.shape[4]
+    _check_tensor('attention_weights', attention_weights, 5, (bs, Q, nH, L, P))
+    grids = 2 * sampling_locations - 1
+    out = None
+    for lvl, v in enumerate(value.split([h * w for h, w in shapes], dim=1)):
+        h, w = shapes[lvl]
+        v = v.flatten(2).transpose(1, 2).reshape(bs * nH, Ch, h, w)                             # (bs·nH, Ch, h, w)
+        g = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)                                   # (bs·nH, Q, P, 2)
+        s = F.grid_sample(v, g, mode='bilinear', padding_mode='zeros', align_corners=False)    # (bs·nH, Ch, Q, P)
+        a = attention_weights[:, :, :, lvl].transpose(1, 2).reshape(bs * nH, 1, Q, P)
+        o = (s * a).sum(-1)                                                                     # (bs·nH, Ch, Q)
+        out = o if out is None else out + o
+    return out.view(bs, nH * Ch, Q).transpose(1, 2).contiguous()
+
+
+#### Initialization (spec §17) ####
+
+
+def init_deformable_(m, groups):
+    """Deformable module init (BF TSA / MSDA3D / CustomMSDA init_weights): offsets weight 0 and bias a
+    per-head direction (cos, sin)(2πk/nH) scaled to the unit square, ×(i + 1) for point i, repeated over
+    `groups` (levels × queue); attention weights 0 (uniform start); value/output projections Xavier, bias 0."""
+    nH, P = m.nH, m.P
+    thetas = torch.arange(nH, dtype=torch.float64) * (2 * math.pi / nH)
+    grid = torch.stack([thetas.cos(), thetas.sin()], -1)
+    grid = grid / grid.abs().max(-1, keepdim=True)[0]
+    grid = grid.view(nH, 1, 1, 2).repeat(1, groups, P, 1) * torch.arange(1, P + 1, dtype=torch.float64).view(1, 1, P, 1)
+    with torch.no_grad():
+        nn.init.zeros_(m.sampling_offsets.weight)
+        m.sampling_offsets.bias.copy_(grid.reshape(-1))
+        nn.init.zeros_(m.attention_weights.weight)
+        nn.init.zeros_(m.attention_weights.bias)
+        for name in ('value_proj', 'output_proj'):
+            if hasattr(m, name):
+                nn.init.xavier_uniform_(getattr(m, name).weight)
+                nn.init.zeros_(getattr(m, name).bias)
+
+
+def init_bevformer_(model):
+    """BF PerceptionTransformer.init_weights then BEVFormerHead.init_weights, in their order:
+    1. Xavier-uniform on every transformer parameter with dim > 1 (encoder, decoder, reference_points,
+       can_bus_mlp, level/cams embeds); 2. each deformable module's own init (and SCA output_proj Xavier);
+    3. normal_ on level_embeds and cams_embeds; 4. reference_points Xavier with bias 0;
+    head: branches keep torch's Linear default, the last cls bias = -log(0.99/0.01) ≈ -4.595 (prior 0.01).
+    bev_embedding / query_embedding stay N(0, 1); the positional tables U(0, 1) (set in their module)."""
+    transformer = [model.encoder, model.decoder, model.reference_points, model.can_bus_mlp]
+    with torch.no_grad():
+        for part in transformer:
+            for p in part.parameters():
+                if p.dim() > 1:
+                    nn.init.xavier_uniform_(p)
+        nn.init.xavier_uniform_(model.level_embeds)
+        nn.init.xavier_uniform_(model.cams_embeds)
+        for m in model.modules():
+            if isinstance(m, (TemporalSelfAttention, MSDeformableAttention3D, CustomMSDeformableAttention)):
+                init_deformable_(m, groups=m.L * getattr(m, 'nQ', 1))
+            elif isinstance(m, SpatialCrossAttention):
+                nn.init.xavier_uniform_(m.output_proj.weight)
+                nn.init.zeros_(m.output_proj.bias)
+        nn.init.normal_(model.level_embeds)
+        nn.init.normal_(model.cams_embeds)
+        nn.init.xavier_uniform_(model.reference_points.weight)
+        nn.init.zeros_(model.reference_points.bias)
+        for branch in model.cls_branches:
+            nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
+
+
+#### Parameter count (spec §19) and command line ####
+
+
+def parameter_breakdown(model):
+    """{top-level part: parameter count} in definition order (frozen parameters included)."""
+    parts = {}
+    for name, p in model.named_parameters():
+        parts[name.split('.')[0]] = parts.get(name.split('.')[0], 0) + p.numel()
+    return parts
+
+
+def random_inputs(cfg, batch_size=1, img_size=None, dtype=torch.float32, generator=None):
+    """Random (img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18)) of a config's shapes.
+
+    lidar2img: a ring of N cameras 1.5 m up, looking outward at yaws 2πn/N, focal = W/2 (about 90° HFOV);
+    can_bus: 1 m forward motion, yaw 0.3 rad, Δyaw 2°. For shapes and timing, not for learning.
+    """
+    H, W = img_size or cfg.img_size
+    N = cfg.num_cams
+    img = torch.randn(batch_size, N, 3, H, W, generator=generator, dtype=dtype)
+    mats = []
+    for n in range(N):
+        yaw = 2 * math.pi * n / N
+        fwd = torch.tensor([math.cos(yaw + math.pi / 2), math.sin(yaw + math.pi / 2), 0.0], dtype=torch.float64)
+        right = torch.tensor([fwd[1].item(), -fwd[0].item(), 0.0], dtype=torch.float64)
+        down = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
+        R = torch.stack([right, down, fwd])                         # lidar -> camera axes (x right, y down, z fwd)
+        l2c = torch.eye(4, dtype=torch.float64)
+        l2c[:3, :3], l2c[:3, 3] = R, -R @ torch.tensor([0.0, 0.0, 1.5], dtype=torch.float64)
+        K = torch.eye(4, dtype=torch.float64)
+        K[0, 0] = K[1, 1] = W / 2
+        K[0, 2], K[1, 2] = W / 2, H / 2
+        mats.append(K @ l2c)
+    lidar2img = torch.stack(mats)[None].expand(batch_size, N, 4, 4).to(dtype).clone()
+    can_bus = torch.zeros(batch_size, 18, dtype=dtype)
+    can_bus[:, 0], can_bus[:, 1] = math.cos(0.3), math.sin(0.3)
+    can_bus[:, 3], can_bus[:, 6] = math.cos(0.15), math.sin(0.15)
+    can_bus[:, 9], can_bus[:, 13], can_bus[:, 16], can_bus[:, 17] = 9.8, 2.0, 0.3, 2.0
+    return img, lidar2img, can_bus
+
+
+def main(argv):
+    """python bevformer.py [--preset NAME] [--key=value ...]: build, one random forward, print parameters."""
+    preset, overrides, args = 'tiny', {}, list(argv)
+    while args:
+        a = args.pop(0)
+        if a == '--preset' and args:
+            preset = args.pop(0)
+        elif a.startswith('--preset='):
+            preset = a.split('=', 1)[1]
+        elif a.startswith('--') and '=' in a:
+            key, val = a[2:].split('=', 1)
+            try:
+                overrides[key] = ast.literal_eval(val)
+            except (ValueError, SyntaxError):
+                overrides[key] = val
+        else:
+            print(f'bevformer.py: unexpected argument {a!r}; usage: python bevformer.py [--preset NAME] [--key=value ...]',
+                  file=sys.stderr)
+            return 2
+    try:
+        cfg = get_config(preset, **overrides)
+    except (ValueError, TypeError) as e:
+        print(f'bevformer.py: {e}', file=sys.stderr)
+        return 2
+    torch.manual_seed(0)
+    model = BEVFormer(cfg).eval()
+    print(f'preset {preset}: {cfg}')
+    for part, n in parameter_breakdown(model).items():
+        print(f'  {part:<22s} {n:>12,d}')
+    print(f'trainable parameters: {sum(p.numel() for p in model.parameters() if p.requires_grad):,d}')
+    img, lidar2img, can_bus = random_inputs(cfg)
+    with torch.no_grad():
+        feats = model.extract_feats(img)
+        bev = model._encode_feats(feats, lidar2img, can_bus, img.shape[-2:], None, None)
+        out = model.decode(bev)
+        dets = model.get_bboxes(out['cls_logits'], out['box_code'])
+    print(f'img {tuple(img.shape)}  lidar2img {tuple(lidar2img.shape)}  can_bus {tuple(can_bus.shape)}')
+    for lvl, f in enumerate(feats):
+        print(f'feature level {lvl}: {tuple(f.shape)}')
+    print(f'bev {tuple(bev.shape)}  bev_map {tuple(model.bev_map(bev).shape)}')
+    print(f'cls_logits {tuple(out["cls_logits"].shape)}  box_code {tuple(out["box_code"].shape)}')
+    print(f'decoded: boxes {tuple(dets[0]["boxes"].shape)} scores {tuple(dets[0]["scores"].shape)} '
+          f'labels {tuple(dets[0]["labels"].shape)}')
+    print(f'total parameters: {sum(p.numel() for p in model.parameters())}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main(sys.argv[1:]))
