@@ -33,6 +33,35 @@ def median_time(fn, repeats=5, warmup=1):
 #### Synthetic scenes (scenes.py) ####
 
 
+@bench
+def scenes_sample():
+    """ms per sample of scenes.SyntheticScenes at scale 0.2 (320x180 x 6 cameras), one thread:
+    ds[i] (ray casting + shading + normalization), the uint8 render, the GT path (ray casting for num_pts,
+    no shading), the GT path with num_pts cached, and the world generation per scene."""
+    import torch
+    import scenes
+    torch.set_num_threads(1)
+    ds = scenes.SyntheticScenes('train', num_scenes=10, frames_per_scene=20, seed=0)
+    idx = list(range(0, len(ds), 5))  # 40 samples over the 10 scenes
+    fresh = scenes.SyntheticScenes('train', num_scenes=10, frames_per_scene=20, seed=0, cache_scenes=0)
+    world = median_time(lambda: [fresh.world(s) for s in range(10)], repeats=3, warmup=0) / 10
+    for s in range(10):
+        ds.world(s)
+
+    def meta_uncached():
+        ds._num_pts.clear()  # the num_pts cache is filled by rendering; empty it to time the ray casting
+        for i in idx:
+            ds.meta(i)
+
+    rows = [('ds[i] (render + normalize)', lambda: [ds[i] for i in idx]),
+            ('sample(i, normalize=False) (uint8)', lambda: [ds.sample(i, normalize=False) for i in idx]),
+            ('meta(i), num_pts computed', meta_uncached),
+            ('meta(i), num_pts cached', lambda: [ds.meta(i) for i in idx])]
+    for name, fn in rows:
+        print(f'  {name:38s} {median_time(fn, repeats=3) / len(idx) * 1e3:7.2f} ms/sample')
+    print(f'  {"world generation":38s} {world * 1e3:7.2f} ms/scene (20 keyframes)')
+
+
 #### Model (bevformer.py) ####
 
 

@@ -1,0 +1,941 @@
+"""Synthetic nuScenes-shaped scenes: six cameras rendered from 3D boxes, ego motion at 2 Hz, can_bus.
+
+Each scene is a short drive. The ego car moves over a flat ground plane. Objects of the 10 detection
+classes stand around it, with the nuScenes long tail, sizes and attributes. The six cameras of the real
+scene-0061 rig (nuscenes.md §2) see them, and each keyframe gives one sample laid out the way
+BEVFormer's dataset gives it (image tensor, lidar2img, can_bus, lidar-frame GT boxes).
+
+One generated example, walked through (values printed by a real run, rounded):
+
+    ds = SyntheticScenes('train', num_scenes=2, frames_per_scene=4)  # seed 0, scale 0.2
+    s = ds[1]                                   # scene 0, keyframe 1
+    s['sample_token'], s['prev_token']          -> 'train-0-0000-01', 'train-0-0000-00'; timestamp 0.5 s
+    s['img'].shape, s['img_shape']              -> (6, 3, 192, 320), (192, 320): 320x180 + 12 padding rows
+    s['can_bus'][:3], s['can_bus'][3:7]         -> (1114.78, 1704.42, 0), (0.60, 0, 0, 0.80): the ego pose
+    s['can_bus'][13], [12], [7]                 -> 3.74 m/s, -0.269 rad/s (turning right), -0.46 m/s²
+    s['can_bus'][16], s['can_bus'][17]          -> 1.855 rad, 106.27°: the ego heading
+    len(s['gt_labels'])                         -> 24 GT boxes (of the scene's 41 objects), 23 seen
+    s['gt_boxes'][20]                           -> (13.89, -6.98, -0.66, 1.61, 7.67, 2.53, -2.38, -4.22, -4.02)
+        a truck (label 1) 13.9 m to the right, 7.0 m behind the lidar, 7.67 m long, heading -2.38 rad
+        and moving along it at 5.8 m/s; cz = -0.66: its bottom is on the (tilted) ground, h = 2.53
+    s['gt_attrs'][20], s['num_pts'][20]         -> 'vehicle.moving', 5940 pixels
+    s['gt_boxes'][8], s['num_pts'][8]           -> a moving car at (-31.9, 42.1): 0 pixels, it is hidden
+        behind nearer objects (alone it would cover 119 pixels of CAM_FRONT_LEFT)
+
+(`python scenes.py --example` prints such a sample in full.) How a sample comes about:
+
+1. The scene. Its seed is (split, seed, scene index): a scene does not depend on num_scenes (it does on
+   frames_per_scene and density, which set its region and object count). The ego gets a speed
+   (1-12 m/s; in 10 % of the scenes it stands still), a constant acceleration and a path
+   curvature (70 % straight, 30 % with a turn). Its pose is integrated at 40 Hz and read at the 2 Hz
+   keyframes. Instances are drawn with the classes in the proportions of the paper's Table 2 (instance
+   counts), sizes from nuscenes.md §3.3, a heading, and a motion state (parked / stopped / moving ...).
+   Each one is placed uniformly in the region within 80 m of the ego path. A placement is kept only if
+   its footprint, at every keyframe, touches neither the ego nor another object.
+2. The keyframe. Each object's global centre moves as c(t) = c(0) + v·t (constant velocity, along the
+   heading), with z = h/2 on the ground. The GT is every object whose lidar-frame centre lies strictly
+   inside the pc_range square |x|, |y| < 51.2 m, as BEVFormer's ObjectRangeFilter keeps it.
+3. The images. Each pixel centre casts a ray, and the nearest box it hits (slab test) colours it by
+   class and face; otherwise it shows ground or sky. Per box, `num_pts` = the number of pixels that show
+   it. It plays the role of nuScenes' lidar point count: 0 means no camera sees the box. A pixel seen
+   by two overlapping cameras counts twice; the count is for the rendered size (it scales with s²).
+
+Simplifications (project decisions): collisions between objects are excluded at the keyframes only
+(moving objects may cross between two keyframes); cycles are drawn without a rider, and stopped and
+parked vehicles look alike (those attributes are not visible, as BEVFormer-tiny does not train them);
+the ego car itself is not drawn. The GT JSON velocity is the xy of R_l2g·(vx, vy, 0) of the lidar-frame
+velocity (nuscenes_metrics.gt_entry), which differs from the true global velocity by < 1e-3·|v|
+because of the lidar tilt; predictions exported by result_boxes carry the same convention.
+
+Shape legend: N cameras = 6 (BEVFormer order: FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT,
+BACK_RIGHT); (h, w) the rendered size = 1600x900 scaled by `scale` (180 x 320 at 0.2); (H, W) the padded
+size (multiple of 32: 192 x 320); M the objects of a scene; G the GT boxes of a sample. Boxes follow
+the project convention (cx, cy, cz, w, l, h, yaw, vx, vy), described in nuscenes_metrics.py.
+
+Frames, project decision (nuscenes.md §1.1): the ground is the global plane z = 0. Ego poses are
+yaw-only with z = 0, as in nuScenes. Objects stand on the ground, with global centre z = h/2, and are
+flat and yaw-only in the global frame. The lidar keeps the real, tilted lidar2ego, so a box's
+lidar-frame z and yaw come from `boxes_from_global`. Rendering and export use the same transforms.
+
+Sample keys (`ds[i]`; `ds.sample(i, normalize=False)` gives uint8 images, `ds.meta(i)` gives no image):
+    img            (N, 3, H, W) float32, normalized as BEVFormer-tiny (RGB mean/std); padding = 0
+    img_shape      (H, W) the padded size (BEVFormer after PadMultiViewImage); valid_shape (h, w)
+    lidar2img      (N, 4, 4) float64, for the rendered size: diag(s, s, 1, 1)·K4·lidar2cam
+    lidar2ego, ego2global  (4, 4) float64
+    can_bus        (18,) float64, absolute values (table in `can_bus_vector`)
+    gt_boxes (G, 9) float32 lidar frame; gt_labels (G,) int64; gt_attrs (G names); gt_instance_ids
+                   (G,) int64, stable across the frames of a scene; num_pts (G,) int64
+    sample_token, scene_token, prev_token ('' at a scene start), next_token, frame_idx, scene_idx,
+    timestamp (seconds, 0.5 s steps)
+"""
+import argparse
+import collections
+import dataclasses
+import json
+import math
+import os
+import struct
+import sys
+import tempfile
+import zlib
+
+import numpy as np
+import torch
+
+from nuscenes_metrics import (CLASS_NAMES, boxes_from_global, gt_entry, quaternion_yaw,
+                              transform_matrix, yaw_to_quat)
+
+#### Rig: the scene-0061 cameras and LIDAR_TOP (nuscenes.md §2.1) ####
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """One camera of log n015: sensor->ego extrinsics and the 1600x900 intrinsics (fx = fy, no skew)."""
+    name: str
+    translation: tuple
+    rotation: tuple  # (w, x, y, z)
+    f: float
+    cx: float
+    cy: float
+
+
+CAMERAS = (
+    Camera('CAM_FRONT', (1.70079118954, 0.0159456324149, 1.51095763913),
+           (0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755),
+           1266.417203046554, 816.2670197447984, 491.50706579294757),
+    Camera('CAM_FRONT_RIGHT', (1.5508477543, -0.493404796419, 1.49574800619),
+           (0.2060347966337182, -0.2026940577919598, 0.6824507824531167, -0.6713610884174485),
+           1260.8474446004698, 807.968244525554, 495.3344268742088),
+    Camera('CAM_FRONT_LEFT', (1.52387798135, 0.494631336551, 1.50932822144),
+           (0.6757265034669446, -0.6736266522251881, 0.21214015046209478, -0.21122827103904068),
+           1272.5979470598488, 826.6154927353808, 479.75165386361925),
+    Camera('CAM_BACK', (0.0283260309358, 0.00345136761476, 1.57910346144),
+           (0.5037872666382278, -0.49740249788611096, -0.4941850223835201, 0.5045496097725578),
+           809.2209905677063, 829.2196003259838, 481.77842384512485),
+    Camera('CAM_BACK_LEFT', (1.03569100218, 0.484795032713, 1.59097014818),
+           (0.6924185592174665, -0.7031619420114925, -0.11648342771943819, 0.11203317912370753),
+           1256.7414812095406, 792.1125740759628, 492.7757465151356),
+    Camera('CAM_BACK_RIGHT', (1.0148780988, -0.480568219723, 1.56239545128),
+           (0.12280980120078765, -0.132400842670559, -0.7004305821388234, 0.690496031265798),
+           1259.5137405846733, 807.2529053838625, 501.19579884916527),
+)
+CAMERA_NAMES = tuple(c.name for c in CAMERAS)
+FULL_SIZE = (900, 1600)  # (h, w) of the nuScenes camera images
+LIDAR2EGO = transform_matrix((0.943713, 0.0, 1.84023),
+                             (0.7077955119163518, -0.006492242056004365, 0.010646214713995808,
+                              -0.7063073142877817))
+CAM2EGO = np.stack([transform_matrix(c.translation, c.rotation) for c in CAMERAS])  # (N, 4, 4)
+PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+SIZE_DIVISOR = 32
+DEFAULT_SCALE = 0.2
+
+
+def image_sizes(scale=DEFAULT_SCALE):
+    """Rendered (h, w) = 1600x900 scaled by `scale` (mmcv rounding), and (H, W) padded to a multiple of 32.
+
+    Default 0.2 gives (180, 320) -> (192, 320). Why 0.2: the CPU cost grows with the pixel count (345,600
+    per sample at 0.2), while the smallest objects must stay visible at their eval range. At 0.2,
+    f ≈ 253 px: a traffic cone (0.41 x 1.07 m) at 30 m covers ≈ 3.5 x 9 px, a pedestrian (0.67 x 1.77 m)
+    at 40 m ≈ 4 x 11 px and a car at 50 m ≈ 10-23 x 9 px. At 0.1 a cone at 30 m would be < 2 px wide.
+    """
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)):
+        raise TypeError(f'scale must be a number, got {type(scale).__name__}')
+    if not math.isfinite(scale) or scale <= 0:
+        raise ValueError(f'scale must be a positive finite number, got {scale!r}')
+    h, w = int(FULL_SIZE[0] * scale + 0.5), int(FULL_SIZE[1] * scale + 0.5)
+    if h < 1 or w < 1:
+        raise ValueError(f'scale={scale!r} gives a non-positive image size ({h}, {w})')
+    pad = lambda n: -(-n // SIZE_DIVISOR) * SIZE_DIVISOR
+    return (h, w), (pad(h), pad(w))
+
+
+def intrinsics(scale=1.0):
+    """(N, 4, 4) K4 = [[fx, 0, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]], rows 0-1 times scale."""
+    K = np.tile(np.eye(4), (len(CAMERAS), 1, 1))
+    for i, c in enumerate(CAMERAS):
+        K[i, 0, 0] = K[i, 1, 1] = c.f
+        K[i, 0, 2], K[i, 1, 2] = c.cx, c.cy
+    return np.diag([scale, scale, 1.0, 1.0]) @ K
+
+
+def build_lidar2img(scale=DEFAULT_SCALE):
+    """(N, 4, 4) lidar2img for images rendered at `scale`, built as BEVFormer builds it.
+
+    fundamentalvision/BEVFormer nuscenes_dataset.py get_data_info: sensor2lidar = the static chain
+    lidar<-ego<-cam (every sensor fires at the keyframe instant, so there is no ego-motion term);
+    R_l2c = inv(R_s2l), t = R_l2c·T_s2l, lidar2cam = [[R_l2c, -t], [0, 1]], lidar2img = K4·lidar2cam;
+    then RandomScaleImageMultiViewImage: lidar2img <- diag(s, s, 1, 1)·lidar2img. The images are rendered
+    directly at the scaled size with K scaled by s, so the 0.25 px offset of a bilinear resize does not
+    exist here.
+    """
+    image_sizes(scale)  # validates scale
+    sensor2lidar = np.linalg.inv(LIDAR2EGO) @ CAM2EGO  # (N, 4, 4)
+    lidar2cam = np.tile(np.eye(4), (len(CAMERAS), 1, 1))
+    for i in range(len(CAMERAS)):
+        R_l2c = np.linalg.inv(sensor2lidar[i, :3, :3])
+        lidar2cam[i, :3, :3] = R_l2c
+        lidar2cam[i, :3, 3] = -(R_l2c @ sensor2lidar[i, :3, 3])
+    return np.diag([scale, scale, 1.0, 1.0]) @ intrinsics(1.0) @ lidar2cam
+
+
+def project_points(points, lidar2img, img_shape=None):
+    """Lidar points (P, 3) -> pixels uv (N, P, 2), depth (N, P) and, with img_shape, the mask (N, P).
+
+    The mask is BEVFormer's point_sampling rule: depth > 1e-5 and 0 < u/W < 1, 0 < v/H < 1 (strict),
+    with (H, W) = img_shape. uv is NaN where depth <= 1e-5.
+    """
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    X = np.einsum('nij,pj->npi', np.asarray(lidar2img, np.float64), np.concatenate([p, np.ones((len(p), 1))], 1))
+    depth = X[..., 2]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        uv = np.where((depth > 1e-5)[..., None], X[..., :2] / depth[..., None], np.nan)
+    if img_shape is None:
+        return uv, depth
+    H, W = img_shape
+    with np.errstate(invalid='ignore'):
+        mask = (depth > 1e-5) & (uv[..., 0] / W > 0) & (uv[..., 0] / W < 1) & (uv[..., 1] / H > 0) & (uv[..., 1] / H < 1)
+    return uv, depth, mask
+
+
+#### Image normalization (BEVFormer-tiny img_norm_cfg, nuscenes.md §5) ####
+
+IMG_MEAN = (123.675, 116.28, 103.53)  # RGB
+IMG_STD = (58.395, 57.12, 57.375)
+PAD_U8 = np.array([round(m) for m in IMG_MEAN], np.uint8)  # uint8 padding colour: ≈ 0 after normalizing
+
+
+def normalize_images(img, valid_shape=None):
+    """uint8 RGB images (..., 3, H, W) -> float32 (x - mean)/std (BEVFormer-tiny, to_rgb already done).
+
+    valid_shape (h, w): set the padding (rows >= h, columns >= w) to exactly 0, as BEVFormer pads after
+    normalizing. Without it the uint8 padding colour PAD_U8 maps to within 0.01 of 0.
+    """
+    x = torch.as_tensor(img)
+    if x.dtype != torch.uint8:
+        raise TypeError(f'img must be uint8, got {x.dtype}')
+    if x.dim() < 3 or x.shape[-3] != 3:
+        raise ValueError(f'img must have shape (..., 3, H, W), got {tuple(x.shape)}')
+    mean = torch.tensor(IMG_MEAN, dtype=torch.float32).view(3, 1, 1)
+    std = torch.tensor(IMG_STD, dtype=torch.float32).view(3, 1, 1)
+    out = (x.float() - mean) / std
+    if valid_shape is not None:
+        h, w = valid_shape
+        out[..., h:, :] = 0
+        out[..., :, w:] = 0
+    return out
+
+
+#### Scene statistics: classes, sizes, motion, attributes (nuscenes.md §3) ####
+
+DT = 0.5  # keyframe period (2 Hz)
+# The paper's Table 2 "Total Num": instance (track) counts, so the class of each drawn instance ∝ these.
+TABLE2_INSTANCES = {'car': 27727, 'truck': 4215, 'construction_vehicle': 650, 'bus': 657, 'trailer': 1114,
+                    'barrier': 10263, 'motorcycle': 748, 'bicycle': 857, 'pedestrian': 11564,
+                    'traffic_cone': 6591}
+CLASS_PROBS = np.array([TABLE2_INSTANCES[c] for c in CLASS_NAMES], np.float64) / sum(TABLE2_INSTANCES.values())
+# (w, l, h) mean and std, m (nuscenes.md §3.3, trainval). The bus is drawn as rigid or bendy.
+SIZE_STATS = {
+    'car': ((1.95, 0.19), (4.62, 0.46), (1.73, 0.24)),
+    'truck': ((2.51, 0.45), (6.93, 2.17), (2.84, 0.84)),
+    'construction_vehicle': ((2.85, 1.06), (6.37, 3.13), (3.19, 1.02)),
+    'bus': ((2.93, 0.33), (11.23, 2.07), (3.47, 0.52)),  # bus.rigid
+    'trailer': ((2.90, 0.53), (12.29, 4.52), (3.87, 0.75)),
+    'barrier': ((2.53, 0.64), (0.50, 0.17), (0.98, 0.15)),
+    'motorcycle': ((0.77, 0.17), (2.11, 0.32), (1.47, 0.23)),
+    'bicycle': ((0.60, 0.16), (1.70, 0.26), (1.28, 0.34)),
+    'pedestrian': ((0.67, 0.13), (0.73, 0.19), (1.77, 0.18)),
+    'traffic_cone': ((0.41, 0.13), (0.41, 0.14), (1.07, 0.27)),
+}
+BUS_BENDY = ((2.96, 0.23), (9.83, 1.70), (3.45, 0.21))
+BUS_BENDY_SHARE = 1820 / 16321
+# Project decision: share of moving instances and their speed range (m/s). The moving shares follow
+# the v1.0-mini attribute mix (vehicles 30 % moving, pedestrians 77 %, cycles with rider 41 %),
+# nuscenes.md §3.5; the speeds are plausible values (§3.6 publishes no distribution).
+MOTION = {'car': (0.30, (2.0, 12.0)), 'truck': (0.30, (2.0, 10.0)), 'construction_vehicle': (0.15, (0.5, 3.0)),
+          'bus': (0.50, (2.0, 10.0)), 'trailer': (0.20, (2.0, 10.0)), 'barrier': (0.0, (0.0, 0.0)),
+          'motorcycle': (0.35, (2.0, 10.0)), 'bicycle': (0.35, (1.5, 6.0)), 'pedestrian': (0.773, (0.6, 2.0)),
+          'traffic_cone': (0.0, (0.0, 0.0))}
+P_STOPPED = {'bus': 0.7}  # stationary vehicles: P(stopped), else parked; 0.25 for the other vehicles
+P_STATIONARY_RIDER = 0.1  # stationary cycles that still carry a rider: with_rider overall ≈ 0.35 + 0.065
+P_SITTING = 0.022 / 0.227  # stationary pedestrians sitting/lying (mini: 2.2 % of 22.7 % stationary)
+# The ego (Renault Zoe ≈ 4.08 x 1.73 m; origin at the rear axle) and the keep-out margin around it.
+EGO_LENGTH, EGO_WIDTH, EGO_CENTER_X, EGO_MARGIN = 4.1, 1.75, 1.2, 1.0
+OBJECT_GAP = 0.3  # minimum clearance between two footprints, m
+REGION_MARGIN = 80.0  # objects are spawned within this distance of the ego path (nuScenes annotates to ≈ 80 m)
+GT_PER_FRAME = (10.0, 40.0)  # per-scene target of GT objects in the ±51.2 m square, times `density`
+
+
+def attribute_of(name, moving, rng):
+    """The attribute of one instance from its class and motion state (nuscenes.md §3.5 rules).
+
+    Moving (speed > 0.2 m/s) vehicles are vehicle.moving, moving cycles cycle.with_rider, moving pedestrians
+    pedestrian.moving. Stationary: vehicles parked or stopped (bus mostly stopped); cycles mostly without
+    rider; pedestrians standing or sitting_lying_down. Barrier and traffic cone: ''.
+    """
+    if name in ('car', 'truck', 'bus', 'trailer', 'construction_vehicle'):
+        if moving:
+            return 'vehicle.moving'
+        return 'vehicle.stopped' if rng.random() < P_STOPPED.get(name, 0.25) else 'vehicle.parked'
+    if name in ('motorcycle', 'bicycle'):
+        return 'cycle.with_rider' if moving or rng.random() < P_STATIONARY_RIDER else 'cycle.without_rider'
+    if name == 'pedestrian':
+        if moving:
+            return 'pedestrian.moving'
+        return 'pedestrian.sitting_lying_down' if rng.random() < P_SITTING else 'pedestrian.standing'
+    return ''
+
+
+#### Ego motion and the can_bus vector (nuscenes.md §4, bevformer.md §6.2) ####
+
+
+@dataclasses.dataclass
+class EgoTrack:
+    """The ego at the F keyframes: global xy (F, 2), yaw (F,) in (-π, π], speed, yaw rate, acceleration."""
+    xy: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+    yaw_rate: np.ndarray
+    accel: np.ndarray
+
+
+EGO_SUBSTEPS = 20  # integration steps per keyframe period (40 Hz)
+EGO_MAX_SPEED = 15.0
+
+
+def sample_ego(rng, num_frames):
+    """Draw one scene's ego drive: speed, constant acceleration and a path curvature κ(t); ω = κ·v.
+
+    10 % of the scenes stand still. Otherwise v0 ~ U(1, 12) m/s, a ~ U(-0.5, 0.5) m/s², v clipped to
+    [0, 15]. 30 % of the scenes turn: κ follows a raised-cosine bump (peak radius 12-50 m, lateral
+    acceleration κv² ≤ 3 m/s²); the others drive almost straight (κ ~ N(0, 0.002) 1/m).
+    """
+    T = (num_frames - 1) * DT
+    if rng.random() < 0.1:
+        v0, a = 0.0, 0.0
+    else:
+        v0, a = rng.uniform(1.0, 12.0), rng.uniform(-0.5, 0.5)
+    v_top = max(min(max(v0, v0 + a * T), EGO_MAX_SPEED), 1.0)
+    if rng.random() < 0.3:
+        k_peak = rng.choice([-1.0, 1.0]) * min(rng.uniform(0.02, 0.08), 3.0 / v_top ** 2)
+        t_mid, half = rng.uniform(0.0, max(T, 1e-9)), rng.uniform(1.5, 4.0)
+        kappa = lambda t: k_peak * np.where(np.abs(t - t_mid) < half,
+                                             0.5 + 0.5 * np.cos(np.pi * (t - t_mid) / half), 0.0)
+    else:
+        k0 = rng.normal(0.0, 0.002)
+        kappa = lambda t: np.full_like(t, k0)
+    speed = lambda t: np.clip(v0 + a * t, 0.0, EGO_MAX_SPEED)
+    x0, y0, yaw0 = rng.uniform(300.0, 1800.0), rng.uniform(300.0, 1800.0), rng.uniform(-np.pi, np.pi)
+    # Dense trapezoidal integration of yaw and position, read at every EGO_SUBSTEPS-th step.
+    td = np.arange((num_frames - 1) * EGO_SUBSTEPS + 1) * (DT / EGO_SUBSTEPS)
+    vd = speed(td)
+    wd = kappa(td) * vd
+    trap = lambda f: np.concatenate([[0.0], np.cumsum(0.5 * (f[1:] + f[:-1]) * (DT / EGO_SUBSTEPS))])
+    yawd = yaw0 + trap(wd)
+    xd, yd = x0 + trap(vd * np.cos(yawd)), y0 + trap(vd * np.sin(yawd))
+    k = np.arange(num_frames) * EGO_SUBSTEPS
+    tk = td[k]
+    inside = (v0 + a * tk > 0.0) & (v0 + a * tk < EGO_MAX_SPEED)
+    yaw = np.arctan2(np.sin(yawd[k]), np.cos(yawd[k]))  # wrapped to (-π, π]: quaternion w >= 0
+    return EgoTrack(xy=np.stack([xd[k], yd[k]], 1), yaw=yaw, speed=vd[k], yaw_rate=wd[k],
+                    accel=np.where(inside, a, 0.0))
+
+
+def ego2global_matrix(xy, yaw):
+    """(4, 4) yaw-only ego pose on the ground: translation (x, y, 0), quaternion (cos ψ/2, 0, 0, sin ψ/2)."""
+    return transform_matrix((float(xy[0]), float(xy[1]), 0.0), yaw_to_quat(float(yaw)))
+
+
+def can_bus_vector(xy, yaw, speed, yaw_rate, accel):
+    """The 18-vector of BEVFormer's get_data_info, built from the synthetic ego state (absolute values).
+
+        [0:3]   ego2global translation (x, y, 0), global frame, m
+        [3:7]   ego2global rotation quaternion (w, x, y, z) = (cos ψ/2, 0, 0, sin ψ/2)
+        [7:10]  ego-frame acceleration (a_long, v·ω, 9.8), m/s² (centripetal term, gravity on z)
+        [10:13] ego-frame rotation rate (0, 0, ω), rad/s
+        [13:16] ego-frame velocity (v, 0, 0), m/s (no side slip)
+        [16]    patch_angle in radians: quaternion_yaw of [3:7] mapped to [0, 2π)
+        [17]    patch_angle in degrees, in [0, 360)
+
+    train.py forms the deltas where the frames are queued (BEVFormer union2one): [0:3] -= previous
+    translation and [17] -= previous angle (wrapped to (-180, 180] there), both 0 at a scene start.
+    """
+    q = yaw_to_quat(float(yaw))
+    deg = math.degrees(float(quaternion_yaw(q)))
+    deg = deg + 360.0 if deg < 0 else deg  # BEVFormer: patch_angle += 360 if negative
+    deg = 0.0 if deg >= 360.0 else deg  # a tiny negative angle rounds to 360.0: keep [0, 360)
+    return np.array([xy[0], xy[1], 0.0, *q, accel, speed * yaw_rate, 9.8, 0.0, 0.0, yaw_rate,
+                     speed, 0.0, 0.0, math.radians(deg), deg], np.float64)
+
+
+#### World objects: drawing and collision-free placement ####
+
+
+@dataclasses.dataclass
+class World:
+    """One scene: the ego track and M objects (global frame, constant velocity, flat on the ground).
+
+    labels (M,) int64; size (M, 3) = (w, l, h); yaw (M,) heading of the length axis; velocity (M, 2);
+    xy0 (M, 2) the centre at t = 0; attrs (M names); brightness (M,) appearance jitter.
+    """
+    ego: EgoTrack
+    labels: np.ndarray
+    size: np.ndarray
+    yaw: np.ndarray
+    velocity: np.ndarray
+    xy0: np.ndarray
+    attrs: tuple
+    brightness: np.ndarray
+    num_dropped: int = 0  # drawn instances that found no free spot
+
+    def centres(self, frame):
+        """(M, 3) global centres at keyframe `frame`: c(0) + v·t, z = h/2."""
+        xy = self.xy0 + self.velocity * (frame * DT)
+        return np.concatenate([xy, self.size[:, 2:3] / 2], 1)
+
+
+def rects_overlap(ca, yaw_a, half_a, cb, yaw_b, half_b):
+    """Whether oriented rectangles overlap (separating-axis test), broadcast over leading dims.
+
+    c (..., 2) centres, yaw (...) of the first half-extent axis, half (..., 2) = (l/2, w/2). Touching
+    rectangles (a separating gap of exactly 0) count as not overlapping.
+    """
+    d = np.asarray(cb, np.float64) - np.asarray(ca, np.float64)
+    ua = np.stack([np.cos(yaw_a), np.sin(yaw_a)], -1)
+    ub = np.stack([np.cos(yaw_b), np.sin(yaw_b)], -1)
+    va, vb = ua[..., ::-1] * [-1.0, 1.0], ub[..., ::-1] * [-1.0, 1.0]
+    half_a, half_b = np.asarray(half_a, np.float64), np.asarray(half_b, np.float64)
+    separated = False
+    for n in (ua, va, ub, vb):
+        dot = lambda x: np.abs((x * n).sum(-1))
+        ra = half_a[..., 0] * dot(ua) + half_a[..., 1] * dot(va)
+        rb = half_b[..., 0] * dot(ub) + half_b[..., 1] * dot(vb)
+        separated = separated | (dot(d) >= ra + rb)
+    return ~separated
+
+
+def _draw_size(rng, name):
+    """(w, l, h): normal per-class mean ± std, clipped to mean ± 2 std and to at least 0.2 × mean."""
+    stats = BUS_BENDY if name == 'bus' and rng.random() < BUS_BENDY_SHARE else SIZE_STATS[name]
+    return [float(np.clip(rng.normal(m, s), max(m - 2 * s, 0.2 * m), m + 2 * s)) for m, s in stats]
+
+
+def sample_world(rng, ego, density=1.0, margin=REGION_MARGIN, max_tries=30):
+    """Draw and place the objects of one scene around the ego track (see the module docstring).
+
+    The count is Poisson(ρ·A): A = the area within `margin` of a keyframe ego position and
+    ρ = λ/102.4² with λ ~ U(GT_PER_FRAME)·density, the mean number of objects in the ±51.2 m square.
+    Moving objects are placed first (their whole path must be clear), then by footprint size; an
+    instance that finds no free spot in `max_tries` draws is dropped (rare).
+    """
+    F = len(ego.xy)
+    times = np.arange(F) * DT
+    lam = rng.uniform(*GT_PER_FRAME) * density
+    lo, hi = ego.xy.min(0) - margin, ego.xy.max(0) + margin
+    gx, gy = np.meshgrid(np.arange(lo[0] + 1, hi[0], 2.0), np.arange(lo[1] + 1, hi[1], 2.0))
+    cells = np.stack([gx.ravel(), gy.ravel()], 1)
+    near = np.zeros(len(cells), bool)
+    for p in ego.xy:
+        near |= ((cells - p) ** 2).sum(1) < margin ** 2
+    n = int(rng.poisson(lam / (PC_RANGE[3] - PC_RANGE[0]) ** 2 * near.sum() * 4.0))
+    labels = rng.choice(len(CLASS_NAMES), size=n, p=CLASS_PROBS)
+    size = np.array([_draw_size(rng, CLASS_NAMES[c]) for c in labels]).reshape(n, 3)
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    moving = np.array([rng.random() < MOTION[CLASS_NAMES[c]][0] for c in labels], bool)
+    speed = np.array([rng.uniform(*MOTION[CLASS_NAMES[c]][1]) if m else 0.0 for c, m in zip(labels, moving)])
+    attrs = [attribute_of(CLASS_NAMES[c], m, rng) for c, m in zip(labels, moving)]
+    brightness = rng.uniform(0.85, 1.1, n)
+    velocity = speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], 1)
+    half = size[:, [1, 0]] / 2 + OBJECT_GAP / 2  # (l/2, w/2) + half the clearance
+    # The ego footprint at every keyframe, with its keep-out margin.
+    ego_c = ego.xy + EGO_CENTER_X * np.stack([np.cos(ego.yaw), np.sin(ego.yaw)], 1)
+    ego_half = np.array([EGO_LENGTH / 2 + EGO_MARGIN, EGO_WIDTH / 2 + EGO_MARGIN])
+    order = sorted(range(n), key=lambda k: (not moving[k], -size[k, 0] * size[k, 1]))
+    placed_xy = {}  # k -> (F, 2) centres at the keyframes
+    for k in order:
+        for _ in range(max_tries):
+            t_ref = rng.uniform(0, times[-1]) if moving[k] else 0.0
+            p = lo + rng.random(2) * (hi - lo)
+            if (((ego.xy - p) ** 2).sum(1) >= margin ** 2).all():
+                continue
+            path = p + velocity[k] * (times - t_ref)[:, None]  # (F, 2)
+            if rects_overlap(path, yaw[k], half[k], ego_c, ego.yaw, ego_half).any():
+                continue
+            if placed_xy:
+                ids = np.fromiter(placed_xy, int)
+                other = np.stack([placed_xy[j] for j in ids])  # (K, F, 2)
+                radius = np.hypot(*half[ids].T) + np.hypot(*half[k])
+                close = (((other - path) ** 2).sum(-1) < radius[:, None] ** 2).any(1)
+                if close.any():
+                    j = ids[close]
+                    if rects_overlap(path, yaw[k], half[k], other[close], yaw[j][:, None], half[j][:, None]).any():
+                        continue
+            placed_xy[k] = path
+            break
+    keep = np.array(sorted(placed_xy), int)
+    xy0 = np.array([placed_xy[k][0] for k in keep]).reshape(-1, 2)
+    return World(ego=ego, labels=labels[keep].astype(np.int64), size=size[keep], yaw=yaw[keep],
+                 velocity=velocity[keep], xy0=xy0, attrs=tuple(attrs[k] for k in keep),
+                 brightness=brightness[keep], num_dropped=n - len(keep))
+
+
+#### Rendering: per-pixel ray-box intersection with screen-space culling ####
+
+NEAR = 0.05  # near plane of the cameras, m (objects are always > 1 m away: EGO_MARGIN)
+# One distinct hue per class (RGB), far from the grey ground and the blue-white sky.
+CLASS_COLORS = np.array([
+    (30, 70, 255),    # car: blue
+    (255, 130, 0),    # truck: orange
+    (250, 220, 0),    # construction_vehicle: yellow
+    (220, 20, 30),    # bus: red
+    (140, 80, 30),    # trailer: brown
+    (245, 245, 245),  # barrier: white
+    (0, 210, 210),    # motorcycle: cyan
+    (0, 140, 60),     # bicycle: dark green
+    (230, 40, 220),   # pedestrian: magenta
+    (160, 255, 40),   # traffic_cone: lime
+], np.float32)
+# Faces 0..5 = +x front (heading), -x back, +y left, -y right, +z top, -z bottom, as (mix with white,
+# brightness): the front face is whitened so the heading shows; the others shade by face normal.
+FACE_SHADING = ((0.6, 1.0), (0.0, 0.55), (0.0, 0.85), (0.0, 0.7), (0.0, 1.0), (0.0, 0.4))
+GROUND_RGB = np.array((85, 85, 90), np.float32)
+SKY_HORIZON_RGB, SKY_ZENITH_RGB = np.array((175, 200, 230), np.float32), np.array((95, 145, 220), np.float32)
+TEXTURE_AMP, TEXTURE_RANGE, TEXTURE_PERIOD = 10.0, 20.0, 4.0  # faint ground tiles fixed in the global frame
+NOISE_BANK_EXTRA = 1 << 16
+_NOISE_BANKS = {}
+# The 12 edges of a box as corner index pairs (corners in the order of _LOCAL_CORNERS).
+_LOCAL_CORNERS = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8)
+                   if np.abs(_LOCAL_CORNERS[a] - _LOCAL_CORNERS[b]).sum() == 1])
+
+
+def object_palette(labels, brightness):
+    """(M, 6, 3) float32 RGB of each object's six faces (class colour, brightness jitter, FACE_SHADING)."""
+    base = CLASS_COLORS[labels] * np.asarray(brightness, np.float32)[:, None]
+    faces = [(1 - mix) * base * gain + mix * 255.0 for mix, gain in FACE_SHADING]
+    return np.clip(np.stack(faces, 1), 0, 255).astype(np.float32)
+
+
+def ray_box(dirs, origin, half):
+    """Slab test of rays o + t·d against an axis-aligned box |x_i| <= half_i (the box's own frame).
+
+    dirs (P, 3), origin (3,), half (3,) -> hit (P,) bool, t (P,) entry parameter, face (P,) int8 (the entry
+    face, numbered as FACE_SHADING). A hit needs t_in <= t_out and t_in > NEAR (in front of the camera).
+    """
+    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+        inv = 1.0 / dirs
+        t1, t2 = (-half - origin) * inv, (half - origin) * inv
+    t_near, t_far = np.fmin(t1, t2), np.fmax(t1, t2)
+    axis = t_near.argmax(1)
+    t_in = t_near.max(1)
+    hit = (t_far.min(1) >= t_in) & (t_in > NEAR)
+    face = (2 * axis + (dirs[np.arange(len(dirs)), axis] > 0)).astype(np.int8)
+    return hit, t_in, face
+
+
+class Renderer:
+    """The six cameras at one scale: pixel rays, the static ground/sky background, the ray caster.
+
+    Pixel (u, v) (integers, (0, 0) the centre of the top-left pixel) has the camera-frame ray
+    d = ((u - s·cx)/(s·f), (v - s·cy)/(s·f), 1), the inverse of lidar2img at that scale. The ray
+    parameter t is therefore the camera depth z.
+    """
+
+    def __init__(self, scale=DEFAULT_SCALE):
+        (self.h, self.w), (self.H, self.W) = image_sizes(scale)
+        self.scale = scale
+        K = intrinsics(scale)
+        self.fx, self.fy, self.cx, self.cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+        u, v = np.meshgrid(np.arange(self.w, dtype=np.float64), np.arange(self.h, dtype=np.float64))
+        self.dirs = np.stack([np.stack([(u - self.cx[i]) / self.fx[i], (v - self.cy[i]) / self.fy[i],
+                                        np.ones_like(u)], -1) for i in range(len(CAMERAS))])  # (N, h, w, 3)
+        # Static background: the ego is always on the ground, yaw-only, so the ground z_ego = 0 is fixed
+        # per camera. Rays going down hit it; the others show a sky gradient by elevation.
+        d_ego = np.einsum('nij,nhwj->nhwi', CAM2EGO[:, :3, :3], self.dirs)
+        o_ego = CAM2EGO[:, :3, 3][:, None, None, :]
+        down = d_ego[..., 2] < 0
+        with np.errstate(divide='ignore'):
+            t_ground = np.where(down, -o_ego[..., 2] / np.where(down, d_ego[..., 2], -1.0), np.inf)
+        hit_xy = o_ego[..., :2] + t_ground[..., None] * d_ego[..., :2]
+        dist = np.linalg.norm(hit_xy - o_ego[..., :2], axis=-1)
+        elev = np.arctan2(d_ego[..., 2], np.linalg.norm(d_ego[..., :2], axis=-1))
+        sky_t = np.clip(elev / 0.6, 0, 1)[..., None]
+        sky = (1 - sky_t) * SKY_HORIZON_RGB + sky_t * SKY_ZENITH_RGB
+        haze = np.clip(dist / 300.0, 0, 0.6)[..., None]  # the ground fades into the horizon colour
+        ground = (1 - haze) * GROUND_RGB + haze * SKY_HORIZON_RGB
+        self.background = np.where(down[..., None], ground, sky).astype(np.float32)  # (N, h, w, 3)
+        # Ground texture: per camera, the band of rows that holds ground within TEXTURE_RANGE.
+        amp = np.where(down & (dist < TEXTURE_RANGE), TEXTURE_AMP * (1 - dist / TEXTURE_RANGE), 0.0)
+        self.tex_bands = []  # (camera, first row, ego-frame ground xy (rows, w, 2) f32, amplitude (rows, w) f32)
+        for c in range(len(CAMERAS)):
+            rows = np.nonzero((amp[c] > 0).any(1))[0]
+            if len(rows):
+                r0 = rows[0]
+                xy = np.where(amp[c, r0:, :, None] > 0, hit_xy[c, r0:], 0.0)
+                self.tex_bands.append((c, r0, xy.astype(np.float32), amp[c, r0:].astype(np.float32)))
+        self.dirs = self.dirs.astype(np.float32)
+
+    def box_frames(self, world, frame):
+        """Per camera and object: rotation box->camera (N, M, 3, 3), translation (N, M, 3) (float64)."""
+        e2g = ego2global_matrix(world.ego.xy[frame], world.ego.yaw[frame])
+        g2c = np.linalg.inv(e2g @ CAM2EGO)  # (N, 4, 4)
+        c, s = np.cos(world.yaw), np.sin(world.yaw)
+        R_b = np.zeros((len(world.yaw), 3, 3))
+        R_b[:, 0, 0], R_b[:, 0, 1], R_b[:, 1, 0], R_b[:, 1, 1], R_b[:, 2, 2] = c, -s, s, c, 1.0
+        R = np.einsum('nij,mjk->nmik', g2c[:, :3, :3], R_b)
+        t = np.einsum('nij,mj->nmi', g2c[:, :3, :3], world.centres(frame)) + g2c[:, None, :3, 3]
+        return R, t
+
+    def screen_rects(self, R, t, size):
+        """Pixel rectangles (N, M, 4) = (u0, u1, v0, v1), end-exclusive, covering each box's projection.
+
+        The box is clipped at the near plane: the silhouette of the clipped (convex) box is the convex
+        hull of its projected corners in front of the plane and of its edges' crossings of the plane.
+        The rectangle is widened by one pixel each side (float safety) and clipped to the image.
+        """
+        ext = size[:, [1, 0, 2]]  # (l, w, h) along the box's local x, y, z
+        corners = np.einsum('nmij,mkj->nmki', R, _LOCAL_CORNERS[None] * ext[:, None]) + t[:, :, None]
+        a, b = corners[:, :, _EDGES[:, 0]], corners[:, :, _EDGES[:, 1]]  # (N, M, 12, 3)
+        za, zb = a[..., 2], b[..., 2]
+        cross = (za > NEAR) != (zb > NEAR)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            s = np.where(cross, (NEAR - za) / (zb - za), 0.0)
+        pts = np.concatenate([corners, a + s[..., None] * (b - a)], 2)  # (N, M, 20, 3)
+        valid = np.concatenate([corners[..., 2] > NEAR, cross], 2)
+        z = np.where(valid, np.maximum(pts[..., 2], NEAR), 1.0)
+        u = self.fx[:, None, None] * pts[..., 0] / z + self.cx[:, None, None]
+        v = self.fy[:, None, None] * pts[..., 1] / z + self.cy[:, None, None]
+        big = 1e9
+        u0 = np.floor(np.clip(np.where(valid, u, big).min(-1), -big, big)) - 1
+        u1 = np.floor(np.clip(np.where(valid, u, -big).max(-1), -big, big)) + 2
+        v0 = np.floor(np.clip(np.where(valid, v, big).min(-1), -big, big)) - 1
+        v1 = np.floor(np.clip(np.where(valid, v, -big).max(-1), -big, big)) + 2
+        rect = np.stack([np.clip(u0, 0, self.w), np.clip(u1, 0, self.w),
+                         np.clip(v0, 0, self.h), np.clip(v1, 0, self.h)], -1).astype(np.int64)
+        empty = ~valid.any(-1) | (rect[..., 0] >= rect[..., 1]) | (rect[..., 2] >= rect[..., 3])
+        rect[empty] = 0
+        return rect
+
+    def raycast(self, world, frame, cull=True):
+        """Nearest box per pixel: ids (N, h, w) int32 (object index, -1 = none), faces (N, h, w) int8,
+        depth (N, h, w) float32 (camera z of the hit, inf = none).
+
+        cull=False tests every pixel against every box (the slow reference the tests compare with).
+        """
+        ncam = len(CAMERAS)
+        ids = np.full((ncam, self.h, self.w), -1, np.int32)
+        faces = np.zeros((ncam, self.h, self.w), np.int8)
+        depth = np.full((ncam, self.h, self.w), np.inf, np.float32)
+        if len(world.yaw) == 0:
+            return ids, faces, depth
+        R, t = self.box_frames(world, frame)
+        half = (world.size[:, [1, 0, 2]] / 2).astype(np.float32)
+        rects = self.screen_rects(R, t, world.size) if cull else None
+        for c in range(ncam):
+            for m in range(len(world.yaw)):
+                u0, u1, v0, v1 = rects[c, m] if cull else (0, self.w, 0, self.h)
+                if u0 >= u1:
+                    continue
+                # The camera origin and the pixel rays in the box's frame: o' = -Rᵀt, d' = Rᵀd.
+                origin = -(R[c, m].T @ t[c, m]).astype(np.float32)
+                d = self.dirs[c, v0:v1, u0:u1].reshape(-1, 3) @ R[c, m].astype(np.float32)  # (P, 3)
+                hit, t_in, face = ray_box(d, origin, half[m])
+                shape = (v1 - v0, u1 - u0)
+                hit, t_in, face = hit.reshape(shape), t_in.reshape(shape), face.reshape(shape)
+                zb = depth[c, v0:v1, u0:u1]
+                upd = hit & (t_in < zb)  # z-buffer: the nearest surface wins
+                zb[upd] = t_in[upd]
+                ids[c, v0:v1, u0:u1][upd] = m
+                faces[c, v0:v1, u0:u1][upd] = face[upd]
+        return ids, faces, depth
+
+    def shade(self, world, frame, ids, faces, rng, noise_std):
+        """uint8 RGB images (N, 3, H, W): background + ground texture, box faces, noise, mean-colour padding."""
+        img = self.background.copy()
+        ego_yaw, ego_xy = world.ego.yaw[frame], world.ego.xy[frame]
+        cos, sin = np.float32(math.cos(ego_yaw)), np.float32(math.sin(ego_yaw))
+        k = np.float32(2 * np.pi / TEXTURE_PERIOD)
+        ox, oy = (np.float32(v % TEXTURE_PERIOD) for v in ego_xy)  # the tiles are periodic: keep float32 exact enough
+        for c, r0, xy, amp in self.tex_bands:
+            gx = cos * xy[..., 0] - sin * xy[..., 1] + ox
+            gy = sin * xy[..., 0] + cos * xy[..., 1] + oy
+            img[c, r0:] += (amp * np.cos(k * gx) * np.cos(k * gy))[..., None]
+        seen = ids >= 0
+        if seen.any():
+            img[seen] = object_palette(world.labels, world.brightness)[ids[seen], faces[seen]]
+        if noise_std > 0:
+            n = img.size
+            bank = _NOISE_BANKS.get(n)
+            if bank is None:  # fixed Gaussian noise; each sample reads it at its own random offset
+                bank = _NOISE_BANKS[n] = np.random.default_rng(20240617).standard_normal(
+                    n + NOISE_BANK_EXTRA).astype(np.float32)
+            off = int(rng.integers(0, NOISE_BANK_EXTRA))
+            img += noise_std * bank[off:off + n].reshape(img.shape)
+        np.clip(img + 0.5, 0, 255, out=img)
+        out = np.empty((len(CAMERAS), 3, self.H, self.W), np.uint8)
+        out[:] = PAD_U8[None, :, None, None]
+        out[:, :, :self.h, :self.w] = img.astype(np.uint8).transpose(0, 3, 1, 2)
+        return out
+
+
+#### Dataset ####
+
+SPLITS = ('train', 'val')
+
+
+def _check_int(name, value, minimum):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f'{name} must be an int, got {type(value).__name__}')
+    if value < minimum:
+        raise ValueError(f'{name} must be >= {minimum}, got {value}')
+    return int(value)
+
+
+def _check_float(name, value, minimum):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f'{name} must be a number, got {type(value).__name__}')
+    if not math.isfinite(value) or value < minimum:
+        raise ValueError(f'{name} must be a finite number >= {minimum}, got {value!r}')
+    return float(value)
+
+
+class SyntheticScenes(torch.utils.data.Dataset):
+    """num_scenes scenes x frames_per_scene keyframes; sample i = frame i % F of scene i // F.
+
+    split 'train' or 'val' (disjoint scenes: the split is part of every scene's seed); seed >= 0;
+    scale: image scale of 1600x900 (0.2 -> 320x180, padded 320x192); density: multiplies the number of
+    objects (1.0 gives ≈ 10-40 GT per sample); noise_std: Gaussian pixel noise (0-255 units);
+    cache_scenes: how many generated scenes to keep (a scene is ≈ 20 ms to generate).
+    The same (split, seed, index) and settings always give bit-identical samples. Cost on one core at
+    scale 0.2 (bench.py scenes_sample): ≈ 15-20 ms per rendered sample, ≈ 8 ms for meta(i).
+    """
+
+    def __init__(self, split='train', num_scenes=10, frames_per_scene=20, seed=0, *, scale=DEFAULT_SCALE,
+                 density=1.0, noise_std=6.0, cache_scenes=64):
+        if split not in SPLITS:
+            raise ValueError(f'split must be one of {SPLITS}, got {split!r}')
+        self.split = split
+        self.num_scenes = _check_int('num_scenes', num_scenes, 1)
+        self.frames_per_scene = _check_int('frames_per_scene', frames_per_scene, 1)
+        self.seed = _check_int('seed', seed, 0)
+        self.density = _check_float('density', density, 0.0)
+        self.noise_std = _check_float('noise_std', noise_std, 0.0)
+        self.cache_scenes = _check_int('cache_scenes', cache_scenes, 0)
+        self.renderer = Renderer(scale)
+        self.scale = scale
+        self.img_shape = (self.renderer.H, self.renderer.W)
+        self.valid_shape = (self.renderer.h, self.renderer.w)
+        self.lidar2img = build_lidar2img(scale)
+        self._worlds = collections.OrderedDict()
+        self._num_pts = {}  # index -> (M,) pixel counts of all scene objects (deterministic, so cacheable)
+
+    def __len__(self):
+        return self.num_scenes * self.frames_per_scene
+
+    def _index(self, i):
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
+            raise TypeError(f'index must be an int, got {type(i).__name__}')
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f'index {i} out of range for {n} samples')
+        return divmod(int(i) % n, self.frames_per_scene)
+
+    def _seed(self, scene, *stream):
+        return np.random.default_rng([SPLITS.index(self.split), self.seed, scene, *stream])
+
+    def world(self, scene):
+        """The World of scene `scene` (built on first use, kept in a small LRU cache)."""
+        if scene in self._worlds:
+            self._worlds.move_to_end(scene)
+            return self._worlds[scene]
+        ego = sample_ego(self._seed(scene, 0), self.frames_per_scene)
+        w = sample_world(self._seed(scene, 1), ego, self.density)
+        if self.cache_scenes:
+            self._worlds[scene] = w
+            while len(self._worlds) > self.cache_scenes:
+                self._worlds.popitem(last=False)
+        return w
+
+    def token(self, scene, frame):
+        return f'{self.split}-{self.seed}-{scene:04d}-{frame:02d}'
+
+    def frame_data(self, i, render=False):
+        """Sample i as numpy arrays (float64 geometry and GT boxes; uint8 'img' when render)."""
+        scene, frame = self._index(i)
+        idx = scene * self.frames_per_scene + frame
+        world = self.world(scene)
+        ego = world.ego
+        e2g = ego2global_matrix(ego.xy[frame], ego.yaw[frame])
+        M = len(world.yaw)
+        boxes = boxes_from_global(world.centres(frame), world.size, yaw_to_quat(world.yaw),
+                                  world.velocity, LIDAR2EGO, e2g)  # (M, 9)
+        gt = np.nonzero((np.abs(boxes[:, 0]) < PC_RANGE[3]) & (np.abs(boxes[:, 1]) < PC_RANGE[4]))[0]
+        out = {}
+        if render or idx not in self._num_pts:
+            ids, faces, _ = self.renderer.raycast(world, frame)
+            self._num_pts[idx] = np.bincount(ids[ids >= 0], minlength=M).astype(np.int64)
+            if render:
+                out['img'] = self.renderer.shade(world, frame, ids, faces, self._seed(scene, 2, frame),
+                                                 self.noise_std)
+        F = self.frames_per_scene
+        out.update({
+            'img_shape': self.img_shape, 'valid_shape': self.valid_shape,
+            'lidar2img': self.lidar2img.copy(), 'lidar2ego': LIDAR2EGO.copy(), 'ego2global': e2g,
+            'can_bus': can_bus_vector(ego.xy[frame], ego.yaw[frame], ego.speed[frame], ego.yaw_rate[frame],
+                                      ego.accel[frame]),
+            'gt_boxes': boxes[gt], 'gt_labels': world.labels[gt], 'gt_attrs': [world.attrs[k] for k in gt],
+            'gt_instance_ids': (scene * 100000 + gt).astype(np.int64), 'num_pts': self._num_pts[idx][gt],
+            'sample_token': self.token(scene, frame), 'scene_token': f'{self.split}-{self.seed}-{scene:04d}',
+            'prev_token': self.token(scene, frame - 1) if frame > 0 else '',
+            'next_token': self.token(scene, frame + 1) if frame + 1 < F else '',
+            'frame_idx': frame, 'scene_idx': scene, 'timestamp': scene * 1000.0 + frame * DT,
+        })
+        return out
+
+    def sample(self, i, *, render=True, normalize=True):
+        """Sample i as a dict of tensors (see the module docstring for the keys).
+
+        render=False: no 'img' (num_pts is still exact: it reuses or runs the ray caster, not the shading).
+        normalize=False: 'img' stays uint8 RGB (N, 3, H, W) for compact caching; normalize_images(img,
+        valid_shape) turns it into the float32 input.
+        """
+        d = self.frame_data(i, render)
+        if render:
+            d['img'] = (normalize_images(d['img'], self.valid_shape) if normalize
+                        else torch.from_numpy(d['img']))
+        for k in ('lidar2img', 'lidar2ego', 'ego2global', 'can_bus'):
+            d[k] = torch.from_numpy(d[k])
+        d['gt_boxes'] = torch.from_numpy(d['gt_boxes'].astype(np.float32))
+        for k in ('gt_labels', 'gt_instance_ids', 'num_pts'):
+            d[k] = torch.from_numpy(d[k])
+        return d
+
+    def meta(self, i):
+        """Sample i without the image (fast path for GT export)."""
+        return self.sample(i, render=False)
+
+    def __getitem__(self, i):
+        return self.sample(i)
+
+
+#### GT JSON (the evaluator's format, nuscenes_metrics.py) ####
+
+
+def gt_json(ds):
+    """{sample_token: {"ego_translation", "boxes": [...]}} for every sample of ds, global frame.
+
+    Built with nuscenes_metrics.gt_entry from the float64 lidar-frame GT, so it round-trips with
+    predictions exported by result_boxes. Boxes with num_pts = 0 are included (the evaluator drops them).
+    """
+    out = {}
+    for i in range(len(ds)):
+        d = ds.frame_data(i, render=False)
+        out[d['sample_token']] = gt_entry(d['gt_boxes'], d['gt_labels'], d['gt_attrs'], d['num_pts'],
+                                          d['lidar2ego'], d['ego2global'])
+    return out
+
+
+def _write_atomic(path, data):
+    path = os.fspath(path)
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix='.tmp-')
+    try:
+        with os.fdopen(fd, 'wb') as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def write_gt_json(ds, path):
+    """Write gt_json(ds) to path atomically (temp file in the same directory + os.replace)."""
+    _write_atomic(path, json.dumps(gt_json(ds)).encode())
+
+
+#### Statistics and previews (the CLI) ####
+
+
+def dataset_stats(ds, num_samples):
+    """Per-sample statistics over the first num_samples samples (GT path only, no shading)."""
+    n = min(num_samples, len(ds))
+    gt, vis, moving = [], [], []
+    by_class = np.zeros(len(CLASS_NAMES), np.int64)
+    pts_class = np.zeros(len(CLASS_NAMES), np.float64)
+    vis_class = np.zeros(len(CLASS_NAMES), np.int64)
+    for i in range(n):
+        d = ds.frame_data(i, render=False)
+        gt.append(len(d['gt_labels']))
+        vis.append(int((d['num_pts'] > 0).sum()))
+        moving.extend(np.hypot(d['gt_boxes'][:, 7], d['gt_boxes'][:, 8]) > 0.2)
+        np.add.at(by_class, d['gt_labels'], 1)
+        np.add.at(pts_class, d['gt_labels'], d['num_pts'])
+        np.add.at(vis_class, d['gt_labels'], d['num_pts'] > 0)
+    total = max(by_class.sum(), 1)
+    return {'samples': n, 'gt_per_sample': float(np.mean(gt)), 'gt_min': int(min(gt)), 'gt_max': int(max(gt)),
+            'visible_per_sample': float(np.mean(vis)), 'fraction_moving': float(np.mean(moving)) if moving else 0.0,
+            'class_share': {c: float(by_class[k] / total) for k, c in enumerate(CLASS_NAMES)},
+            'table2_share': {c: float(CLASS_PROBS[k]) for k, c in enumerate(CLASS_NAMES)},
+            'mean_num_pts_visible': {c: float(pts_class[k] / max(vis_class[k], 1)) for k, c in enumerate(CLASS_NAMES)}}
+
+
+def png_bytes(rgb):
+    """A minimal PNG (8-bit RGB, no filtering) of an (h, w, 3) uint8 array."""
+    rgb = np.ascontiguousarray(rgb, np.uint8)
+    h, w, _ = rgb.shape
+    raw = b''.join(b'\x00' + rgb[y].tobytes() for y in range(h))
+    chunk = lambda tag, data: (struct.pack('>I', len(data)) + tag + data
+                               + struct.pack('>I', zlib.crc32(tag + data) & 0xffffffff))
+    return (b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', struct.pack('>IIBBBBB', w, h, 8, 2, 0, 0, 0))
+            + chunk(b'IDAT', zlib.compress(raw, 6)) + chunk(b'IEND', b''))
+
+
+def preview(img_u8, valid_shape):
+    """(N, 3, H, W) uint8 -> one (2h, 3w, 3) mosaic without the padding:
+    FRONT_LEFT FRONT FRONT_RIGHT over BACK_LEFT BACK BACK_RIGHT."""
+    x = np.asarray(img_u8)[:, :, :valid_shape[0], :valid_shape[1]].transpose(0, 2, 3, 1)
+    order = [[2, 0, 1], [4, 3, 5]]
+    return np.concatenate([np.concatenate([x[i] for i in row], 1) for row in order], 0)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one clear line, exit 2 (no usage dump)
+        print(f'scenes.py: {message}', file=sys.stderr)
+        sys.exit(2)
+
+
+def main(argv=None):
+    p = _Parser(description='Synthetic nuScenes-shaped scenes: statistics, previews, GT JSON.')
+    p.add_argument('--split', default='train', help='train or val')
+    p.add_argument('--num-scenes', type=int, default=10)
+    p.add_argument('--frames', type=int, default=20, help='keyframes per scene')
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--scale', type=float, default=DEFAULT_SCALE)
+    p.add_argument('--density', type=float, default=1.0)
+    p.add_argument('--stats', type=int, default=0, metavar='N', help='print statistics over N samples')
+    p.add_argument('--png', metavar='PATH', help='write a 6-camera mosaic of --index as PNG')
+    p.add_argument('--index', type=int, default=0)
+    p.add_argument('--example', action='store_true', help='print sample --index')
+    p.add_argument('--gt-json', metavar='PATH', help="write the split's GT JSON")
+    a = p.parse_args(argv)
+    try:
+        ds = SyntheticScenes(a.split, a.num_scenes, a.frames, a.seed, scale=a.scale, density=a.density)
+        if (a.png or a.example) and not -len(ds) <= a.index < len(ds):
+            raise ValueError(f'--index {a.index} out of range for {len(ds)} samples')
+        if a.stats:
+            print(json.dumps(dataset_stats(ds, a.stats), indent=1))
+        if a.example:
+            d = ds.sample(a.index, normalize=False)
+            torch.set_printoptions(precision=3, sci_mode=False)
+            for k, v in d.items():
+                print(f'{k}: {tuple(v.shape) if k == "img" else v}')
+        if a.png:
+            _write_atomic(a.png, png_bytes(preview(ds.sample(a.index, normalize=False)['img'].numpy(), ds.valid_shape)))
+        if a.gt_json:
+            write_gt_json(ds, a.gt_json)
+    except (ValueError, TypeError, OSError) as e:
+        print(f'scenes.py: {e}', file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
