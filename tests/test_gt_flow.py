@@ -3,16 +3,19 @@
 Pure parts against loop references and hand computations first; then, against the real bevformer.BEVFormer,
 leak-freedom of the masked decode, gradient paths and the strict load into a plain BEVFormer.
 """
+import io
 import math
 
 import pytest
 import torch
 import torch.nn as nn
 
+import bevformer
 import gt_bev
-import gt_qi
+from bevformer import BEVFormer, encode_boxes
 from gt_bev import GTBEV, GTEncoder, box_pool, contrastive_loss, footprint_points
 from gt_qi import GTQueries, build_self_attn_mask, gt_qi_loss, split_outputs
+from matcher import HungarianMatcher, detection_losses
 
 PC = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 
@@ -302,3 +305,189 @@ def test_gt_qi_loss_equals_loop_over_valid_queries():
         assert float(out[tag + 'loss_bbox']) == pytest.approx(0.25 * l1 / 4, rel=1e-10)
     with pytest.raises(ValueError, match='valid'):
         gt_qi_loss(dict(cls_logits=cls, box_code=box), labels, codes, torch.ones(2, 3, dtype=torch.bool))
+
+
+#### Against the real BEVFormer: leak-freedom, gradient paths, strict load ####
+
+
+def small_config(**kw):
+    """The 'tiny' preset's layout (50×50 BEV over ±51.2 m, 3 decoder layers) with narrow widths for speed."""
+    base = dict(embed_dims=32, num_heads=4, ffn_dims=64, num_encoder_layers=1, num_query=20, img_size=(64, 96))
+    base.update(kw)
+    return bevformer.get_config('tiny', **base)
+
+
+def random_gt(counts, seed=0, dtype=torch.float32):
+    """Per-sample GT lists: labels (G_b,), boxes (G_b, 9) inside the BEV range."""
+    gen = torch.Generator().manual_seed(seed)
+    labels, boxes = [], []
+    for n in counts:
+        labels.append(torch.randint(0, 10, (n,), generator=gen))
+        boxes.append(torch.cat([torch.rand(n, 2, generator=gen) * 90 - 45, torch.rand(n, 1, generator=gen) * 4 - 3,
+                                torch.rand(n, 3, generator=gen) * 4 + 0.5, torch.rand(n, 1, generator=gen) * 6 - 3,
+                                torch.randn(n, 2, generator=gen)], 1).to(dtype))
+    return labels, boxes
+
+
+def centres_as_fractions(code, pc):
+    """Box code with cx, cy, cz (metres) mapped to [0, 1] of the BEV range, the decoder's reference space."""
+    out = code.clone()
+    for d, (lo, hi) in ((0, (pc[0], pc[3])), (1, (pc[1], pc[4])), (4, (pc[2], pc[5]))):
+        out[..., d] = (code[..., d] - lo) / (hi - lo)
+    return out
+
+
+def decode_with_gt(model, gtb, gtq, bev, labels, boxes):
+    beta, bidx, bcat, _ = gtb.encode(labels, boxes)
+    extra = gtq(beta, bidx, bcat, batch_size=bev.shape[0])
+    mask = build_self_attn_mask(model.cfg.num_query, extra['valid'])
+    out = model.decode(bev, extra_queries={k: extra[k] for k in ('query', 'query_pos', 'reference_points')},
+                       self_attn_mask=mask)
+    return out, extra['valid']
+
+
+@pytest.mark.parametrize('dtype', [torch.float64, torch.float32])
+def test_learned_queries_do_not_see_gt_queries(dtype):
+    torch.manual_seed(0)
+    cfg = small_config()
+    model = BEVFormer(cfg).to(dtype).eval()  # eval: dropout off
+    gtb, gtq = GTBEV(10, cfg.embed_dims, cfg.pc_range).to(dtype), GTQueries(cfg.embed_dims, cfg.pc_range).to(dtype)
+    bev = torch.randn(2, cfg.bev_h * cfg.bev_w, cfg.embed_dims, dtype=dtype)
+    labels, boxes = random_gt([5, 2], seed=1, dtype=dtype)  # sample 1 has 3 padded slots
+    with torch.no_grad():
+        plain = model.decode(bev)
+        both, valid = decode_with_gt(model, gtb, gtq, bev, labels, boxes)
+    learned, gt = split_outputs(both, cfg.num_query)
+    for k in ('cls_logits', 'box_code'):
+        assert all(torch.isfinite(v[k]).all() for v in (learned, gt)), k  # padded slots included
+        if dtype == torch.float64:
+            assert torch.equal(learned[k], plain[k]), (learned[k] - plain[k]).abs().max().item()
+        else:
+            # float32 GEMMs over T = Nq + G rows round differently from Nq rows (last bit). Centres are compared
+            # in the decoder's reference units (fractions of the BEV range): 1e-6 m is below float32's
+            # resolution at tens of metres (1 ulp at 40 m = 3.8e-6 m).
+            a, b = learned[k], plain[k]
+            if k == 'box_code':
+                a, b = centres_as_fractions(a, cfg.pc_range), centres_as_fractions(b, cfg.pc_range)
+            diff = (a - b).abs().max().item()
+            assert diff <= 1e-6, diff
+    assert gt['cls_logits'].shape == (cfg.num_decoder_layers, 2, 5, 10) and valid.sum() == 7
+
+
+def test_one_samples_gt_queries_do_not_reach_another_sample():
+    torch.manual_seed(1)
+    cfg = small_config()
+    model = BEVFormer(cfg).double().eval()
+    gtb, gtq = GTBEV(10, cfg.embed_dims, cfg.pc_range).double(), GTQueries(cfg.embed_dims, cfg.pc_range).double()
+    bev = torch.randn(2, cfg.bev_h * cfg.bev_w, cfg.embed_dims, dtype=torch.float64)
+    labels, boxes = random_gt([4, 3], seed=2, dtype=torch.float64)
+    labels2, boxes2 = random_gt([2, 0], seed=3, dtype=torch.float64)  # a different sample 0 (fewer GT)
+    with torch.no_grad():
+        a, _ = decode_with_gt(model, gtb, gtq, bev, labels, boxes)
+        b, _ = decode_with_gt(model, gtb, gtq, bev, [labels2[0], labels[1]], [boxes2[0], boxes[1]])
+        alone, _ = decode_with_gt(model, gtb, gtq, bev[1:], labels[1:], boxes[1:])  # sample 1 at B = 1
+    for k in ('cls_logits', 'box_code'):
+        la, ga = split_outputs(a, cfg.num_query)
+        lb, gb = split_outputs(b, cfg.num_query)
+        l1, g1 = split_outputs(alone, cfg.num_query)
+        assert torch.equal(la[k][:, 1], lb[k][:, 1])
+        assert torch.allclose(ga[k][:, 1, :3], gb[k][:, 1, :3], atol=1e-12, rtol=0)
+        assert torch.allclose(ga[k][:, 1, :3], g1[k][:, 0], atol=1e-12, rtol=0)
+        assert not torch.allclose(ga[k][:, 0, :2], gb[k][:, 0, :2])  # sample 0 itself did change
+
+
+def test_batch_without_any_gt_decodes_and_gives_zero_losses():
+    torch.manual_seed(2)
+    cfg = small_config()
+    model = BEVFormer(cfg).eval()
+    gtb, gtq = GTBEV(10, cfg.embed_dims, cfg.pc_range), GTQueries(cfg.embed_dims, cfg.pc_range)
+    bev = torch.randn(2, cfg.bev_h * cfg.bev_w, cfg.embed_dims)
+    labels, boxes = random_gt([0, 0])
+    with torch.no_grad():
+        out, valid = decode_with_gt(model, gtb, gtq, bev, labels, boxes)
+        plain = model.decode(bev)
+    assert valid.shape == (2, 0) and torch.equal(out['cls_logits'], plain['cls_logits'])
+    beta, bidx, bcat, _ = gtb.encode(labels, boxes)
+    assert gtb.loss(model.bev_map(bev), bcat, bidx, beta).item() == 0.0
+    _, gt = split_outputs(out, cfg.num_query)
+    losses = gt_qi_loss(gt, labels, [encode_boxes(b) for b in boxes], valid)
+    assert all(v.item() == 0.0 for v in losses.values())
+
+
+def clip_bevformer_step(model, gtb, gtq, img, l2i, can_bus, labels, boxes):
+    """Eq. (6): L_base + L_GT-BEV + L_GT-QI as named terms, for one frame (no history)."""
+    bev = model.encode(img, l2i, can_bus)
+    beta, bidx, bcat, _ = gtb.encode(labels, boxes)
+    extra = gtq(beta, bidx, bcat, batch_size=img.shape[0])
+    mask = build_self_attn_mask(model.cfg.num_query, extra['valid'])
+    out = model.decode(bev, {k: extra[k] for k in ('query', 'query_pos', 'reference_points')}, mask)
+    learned, gt = split_outputs(out, model.cfg.num_query)
+    codes = [encode_boxes(b) for b in boxes]
+    terms = detection_losses(learned['cls_logits'], learned['box_code'], labels, codes, matcher=HungarianMatcher())
+    terms['loss_gt_bev'] = gtb.loss(model.bev_map(bev), bcat, bidx, beta)
+    terms.update(gt_qi_loss(gt, labels, codes, extra['valid']))
+    return terms
+
+
+def grads_of(loss, modules):
+    for m in modules:
+        m.zero_grad(set_to_none=True)
+    loss.backward(retain_graph=True)
+    return {f'{i}.{n}': p.grad for i, m in enumerate(modules) for n, p in m.named_parameters()}
+
+
+def nonzero(g):
+    return g is not None and bool(g.abs().sum() > 0)
+
+
+def test_gradient_paths_and_strict_load_into_plain_bevformer():
+    torch.manual_seed(3)
+    cfg = small_config()
+    model = BEVFormer(cfg).train()
+    keys_before = list(model.state_dict())
+    count = sum(p.numel() for p in model.parameters())
+    gtb, gtq = GTBEV(10, cfg.embed_dims, cfg.pc_range), GTQueries(cfg.embed_dims, cfg.pc_range)
+    img, l2i, can_bus = bevformer.random_inputs(cfg, batch_size=2)
+    labels, boxes = random_gt([6, 3], seed=4)
+    terms = clip_bevformer_step(model, gtb, gtq, img, l2i, can_bus, labels, boxes)
+    assert {'loss_cls', 'd0.loss_bbox', 'loss_gt_bev', 'gt_qi.loss_cls', 'gt_qi.d1.loss_bbox'} <= set(terms)
+    assert all(torch.isfinite(v) for v in terms.values())
+
+    # L_GT-BEV shapes the BEV: it reaches the BEV encoder (and the GT encoder, the logit scale), not the decoder
+    g = grads_of(terms['loss_gt_bev'], [model, gtb, gtq])
+    enc = [n for n in g if n.startswith('0.encoder.') and n.endswith('weight')]
+    assert enc and all(nonzero(g[n]) for n in enc), [n for n in enc if not nonzero(g[n])]
+    assert nonzero(g['0.bev_embedding.weight'])
+    assert all(nonzero(v) for n, v in g.items() if n.startswith(('0.img_backbone.', '0.img_neck.')))
+    assert nonzero(g['1.logit_scale']) and nonzero(g['1.encoder.mlp.0.weight'])
+    assert all(not nonzero(v) for n, v in g.items() if n.startswith('0.decoder.'))
+
+    # L_GT-QI reaches the decoder layers, the branches and the GT-query modules, never the learned queries
+    qi = sum(v for k, v in terms.items() if k.startswith('gt_qi.'))
+    g = grads_of(qi, [model, gtb, gtq])
+    dec = [n for n in g if n.startswith('0.decoder.layers.') and n.endswith('weight')]
+    assert dec and all(nonzero(g[n]) for n in dec), [n for n in dec if not nonzero(g[n])]
+    assert nonzero(g['0.cls_branches.0.0.weight']) and nonzero(g['0.reg_branches.2.4.weight'])
+    assert nonzero(g['2.pos_proj.weight']) and nonzero(g['1.encoder.mlp.2.weight'])
+    assert not nonzero(g['0.query_embedding.weight']) and not nonzero(g['0.reference_points.weight'])
+
+    # one optimizer step on Eq. (6); the inference model keeps its structure and loads strictly
+    params = list(model.parameters()) + list(gtb.parameters()) + list(gtq.parameters())
+    opt = torch.optim.AdamW(params, lr=1e-3)
+    opt.zero_grad(set_to_none=True)
+    sum(terms.values()).backward()
+    opt.step()
+    assert list(model.state_dict()) == keys_before and sum(p.numel() for p in model.parameters()) == count
+    assert not any(k.startswith(('gt', 'pos_proj', 'logit_scale')) for k in keys_before)
+    buf = io.BytesIO()
+    torch.save({'model': model.state_dict(), 'gt_flow': {'gt_bev': gtb.state_dict(), 'gt_qi': gtq.state_dict()}}, buf)
+    buf.seek(0)
+    ckpt = torch.load(buf)
+    plain = BEVFormer(cfg)
+    result = plain.load_state_dict(ckpt['model'], strict=True)
+    assert not result.missing_keys and not result.unexpected_keys
+    assert sum(p.numel() for p in plain.parameters()) == count
+    model.eval(), plain.eval()
+    with torch.no_grad():
+        a, b = model(img, l2i, can_bus), plain(img, l2i, can_bus)
+    assert all(torch.equal(a[k], b[k]) for k in ('bev', 'cls_logits', 'box_code'))
