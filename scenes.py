@@ -193,7 +193,8 @@ def project_points(points, lidar2img, img_shape=None):
         return uv, depth
     H, W = img_shape
     with np.errstate(invalid='ignore'):
-        mask = (depth > 1e-5) & (uv[..., 0] / W > 0) & (uv[..., 0] / W < 1) & (uv[..., 1] / H > 0) & (uv[..., 1] / H < 1)
+        un, vn = uv[..., 0] / W, uv[..., 1] / H
+        mask = (depth > 1e-5) & (un > 0) & (un < 1) & (vn > 0) & (vn < 1)
     return uv, depth, mask
 
 

@@ -493,3 +493,27 @@ def test_cli(tmp_path, capsys):
     assert scenes.main(['--num-scenes', '1', '--frames', '1', '--png', str(png), '--scale', '0.05']) == 0
     data = png.read_bytes()
     assert data[:8] == b'\x89PNG\r\n\x1a\n' and int.from_bytes(data[16:20], 'big') == 3 * 80  # cropped to 80x45
+
+
+def test_gt_json_scores_perfect_predictions_as_one(ds):
+    """The GT JSON and result_boxes exports agree: predictions = the visible GT give mAP = NDS = 1."""
+    import nuscenes_metrics as nm
+    results = {}
+    for i in range(len(ds)):
+        d = ds.frame_data(i)
+        keep = d['num_pts'] > 0
+        results[d['sample_token']] = nm.result_boxes(
+            d['sample_token'], d['gt_boxes'][keep], np.ones(keep.sum()), d['gt_labels'][keep], d['lidar2ego'],
+            d['ego2global'], attributes=[a for a, k in zip(d['gt_attrs'], keep) if k])
+    meta = dict(use_camera=True, use_lidar=False, use_radar=False, use_map=False, use_external=False)
+    gt = scenes.gt_json(ds)
+    m = nm.evaluate(gt, {'meta': meta, 'results': results})
+    # Classes left after the evaluator's filters (num_pts > 0, class range from the ego): perfect. The
+    # others have no GT and score AP 0 by the devkit rule.
+    dist = lambda b, e: np.hypot(*np.subtract(b['translation'][:2], e['ego_translation'][:2]))
+    present = {b['detection_name'] for e in gt.values() for b in e['boxes']
+               if b['num_pts'] > 0 and dist(b, e) < nm.CLASS_RANGE[b['detection_name']]}
+    assert len(present) >= 5
+    for c in present:
+        assert abs(m['mean_dist_aps'][c] - 1) < 1e-9
+        assert m['label_tp_errors'][c]['trans_err'] < 1e-9 and m['label_tp_errors'][c]['scale_err'] < 1e-9
