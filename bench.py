@@ -29,6 +29,89 @@ def median_time(fn, repeats=5, warmup=1):
 
 #### Metrics (nuscenes_metrics.py) ####
 
+# nuScenes box shares (spec nuscenes.md §3.2 column A) and mean sizes (w, l, h, §3.3), CLASS_NAMES order.
+METRICS_CLASS_SHARE = (43.56, 7.82, 1.30, 1.44, 2.20, 13.43, 1.11, 1.05, 19.44, 8.65)
+METRICS_CLASS_SIZE = ((1.95, 4.62, 1.73), (2.51, 6.93, 2.84), (2.85, 6.37, 3.19), (2.93, 11.07, 3.47),
+                      (2.90, 12.29, 3.87), (2.53, 0.50, 0.98), (0.77, 2.11, 1.47), (0.60, 1.70, 1.28),
+                      (0.67, 0.73, 1.77), (0.41, 0.41, 1.07))
+
+
+def metrics_bench_input(folder, n_samples=500, n_gt=40, n_pred=100, seed=0):
+    """Spec nuscenes.md §8 input: n_samples × n_gt GT; predictions are noisy copies (≈20 % misses, ≈15 %
+    duplicates) topped up with false positives to n_pred per sample. Writes (results.json, gt.json)."""
+    import json
+    import os
+    import numpy as np
+    import nuscenes_metrics as nm
+    rng = np.random.default_rng(seed)
+    share = np.array(METRICS_CLASS_SHARE) / sum(METRICS_CLASS_SHARE)
+    gt, results = {}, {}
+
+    def boxes(label, xy, size, yaw, vel):
+        out = []
+        for i, c in enumerate(label.tolist()):
+            name = nm.CLASS_NAMES[c]
+            out.append({'translation': [xy[i, 0], xy[i, 1], 0.9], 'size': size[i].tolist(),
+                        'rotation': nm.yaw_to_quat(yaw[i]).tolist(), 'velocity': vel[i].tolist(),
+                        'detection_name': name, 'attribute_name': nm.default_attribute(name, vel[i])})
+        return out
+
+    for s in range(n_samples):
+        tok = f'{s:032x}'
+        ego = rng.uniform(0, 2000, 2)
+        label = rng.choice(len(share), n_gt, p=share)
+        xy = ego + rng.uniform(-50, 50, (n_gt, 2))
+        size = np.array(METRICS_CLASS_SIZE)[label] * rng.uniform(0.8, 1.2, (n_gt, 3))
+        yaw, vel = rng.uniform(-np.pi, np.pi, n_gt), rng.normal(0, 2, (n_gt, 2))
+        g = boxes(label, xy, size, yaw, vel)
+        for b in g:
+            b['num_pts'] = int(rng.integers(1, 500))
+        gt[tok] = {'ego_translation': [ego[0], ego[1], 0.0], 'boxes': g}
+        src = np.flatnonzero(rng.random(n_gt) > 0.2)                        # ≈20 % misses
+        src = np.concatenate([src, src[rng.random(len(src)) < 0.15]])       # ≈15 % duplicates
+        k, n_fp = len(src), n_pred - len(src)
+        p = boxes(np.concatenate([label[src], rng.choice(len(share), n_fp, p=share)]),
+                  np.concatenate([xy[src] + rng.normal(0, 0.6, (k, 2)), ego + rng.uniform(-50, 50, (n_fp, 2))]),
+                  np.concatenate([size[src] * rng.uniform(0.85, 1.15, (k, 3)),
+                                  np.array(METRICS_CLASS_SIZE)[rng.integers(0, 10, n_fp)]]),
+                  np.concatenate([yaw[src] + rng.normal(0, 0.3, k), rng.uniform(-np.pi, np.pi, n_fp)]),
+                  np.concatenate([vel[src] + rng.normal(0, 0.5, (k, 2)), rng.normal(0, 2, (n_fp, 2))]))
+        score = np.concatenate([rng.beta(5, 2, k), rng.beta(2, 5, n_fp)])
+        for b, sc in zip(p, score.tolist()):
+            b.update(sample_token=tok, detection_score=sc)
+        results[tok] = [p[i] for i in rng.permutation(len(p))]
+    os.makedirs(folder, exist_ok=True)
+    paths = os.path.join(folder, 'results.json'), os.path.join(folder, 'gt.json')
+    for path, data in zip(paths, ({'meta': {'use_camera': True, 'use_lidar': False}, 'results': results}, gt)):
+        with open(path, 'w') as f:
+            json.dump(data, f)
+    return paths
+
+
+@bench
+def metrics_eval():
+    """Whole process `python nuscenes_metrics.py RESULTS --gt GT --no-filter` (imports + load + evaluate)
+    on the spec §8 input at 125/250/500 samples (cost should be linear), against the devkit's whole process
+    on the 500-sample input when DEVKIT_PYTHON names a python with nuscenes-devkit 1.2.0."""
+    import os
+    import subprocess
+    import tempfile
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'nuscenes_metrics.py')
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in (125, 250, 500):
+            res, gt = metrics_bench_input(os.path.join(tmp, str(n)), n_samples=n)
+            cmd = [sys.executable, script, res, '--gt', gt, '--no-filter', '--out', os.path.join(tmp, 'm.json')]
+            t = median_time(lambda: subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL), repeats=5)
+            print(f'nuscenes_metrics.py, {n} samples × 40 GT × 100 predictions: {t:.3f} s ({t / n * 1e3:.2f} ms/sample)')
+        devkit = os.environ.get('DEVKIT_PYTHON')
+        if not devkit:
+            print('devkit: not timed (set DEVKIT_PYTHON to a python with nuscenes-devkit 1.2.0)')
+            return
+        from tests.test_metrics import DEVKIT_ADAPTER
+        cmd = [devkit, '-c', DEVKIT_ADAPTER, res, gt, '--no-filter']
+        t_dev = median_time(lambda: subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL), repeats=3)
+        print(f'nuscenes-devkit 1.2.0 whole process, 500 samples: {t_dev:.3f} s; ratio {t_dev / t:.1f}x')
+
 
 #### Synthetic scenes (scenes.py) ####
 

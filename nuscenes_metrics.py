@@ -48,6 +48,7 @@ devkit order with l along the heading, yaw of the length axis from lidar +x, cou
 the absolute velocity in lidar axes. Quaternions are (w, x, y, z) Hamilton quaternions. Transforms are
 4x4 homogeneous matrices named A2B (maps A to B).
 """
+import itertools
 import json
 import math
 import os
@@ -361,10 +362,12 @@ def _fast_columns(boxes, tokens):
         cols = {}
         for key, n in _VECTORS:
             vals = [b[key] for b in boxes]
-            if not ({type(v) for v in vals} <= {list} and {len(v) for v in vals} <= {n}
-                    and {type(x) for v in vals for x in v} <= {int, float}):
+            if not (set(map(type, vals)) <= {list} and set(map(len, vals)) <= {n}):
                 raise _Doubt
-            cols[key] = np.array(vals, np.float64).reshape(-1, n)
+            flat = list(itertools.chain.from_iterable(vals))
+            if not set(map(type, flat)) <= {int, float}:
+                raise _Doubt
+            cols[key] = np.fromiter(flat, np.float64, len(flat)).reshape(-1, n)
         names = [b['detection_name'] for b in boxes]
         attrs = [b['attribute_name'] for b in boxes]
         if not set(zip(names, attrs)) <= _ATTR_PAIRS:
@@ -606,8 +609,8 @@ def _errors(gt, pred, p, g, d, barrier):
     inter = s_min[:, 0] * s_min[:, 1] * s_min[:, 2]
     union = s_gt[:, 0] * s_gt[:, 1] * s_gt[:, 2] + s_pr[:, 0] * s_pr[:, 1] * s_pr[:, 2] - inter
     period = np.pi if barrier else 2 * np.pi
-    diff = np.remainder(gt['yaw'][g] - pred['yaw'][p] + period / 2, period) - period / 2  # angle_diff
-    diff = np.where(diff > np.pi, diff - 2 * np.pi, diff)
+    # devkit angle_diff; its `if diff > pi: diff -= 2 pi` never fires (the remainder is < period).
+    diff = np.remainder(gt['yaw'][g] - pred['yaw'][p] + period / 2, period) - period / 2
     acc = np.where(gt['attr'][g] < 0, np.nan, (gt['attr'][g] == pred['attr'][p]).astype(np.float64))
     return {'trans_err': d, 'vel_err': np.sqrt(dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1]),
             'scale_err': 1 - inter / union, 'orient_err': np.abs(diff), 'attr_err': 1 - acc}
@@ -763,6 +766,7 @@ def write_metrics(metrics, path):
 
 def main(argv=None):
     import argparse
+    import gc
 
     class Parser(argparse.ArgumentParser):
         def error(self, message):  # one line, not usage + traceback-like noise
@@ -776,6 +780,8 @@ def main(argv=None):
     parser.add_argument('--no-filter', action='store_true', help='no class-range / num_pts filtering')
     parser.add_argument('--out', help='metrics JSON to write (default: metrics_summary.json beside RESULTS)')
     args = parser.parse_args(argv)
+    # The run allocates ~10^6 small acyclic objects (the JSON) and then exits: the cyclic GC only costs time.
+    gc.disable()
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.results)), 'metrics_summary.json')
     try:
         gt = _read_json(args.gt, 'GT file')
