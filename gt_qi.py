@@ -50,6 +50,7 @@ class GTQueries(nn.Module):
         if N and (int(batch_index.min()) < 0 or int(batch_index.max()) >= batch_size):
             raise ValueError(f'batch_index must lie in [0, {batch_size})')
         B, dev = batch_size, beta.device
+        batch_index = batch_index.to(dev, torch.int64)
 
         # slot of each instance = how many earlier instances belong to the same sample
         onehot = nn.functional.one_hot(batch_index, B)                                            # (N, B)

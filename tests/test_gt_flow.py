@@ -312,7 +312,7 @@ def test_gt_qi_loss_equals_loop_over_valid_queries():
 
 def small_config(**kw):
     """The 'tiny' preset's layout (50×50 BEV over ±51.2 m, 3 decoder layers) with narrow widths for speed."""
-    base = dict(embed_dims=32, num_heads=4, ffn_dims=64, num_encoder_layers=1, num_query=20, img_size=(64, 96))
+    base = dict(embed_dims=32, num_heads=4, ffn_dims=64, num_encoder_layers=1, num_query=20, img_size=(32, 64))
     base.update(kw)
     return bevformer.get_config('tiny', **base)
 
@@ -442,7 +442,7 @@ def nonzero(g):
 
 def test_gradient_paths_and_strict_load_into_plain_bevformer():
     torch.manual_seed(3)
-    cfg = small_config()
+    cfg = small_config(bev_h=20, bev_w=20)  # 5.12 m cells: the encoder dominates the run time
     model = BEVFormer(cfg).train()
     keys_before = list(model.state_dict())
     count = sum(p.numel() for p in model.parameters())
