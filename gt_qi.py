@@ -113,13 +113,15 @@ def split_outputs(out, num_query):
 #### GT-QI loss, Eq. (5) ####
 
 
-def gt_qi_loss(gt_out, gt_labels, gt_boxes_code, valid, num_norm=None, prefix='gt_qi.'):
+def gt_qi_loss(gt_out, gt_labels, gt_boxes_code, valid, num_norm=None, prefix='gt_qi.', **loss_kwargs):
     """L_GT-QI of Eq. (5): L_perc on every decoder layer with the fixed assignment GT query i ↔ GT i.
 
     gt_out: dict(cls_logits (L, B, G, K), box_code (L, B, G, 10)) from split_outputs; gt_labels /
     gt_boxes_code: lists of B (G_b,) / (G_b, 10) in the box code; valid (B, G) from GTQueries. No matching;
     padded slots weigh 0; normalized by the number of GT queries (num_norm, default max(#valid, 1)).
     Keys: 'gt_qi.loss_cls', 'gt_qi.loss_bbox', 'gt_qi.d0.loss_cls', ... (with the default prefix).
+    loss_kwargs (weight_cls, weight_bbox, alpha, gamma, code_weights) go to matcher.perception_loss, so that
+    L_GT-QI uses the very L_perc of the learned queries.
     """
     if not isinstance(gt_out, dict) or 'cls_logits' not in gt_out or 'box_code' not in gt_out:
         raise ValueError("gt_out must be a dict with 'cls_logits' and 'box_code'")
@@ -141,4 +143,4 @@ def gt_qi_loss(gt_out, gt_labels, gt_boxes_code, valid, num_norm=None, prefix='g
     if num_norm is None:
         num_norm = max(float(valid.sum()), 1.0)
     return detection_losses(gt_out['cls_logits'], gt_out['box_code'], gt_labels, gt_boxes_code, indices=indices,
-                            num_norm=num_norm, query_valid=valid, prefix=prefix)
+                            num_norm=num_norm, query_valid=valid, prefix=prefix, **loss_kwargs)

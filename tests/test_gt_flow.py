@@ -303,6 +303,9 @@ def test_gt_qi_loss_equals_loop_over_valid_queries():
                 l1 += sum(w[d] * abs(float(box[layer, b, i, d] - codes[b][i, d])) for d in range(10))
         assert float(out[tag + 'loss_cls']) == pytest.approx(2.0 * focal / 4, rel=1e-10)
         assert float(out[tag + 'loss_bbox']) == pytest.approx(0.25 * l1 / 4, rel=1e-10)
+    heavier = gt_qi_loss(dict(cls_logits=cls, box_code=box), labels, codes, valid, weight_cls=3.0, weight_bbox=0.5)
+    assert torch.allclose(heavier['gt_qi.loss_cls'], 1.5 * out['gt_qi.loss_cls'])
+    assert torch.allclose(heavier['gt_qi.loss_bbox'], 2.0 * out['gt_qi.loss_bbox'])
     with pytest.raises(ValueError, match='valid'):
         gt_qi_loss(dict(cls_logits=cls, box_code=box), labels, codes, torch.ones(2, 3, dtype=torch.bool))
 
