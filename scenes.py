@@ -64,7 +64,8 @@ Sample keys (`ds[i]`; `ds.sample(i, normalize=False)` gives uint8 images, `ds.me
     lidar2ego, ego2global  (4, 4) float64
     can_bus        (18,) float64, absolute values (table in `can_bus_vector`)
     gt_boxes (G, 9) float32 lidar frame; gt_labels (G,) int64; gt_attrs (G names); gt_instance_ids
-                   (G,) int64, stable across the frames of a scene; num_pts (G,) int64
+                   (G,) int64 = scene·100000 + the object's index in its scene (stable across its frames);
+                   num_pts (G,) int64
     sample_token, scene_token, prev_token ('' at a scene start), next_token, frame_idx, scene_idx,
     timestamp (seconds, 0.5 s steps)
 """
