@@ -1,0 +1,219 @@
+"""train.py end to end: --smoke runs (seconds each) through the real command line, as users run it."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import bevformer
+import train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run(*args, env_extra=None, cmd=None):
+    env = {**os.environ, 'PYTHONUNBUFFERED': '1', **(env_extra or {})}
+    proc = subprocess.run((cmd or [sys.executable, os.path.join(ROOT, 'train.py')]) + list(args), cwd=ROOT,
+                          capture_output=True, text=True, env=env, timeout=300)
+    return proc
+
+
+def ok(proc):
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope='module')
+def smoke(tmp_path_factory):
+    """One CLIP-BEVFormer and one baseline --smoke run, shared by the tests below."""
+    base = tmp_path_factory.mktemp('train')
+    clip, baseline = str(base / 'clip'), str(base / 'baseline')
+    ok(run('--smoke', '--out', clip))
+    ok(run('--smoke', '--baseline', '--out', baseline))
+    return clip, baseline
+
+
+def load(path):
+    return torch.load(path, map_location='cpu', weights_only=True)
+
+
+def test_smoke_writes_every_output(smoke):
+    clip, _ = smoke
+    for name in ('checkpoint.pt', 'results_val.json', 'gt_val.json', 'metrics_val.json', 'summary.json', 'log.txt',
+                 'losses.jsonl'):
+        assert os.path.isfile(os.path.join(clip, name)), name
+    ckpt = load(os.path.join(clip, 'checkpoint.pt'))
+    assert set(ckpt) == {'model', 'gt_modules', 'optimizer', 'scheduler', 'step', 'config', 'rng'}
+    assert ckpt['step'] == 4 and set(ckpt['gt_modules']) == {'gt_bev', 'gt_qi'}
+    summary = json.load(open(os.path.join(clip, 'summary.json')))
+    for key in ('steps', 'wall_seconds', 'median_step_seconds', 'peak_rss_mb', 'inference_parameters', 'nd_score',
+                'mean_ap', 'tp_errors', 'label_aps', 'command'):
+        assert key in summary, key
+    assert summary['steps'] == 4 and summary['median_step_seconds'] > 0
+    results = json.load(open(os.path.join(clip, 'results_val.json')))
+    gt = json.load(open(os.path.join(clip, 'gt_val.json')))
+    assert set(results) == {'meta', 'results'} and set(results['results']) == set(gt)
+    for token, boxes in results['results'].items():
+        assert len(boxes) <= 500 and all(b['sample_token'] == token for b in boxes)
+    metrics = json.load(open(os.path.join(clip, 'metrics_val.json')))
+    assert set(metrics['label_aps']['car']) == {'0.5', '1.0', '2.0', '4.0'}
+    assert abs(metrics['nd_score'] - summary['nd_score']) < 1e-12
+    # every loss term is logged by name
+    log = open(os.path.join(clip, 'log.txt')).read()
+    for term in ('loss_cls', 'loss_bbox', 'loss_gt_bev', 'gt_qi.loss_cls', 'gt_qi.loss_bbox', 'NDS'):
+        assert term in log, term
+    terms = json.loads(open(os.path.join(clip, 'losses.jsonl')).readline())
+    assert {'loss_cls', 'd0.loss_cls', 'loss_gt_bev', 'gt_qi.loss_cls', 'gt_qi.d0.loss_bbox'} <= set(terms)
+
+
+def test_baseline_and_clip_checkpoints_share_the_inference_model(smoke):
+    clip, baseline = (load(os.path.join(d, 'checkpoint.pt')) for d in smoke)
+    assert clip['model'].keys() == baseline['model'].keys()
+    assert all(clip['model'][k].shape == baseline['model'][k].shape for k in clip['model'])
+    assert baseline['gt_modules'] == {}
+    # a CLIP-BEVFormer checkpoint loads into a plain BEVFormer, strict
+    cfg = bevformer.BEVFormerConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                       for k, v in clip['config']['model'].items()})
+    model = bevformer.BEVFormer(cfg)
+    model.load_state_dict(clip['model'], strict=True)
+    assert sum(p.numel() for p in model.parameters()) == json.load(
+        open(os.path.join(smoke[0], 'summary.json')))['inference_parameters']
+
+
+def test_resume_is_bit_identical(tmp_path):
+    once, twice = str(tmp_path / 'once'), str(tmp_path / 'twice')
+    ok(run('--smoke', '--steps', '4', '--out', once))
+    ok(run('--smoke', '--steps', '2', '--out', twice))
+    assert load(os.path.join(twice, 'checkpoint.pt'))['step'] == 2
+    ok(run('--smoke', '--resume', '--steps', '4', '--out', twice))
+    a, b = load(os.path.join(once, 'checkpoint.pt')), load(os.path.join(twice, 'checkpoint.pt'))
+    assert a['step'] == b['step'] == 4
+    for k in a['model']:
+        assert torch.equal(a['model'][k], b['model'][k]), k
+    for name in a['gt_modules']:
+        for k in a['gt_modules'][name]:
+            assert torch.equal(a['gt_modules'][name][k], b['gt_modules'][name][k]), (name, k)
+
+
+def test_torchrun_two_processes(tmp_path):
+    out = str(tmp_path / 'ddp')
+    torchrun = [sys.executable, '-m', 'torch.distributed.run', '--nproc_per_node=2', '--master_port=29531']
+    proc = ok(run('--smoke', '--out', out, cmd=torchrun + [os.path.join(ROOT, 'train.py')]))
+    summary = json.load(open(os.path.join(out, 'summary.json')))
+    assert summary['steps'] == 4 and summary['command'].startswith('torchrun --nproc_per_node=2')
+    assert '2 process(es)' in open(os.path.join(out, 'log.txt')).read()
+    # rank 0 alone logs: each step line appears once
+    assert proc.stdout.count('step 4/4') == 1
+    ckpt = load(os.path.join(out, 'checkpoint.pt'))
+    assert len(ckpt['rng']) == 2
+
+
+def test_eval_only_with_a_masked_camera(smoke):
+    clip, _ = smoke
+    ckpt = os.path.join(clip, 'checkpoint.pt')
+    before = open(os.path.join(clip, 'metrics_val.json')).read()
+    ok(run('--eval-only', '--ckpt', ckpt, '--mask-camera', 'random'))
+    ok(run('--eval-only', '--ckpt', ckpt, '--mask-camera', 'CAM_FRONT'))
+    for tag in ('random', '0'):
+        metrics = json.load(open(os.path.join(clip, f'metrics_val_mask{tag}.json')))
+        assert 0.0 <= metrics['nd_score'] <= 1.0
+    assert open(os.path.join(clip, 'metrics_val.json')).read() == before  # unmasked results kept
+    # unmasked eval-only reproduces the training run's own evaluation
+    ok(run('--eval-only', '--ckpt', ckpt, '--out', os.path.join(clip, 're')))
+    a = json.load(open(os.path.join(clip, 'metrics_val.json')))
+    b = json.load(open(os.path.join(clip, 're', 'metrics_val.json')))
+    assert a['nd_score'] == b['nd_score'] and a['mean_ap'] == b['mean_ap']
+
+
+def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(tmp_path):
+    out = str(tmp_path / 'nan')
+    ok(run('--smoke', '--steps', '2', '--out', out))
+    good = open(os.path.join(out, 'checkpoint.pt'), 'rb').read()
+    for bad in ('--gt_qi_weight=1e400', '--lr=1e30'):  # an infinite loss term; weights blown up by one step
+        proc = run('--smoke', '--overwrite', bad, '--out', out)
+        assert proc.returncode == 1 and 'non-finite' in proc.stdout and 'Traceback' not in proc.stderr, proc.stderr
+        assert open(os.path.join(out, 'checkpoint.pt'), 'rb').read() == good
+
+
+@pytest.mark.parametrize('args, message', [
+    (['--smoke', '--steps', '-3'], '--steps'),
+    (['--smoke', '--mask-camera', 'seven'], '--mask-camera'),
+    (['--smoke', '--no-such-flag'], '--no-such-flag'),
+    (['--smoke', '--no_such_key=3'], 'no_such_key'),
+    (['--smoke', '--lr=fast'], '--lr'),
+    (['--smoke', '--embed_dims=1.5'], '--embed_dims'),
+    (['--smoke', '--device', 'tpu'], '--device'),
+    (['--tiny', '--smoke'], 'preset'),
+    (['--eval-only'], '--ckpt'),
+])
+def test_bad_flags_exit_2_with_one_line(args, message, tmp_path):
+    proc = run(*args, '--out', str(tmp_path / 'x'))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and 'Traceback' not in proc.stderr, proc.stderr
+    assert not os.path.exists(tmp_path / 'x')
+
+
+def test_bad_checkpoints_exit_2_and_touch_nothing(smoke, tmp_path):
+    clip, _ = smoke
+    # missing
+    proc = run('--eval-only', '--ckpt', str(tmp_path / 'none.pt'))
+    assert proc.returncode == 2 and 'does not exist' in proc.stderr
+    proc = run('--smoke', '--resume', '--out', str(tmp_path / 'empty'))
+    assert proc.returncode == 2 and 'does not exist' in proc.stderr
+    # corrupt
+    bad = tmp_path / 'bad'
+    bad.mkdir()
+    (bad / 'checkpoint.pt').write_bytes(b'not a checkpoint')
+    for args in (['--eval-only', '--ckpt', str(bad / 'checkpoint.pt')], ['--smoke', '--resume', '--out', str(bad)]):
+        proc = run(*args)
+        assert proc.returncode == 2 and 'cannot be read' in proc.stderr and 'Traceback' not in proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
+    assert (bad / 'checkpoint.pt').read_bytes() == b'not a checkpoint' and sorted(os.listdir(bad)) == ['checkpoint.pt']
+    # a checkpoint of another preset, and of another variant
+    other = tmp_path / 'other'
+    shutil.copytree(clip, other)
+    before = (other / 'checkpoint.pt').read_bytes()
+    for args, message in ((['--tiny', '--resume'], 'preset'), (['--smoke', '--baseline', '--resume'], 'gt_bev_weight'),
+                          (['--smoke', '--resume', '--lr=0.1'], 'lr')):
+        proc = run(*args, '--out', str(other))
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
+    assert (other / 'checkpoint.pt').read_bytes() == before
+    # a fresh run never overwrites an existing checkpoint
+    proc = run('--smoke', '--out', str(other))
+    assert proc.returncode == 2 and '--resume' in proc.stderr
+    assert (other / 'checkpoint.pt').read_bytes() == before
+
+
+def test_can_bus_deltas_follow_union2one():
+    def frame(scene, xyz, yaw_deg):
+        cb = torch.zeros(18, dtype=torch.float64)
+        cb[:3] = torch.tensor(xyz, dtype=torch.float64)
+        cb[17] = yaw_deg
+        return {'can_bus': cb, 'scene_token': scene}
+    d = train.CanBusDeltas()
+    cb, ex = d(frame('a', (10, 5, 0), 359.0))
+    assert not ex and cb[:3].abs().sum() == 0 and cb[17] == 0
+    cb, ex = d(frame('a', (12, 4, 0), 1.0))
+    assert ex and cb[:3].tolist() == [2, -1, 0] and cb[17] == pytest.approx(2.0)  # wrapped: not -358
+    cb, ex = d(frame('a', (12, 4, 0), 300.0))
+    assert cb[17] == pytest.approx(-61.0)
+    cb, ex = d(frame('b', (100, 100, 0), 10.0))  # a scene change resets
+    assert not ex and cb[:3].abs().sum() == 0 and cb[17] == 0
+
+
+def test_queue_and_lr_schedule():
+    import numpy as np
+    rng = np.random.default_rng(0)
+    for i in range(6):
+        q = train.queue_indices(i, 3, rng)
+        assert len(q) == 3 and q[-1] == i and q == sorted(q) and all(max(0, i - 3) <= j < i for j in q[:-1])
+    cfg = train.TRAIN_PRESETS['tiny']
+    f = [train.lr_factor(s, cfg) for s in range(0, cfg.schedule_steps + 10)]
+    assert f[0] == pytest.approx(1 / 3, rel=1e-3) and max(f) <= 1.0
+    assert f[cfg.schedule_steps] == pytest.approx(cfg.min_lr_ratio) and f[-1] == f[cfg.schedule_steps]
+    assert all(a >= b for a, b in zip(f[cfg.warmup_steps:], f[cfg.warmup_steps + 1:]))

@@ -1,0 +1,772 @@
+"""The one training / evaluation script of CLIP-BEVFormer: `python train.py --tiny`.
+
+Top to bottom: config -> data (synthetic nuScenes-shaped scenes, BEVFormer's training queue) -> the training
+model (the inference BEVFormer + the GT flow of CLIP-BEVFormer, Eq. (6): L = L_base + L_GT-BEV + L_GT-QI)
+-> AdamW with warm-up + cosine, gradient clipping -> checkpoints -> evaluation with nuscenes_metrics.py on
+the val split, frames in order with the previous BEV carried through each scene.
+
+    python train.py --tiny                      # CLIP-BEVFormer (GT-BEV + GT-QI, MLP encoder), CPU, < 10 min
+    python train.py --tiny --baseline           # plain BEVFormer, same data / steps / hyperparameters
+    python train.py --tiny --resume             # continue runs/tiny-clip from its checkpoint.pt
+    python train.py --eval-only --ckpt runs/tiny-clip/checkpoint.pt --mask-camera random   # paper Table 3
+    torchrun --nproc_per_node=2 train.py --smoke  # the same script under DistributedDataParallel
+
+Config fields (TrainConfig below, and every BEVFormerConfig field of bevformer.py) can be overridden with
+`--key=value` (type-checked against the default; unknown keys are rejected).
+
+Shape legend: B samples per step (per process), T frames of the training queue (T - 1 history frames + the
+current one), N cameras, (H, W) the padded image size, Q BEV queries, C width, Nq learned queries,
+G GT queries (padded per batch), Ld decoder layers, K classes.
+"""
+import argparse
+import ast
+import json
+import math
+import os
+import resource
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+
+import bevformer
+import nuscenes_metrics
+import scenes
+from gt_bev import GTBEV
+from gt_qi import GTQueries, build_self_attn_mask, gt_qi_loss, split_outputs
+from matcher import HungarianMatcher, detection_losses
+
+#### Config ####
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs besides the model (bevformer.BEVFormerConfig, chosen by `model`)."""
+    model: str = 'tiny'                 # preset name in bevformer.PRESETS
+    model_overrides: dict = field(default_factory=dict)  # BEVFormerConfig fields set by this train preset
+    # data: scenes.SyntheticScenes
+    train_scenes: int = 60
+    val_scenes: int = 10
+    frames_per_scene: int = 20
+    data_seed: int = 0                  # the scenes; fixed across run seeds so every variant sees the same data
+    image_scale: float = 0.2            # 1600x900 x s, padded to a multiple of 32
+    density: float = 1.0                # objects per frame, x scenes' default
+    # optimization (bevformer.md §18)
+    steps: int = 3000                   # train until this step
+    schedule_steps: int = 3000          # cosine horizon: lr is a function of the step only (resume-safe)
+    batch_size: int = 1                 # samples per step and process
+    lr: float = 2e-4
+    backbone_lr_mult: float = 0.1
+    weight_decay: float = 0.01
+    warmup_steps: int = 150
+    warmup_ratio: float = 1.0 / 3
+    min_lr_ratio: float = 1e-3
+    grad_clip: float = 35.0
+    # losses: the perception loss (matcher.py) and the GT flow, Eq. (6); a weight of 0 switches a module off
+    cls_weight: float = 2.0
+    bbox_weight: float = 0.25
+    gt_bev_weight: float = 1.0
+    gt_qi_weight: float = 1.0
+    gt_pool_grid: int = 4               # K x K bilinear reads inside each rotated GT footprint (Eq. 3)
+    # bookkeeping (may change on --resume)
+    seed: int = 0
+    log_every: int = 25
+    ckpt_every: int = 250
+    threads: int = 0                    # torch threads per process; 0 = cores / local processes
+    cache_mb: int = 3000                # rendered training frames kept in memory (uint8)
+
+
+BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb')
+
+TRAIN_PRESETS = {
+    # The CPU run of the README: 60 scenes x 20 frames, 3000 steps at batch 1 on 2 cores.
+    'tiny': TrainConfig(),
+    # Seconds, for tests: a narrow model on 160x96 images, a handful of frames.
+    'smoke': TrainConfig(
+        model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,
+                             num_query=20, max_num=20, tiny_cnn_channels=(8, 16, 32, 32)),
+        train_scenes=2, val_scenes=1, frames_per_scene=3, image_scale=0.1, steps=4, schedule_steps=8,
+        warmup_steps=2, log_every=1, ckpt_every=2),
+    # The paper's schedules (GPU): 24 epochs of 28k samples at a global batch of 8 (BF bevformer_tiny.py /
+    # bevformer_base.py), here on synthetic scenes of the nuScenes size.
+    'bevformer-tiny': TrainConfig(model='bevformer-tiny', train_scenes=700, val_scenes=150, frames_per_scene=40,
+                                  image_scale=0.5, steps=84000, schedule_steps=84000, warmup_steps=500,
+                                  log_every=50, ckpt_every=1000),
+    'bevformer-base': TrainConfig(model='bevformer-base', train_scenes=700, val_scenes=150, frames_per_scene=40,
+                                  image_scale=1.0, steps=84000, schedule_steps=84000, warmup_steps=500,
+                                  log_every=50, ckpt_every=1000),
+}
+
+MODEL_FIELDS = {f.name for f in fields(bevformer.BEVFormerConfig)}
+TRAIN_FIELDS = {f.name for f in fields(TrainConfig)} - {'model', 'model_overrides'}
+assert not MODEL_FIELDS & TRAIN_FIELDS, 'a --key=value override must name exactly one config field'
+
+META = {'use_camera': True, 'use_lidar': False, 'use_radar': False, 'use_map': False, 'use_external': False}
+
+
+class UsageError(Exception):
+    """A bad command line, flag value or checkpoint: one line on stderr, exit 2."""
+
+
+class NonFinite(Exception):
+    """The run diverged (a NaN/inf in the model outputs or the loss): stop without writing a checkpoint."""
+
+
+def parse_override(token, cfg, model_overrides):
+    """'--key=value' -> set cfg.key (TrainConfig) or model_overrides[key] (BEVFormerConfig), type-checked."""
+    key, _, text = token[2:].partition('=')
+    if key in TRAIN_FIELDS:
+        old = getattr(cfg, key)
+    elif key in MODEL_FIELDS:
+        old = model_overrides.get(key, getattr(bevformer.PRESETS[cfg.model], key))
+    else:
+        raise UsageError(f'unknown config key {key!r} (in --{key}=...)')
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        value = text  # a bare word is a string
+    if isinstance(old, bool) != isinstance(value, bool) or not (
+            old is None or isinstance(value, type(old)) or (isinstance(old, float) and isinstance(value, int))
+            or (isinstance(old, tuple) and isinstance(value, (list, tuple)))):
+        raise UsageError(f'--{key} must be {type(old).__name__}, got {text!r}')
+    if isinstance(old, float):
+        value = float(value)
+    if isinstance(old, tuple):
+        value = tuple(value)
+    if key in TRAIN_FIELDS:
+        return replace(cfg, **{key: value}), model_overrides
+    return cfg, {**model_overrides, key: value}
+
+
+def model_config(cfg):
+    """The BEVFormerConfig of a run: the preset, the train preset's overrides, an img_size that fits the scenes."""
+    H, W = scenes.image_sizes(cfg.image_scale)[1]
+    overrides = {'img_size': (H, W), **cfg.model_overrides}
+    try:
+        return bevformer.get_config(cfg.model, **overrides)
+    except (TypeError, ValueError) as e:
+        raise UsageError(str(e)) from None
+
+
+def lr_factor(step, cfg):
+    """The learning-rate multiplier at a step (pure): linear warm-up from warmup_ratio, then cosine to
+    min_lr_ratio at schedule_steps, then flat. Official: warm-up per iteration, cosine per epoch (§18)."""
+    progress = min(step, cfg.schedule_steps) / max(cfg.schedule_steps, 1)
+    factor = cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+    if step < cfg.warmup_steps:
+        factor *= 1 - (1 - step / cfg.warmup_steps) * (1 - cfg.warmup_ratio)
+    return factor
+
+
+#### Data: the training queue (BF CustomNuScenesDataset.prepare_train_data + union2one) ####
+
+
+class CanBusDeltas:
+    """BEVFormer's can_bus deltas over a stream of frames in time order (union2one / forward_test).
+
+    A frame of another scene than the previous one (or the first) has no history: [0:3] and [17] are zeroed.
+    Otherwise [0:3] -= the previous ego translation and [17] = Δyaw in degrees, wrapped to (-180, 180]
+    (project decision, bevformer.md §6.2: the official Δ jumps by ±360 across north; the rotation is
+    periodic either way, only the MLP input differs). The other entries stay absolute.
+    """
+
+    def __init__(self):
+        self.scene, self.pos, self.angle = None, None, None
+
+    def __call__(self, sample):
+        """sample (scenes dict) -> (can_bus (18,) float64 tensor in delta form, prev_bev_exists bool)."""
+        cb = torch.as_tensor(sample['can_bus'], dtype=torch.float64).clone()
+        pos, angle = cb[:3].clone(), float(cb[17])
+        exists = sample['scene_token'] == self.scene
+        if exists:
+            cb[:3] -= self.pos
+            cb[17] = (angle - self.angle + 180.0) % 360.0 - 180.0
+            if cb[17] == -180.0:
+                cb[17] = 180.0
+        else:
+            cb[:3] = 0.0
+            cb[17] = 0.0
+        self.scene, self.pos, self.angle = sample['scene_token'], pos, angle
+        return cb, exists
+
+
+def queue_indices(i, queue_length, rng):
+    """BF prepare_train_data: 2 random frames of the queue_length previous ones, sorted, then i (clamped >= 0)."""
+    cand = list(range(i - queue_length, i))
+    rng.shuffle(cand)
+    return [max(0, c) for c in sorted(cand[1:])] + [i]
+
+
+class FrameCache:
+    """Rendered training frames (uint8 images + metadata), rendered once and kept while memory allows."""
+
+    def __init__(self, ds, cache_mb):
+        self.ds, self.frames = ds, {}
+        H, W = scenes.image_sizes(ds.scale)[1]
+        self.capacity = max(0, int(cache_mb * 2 ** 20 // (6 * 3 * H * W)))
+
+    def __getitem__(self, i):
+        s = self.frames.get(i)
+        if s is None:
+            s = self.ds.sample(i, normalize=False)
+            if len(self.frames) < self.capacity:
+                self.frames[i] = s
+        return s
+
+
+def training_gt(sample, device):
+    """The last frame's GT for training: boxes seen in some camera (num_pts > 0, nuScenes' valid flag)."""
+    keep = torch.as_tensor(sample['num_pts']) > 0
+    boxes = torch.as_tensor(sample['gt_boxes'], dtype=torch.float32)[keep].reshape(-1, 9)
+    labels = torch.as_tensor(sample['gt_labels'], dtype=torch.int64)[keep]
+    return boxes.to(device), labels.to(device)
+
+
+def make_batch(queues, device):
+    """queues: B lists of T frames (time order) -> the batch dict of one training step."""
+    imgs, l2i, cbs, exists, gt_boxes, gt_labels = [], [], [], [], [], []
+    for frames in queues:
+        deltas = CanBusDeltas()
+        cb_ex = [deltas(f) for f in frames]
+        imgs.append(torch.stack([scenes.normalize_images(f['img'], f['valid_shape']) for f in frames]))
+        l2i.append(torch.stack([torch.as_tensor(f['lidar2img']) for f in frames]).float())
+        cbs.append(torch.stack([c for c, _ in cb_ex]).float())
+        exists.append(torch.tensor([e for _, e in cb_ex]))
+        b, lab = training_gt(frames[-1], device)
+        gt_boxes.append(b)
+        gt_labels.append(lab)
+    return {'img': torch.stack(imgs).to(device),              # (B, T, N, 3, H, W)
+            'lidar2img': torch.stack(l2i).to(device),         # (B, T, N, 4, 4)
+            'can_bus': torch.stack(cbs).to(device),           # (B, T, 18)
+            'exists': torch.stack(exists).to(device),         # (B, T)
+            'gt_boxes': gt_boxes, 'gt_labels': gt_labels}     # B x (G_b, 9), B x (G_b,)
+
+
+def step_items(step, rank, world, cfg, n):
+    """Dataset indices of this process at a step: an epoch-wise permutation seeded by (seed, epoch), cut into
+    global batches of world x batch_size and dealt to the ranks (a stateless distributed sampler)."""
+    per_step = world * cfg.batch_size
+    steps_per_epoch = n // per_step
+    if steps_per_epoch == 0:
+        raise UsageError(f'the train split has {n} samples, fewer than one global batch of {per_step}')
+    epoch, k = divmod(step, steps_per_epoch)
+    perm = np.random.default_rng([cfg.seed, epoch]).permutation(n)
+    start = k * per_step + rank * cfg.batch_size
+    return epoch, perm[start:start + cfg.batch_size].tolist()
+
+
+#### The training model: BEVFormer + the GT flow ####
+
+
+class CLIPBEVFormer(nn.Module):
+    """Training-time CLIP-BEVFormer. `model` is the inference BEVFormer and nothing else; the GT encoder and
+    logit scale (GT-BEV, gt_bev.py) and the GT-query projection (GT-QI, gt_qi.py) sit beside it and are only
+    built when their loss weight is > 0 (so the baseline trains exactly BEVFormer).
+
+    forward(batch) -> dict of named loss terms (weights applied in `total_loss`).
+    """
+
+    def __init__(self, model, cfg):
+        super().__init__()
+        mcfg = model.cfg
+        self.model, self.cfg = model, cfg
+        self.matcher = HungarianMatcher(cost_class=cfg.cls_weight, cost_bbox=cfg.bbox_weight)
+        use_enc = cfg.gt_bev_weight > 0 or cfg.gt_qi_weight > 0  # one GT encoder (Eq. 2) feeds both modules
+        self.gt_bev = GTBEV(mcfg.num_classes, mcfg.embed_dims, mcfg.pc_range, cfg.gt_pool_grid) if use_enc else None
+        if self.gt_bev is not None and cfg.gt_bev_weight == 0:
+            self.gt_bev.logit_scale.requires_grad_(False)  # GT-QI only: λ unused
+        self.gt_qi = GTQueries(mcfg.embed_dims, mcfg.pc_range) if cfg.gt_qi_weight > 0 else None
+
+    def gt_modules(self):
+        return {name: m for name, m in (('gt_bev', self.gt_bev), ('gt_qi', self.gt_qi)) if m is not None}
+
+    def forward(self, batch, num_norm=None):
+        m, Nq = self.model, self.model.cfg.num_query
+        img, l2i, cb, exists = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
+        gt_boxes, gt_labels = batch['gt_boxes'], batch['gt_labels']
+        gt_codes = [bevformer.encode_boxes(b) for b in gt_boxes]
+        B = img.shape[0]
+        # history frames without grad, in eval mode (BF obtain_history_bev), then the current frame
+        prev_bev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1]) if img.shape[1] > 1 else None
+        bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, exists[:, -1] if prev_bev is not None else None)
+
+        extra = mask = None
+        if self.gt_bev is not None:
+            beta, batch_index, boxes_cat, _ = self.gt_bev.encode(gt_labels, gt_boxes)          # Eq. (2)
+        if self.gt_qi is not None:                                                               # Eq. (5)
+            gtq = self.gt_qi(beta, batch_index, boxes_cat, B)
+            extra = {k: gtq[k] for k in ('query', 'query_pos', 'reference_points')}
+            mask = build_self_attn_mask(Nq, gtq['valid'])
+        out = m.decode(bev, extra, mask)
+        if not (torch.isfinite(out['cls_logits']).all() and torch.isfinite(out['box_code']).all()):
+            raise NonFinite('non-finite model outputs (the matcher cannot assign them)')
+
+        loss_kw = dict(weight_cls=self.cfg.cls_weight, weight_bbox=self.cfg.bbox_weight)
+        if self.gt_qi is not None:
+            out, gt_out = split_outputs(out, Nq)
+        losses = detection_losses(out['cls_logits'], out['box_code'], gt_labels, gt_codes, matcher=self.matcher,
+                                  num_norm=num_norm, **loss_kw)                                 # L_base, Eq. (1)
+        if self.cfg.gt_bev_weight > 0:                                                           # Eq. (3)-(4)
+            losses['loss_gt_bev'] = self.gt_bev.loss(m.bev_map(bev), boxes_cat, batch_index, beta)
+        if self.gt_qi is not None:
+            losses.update(gt_qi_loss(gt_out, gt_labels, gt_codes, gtq['valid'], num_norm=num_norm, **loss_kw))
+        return losses
+
+
+def loss_weight(key, cfg):
+    """Eq. (6): L = L_base + w_bev·L_GT-BEV + w_qi·L_GT-QI (every decoder layer of L_base / L_GT-QI weighs 1)."""
+    if key == 'loss_gt_bev':
+        return cfg.gt_bev_weight
+    if key.startswith('gt_qi.'):
+        return cfg.gt_qi_weight
+    return 1.0
+
+
+def total_loss(losses, cfg):
+    return sum(loss_weight(k, cfg) * v for k, v in losses.items())
+
+
+def make_optimizer(trainer, cfg):
+    """AdamW, backbone lr x backbone_lr_mult (BF paramwise_cfg img_backbone lr_mult 0.1); frozen params left out."""
+    backbone, rest = [], []
+    for name, p in trainer.named_parameters():
+        if p.requires_grad:
+            (backbone if name.startswith('model.img_backbone.') else rest).append(p)
+    groups = [{'params': rest, 'lr': cfg.lr}, {'params': backbone, 'lr': cfg.lr * cfg.backbone_lr_mult}]
+    return torch.optim.AdamW([g for g in groups if g['params']], lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+#### Checkpoints ####
+
+
+def save_checkpoint(path, trainer, optimizer, scheduler, step, cfg, preset, rng_states):
+    """Atomic: write a temp file beside it, then rename. `model` = the inference BEVFormer's state_dict only."""
+    state = {
+        'model': trainer.model.state_dict(),
+        'gt_modules': {k: m.state_dict() for k, m in trainer.gt_modules().items()},
+        'optimizer': optimizer.state_dict(),
+        'scheduler': scheduler.state_dict(),
+        'step': step,
+        'config': {'preset': preset, 'train': asdict(cfg), 'model': asdict(trainer.model.cfg)},
+        'rng': rng_states,
+    }
+    tmp = f'{path}.tmp.{os.getpid()}'
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path):
+    """-> the checkpoint dict; UsageError (one line) if it is missing, unreadable or not one of ours."""
+    if not os.path.isfile(path):
+        raise UsageError(f'checkpoint {path} does not exist')
+    try:
+        ckpt = torch.load(path, map_location='cpu', weights_only=True)
+    except Exception as e:  # corrupt, truncated, not a torch file
+        raise UsageError(f'checkpoint {path} cannot be read ({type(e).__name__}: {str(e).splitlines()[0][:200]})') from None
+    need = ('model', 'gt_modules', 'optimizer', 'scheduler', 'step', 'config', 'rng')
+    if not isinstance(ckpt, dict) or any(k not in ckpt for k in need) or not isinstance(ckpt['config'], dict) \
+            or not {'preset', 'train', 'model'} <= set(ckpt['config']):
+        raise UsageError(f'checkpoint {path} is not a train.py checkpoint (it lacks {", ".join(need)})')
+    return ckpt
+
+
+def config_from_checkpoint(ckpt, path):
+    d = dict(ckpt['config']['train'])
+    unknown = set(d) - {f.name for f in fields(TrainConfig)}
+    if unknown:
+        raise UsageError(f'checkpoint {path} has unknown config keys {sorted(unknown)}')
+    for f in fields(TrainConfig):  # JSON-like round trip: tuples inside model_overrides stay tuples
+        if f.name == 'model_overrides':
+            d[f.name] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.get(f.name, {}).items()}
+    return TrainConfig(**d)
+
+
+def rng_state(device):
+    state = {'torch': torch.get_rng_state()}
+    if device.type == 'cuda':
+        state['cuda'] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(state, device):
+    torch.set_rng_state(state['torch'])
+    if device.type == 'cuda' and 'cuda' in state:
+        torch.cuda.set_rng_state(state['cuda'], device)
+
+
+#### Evaluation ####
+
+
+def mask_tag(mask_camera):
+    return '' if mask_camera == 'none' else f'_mask{mask_camera}'
+
+
+@torch.no_grad()
+def evaluate_split(model, ds, device, mask_camera='none', seed=0, log=print):
+    """Run the val split in order, carrying the previous BEV through each scene (BF forward_test,
+    video_test_mode) -> (results dict in the official format, GT dict, metrics dict).
+
+    mask_camera: 'none', 'random' (one camera per sample, drawn from (seed, index)) or a camera index 0-5:
+    that camera's image is blanked (zero after normalization, the mean colour), the paper's Table 3 protocol.
+    """
+    model.eval()
+    infer = bevformer.VideoInference(model)
+    deltas = CanBusDeltas()
+    results, t0 = {}, time.time()
+    for i in range(len(ds)):
+        s = ds[i]
+        cb, _ = deltas(s)
+        img = torch.as_tensor(s['img'])[None].to(device)                                        # (1, N, 3, H, W)
+        if mask_camera != 'none':
+            k = int(np.random.default_rng([seed, i]).integers(6)) if mask_camera == 'random' else int(mask_camera)
+            img[:, k] = 0
+        l2i = torch.as_tensor(s['lidar2img'], dtype=torch.float32)[None].to(device)
+        det = infer(img, l2i, cb.float()[None].to(device), [s['scene_token']])[0][0]
+        results[s['sample_token']] = nuscenes_metrics.result_boxes(
+            s['sample_token'], det['boxes'].double().cpu().numpy(), det['scores'].cpu().numpy(),
+            det['labels'].cpu().numpy(), np.asarray(s['lidar2ego']), np.asarray(s['ego2global']))
+        if (i + 1) % 50 == 0 or i + 1 == len(ds):
+            log(f'eval {i + 1}/{len(ds)} samples ({(i + 1) / (time.time() - t0):.1f} samples/s)')
+    results = {'meta': dict(META), 'results': results}
+    gt = scenes.gt_json(ds)
+    return results, gt, nuscenes_metrics.evaluate(gt, results)
+
+
+def write_json(path, obj):
+    """Atomic JSON write (NaN written as the literal NaN, as the devkit's json.dump does)."""
+    tmp = f'{path}.tmp.{os.getpid()}'
+    with open(tmp, 'w') as f:
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)
+
+
+def run_eval(model, cfg, out_dir, device, mask_camera, log):
+    val = scenes.SyntheticScenes('val', cfg.val_scenes, cfg.frames_per_scene, seed=cfg.data_seed,
+                                 scale=cfg.image_scale, density=cfg.density)
+    results, gt, metrics = evaluate_split(model, val, device, mask_camera, cfg.seed, log)
+    tag = mask_tag(mask_camera)
+    write_json(os.path.join(out_dir, f'results_val{tag}.json'), results)
+    write_json(os.path.join(out_dir, 'gt_val.json'), gt)
+    write_json(os.path.join(out_dir, f'metrics_val{tag}.json'), metrics)
+    log(nuscenes_metrics.format_summary(metrics))
+    return metrics
+
+
+#### Command line ####
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one clear line and exit 2, no usage dump
+        print(f'train.py: error: {message}', file=sys.stderr)
+        sys.exit(2)
+
+
+def nonneg_int(text):
+    v = int(text)
+    if v < 0:
+        raise ValueError
+    return v
+
+
+nonneg_int.__name__ = 'non-negative integer'
+
+
+def camera_arg(text):
+    if text in ('none', 'random'):
+        return text
+    if text in scenes.CAMERA_NAMES:
+        return str(scenes.CAMERA_NAMES.index(text))
+    if text.isdigit() and int(text) < 6:
+        return text
+    raise ValueError
+
+
+camera_arg.__name__ = "camera ('none', 'random', 0-5 or a camera name)"
+
+
+def build_parser():
+    p = Parser(description='Train and evaluate CLIP-BEVFormer on synthetic nuScenes-shaped scenes.',
+               epilog='Any TrainConfig or BEVFormerConfig field can be set with --key=value (type-checked).')
+    # * What to run
+    p.add_argument('--tiny', action='store_true', help='the CPU preset (= --preset tiny), < 10 min on 2 cores')
+    p.add_argument('--smoke', action='store_true', help='tiny shapes, a few steps: seconds (= --preset smoke)')
+    p.add_argument('--preset', choices=sorted(TRAIN_PRESETS), help='train preset (default tiny)')
+    p.add_argument('--steps', type=nonneg_int, help='train until this step (the lr schedule is the preset\'s)')
+    p.add_argument('--seed', type=nonneg_int, help='seed of the initialization, data order and dropout')
+    p.add_argument('--out', help='output directory (default runs/<preset>-<variant>[-s<seed>])')
+    # * GT flow (CLIP-BEVFormer); default: GT-BEV + GT-QI
+    p.add_argument('--baseline', action='store_true', help='plain BEVFormer: no GT flow')
+    p.add_argument('--no-gt-bev', action='store_true', help='switch GT-BEV off (its loss weight to 0)')
+    p.add_argument('--no-gt-qi', action='store_true', help='switch GT-QI off (its loss weight to 0)')
+    # * Checkpoints and evaluation
+    p.add_argument('--resume', action='store_true', help='continue from OUT/checkpoint.pt')
+    p.add_argument('--overwrite', action='store_true', help='start afresh even if OUT/checkpoint.pt exists')
+    p.add_argument('--eval-only', action='store_true', help='only evaluate the checkpoint given by --ckpt')
+    p.add_argument('--ckpt', help='checkpoint to evaluate with --eval-only')
+    p.add_argument('--mask-camera', type=camera_arg, default='none',
+                   help="blank one camera at inference: none, random, or 0-5 / a camera name (paper Table 3)")
+    p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu', help='cpu or cuda')
+    return p
+
+
+def parse_args(argv):
+    """-> (args, cfg, explicit): explicit = the TrainConfig fields the command line set."""
+    args, rest = build_parser().parse_known_args(argv)
+    for token in rest:
+        if not (token.startswith('--') and '=' in token):
+            raise UsageError(f'unrecognized argument {token!r}')
+    presets = [n for n, on in (('tiny', args.tiny), ('smoke', args.smoke)) if on] + ([args.preset] if args.preset else [])
+    if len(set(presets)) > 1:
+        raise UsageError(f'choose one preset, got {", ".join(sorted(set(presets)))}')
+    args.preset_given = bool(presets)
+    args.preset = presets[0] if presets else 'tiny'
+    if args.baseline and (args.no_gt_bev or args.no_gt_qi):
+        raise UsageError('--baseline already switches the GT flow off; do not combine it with --no-gt-*')
+    if args.eval_only != bool(args.ckpt):
+        raise UsageError('--eval-only and --ckpt go together')
+    if args.resume and (args.eval_only or args.overwrite):
+        raise UsageError('--resume cannot be combined with --eval-only or --overwrite')
+    cfg, overrides = TRAIN_PRESETS[args.preset], dict(TRAIN_PRESETS[args.preset].model_overrides)
+    explicit = {}
+    for k, v in (('steps', args.steps), ('seed', args.seed)):
+        if v is not None:
+            explicit[k] = v
+    if args.baseline or args.no_gt_bev:
+        explicit['gt_bev_weight'] = 0.0
+    if args.baseline or args.no_gt_qi:
+        explicit['gt_qi_weight'] = 0.0
+    cfg = replace(cfg, **explicit)
+    for token in rest:
+        cfg, overrides = parse_override(token, cfg, overrides)
+        key = token[2:].partition('=')[0]
+        explicit[key] = overrides[key] if key in MODEL_FIELDS else getattr(cfg, key)
+    cfg = replace(cfg, model_overrides=overrides)
+    if cfg.steps > cfg.schedule_steps and args.steps is not None:
+        pass  # allowed: the lr stays at its final value past schedule_steps (reported in the log)
+    for name in ('train_scenes', 'val_scenes', 'frames_per_scene', 'batch_size', 'schedule_steps', 'log_every',
+                 'ckpt_every', 'gt_pool_grid'):
+        if getattr(cfg, name) < 1:
+            raise UsageError(f'--{name} must be >= 1, got {getattr(cfg, name)}')
+    for name in ('lr', 'image_scale', 'density', 'grad_clip'):
+        if not getattr(cfg, name) > 0:
+            raise UsageError(f'--{name} must be > 0, got {getattr(cfg, name)}')
+    for name in ('gt_bev_weight', 'gt_qi_weight', 'cls_weight', 'bbox_weight', 'weight_decay', 'warmup_steps',
+                 'threads', 'cache_mb', 'steps', 'seed', 'data_seed'):
+        if getattr(cfg, name) < 0:
+            raise UsageError(f'--{name} must be >= 0, got {getattr(cfg, name)}')
+    return args, cfg, explicit
+
+
+def variant_name(cfg):
+    bev, qi = cfg.gt_bev_weight > 0, cfg.gt_qi_weight > 0
+    return {(True, True): 'clip', (False, False): 'baseline', (True, False): 'gtbev', (False, True): 'gtqi'}[(bev, qi)]
+
+
+def setup_distributed(device_name):
+    """torchrun sets RANK/WORLD_SIZE/LOCAL_RANK: DDP with gloo on CPU, nccl on CUDA. -> (rank, world, local, device)."""
+    if device_name == 'cuda' and not torch.cuda.is_available():
+        raise UsageError('--device cuda: CUDA is not available on this machine')
+    world = int(os.environ.get('WORLD_SIZE', '1'))
+    rank, local = int(os.environ.get('RANK', '0')), int(os.environ.get('LOCAL_RANK', '0'))
+    if world > 1:
+        dist.init_process_group('nccl' if device_name == 'cuda' else 'gloo')
+    if device_name == 'cuda':
+        torch.cuda.set_device(local)
+        return rank, world, local, torch.device('cuda', local)
+    return rank, world, local, torch.device('cpu')
+
+
+def main(argv=None):
+    try:
+        return run(sys.argv[1:] if argv is None else argv)
+    except UsageError as e:
+        print(f'train.py: error: {e}', file=sys.stderr)
+        return 2
+
+
+def run(argv):
+    t_start = time.time()
+    args, cfg, explicit = parse_args(argv)
+    ckpt = None
+    if args.eval_only or args.resume:
+        path = args.ckpt if args.eval_only else os.path.join(
+            args.out or os.path.join('runs', f'{args.preset}-{variant_name(cfg)}' + (f'-s{cfg.seed}' if cfg.seed else '')),
+            'checkpoint.pt')
+        ckpt = load_checkpoint(path)
+        saved = config_from_checkpoint(ckpt, path)
+        if args.preset_given and args.preset != ckpt['config']['preset']:
+            raise UsageError(f'checkpoint {path} is of preset {ckpt["config"]["preset"]!r}, not {args.preset!r}')
+        args.preset = ckpt['config']['preset']
+        for key, value in explicit.items():  # what the command line sets must agree with the run, bookkeeping aside
+            if key in BOOKKEEPING or (args.eval_only and key not in MODEL_FIELDS):
+                continue
+            have = saved.model_overrides.get(key, getattr(bevformer.PRESETS[saved.model], key)) \
+                if key in MODEL_FIELDS else getattr(saved, key)
+            if have != value:
+                raise UsageError(f'checkpoint {path} was trained with {key}={have!r}, not {value!r}')
+        cfg = replace(saved, **{k: v for k, v in explicit.items() if k in BOOKKEEPING or args.eval_only and k in TRAIN_FIELDS})
+    mcfg = model_config(cfg)
+    name = args.preset
+    out_dir = args.out or (os.path.dirname(args.ckpt) or '.' if args.eval_only else
+                           os.path.join('runs', f'{name}-{variant_name(cfg)}' + (f'-s{cfg.seed}' if cfg.seed else '')))
+    ckpt_path = os.path.join(out_dir, 'checkpoint.pt')
+    if not args.eval_only and not args.resume and not args.overwrite and os.path.exists(ckpt_path):
+        raise UsageError(f'{ckpt_path} exists: pass --resume to continue it, --overwrite to start afresh, '
+                         f'or another --out')
+
+    rank, world, local, device = setup_distributed(args.device)
+    local_world = int(os.environ.get('LOCAL_WORLD_SIZE', str(world)))
+    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // local_world))
+    master = rank == 0
+    if master:
+        os.makedirs(out_dir, exist_ok=True)
+    log_file = os.path.join(out_dir, 'log.txt')
+
+    def log(msg):
+        if master:
+            print(msg, flush=True)
+            with open(log_file, 'a') as f:
+                f.write(msg + '\n')
+
+    command = ' '.join(['python', 'train.py'] + list(argv)) if world == 1 else \
+        ' '.join([f'torchrun --nproc_per_node={world}', 'train.py'] + list(argv))
+
+    # ---- model ----
+    torch.manual_seed(cfg.seed)           # same seed -> same BEVFormer init for every variant
+    model = bevformer.BEVFormer(mcfg).to(device)
+    inference_params = sum(p.numel() for p in model.parameters())
+
+    if args.eval_only:
+        missing = model.load_state_dict(ckpt['model'], strict=False)
+        if missing.missing_keys or missing.unexpected_keys:
+            raise UsageError(f'checkpoint {args.ckpt} does not fit the {cfg.model} model '
+                             f'(missing {len(missing.missing_keys)}, unexpected {len(missing.unexpected_keys)} keys)')
+        log(f'eval-only: {args.ckpt} (step {ckpt["step"]}, {variant_name(cfg)}), mask-camera {args.mask_camera}')
+        if master:
+            metrics = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
+            write_json(os.path.join(out_dir, f'summary_eval{mask_tag(args.mask_camera)}.json'), summary_dict(
+                ckpt['step'], time.time() - t_start, None, inference_params, metrics, command))
+        if world > 1:
+            dist.barrier()
+            dist.destroy_process_group()
+        return 0
+
+    trainer = CLIPBEVFormer(model, cfg).to(device)
+    optimizer = make_optimizer(trainer, cfg)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg))
+    start = 0
+    if ckpt is not None:
+        try:
+            model.load_state_dict(ckpt['model'])
+            mods = trainer.gt_modules()
+            if set(mods) != set(ckpt['gt_modules']):
+                raise UsageError(f'checkpoint {ckpt_path} holds GT modules {sorted(ckpt["gt_modules"])}, '
+                                 f'this run builds {sorted(mods)}')
+            for k, m in mods.items():
+                m.load_state_dict(ckpt['gt_modules'][k])
+            optimizer.load_state_dict(ckpt['optimizer'])
+            scheduler.load_state_dict(ckpt['scheduler'])
+        except (RuntimeError, KeyError, ValueError) as e:
+            raise UsageError(f'checkpoint {ckpt_path} does not fit this run ({str(e).splitlines()[0][:200]})') from None
+        start = int(ckpt['step'])
+    torch.manual_seed(cfg.seed * 1000 + 1 + rank)   # dropout stream, the same for every variant
+    if ckpt is not None and len(ckpt['rng']) == world:
+        set_rng_state(ckpt['rng'][rank], device)
+    ddp = trainer if world == 1 else nn.parallel.DistributedDataParallel(
+        trainer, device_ids=[device.index] if device.type == 'cuda' else None)
+
+    train_ds = scenes.SyntheticScenes('train', cfg.train_scenes, cfg.frames_per_scene, seed=cfg.data_seed,
+                                      scale=cfg.image_scale, density=cfg.density)
+    frames = FrameCache(train_ds, cfg.cache_mb)
+    T = mcfg.queue_length
+
+    log(f'{command}\nconfig: {json.dumps(asdict(cfg))}\nmodel: {json.dumps(asdict(mcfg))}')
+    log(f'{variant_name(cfg)} | inference parameters {inference_params:,} | training-only parameters '
+        f'{sum(p.numel() for m in trainer.gt_modules().values() for p in m.parameters()):,} | '
+        f'{len(train_ds)} train samples | {world} process(es) x batch {cfg.batch_size} | device {device}')
+    if cfg.steps > cfg.schedule_steps:
+        log(f'note: steps {cfg.steps} > schedule_steps {cfg.schedule_steps}: the lr stays at its final value after that')
+
+    # ---- training loop ----
+    step_times, t_loop, step = [], time.time(), start
+    trainer.train()
+    while step < cfg.steps:
+        t0 = time.time()
+        epoch, items = step_items(step, rank, world, cfg, len(train_ds))
+        queues = [[frames[j] for j in queue_indices(i, T, np.random.default_rng([cfg.seed, epoch, i]))] for i in items]
+        batch = make_batch(queues, device)
+        num_gt = torch.tensor(float(sum(len(b) for b in batch['gt_labels'])), device=device)
+        if world > 1:  # BEVFormer's reduce_mean of the positives (sync_cls_avg_factor)
+            dist.all_reduce(num_gt)
+            num_gt = num_gt / world
+        try:
+            losses = ddp(batch, num_norm=num_gt.clamp(min=1.0))
+            loss = total_loss(losses, cfg)
+            if not math.isfinite(loss.item()):
+                bad = {k: v.item() for k, v in losses.items() if not math.isfinite(v.item())}
+                raise NonFinite(f'non-finite loss {bad or loss.item()}')
+        except NonFinite as e:
+            log(f'error: {e} at step {step}; stopping without writing a checkpoint (the last good one is kept)')
+            return 1
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(trainer.parameters(), cfg.grad_clip)
+        if not math.isfinite(gnorm.item()):
+            log(f'error: non-finite gradient norm at step {step}; stopping without writing a checkpoint')
+            return 1
+        optimizer.step()
+        scheduler.step()
+        step += 1
+        step_times.append(time.time() - t0)
+
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            done = step - start
+            rate = done / (time.time() - t_loop)
+            terms = {k: v.item() for k, v in losses.items() if '.d' not in k and not k.startswith('d')}
+            eta = (cfg.steps - step) / rate
+            log(f'step {step}/{cfg.steps} | loss {loss.item():.4f} | '
+                + ' '.join(f'{k} {v:.4f}' for k, v in terms.items())
+                + f' | lr {scheduler.get_last_lr()[0]:.2e} | {rate:.2f} it/s | ETA {int(eta // 60)}:{int(eta % 60):02d}')
+            if master:
+                with open(os.path.join(out_dir, 'losses.jsonl'), 'a') as f:
+                    f.write(json.dumps({'step': step, 'loss': loss.item(), **{k: v.item() for k, v in losses.items()}}) + '\n')
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            states = [rng_state(device)]
+            if world > 1:
+                states = [None] * world
+                dist.all_gather_object(states, rng_state(device))
+            if master:
+                save_checkpoint(ckpt_path, trainer, optimizer, scheduler, step, cfg, name, states)
+
+    # ---- evaluation (rank 0) and summary ----
+    train_seconds = time.time() - t_start
+    if master:
+        log(f'trained {step - start} steps in {time.time() - t_loop:.0f} s; evaluating the val split')
+        metrics = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
+        summary = summary_dict(step, time.time() - t_start, float(np.median(step_times)) if step_times else None,
+                               inference_params, metrics, command)
+        summary['train_seconds'] = train_seconds
+        write_json(os.path.join(out_dir, 'summary.json' if args.mask_camera == 'none'
+                                else f'summary{mask_tag(args.mask_camera)}.json'), summary)
+        log(f'done in {time.time() - t_start:.0f} s: NDS {metrics["nd_score"]:.4f} mAP {metrics["mean_ap"]:.4f} '
+            f'-> {out_dir}')
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return 0
+
+
+def summary_dict(steps, wall, median_step, inference_params, metrics, command):
+    return {'steps': steps, 'wall_seconds': wall, 'median_step_seconds': median_step,
+            'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            'inference_parameters': inference_params, 'nd_score': metrics['nd_score'],
+            'mean_ap': metrics['mean_ap'], 'tp_errors': metrics['tp_errors'], 'label_aps': metrics['label_aps'],
+            'command': command}
+
+
+if __name__ == '__main__':
+    sys.exit(main())
