@@ -15,15 +15,16 @@ GT JSON (this project's format; global frame):
     {sample_token: {"ego_translation": [x, y, z],          -- the sample's ego (rear-axle) position
                     "boxes": [{"translation": [x, y, z],  -- box geometric centre (m)
                                "size": [w, l, h],         -- m, all > 0
-                               "rotation": [w, x, y, z],  -- quaternion, any non-zero scale and sign
+                               "rotation": [w, x, y, z],  -- quaternion of any scale and sign (0: yaw 0)
                                "velocity": [vx, vy],      -- m/s; NaN allowed (then not scored)
                                "detection_name": str,     -- one of CLASS_NAMES
                                "attribute_name": str,     -- one of CLASS_ATTRIBUTES[name], or '' (none)
                                "num_pts": int}, ...]}}    -- optional; missing = unknown (kept), 0 = dropped
 Results JSON: the official format {"meta": {...}, "results": {sample_token: [box, ...]}} (spec §7.1): each
-box has the GT box fields except num_pts, plus "sample_token" (must equal its key) and "detection_score"
-(finite, >= 0). At most 500 boxes per sample; a GT sample absent from "results" has no predictions; a
-"results" sample absent from the GT is an error.
+box has the GT box fields, plus "sample_token" (must equal its key) and "detection_score" (finite, >= 0;
+above 1 is accepted, as by the devkit; a num_pts, if present, is filtered on as the devkit does). At most
+500 boxes per sample; a GT sample absent from "results" has no predictions; a "results" sample absent
+from the GT is an error.
 
 Filtering (filter=True, the default; the devkit's add_center_dist + filter_eval_boxes): GT and predictions
 are kept iff their 2D distance from the sample's ego_translation is < CLASS_RANGE[name] (strict), and boxes
@@ -38,9 +39,10 @@ Project decisions, where the devkit crashes or this module is stricter (nuscenes
   non-finite translation/rotation/score, infinite velocity, a negative score, > 500 boxes in a sample,
   a results sample not in the GT and a box whose sample_token differs from its key;
 - eval_time is the wall time of the whole evaluate() call (validation included).
-Exact-boundary distances (a centre distance within 1e-14 of a threshold, or two candidate GT within 1e-14
-of each other) are recomputed with np.linalg.norm as the devkit's center_distance does, so its BLAS dot
-(fused multiply-add on current CPUs) decides them exactly as in the devkit on the same machine.
+Exact-boundary distances (a centre distance within a relative 1e-14 of a threshold, or two candidate GT
+that near each other) are recomputed with np.linalg.norm as the devkit's center_distance does, unless
+their computation is exact: its BLAS dot (fused multiply-add on current CPUs) then decides them exactly
+as in the devkit on the same machine.
 
 Shape legend: N boxes, P predictions, G GT boxes, K candidate (prediction, GT) pairs. Boxes in the
 LIDAR_TOP frame are (N, 9) = (cx, cy, cz, w, l, h, yaw, vx, vy): cz the geometric centre, (w, l, h) in the
@@ -565,8 +567,27 @@ def _settle_borderline(p, g, d, gt, pred):
     tie = (p[o][1:] == p[o][:-1]) & (d[o][1:] - d[o][:-1] <= 1e-14 * d[o][1:] + 1e-140)
     fragile[o[1:][tie]] = True
     fragile[o[:-1][tie]] = True
-    for k in np.flatnonzero(fragile):
-        d[k] = np.linalg.norm(pred['translation'][p[k], :2] - gt['translation'][g[k], :2])
+    idx = np.flatnonzero(fragile)
+    diff = pred['translation'][p[idx], :2] - gt['translation'][g[idx], :2]  # (F, 2), contiguous rows
+    redo = ~_exact_square_sum(diff[:, 0], diff[:, 1])  # e.g. offsets on a 0.25 m grid need no redo
+    for k, row in zip(idx[redo].tolist(), diff[redo]):
+        d[k] = np.linalg.norm(row)
+
+
+def _exact_square_sum(x, y):
+    """(K,) True where x·x + y·y involves no rounding at all (Dekker's product errors and Knuth's TwoSum
+    error are 0, no under/overflow), so that every evaluation, fused or not, gives the same value."""
+    def square_error(a):
+        c = 134217729.0 * a  # 2^27 + 1: Veltkamp split a = hi + lo into 26-bit halves
+        hi = c - (c - a)
+        lo = a - hi
+        return ((hi * hi - a * a) + 2 * hi * lo) + lo * lo
+    xx, yy = x * x, y * y
+    s = xx + yy
+    bb = s - xx
+    ax, ay = np.abs(x), np.abs(y)
+    safe = ((ax == 0) | ((ax > 1e-100) & (ax < 1e100))) & ((ay == 0) | ((ay > 1e-100) & (ay < 1e100)))
+    return safe & (square_error(x) == 0) & (square_error(y) == 0) & ((xx - (s - bb)) + (yy - bb) == 0)
 
 
 def _greedy_match(p, g, d, th, n_pred, n_gt):
@@ -609,7 +630,7 @@ def _errors(gt, pred, p, g, d, barrier):
     inter = s_min[:, 0] * s_min[:, 1] * s_min[:, 2]
     union = s_gt[:, 0] * s_gt[:, 1] * s_gt[:, 2] + s_pr[:, 0] * s_pr[:, 1] * s_pr[:, 2] - inter
     period = np.pi if barrier else 2 * np.pi
-    # devkit angle_diff; its `if diff > pi: diff -= 2 pi` never fires (the remainder is < period).
+    # devkit angle_diff; its `if diff > pi: diff -= 2 pi` never fires (remainder <= period: diff <= pi).
     diff = np.remainder(gt['yaw'][g] - pred['yaw'][p] + period / 2, period) - period / 2
     acc = np.where(gt['attr'][g] < 0, np.nan, (gt['attr'][g] == pred['attr'][p]).astype(np.float64))
     return {'trans_err': d, 'vel_err': np.sqrt(dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1]),
@@ -644,7 +665,7 @@ def _class_curves(is_tp, conf, npos, errors=None, match_conf=None):
 
 
 def calc_ap(precision):
-    """Eq. AP = mean_{k=11..100} max(prec_k - 0.1, 0) / 0.9 (devkit calc_ap)."""
+    """AP = mean_{k=11..100} max(prec_k - 0.1, 0) / 0.9 (devkit calc_ap; no precision envelope)."""
     prec = precision[FIRST_IND:] - MIN_PRECISION
     prec[prec < 0] = 0
     return float(np.mean(prec)) / (1.0 - MIN_PRECISION)
@@ -664,7 +685,8 @@ def evaluate(gt, results, filter=True):
     """Evaluate predictions against the GT -> dict in the devkit's metrics_summary.json layout.
 
     gt: the GT dict (module docstring). results: the official results dict {"meta", "results"} (as
-    train.py writes it), or a bare {sample_token: [box, ...]} mapping (then "meta" is None).
+    train.py writes it), or a bare {sample_token: [box, ...]} mapping without those two keys (then the
+    returned "meta" is None).
     filter: class-range + num_pts filter (module docstring). Raises ValueError on bad input.
     Returns label_aps {class: {"0.5": AP, "1.0", "2.0", "4.0"}}, mean_dist_aps, mean_ap, label_tp_errors
     {class: {metric: error or NaN}}, tp_errors, tp_scores, nd_score, eval_time, cfg, meta.

@@ -490,6 +490,23 @@ def test_greedy_matching_rules():
     assert car_ap({'a': [box(0, 0)], 'b': []}, {'b': [pred('b', 0, 0, 1.0)]}) == 0.0
 
 
+def test_borderline_distances_decided_like_center_distance():
+    """Distances whose last bit decides are settled by np.linalg.norm(pred_xy - gt_xy), the devkit's
+    center_distance (a BLAS dot, fused multiply-add on most CPUs, so not always sqrt(dx·dx + dy·dy))."""
+    dx, dy = 1.8868830429336254, 0.6630779609439167  # |(dx, dy)| = 2 in exact arithmetic
+    assert math.sqrt(dx * dx + dy * dy) == 2.0       # plain evaluation: on the threshold, no match
+    matched = np.linalg.norm(np.array([dx, dy]) - np.array([0.0, 0.0])) < 2.0
+    assert car_ap({'a': [box(0, 0)]}, {'a': [pred('a', dx, dy, 0.9)]}) == pytest.approx(float(matched), abs=1e-12)
+    # Two GT mirrored about the diagonal are equally near in exact and plain arithmetic; the nearer by
+    # np.linalg.norm wins (the first-listed if equal), seen through which attribute is matched.
+    a, b = 0.9084732054199987, 0.5452751939024452
+    d1 = np.linalg.norm(np.array([0.0, 0.0]) - np.array([-a, -b]))
+    d2 = np.linalg.norm(np.array([0.0, 0.0]) - np.array([-b, -a]))
+    gts = {'a': [box(-a, -b, attr='vehicle.parked'), box(-b, -a, attr='vehicle.moving')]}
+    err = car_tp(gts, {'a': [pred('a', 0, 0, 0.9, attr='vehicle.parked')]}, 'attr_err')
+    assert err == (0.0 if d1 <= d2 else 1.0)
+
+
 def test_recall_grid_ulps():
     """r_k = k·0.01 (one ulp above k/100 for ten k): 7 of 10 found never reaches r_70 (§6.5)."""
     assert [nm.RECALL_GRID[k] == k * 0.01 for k in range(100)] == [True] * 100 and nm.RECALL_GRID[100] == 1.0
@@ -664,6 +681,14 @@ def test_bad_input_raises_value_error(change, message):
     assert '\n' not in str(e.value)
 
 
+def test_bad_top_level_objects():
+    gt, res = valid_case()
+    for bad_gt, bad_res, message in (([], res, 'gt: must be a JSON object'), (gt, [], 'results: must be a JSON object'),
+                                     (gt, {'results': res['results']}, "results: missing key 'meta'")):
+        with pytest.raises(ValueError, match=message):
+            nm.evaluate(bad_gt, bad_res)
+
+
 def test_500_boxes_are_allowed():
     gt, res = valid_case()
     res['results']['s1'] = [pred('s1', i, 0, 0.5) for i in range(500)]
@@ -703,6 +728,8 @@ def test_cli_bad_input_one_line_exit_2(tmp_path):
     cases = [((tmp_path / 'res.json', '--gt', tmp_path / 'nope.json'), 'nope.json: cannot read the GT file'),
              ((tmp_path / 'broken.json', '--gt', tmp_path / 'gt.json'), 'broken.json: invalid JSON'),
              ((tmp_path / 'bad.json', '--gt', tmp_path / 'gt.json'), "bad.json: sample 's1': box 1: size: must be > 0"),
+             ((tmp_path / 'res.json', '--gt', tmp_path), 'cannot read the GT file'),  # a folder: unreadable
+             ((tmp_path / 'gt.json', '--gt', tmp_path / 'gt.json'), "gt.json: missing key 'meta'"),
              ((tmp_path / 'res.json',), 'the following arguments are required: --gt')]
     for args, message in cases:
         out = run_cli(*args)
