@@ -127,9 +127,11 @@ class BEVFormerConfig:
 
 
 PRESETS = {
-    # CPU preset: the paper's BEV geometry (50×50 over ±51.2 m, 4 Z anchors), narrow widths, 320×192 images
-    # (scenes.py renders 1600×900 × 0.2 = 320×180, padded to 192), a stride-16 CNN (12×20 features).
-    'tiny': BEVFormerConfig(embed_dims=128, num_heads=4, ffn_dims=256, num_encoder_layers=2, num_decoder_layers=3,
+    # CPU preset: the paper's BEV geometry (50×50 over ±51.2 m, 4 Z anchors, TSA 4 / SCA 8 / decoder 4 points),
+    # narrow widths (64-d, 4 heads, FFN 2×C), 1 encoder and 3 decoder layers, 300 queries, 320×192 images
+    # (scenes.py renders 1600×900 × 0.2 = 320×180, padded to 192) through a stride-16 CNN (12×20 features).
+    # Sized for a training step (2 history frames + current frame with backward) of about 0.15 s on 2 cores.
+    'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
                             num_query=300, img_size=(192, 320), backbone='tiny_cnn', frozen_stages=0, frozen_bn=False),
     # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).
     'bevformer-tiny': BEVFormerConfig(),
@@ -434,9 +436,11 @@ class BEVFormer(nn.Module):
         GT-flow hook (CLIP-BEVFormer Eq. (5)): extra_queries = dict(query (B, G, C), query_pos (B, G, C),
         reference_points (B, G, 3) in (0, 1)) are appended after the Nq learned queries (T = Nq + G) and go
         through the same layers; self_attn_mask (B, T, T) bool, True = blocked, repeated per head inside.
-        With a mask that blocks learned -> extra, the learned rows are attended over the learned keys only, so
-        their outputs are those of a decode without extra queries (every other op acts per query).
-        With neither: exactly official BEVFormer.
+        A mask that blocks learned <-> extra both ways makes the two sets independent (every other op acts per
+        query): they are then decoded as two passes of the same layers ("executed in a parallel manner"), so the
+        learned outputs are bit-identical to a decode without extra queries on any device and dtype.
+        Otherwise one joint pass over T (a row blocked everywhere would give NaN: let padded rows attend
+        themselves). With neither: exactly official BEVFormer.
         """
         cfg = self.cfg
         C, Nq = cfg.embed_dims, cfg.num_query
@@ -453,15 +457,27 @@ class BEVFormer(nn.Module):
             G = eq.shape[1]
             _check_tensor("extra_queries['query_pos']", extra_queries['query_pos'], 3, (B, G, C))
             _check_tensor("extra_queries['reference_points']", extra_queries['reference_points'], 3, (B, G, 3))
-            query = torch.cat([query, eq.to(query.dtype)], 1)                                    # (B, T, C)
-            query_pos = torch.cat([query_pos, extra_queries['query_pos'].to(query.dtype)], 1)
-            ref = torch.cat([ref, extra_queries['reference_points'].to(ref.dtype)], 1)         # (B, T, 3)
-        T = query.shape[1]
-        if self_attn_mask is not None:
-            _check_tensor('self_attn_mask', self_attn_mask, 3, (B, T, T))
-            if self_attn_mask.dtype != torch.bool:
-                raise TypeError(f'self_attn_mask must be bool (True = blocked), got {self_attn_mask.dtype}')
-        return self.decoder(query, query_pos, ref, bev, self.reg_branches, self.cls_branches, self_attn_mask, Nq)
+            extra = (eq.to(query.dtype), extra_queries['query_pos'].to(query.dtype),
+                     extra_queries['reference_points'].to(ref.dtype)) if G else None
+        else:
+            G, extra = 0, None
+        T, mask = Nq + G, self_attn_mask
+        if mask is not None:
+            _check_tensor('self_attn_mask', mask, 3, (B, T, T))
+            if mask.dtype != torch.bool:
+                raise TypeError(f'self_attn_mask must be bool (True = blocked), got {mask.dtype}')
+
+        def run(q, p, r, m):  # an all-False mask is no mask: the very ops of official BEVFormer
+            return self.decoder(q, p, r, bev, self.reg_branches, self.cls_branches,
+                                m if m is not None and bool(m.any()) else None)
+        if extra is None:
+            return run(query, query_pos, ref, mask)
+        if mask is not None and bool(mask[:, :Nq, Nq:].all()) and bool(mask[:, Nq:, :Nq].all()):
+            learned = run(query, query_pos, ref, mask[:, :Nq, :Nq])
+            gt = run(*extra, mask[:, Nq:, Nq:])
+            return {k: torch.cat([learned[k], gt[k]], 2) for k in learned}
+        return run(torch.cat([query, extra[0]], 1), torch.cat([query_pos, extra[1]], 1),    # (B, T, ·)
+                   torch.cat([ref, extra[2]], 1), mask)
 
     def forward(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None, extra_queries=None,
                 self_attn_mask=None):
@@ -674,15 +690,16 @@ def point_sampling(ref_3d, pc_range, lidar2img, img_shape, eps=1e-5):
 
     ref_3d (B, D, Q, 3) normalized, lidar2img (B, N, 4, 4), img_shape (H_pad, W_pad) ->
     reference_points_cam (N, B, Q, D, 2) as (u, v) / padded size, bev_mask (N, B, Q, D) bool:
-    depth > eps and strictly inside (0, 1)² (quirk 10). At least float32 and without TF32 (an explicit
-    product, never a matmul), as officially.
+    depth > eps and strictly inside (0, 1)² (quirk 10). At least float32 and without TF32 (explicit
+    multiply-adds, never a matmul), as officially.
     """
     dt = torch.promote_types(lidar2img.dtype, torch.float32)
     ref = ref_3d.to(dt)
     lo = ref.new_tensor(pc_range[:3])
     size = ref.new_tensor([pc_range[3] - pc_range[0], pc_range[4] - pc_range[1], pc_range[5] - pc_range[2]])
-    pts = torch.cat([ref * size + lo, torch.ones_like(ref[..., :1])], -1)                    # (B, D, Q, 4)
-    cam = (lidar2img.to(dt)[:, :, None, None, :, :] * pts[:, None, :, :, None, :]).sum(-1)   # (B, N, D, Q, 4)
+    pts = (ref * size + lo)[:, None, :, :, None, :]                                          # (B, 1, D, Q, 1, 3)
+    m = lidar2img.to(dt)[:, :, None, None, :3, :]                                           # (B, N, 1, 1, 3, 4)
+    cam = m[..., 3] + m[..., 0] * pts[..., 0] + m[..., 1] * pts[..., 1] + m[..., 2] * pts[..., 2]  # (B, N, D, Q, 3)
     depth = cam[..., 2:3]
     mask = depth > eps
     uv = cam[..., 0:2] / torch.clamp(depth, min=eps)
@@ -725,6 +742,17 @@ class EncoderLayer(nn.Module):
         return self.norms[2](self.ffn(query))
 
 
+def hybrid_reference(ref_2d, shift, exists):
+    """TSA references (B, Q, 1, 2), shift (B, 2), exists (B,) -> (2B, Q, 1, 2) ordered [b0_prev, b0_cur, b1_prev, ..].
+
+    Queue 0 (previous BEV) samples at ref + shift, queue 1 (current) at ref: decision (b), BF's fixed code
+    (the released checkpoints shifted both halves). A sample without history gets [ref, ref] (decision (c)).
+    """
+    B, Q = ref_2d.shape[:2]
+    shift = shift * exists[:, None].to(shift.dtype)
+    return torch.stack([ref_2d + shift[:, None, None, :], ref_2d], 1).reshape(2 * B, Q, *ref_2d.shape[2:])
+
+
 class Encoder(nn.Module):
     """BF BEVFormerEncoder.forward (§8.3): the hybrid TSA references and the layer loop (no final norm)."""
 
@@ -736,11 +764,7 @@ class Encoder(nn.Module):
     def forward(self, bev_query, bev_pos, prev, exists, ref_2d, shift, value, ref_cam, bev_mask, img_shapes):
         """bev_query, bev_pos (B, Q, C); prev (B, 2, Q, C) or None; exists (B,) bool; ref_2d (B, Q, 1, 2);
         shift (B, 2); value (B·N, S, C); ref_cam (N, B, Q, D, 2); bev_mask (N, B, Q, D) -> (B, Q, C)."""
-        B, Q, _ = bev_query.shape
-        # queue 0 (previous BEV) samples at ref + shift, queue 1 (current) at ref: decision (b), the fixed code.
-        # A sample without history gets [ref, ref] (official no-history rule, decision (c)).
-        shift = shift * exists[:, None].to(shift.dtype)
-        hybrid_ref = torch.stack([ref_2d + shift[:, None, None, :], ref_2d], 1).reshape(2 * B, Q, 1, 2)
+        hybrid_ref = hybrid_reference(ref_2d, shift, exists)                                    # (2B, Q, 1, 2)
         bev_shapes = [(self.bev_h, self.bev_w)]
         x = bev_query
         for layer in self.layers:
@@ -815,23 +839,23 @@ class SpatialCrossAttention(nn.Module):
         B, Q, C = query.shape
         N, D = ref_cam.shape[0], ref_cam.shape[3]
         hit = bev_mask.any(-1).permute(1, 0, 2)                                                  # (B, N, Q)
-        ref = ref_cam.permute(1, 0, 2, 3, 4)                                                     # (B, N, Q, D, 2)
         if rebatch:
             counts = hit.sum(-1)                                                                 # (B, N)
             max_len = max(int(counts.max()), 1)
             # per (sample, camera): the hit queries first, in ascending order, then padding
             order = torch.sort((~hit).to(torch.uint8), dim=-1, stable=True).indices[..., :max_len]  # (B, N, max_len)
             valid = torch.arange(max_len, device=query.device) < counts[..., None]                # (B, N, max_len)
-            q_rb = torch.gather(query[:, None].expand(B, N, Q, C), 2, order[..., None].expand(B, N, max_len, C))
-            r_rb = torch.gather(ref, 2, order[..., None, None].expand(B, N, max_len, D, 2))
-            out = self.deformable_attention(q_rb.reshape(B * N, max_len, C), value,
-                                            r_rb.reshape(B * N, max_len, D, 2), spatial_shapes)
-            out = out.view(B, N, max_len, C) * valid[..., None].to(out.dtype)                  # padding adds 0
-            slots = query.new_zeros(B, Q, C).scatter_add_(
-                1, order.reshape(B, N * max_len, 1).expand(B, N * max_len, C), out.reshape(B, N * max_len, C))
+            rows = (order + torch.arange(B, device=order.device)[:, None, None] * Q).flatten()    # (B·N·max_len,)
+            q_rb = query.reshape(B * Q, C).index_select(0, rows)                                  # rebatched queries
+            cams = torch.arange(N, device=order.device)[None, :, None].expand(B, N, max_len).flatten()
+            r_rb = ref_cam.reshape(N, B * Q, D, 2)[cams, rows]                                  # (B·N·max_len, D, 2)
+            out = self.deformable_attention(q_rb.view(B * N, max_len, C), value, r_rb.view(B * N, max_len, D, 2),
+                                            spatial_shapes)
+            out = out.reshape(-1, C) * valid.reshape(-1, 1).to(out.dtype)                       # padding adds 0
+            slots = query.new_zeros(B * Q, C).index_add_(0, rows, out).view(B, Q, C)
         else:
             out = self.deformable_attention(query[:, None].expand(B, N, Q, C).reshape(B * N, Q, C), value,
-                                            ref.reshape(B * N, Q, D, 2), spatial_shapes)
+                                            ref_cam.transpose(0, 1).reshape(B * N, Q, D, 2), spatial_shapes)
             slots = (out.view(B, N, Q, C) * hit[..., None].to(out.dtype)).sum(1)                # (B, Q, C)
         count = hit.sum(1).clamp(min=1).to(slots.dtype)                                         # (B, Q) hit cameras
         slots = slots / count[..., None]
@@ -915,20 +939,10 @@ class DecoderLayer(nn.Module):
         self.ffn = FFN(C, cfg.ffn_dims, cfg.dropout)
         self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
 
-    def _mha(self, xq, pq, xk, pk, mask):
-        m = None if mask is None else mask.repeat_interleave(self.num_heads, 0)                # (B·nH, Tq, Tk)
-        return self.self_attn(xq + pq, xk + pk, xk, attn_mask=m, need_weights=False)[0]
-
-    def forward(self, query, query_pos, ref_xy, bev, bev_shapes, mask, split):
-        """query, query_pos (B, T, C); ref_xy (B, T, 1, 2); bev (B, Q, C); mask (B, T, T) or None;
-        split = (Nq, learned-learned mask or None) when the learned rows see no extra key, else None."""
-        if split is None:
-            sa = self._mha(query, query_pos, query, query_pos, mask)
-        else:  # learned rows over the learned keys only: the very op of a decode without extra queries
-            Nq, mask_ll = split
-            xl, pl = query[:, :Nq].contiguous(), query_pos[:, :Nq].contiguous()
-            sa = torch.cat([self._mha(xl, pl, xl, pl, mask_ll),
-                            self._mha(query[:, Nq:], query_pos[:, Nq:], query, query_pos, mask[:, Nq:])], 1)
+    def forward(self, query, query_pos, ref_xy, bev, bev_shapes, mask):
+        """query, query_pos (B, T, C); ref_xy (B, T, 1, 2); bev (B, Q, C); mask (B, T, T) bool or None."""
+        m = None if mask is None else mask.repeat_interleave(self.num_heads, 0)                # (B·nH, T, T)
+        sa = self.self_attn(query + query_pos, query + query_pos, query, attn_mask=m, need_weights=False)[0]
         query = self.norms[0](query + self.self_attn_drop(sa))
         query = self.norms[1](self.cross_attn(query, query_pos, bev, ref_xy, bev_shapes))
         return self.norms[2](self.ffn(query))
@@ -948,21 +962,16 @@ class Decoder(nn.Module):
         self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
 
-    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask, num_learned):
-        """query, query_pos (B, T, C); ref (B, T, 3) in (0, 1) -> dict(cls_logits (Ld, B, T, K),
-        box_code (Ld, B, T, 10))."""
+    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None):
+        """query, query_pos (B, T, C); ref (B, T, 3) in (0, 1); bev (B, Q, C); mask (B, T, T) or None ->
+        dict(cls_logits (Ld, B, T, K), box_code (Ld, B, T, 10))."""
         pc = self.pc_range
-        T = query.shape[1]
-        split = None
-        if mask is not None and T > num_learned and bool(mask[:, :num_learned, num_learned:].all()):
-            mask_ll = mask[:, :num_learned, :num_learned]
-            split = (num_learned, mask_ll if bool(mask_ll.any()) else None)
         lo = ref.new_tensor([pc[0], pc[1], pc[2]])
         size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
         bev_shapes = [(self.bev_h, self.bev_w)]
         cls_all, code_all = [], []
         for lid, layer in enumerate(self.layers):
-            query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask, split)  # (B, T, C)
+            query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask)   # (B, T, C)
             t = reg_branches[lid](query)                                                         # (B, T, 10)
             new = torch.cat([t[..., 0:2], t[..., 4:5]], -1) + inverse_sigmoid(ref)               # (B, T, 3) logits
             xyz = new.sigmoid() * size + lo                                                      # metres
