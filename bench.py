@@ -102,7 +102,8 @@ def metrics_eval():
             res, gt = metrics_bench_input(os.path.join(tmp, str(n)), n_samples=n)
             cmd = [sys.executable, script, res, '--gt', gt, '--no-filter', '--out', os.path.join(tmp, 'm.json')]
             t = median_time(lambda: subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL), repeats=5)
-            print(f'nuscenes_metrics.py, {n} samples × 40 GT × 100 predictions: {t:.3f} s ({t / n * 1e3:.2f} ms/sample)')
+            print(f'nuscenes_metrics.py, {n} samples × 40 GT × 100 predictions: {t:.3f} s '
+                  f'({t / n * 1e3:.2f} ms/sample)')
         devkit = os.environ.get('DEVKIT_PYTHON')
         if not devkit:
             print('devkit: not timed (set DEVKIT_PYTHON to a python with nuscenes-devkit 1.2.0)')
@@ -146,6 +147,113 @@ def scenes_sample():
 
 
 #### Model (bevformer.py) ####
+
+
+def _model_bench_geometry(side, scale=0.5, img_shape=(480, 800)):
+    """TSA/SCA inputs of a side×side BEV on the nuScenes rig (scenes.build_lidar2img at `scale`)."""
+    import torch
+    import bevformer as bf
+    import scenes
+    l2i = torch.tensor(scenes.build_lidar2img(scale), dtype=torch.float32)[None]
+    ref2 = bf.reference_points_2d(side, side, 1, 'cpu', torch.float32)
+    hyb = bf.hybrid_reference(ref2, torch.tensor([[0.01, 0.02]]), torch.tensor([True]))
+    ref_cam, mask = bf.point_sampling(bf.reference_points_3d(side, side, 4, 1, 'cpu', torch.float32),
+                                      bf.PRESETS['bevformer-tiny'].pc_range, l2i, img_shape)
+    return hyb, ref_cam, mask
+
+
+@bench
+def sca_tsa_scaling():
+    """Forward time of one TSA and one SCA layer (bevformer-tiny widths: C = 256, 8 heads, TSA 4 / SCA 8
+    points, B = 1, eval, no grad; SCA on the nuScenes rig at 800×480 with a 15×25 feature map) at 25², 50²
+    and 100² BEV queries, and the least-squares log-log exponent of time against Q (target <= 1.1)."""
+    import numpy as np
+    import torch
+    import bevformer as bf
+    torch.manual_seed(0)
+    C = 256
+    tsa = bf.TemporalSelfAttention(C, 8, 1, 4).eval()
+    sca = bf.SpatialCrossAttention(C, 8, 1, 8, 4).eval()
+    value = torch.randn(6, 15 * 25, C)
+    qs, t_tsa, t_sca = [], [], []
+    for side in (25, 50, 100):
+        Q = side * side
+        hyb, ref_cam, mask = _model_bench_geometry(side)
+        q, pos, prev = torch.randn(1, Q, C), torch.randn(1, Q, C), torch.randn(1, 2, Q, C)
+        exists = torch.tensor([True])
+        with torch.no_grad():
+            t_tsa.append(median_time(lambda: tsa(q, pos, prev, exists, hyb, [(side, side)])))
+            t_sca.append(median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)])))
+        qs.append(Q)
+        hits = mask.any(-1).sum().item()
+        print(f'  Q = {side}² = {Q:6d}: TSA {t_tsa[-1] * 1e3:8.2f} ms   SCA {t_sca[-1] * 1e3:8.2f} ms '
+              f'(camera hits {hits} = {hits / Q:.2f} per query)')
+    for name, ts in (('TSA', t_tsa), ('SCA', t_sca)):
+        print(f'  {name} fitted exponent (time ∝ Q^k): k = {np.polyfit(np.log(qs), np.log(ts), 1)[0]:.2f}')
+
+
+@bench
+def sca_rebatch_vs_dense():
+    """One SCA layer at 50×50 (bevformer-tiny widths, nuScenes rig, B = 1): the official rebatching of the
+    queries that hit each camera against all queries × all cameras (masked), forward and forward+backward."""
+    import torch
+    import bevformer as bf
+    torch.manual_seed(0)
+    C = 256
+    sca = bf.SpatialCrossAttention(C, 8, 1, 8, 4).eval()
+    value = torch.randn(6, 15 * 25, C, requires_grad=True)
+    q = torch.randn(1, 2500, C, requires_grad=True)
+    _, ref_cam, mask = _model_bench_geometry(50)
+    with torch.no_grad():
+        a = sca(q, value, ref_cam, mask, [(15, 25)])
+        b = sca(q, value, ref_cam, mask, [(15, 25)], rebatch=False)
+        t_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]))
+        t_dn = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)], rebatch=False))
+    fb_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]).sum().backward())
+    fb_dn = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)], rebatch=False).sum().backward())
+    max_len = int(mask.any(-1).sum(-1).max())
+    print(f'  rebatched: max_len {max_len} of 2500 queries per camera; max |rebatched - dense| = {(a - b).abs().max():.2e}')
+    print(f'  forward:          rebatched {t_rb * 1e3:7.2f} ms, dense {t_dn * 1e3:7.2f} ms, ratio dense/rebatched {t_dn / t_rb:.2f}')
+    print(f'  forward+backward: rebatched {fb_rb * 1e3:7.2f} ms, dense {fb_dn * 1e3:7.2f} ms, ratio dense/rebatched {fb_dn / fb_rb:.2f}')
+
+
+@bench
+def tiny_step():
+    """The `tiny` preset on random normalized images with the nuScenes rig at scale 0.2 (320×192): inference
+    forward (eval, no grad) and training forward+backward (train mode) in ms per sample at B = 1 and 2, and
+    a training-like step at B = 1: history_bev over 2 frames + forward + backward of the current frame. The
+    loss is a stand-in (mean of the outputs); Hungarian matching is timed in matcher_gt_flow."""
+    import torch
+    import bevformer as bf
+    import scenes
+    torch.manual_seed(0)
+    cfg = bf.get_config('tiny')
+    model = bf.BEVFormer(cfg)
+    print(f'  torch threads {torch.get_num_threads()}, parameters {sum(p.numel() for p in model.parameters()):,d}')
+    rig = torch.tensor(scenes.build_lidar2img(0.2), dtype=torch.float32)
+    for B in (1, 2):
+        img, _, can_bus = bf.random_inputs(cfg, B)
+        l2i = rig[None].repeat(B, 1, 1, 1)
+        prev, exists = torch.randn(B, 2500, cfg.embed_dims), torch.ones(B, dtype=torch.bool)
+
+        def train_fb():
+            out = model(img, l2i, can_bus, prev, exists)
+            (out['cls_logits'].sigmoid().mean() + out['box_code'].abs().mean()).backward()
+        model.eval()
+        with torch.no_grad():
+            t_fwd = median_time(lambda: model(img, l2i, can_bus, prev, exists))
+        model.train()
+        t_fb = median_time(train_fb)
+        print(f'  B = {B}: forward {t_fwd / B * 1e3:7.1f} ms/sample, forward+backward {t_fb / B * 1e3:7.1f} ms/sample')
+    img, _, can_bus = bf.random_inputs(cfg, 1)
+    hist_img, hist_l2i = img[:, None].repeat(1, 2, 1, 1, 1, 1), rig[None, None].repeat(1, 2, 1, 1, 1)
+    hist_cb, hist_exists = can_bus[:, None].repeat(1, 2, 1), torch.tensor([[False, True]])
+
+    def step():
+        prev = model.history_bev(hist_img, hist_l2i, hist_cb, hist_exists)
+        out = model(img, rig[None], can_bus, prev, torch.tensor([True]))
+        (out['cls_logits'].sigmoid().mean() + out['box_code'].abs().mean()).backward()
+    print(f'  training-like step (2 history frames + current, B = 1): {median_time(step) * 1e3:7.1f} ms')
 
 
 #### Matcher and GT flow (matcher.py, gt_bev.py, gt_qi.py) ####

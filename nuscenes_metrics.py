@@ -536,7 +536,7 @@ def _candidate_pairs(gt, pred, max_pairs=2_000_000):
     start = np.searchsorted(gkey[gorder], pkey, 'left')
     count = np.searchsorted(gkey[gorder], pkey, 'right') - start
     cum = np.cumsum(count)
-    ps, gs, ds = [], [], []
+    ps, gs, ds = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0)]
     a = 0
     while a < len(pkey):  # chunks of at most ~max_pairs pairs bound the memory
         b = max(a + 1, int(np.searchsorted(cum, (cum[a - 1] if a else 0) + max_pairs, 'right')))
@@ -548,8 +548,7 @@ def _candidate_pairs(gt, pred, max_pairs=2_000_000):
         near = d < max(DIST_THS) * (1 + 1e-12)  # margin: distances at the 4 m border are settled below
         ps.append(p[near]), gs.append(g[near]), ds.append(d[near])
         a = b
-    p, g, d = (np.concatenate(x) if x else np.zeros(0, t) for x, t in ((ps, np.int64), (gs, np.int64),
-                                                                        (ds, np.float64)))
+    p, g, d = np.concatenate(ps), np.concatenate(gs), np.concatenate(ds)
     _settle_borderline(p, g, d, gt, pred)
     near = d < max(DIST_THS)
     return p[near], g[near], d[near]

@@ -293,7 +293,8 @@ def ref_errors(g, p, name):
     acc = math.nan if g['attribute_name'] == '' else float(g['attribute_name'] == p['attribute_name'])
     return {'trans_err': math.dist(g['translation'][:2], p['translation'][:2]),
             'scale_err': 1 - iou, 'orient_err': abs(diff),
-            'vel_err': math.sqrt((p['velocity'][0] - g['velocity'][0]) ** 2 + (p['velocity'][1] - g['velocity'][1]) ** 2),
+            'vel_err': math.sqrt((p['velocity'][0] - g['velocity'][0]) ** 2
+                                 + (p['velocity'][1] - g['velocity'][1]) ** 2),
             'attr_err': 1 - acc}
 
 
@@ -427,7 +428,8 @@ def test_devkit_ap_cases():
     assert car_ap({'a': [box(*car1)]}, {'a': [pred('a', *car1, 1.0), pred('a', *car2, 0.7)]}) \
         == pytest.approx((89 * 0.9 + 0.4) / 81, abs=1e-12)
     # An FP with a higher score: prec_k = 0.5 r_k, AP = sum_{k=21..100} (0.005 k - 0.1) / 90 / 0.9 = 0.2.
-    assert car_ap({'a': [box(*car2)]}, {'a': [pred('a', *car1, 1.0), pred('a', *car2, 0.7)]}) == pytest.approx(0.2, abs=1e-12)
+    assert car_ap({'a': [box(*car2)]}, {'a': [pred('a', *car1, 1.0), pred('a', *car2, 0.7)]}) \
+        == pytest.approx(0.2, abs=1e-12)
     # An FP of another class is not a car prediction.
     assert car_ap({'a': [box(*car1)]}, {'a': [pred('a', *car1, 1.0), pred('a', 5, 5, 1.0, name='bicycle')]}) \
         == pytest.approx(1, abs=1e-12)
@@ -468,7 +470,8 @@ def test_score_ties_follow_file_order():
     assert car_ap(gt, {'a': [tp], 'b': [pred('b', 0, 0, 0.5)]}) == pytest.approx(0.2, abs=1e-12)
     assert car_ap(gt, {'b': [pred('b', 0, 0, 0.5)], 'a': [tp]}) == pytest.approx((89 * 0.9 + 0.4) / 81, abs=1e-12)
     # No envelope: an FP at 0.9 and then the TP at 0.8 also give 0.2 (VOC would give 0.444).
-    assert car_ap({'a': [box(0, 0)]}, {'a': [pred('a', 10, 0, 0.9), pred('a', 0, 0, 0.8)]}) == pytest.approx(0.2, abs=1e-12)
+    assert car_ap({'a': [box(0, 0)]}, {'a': [pred('a', 10, 0, 0.9), pred('a', 0, 0, 0.8)]}) \
+        == pytest.approx(0.2, abs=1e-12)
 
 
 def test_greedy_matching_rules():
@@ -538,12 +541,14 @@ def test_nan_velocities_are_skipped():
 def test_each_error_alone():
     one = {'a': [box(0, 0)]}
     assert car_tp(one, {'a': [pred('a', 0.6, 0.8, 0.9)]}, 'trans_err') == pytest.approx(1.0, abs=1e-12)
-    assert car_tp(one, {'a': [pred('a', 0, 0, 0.9, size=(2.0, 1.0, 1.0))]}, 'scale_err') == pytest.approx(0.5, abs=1e-12)
+    assert car_tp(one, {'a': [pred('a', 0, 0, 0.9, size=(2.0, 1.0, 1.0))]}, 'scale_err') \
+        == pytest.approx(0.5, abs=1e-12)
     assert car_tp({'a': [box(0, 0, size=(1, 2, 1))]}, {'a': [pred('a', 0, 0, 0.9, size=(2, 1, 1))]}, 'scale_err') \
         == pytest.approx(1 - 1 / 3, abs=1e-12)  # w/l swapped: intersection 1, union 3
     assert car_tp(one, {'a': [pred('a', 0, 0, 0.9, yaw=0.3)]}, 'orient_err') == pytest.approx(0.3, abs=1e-12)
     wrap = {'a': [box(0, 0, yaw=math.pi - 0.1)]}
-    assert car_tp(wrap, {'a': [pred('a', 0, 0, 0.9, yaw=-math.pi + 0.1)]}, 'orient_err') == pytest.approx(0.2, abs=1e-12)
+    assert car_tp(wrap, {'a': [pred('a', 0, 0, 0.9, yaw=-math.pi + 0.1)]}, 'orient_err') \
+        == pytest.approx(0.2, abs=1e-12)
     assert car_tp(one, {'a': [pred('a', 0, 0, 0.9, yaw=math.pi)]}, 'orient_err') == pytest.approx(math.pi, abs=1e-12)
     bar = {'a': [box(0, 0, name='barrier')]}
     assert car_tp(bar, {'a': [pred('a', 0, 0, 0.9, name='barrier', yaw=math.pi)]}, 'orient_err', 'barrier') \
@@ -633,7 +638,8 @@ BAD = [  # (what to change, substring of the message)
     (lambda g, r: g['s1'].pop('ego_translation'), "gt: sample 's1': missing key 'ego_translation'"),
     (lambda g, r: g['s1'].__setitem__('boxes', {}), "gt: sample 's1': boxes: must be a list"),
     (lambda g, r: g['s1']['boxes'][1].pop('size'), "gt: sample 's1': box 1: missing key 'size'"),
-    (lambda g, r: g['s1']['boxes'][0].__setitem__('translation', [1, '2', 3]), "box 0: translation: must be a list of 3"),
+    (lambda g, r: g['s1']['boxes'][0].__setitem__('translation', [1, '2', 3]),
+     "box 0: translation: must be a list of 3"),
     (lambda g, r: g['s1']['boxes'][0].__setitem__('size', [1, True, 1]), "box 0: size: must be a list of 3 numbers"),
     (lambda g, r: g['s1']['boxes'][0].__setitem__('size', [1, 0, 1]), "box 0: size: must be > 0"),
     (lambda g, r: g['s1']['boxes'][0].__setitem__('size', [1, -2, 1]), "box 0: size: must be > 0"),
@@ -651,7 +657,8 @@ BAD = [  # (what to change, substring of the message)
     (lambda g, r: r.__setitem__('results', []), "results: results: must be a JSON object"),
     (lambda g, r: r['results'].__setitem__('s9', []), "results: sample 's9': not a GT sample"),
     (lambda g, r: r['results'].__setitem__('s1', {}), "results: sample 's1': must be a list of boxes"),
-    (lambda g, r: r['results'].__setitem__('s1', r['results']['s1'][:1] * 501), "sample 's1': 501 boxes, more than the 500"),
+    (lambda g, r: r['results'].__setitem__('s1', r['results']['s1'][:1] * 501),
+     "sample 's1': 501 boxes, more than the 500"),
     (lambda g, r: r['results']['s1'][0].__setitem__('sample_token', 's2'),
      "results: sample 's1': box 0: sample_token: 's2' differs from its sample key 's1'"),
     (lambda g, r: r['results']['s1'][0].pop('detection_score'), "box 0: missing key 'detection_score'"),
