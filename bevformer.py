@@ -8,7 +8,7 @@ packages: the deformable attention is the grid_sample form of mmcv's multi_scale
 on CPU and GPU alike. Project decisions (a)-(f) of spec §22 are marked where they act.
 
 Shape legend
-  B   batch size                        N   cameras (6, order FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT)
+  B   batch size                        N   cameras (6: FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT)
   C   embedding width                   nH  attention heads, Ch = C / nH
   H, W  BEV rows (<-> lidar y), BEV columns (<-> lidar x); Q = H·W BEV queries, q = i·W + j
   D   Z anchors per pillar              h, w  image feature map of one level; S = Σ h·w over L levels
@@ -102,21 +102,24 @@ class BEVFormerConfig:
                 raise ValueError(f'BEVFormerConfig.{name} {what}, got {getattr(self, name)!r}')
         for name in ('pc_range', 'img_size', 'out_indices', 'tiny_cnn_channels', 'post_center_range', 'code_weights'):
             setattr(self, name, tuple(getattr(self, name)))
-        need(len(self.pc_range) == 6 and self.pc_range[3] > self.pc_range[0] and self.pc_range[4] > self.pc_range[1]
-             and self.pc_range[5] > self.pc_range[2], 'pc_range', 'must be (x0, y0, z0, x1, y1, z1) with x1>x0, y1>y0, z1>z0')
+        pc = self.pc_range
+        need(len(pc) == 6 and pc[3] > pc[0] and pc[4] > pc[1] and pc[5] > pc[2], 'pc_range',
+             'must be (x0, y0, z0, x1, y1, z1) with x1 > x0, y1 > y0, z1 > z0')
         need(len(self.post_center_range) == 6, 'post_center_range', 'must have 6 entries')
         need(len(self.code_weights) == 10, 'code_weights', 'must have 10 entries')
         need(len(self.img_size) == 2 and min(self.img_size) > 0, 'img_size', 'must be (H_pad, W_pad)')
         need(self.embed_dims % self.num_heads == 0, 'embed_dims', 'must be divisible by num_heads')
         need(self.embed_dims % 2 == 0, 'embed_dims', 'must be even (half x, half y positional embedding)')
         need(self.sca_points % self.num_z_anchors == 0, 'sca_points', 'must be a multiple of num_z_anchors')
-        need(self.backbone in ('tiny_cnn', 'resnet50', 'resnet101'), 'backbone', "must be 'tiny_cnn', 'resnet50' or 'resnet101'")
+        need(self.backbone in ('tiny_cnn', 'resnet50', 'resnet101'), 'backbone',
+             "must be 'tiny_cnn', 'resnet50' or 'resnet101'")
         if self.backbone == 'tiny_cnn':
             need(len(self.out_indices) == 1, 'out_indices', 'must have one entry for tiny_cnn (its last stage)')
             need(len(self.tiny_cnn_channels) >= 1, 'tiny_cnn_channels', 'must not be empty')
         else:
             need(len(self.out_indices) >= 1 and all(0 <= i <= 3 for i in self.out_indices)
-                 and list(self.out_indices) == sorted(set(self.out_indices)), 'out_indices', 'must be increasing stages in 0..3')
+                 and list(self.out_indices) == sorted(set(self.out_indices)), 'out_indices',
+                 'must be increasing stages in 0..3')
         need(self.num_fpn_levels >= len(self.out_indices), 'num_fpn_levels', 'must be >= len(out_indices)')
         need(self.num_level_embeds >= self.num_fpn_levels, 'num_level_embeds', 'must be >= num_fpn_levels')
         for name in ('num_classes', 'bev_h', 'bev_w', 'num_z_anchors', 'num_heads', 'ffn_dims', 'num_encoder_layers',
@@ -355,9 +358,9 @@ class BEVFormer(nn.Module):
         """img (B, N, 3, H, W) -> list over L levels of (B, N, C, h, w) (BF extract_img_feat, no GridMask)."""
         _check_tensor('img', img, 5)
         B, N, c, H, W = img.shape
-        if c != 3 or H % self.stride or W % self.stride:
-            raise ValueError(f'img must be (B, N, 3, H, W) with H and W multiples of the stride {self.stride} '
-                             f'(pad at the bottom/right), got {tuple(img.shape)}')
+        if N != self.cfg.num_cams or c != 3 or H % self.stride or W % self.stride:
+            raise ValueError(f'img must be (B, {self.cfg.num_cams}, 3, H, W) with H and W multiples of the stride '
+                             f'{self.stride} (pad at the bottom/right), got {tuple(img.shape)}')
         feats = self.img_neck(self.img_backbone(img.reshape(B * N, 3, H, W)))
         return [f.view(B, N, *f.shape[1:]) for f in feats]
 
@@ -450,7 +453,8 @@ class BEVFormer(nn.Module):
         query_pos, query = query_pos[None].expand(B, Nq, C), query[None].expand(B, Nq, C)
         ref = self.reference_points(query_pos).sigmoid()                                        # (B, Nq, 3)
         if extra_queries is not None:
-            if not isinstance(extra_queries, dict) or not {'query', 'query_pos', 'reference_points'} <= set(extra_queries):
+            if not isinstance(extra_queries, dict) or \
+                    not {'query', 'query_pos', 'reference_points'} <= set(extra_queries):
                 raise ValueError("extra_queries must be a dict with 'query', 'query_pos' and 'reference_points'")
             eq = extra_queries['query']
             _check_tensor("extra_queries['query']", eq, 3, (B, None, C))
@@ -1026,6 +1030,9 @@ def nms_free_decode(cls_logits, box_code, max_num, post_center_range, score_thre
 
 #### Multi-scale deformable attention (spec §16) ####
 
+MSDA_CHUNK = 1 << 22  # sampled values per chunk of queries (16 MB in float32)
+
+
 
 def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights):
     """mmcv multi_scale_deformable_attn_pytorch, the grid_sample form (used on CPU and GPU alike).
@@ -1049,17 +1056,24 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
     _check_tensor('sampling_locations', sampling_locations, 6, (bs, None, nH, L, None, 2))
     Q, P = sampling_locations.shape[1], sampling_locations.shape[4]
     _check_tensor('attention_weights', attention_weights, 5, (bs, Q, nH, L, P))
-    grids = 2 * sampling_locations - 1
-    out = None
-    for lvl, v in enumerate(value.split([h * w for h, w in shapes], dim=1)):
-        h, w = shapes[lvl]
-        v = v.flatten(2).transpose(1, 2).reshape(bs * nH, Ch, h, w)                             # (bs·nH, Ch, h, w)
-        g = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)                                   # (bs·nH, Q, P, 2)
-        s = F.grid_sample(v, g, mode='bilinear', padding_mode='zeros', align_corners=False)    # (bs·nH, Ch, Q, P)
-        a = attention_weights[:, :, :, lvl].transpose(1, 2).reshape(bs * nH, 1, Q, P)
-        o = (s * a).sum(-1)                                                                     # (bs·nH, Ch, Q)
-        out = o if out is None else out + o
-    return out.view(bs, nH * Ch, Q).transpose(1, 2).contiguous()
+    maps = [v.flatten(2).transpose(1, 2).reshape(bs * nH, Ch, h, w)                           # (bs·nH, Ch, h, w)
+            for v, (h, w) in zip(value.split([h * w for h, w in shapes], dim=1), shapes)]
+    # Queries are independent: chunks bound the (bs·nH, Ch, Q, P) samples to MSDA_CHUNK elements. Larger blocks
+    # are fresh pages from the OS on every call (glibc mmap above 32 MB): TSA at 100² ran ~15 % slower on CPU.
+    step = max(1, MSDA_CHUNK // (bs * nH * Ch * P))
+    outs = []
+    for q0 in range(0, Q, step):
+        grids = 2 * sampling_locations[:, q0:q0 + step] - 1                                      # (bs, Qc, nH, L, P, 2)
+        aw = attention_weights[:, q0:q0 + step]
+        out = None
+        for lvl, v in enumerate(maps):
+            g = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)                                # (bs·nH, Qc, P, 2)
+            s = F.grid_sample(v, g, mode='bilinear', padding_mode='zeros', align_corners=False)  # (bs·nH, Ch, Qc, P)
+            a = aw[:, :, :, lvl].transpose(1, 2).reshape(bs * nH, 1, -1, P)
+            o = (s * a).sum(-1)                                                                  # (bs·nH, Ch, Qc)
+            out = o if out is None else out + o
+        outs.append(out.view(bs, nH * Ch, -1).transpose(1, 2))                                   # (bs, Qc, nH·Ch)
+    return torch.cat(outs, 1) if len(outs) > 1 else outs[0].contiguous()
 
 
 #### Initialization (spec §17) ####
@@ -1171,8 +1185,8 @@ def main(argv):
             except (ValueError, SyntaxError):
                 overrides[key] = val
         else:
-            print(f'bevformer.py: unexpected argument {a!r}; usage: python bevformer.py [--preset NAME] [--key=value ...]',
-                  file=sys.stderr)
+            print(f'bevformer.py: unexpected argument {a!r}; usage: python bevformer.py [--preset NAME] '
+                  f'[--key=value ...]', file=sys.stderr)
             return 2
     try:
         cfg = get_config(preset, **overrides)
