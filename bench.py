@@ -212,9 +212,10 @@ def sca_rebatch_vs_dense():
     fb_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]).sum().backward())
     fb_dn = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)], rebatch=False).sum().backward())
     max_len = int(mask.any(-1).sum(-1).max())
-    print(f'  rebatched: max_len {max_len} of 2500 queries per camera; max |rebatched - dense| = {(a - b).abs().max():.2e}')
-    print(f'  forward:          rebatched {t_rb * 1e3:7.2f} ms, dense {t_dn * 1e3:7.2f} ms, ratio dense/rebatched {t_dn / t_rb:.2f}')
-    print(f'  forward+backward: rebatched {fb_rb * 1e3:7.2f} ms, dense {fb_dn * 1e3:7.2f} ms, ratio dense/rebatched {fb_dn / fb_rb:.2f}')
+    print(f'  rebatched: max_len {max_len} of 2500 queries per camera; '
+          f'max |rebatched - dense| = {(a - b).abs().max():.2e}')
+    for name, rb, dn in (('forward', t_rb, t_dn), ('forward+backward', fb_rb, fb_dn)):
+        print(f'  {name:17s} rebatched {rb * 1e3:7.2f} ms, dense {dn * 1e3:7.2f} ms, ratio dense/rebatched {dn / rb:.2f}')
 
 
 @bench

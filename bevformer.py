@@ -418,7 +418,8 @@ class BEVFormer(nn.Module):
             flat.append(f + self.cams_embeds[None, :, None, :] + self.level_embeds[None, None, lvl:lvl + 1, :])
         value = torch.cat(flat, 2).reshape(B * N, -1, C)                                        # (B·N, S, C)
 
-        ref_3d = reference_points_3d(H, W, cfg.num_z_anchors, B, device, dtype)                # (B, D, Q, 3)
+        ref_3d = reference_points_3d(H, W, cfg.num_z_anchors, B, device, dtype,
+                                     cfg.pc_range[5] - cfg.pc_range[2])                         # (B, D, Q, 3)
         ref_2d = reference_points_2d(H, W, B, device, dtype)                                   # (B, Q, 1, 2)
         ref_cam, bev_mask = point_sampling(ref_3d, cfg.pc_range, lidar2img.to(device), img_shape)
         return self.encoder(bev_query, bev_pos, prev, exists, ref_2d, shift, value, ref_cam.to(dtype), bev_mask,
@@ -667,13 +668,12 @@ def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range):
 #### Encoder (spec §8) ####
 
 
-def reference_points_3d(H, W, D, B, device, dtype):
+def reference_points_3d(H, W, D, B, device, dtype, Z=8.0):
     """Pillar anchors for SCA, normalized (x, y, z) in [0, 1]: (B, D, Q, 3) (BF get_reference_points '3d').
 
-    Cell-centred x, y; z = linspace(0.5, Z - 0.5, D) / Z with Z = 8 (the official formula), i.e.
-    [-4.5, -2.1667, 0.1667, 2.5] m for [-5, 3] and D = 4.
+    Cell-centred x, y; z = linspace(0.5, Z - 0.5, D) / Z with Z = z_max - z_min of pc_range (the official
+    formula), i.e. [-4.5, -2.1667, 0.1667, 2.5] m for [-5, 3] and D = 4.
     """
-    Z = 8
     zs = torch.linspace(0.5, Z - 0.5, D, dtype=dtype, device=device) / Z
     xs = (torch.arange(W, dtype=dtype, device=device) + 0.5) / W
     ys = (torch.arange(H, dtype=dtype, device=device) + 0.5) / H

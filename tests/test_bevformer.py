@@ -152,6 +152,8 @@ def test_reference_points_z_anchors_and_layout():
     assert ref3.shape == (2, 4, H * W, 3) and ref2.shape == (2, H * W, 1, 2)
     z = ref3[0, :, 0, 2] * 8 - 5
     assert torch.allclose(z, torch.tensor([-4.5, -2.5 + 1 / 3, 0.5 - 1 / 3, 2.5], dtype=torch.float64), atol=1e-12)
+    z6 = bf.reference_points_3d(2, 2, 4, 1, 'cpu', torch.float64, Z=6.0)[0, :, 0, 2] * 6 - 4   # z in [-4, 2]
+    assert torch.allclose(z6, torch.tensor([-3.5, -11 / 6, -1 / 6, 1.5], dtype=torch.float64), atol=1e-12)
     cell = 102.4 / 50
     for i, j in [(0, 0), (3, 41), (49, 7), (25, 24)]:
         q = i * W + j
@@ -187,7 +189,8 @@ def pillar_hits(azimuth_deg, dist, scale=0.2, img_shape=(192, 320)):
     x, y = p_lidar[:2]
     zs = torch.linspace(0.5, 7.5, 4, dtype=torch.float64) / 8
     ref = torch.stack([torch.full((4,), (x + 51.2) / 102.4, dtype=torch.float64),
-                       torch.full((4,), (y + 51.2) / 102.4, dtype=torch.float64), zs], -1)[None, :, None]  # (1, 4, 1, 3)
+                       torch.full((4,), (y + 51.2) / 102.4, dtype=torch.float64), zs], -1)
+    ref = ref[None, :, None]                                                                   # (1, 4, 1, 3)
     _, mask = bf.point_sampling(ref, PC, torch.tensor(rig_lidar2img(scale))[None], img_shape)
     return {n for n in range(6) if bool(mask[n, 0, 0].any())}
 
@@ -381,7 +384,8 @@ def test_batch2_equals_two_batch1_runs(small_model):
     m, cfg = small_model, small_model.cfg
     img, l2i, cb, prev = batch_inputs(cfg)
     # SCA hit sets differ between the samples (one camera yawed)
-    _, mask = bf.point_sampling(bf.reference_points_3d(20, 20, 4, 2, 'cpu', torch.float64), PC, l2i, cfg.img_size)
+    ref3 = bf.reference_points_3d(20, 20, 4, 2, 'cpu', torch.float64)
+    _, mask = bf.point_sampling(ref3, PC, l2i, cfg.img_size)
     assert not torch.equal(mask[1, 0], mask[1, 1])
     with torch.no_grad():
         both = m(img, l2i, cb, prev, torch.tensor([True, False]))
@@ -455,7 +459,8 @@ def block_mask(Nq, valid):
     T = Nq + G
     allowed = torch.zeros(B, T, T, dtype=torch.bool)
     allowed[:, :Nq, :Nq] = True
-    allowed[:, Nq:, Nq:] = (valid[:, :, None] & valid[:, None, :]) | (torch.eye(G, dtype=torch.bool) & ~valid[:, :, None])
+    pad_self = torch.eye(G, dtype=torch.bool) & ~valid[:, :, None]        # a padded row attends only itself
+    allowed[:, Nq:, Nq:] = (valid[:, :, None] & valid[:, None, :]) | pad_self
     return ~allowed
 
 
@@ -466,7 +471,8 @@ def test_decoder_extra_queries_are_leak_free(dtype, exact):
     C, Nq, B, G = 32, 30, 2, 3
     g = torch.Generator().manual_seed(7)
     bev = torch.randn(B, 400, C, generator=g).to(dtype)
-    extra = dict(query=torch.randn(B, G, C, generator=g).to(dtype), query_pos=torch.randn(B, G, C, generator=g).to(dtype),
+    extra = dict(query=torch.randn(B, G, C, generator=g).to(dtype),
+                 query_pos=torch.randn(B, G, C, generator=g).to(dtype),
                  reference_points=torch.rand(B, G, 3, generator=g).to(dtype))
     valid = torch.tensor([[True, True, False], [False, False, False]])
     with torch.no_grad():
@@ -516,7 +522,8 @@ def test_extra_queries_receive_gradients():
 def test_box_code_round_trip_and_head_centres(small_model):
     g = torch.Generator().manual_seed(9)
     boxes = torch.cat([torch.rand(50, 3, generator=g) * 80 - 40, torch.rand(50, 3, generator=g) * 5 + 0.3,
-                       torch.rand(50, 1, generator=g) * 2 * math.pi - math.pi, torch.randn(50, 2, generator=g)], 1).double()
+                       torch.rand(50, 1, generator=g) * 2 * math.pi - math.pi, torch.randn(50, 2, generator=g)], 1)
+    boxes = boxes.double()
     back = bf.decode_boxes(bf.encode_boxes(boxes))
     assert torch.allclose(back, boxes, atol=1e-9)
     # head: centres inside pc_range (sigmoid), the other dims raw
