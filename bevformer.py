@@ -200,7 +200,8 @@ class ResNet(nn.Module):
     frozen_stages: stem + layer1..layer{k} get requires_grad=False and stay in eval mode (mmdet _freeze_stages).
     frozen_bn: all BN affine parameters frozen and BN kept in eval mode (norm_cfg requires_grad=False,
     norm_eval=True). Names match torchvision's, so its weights load with strict=False (fc keys unused).
-    Nothing is downloaded: the weights start from torchvision's random init.
+    Nothing is downloaded: the weights start from torchvision's random init. No DCN: the official base uses
+    DCNv2 in stages 3-4 (and caffe style); here every 3×3 conv is a plain Conv2d.
     """
     out_strides = (4, 8, 16, 32)
 
@@ -978,10 +979,11 @@ class Decoder(nn.Module):
             query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask)   # (B, T, C)
             t = reg_branches[lid](query)                                                         # (B, T, 10)
             new = torch.cat([t[..., 0:2], t[..., 4:5]], -1) + inverse_sigmoid(ref)               # (B, T, 3) logits
-            xyz = new.sigmoid() * size + lo                                                      # metres
+            new = new.sigmoid()
+            xyz = new * size + lo                                                                # metres
             code_all.append(torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1))
             cls_all.append(cls_branches[lid](query))
-            ref = new.sigmoid().detach()
+            ref = new.detach()
         return dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all))
 
 
