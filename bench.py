@@ -186,8 +186,8 @@ def sca_tsa_scaling():
             t_sca.append(median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)])))
         qs.append(Q)
         hits = mask.any(-1).sum().item()
-        print(f'  Q = {side}² = {Q:6d}: TSA {t_tsa[-1] * 1e3:8.2f} ms   SCA {t_sca[-1] * 1e3:8.2f} ms '
-              f'(camera hits {hits} = {hits / Q:.2f} per query)')
+        print(f'  Q = {side}² = {Q:6d}: TSA {t_tsa[-1] * 1e3:8.2f} ms ({t_tsa[-1] / Q * 1e6:5.2f} µs/query)   '
+              f'SCA {t_sca[-1] * 1e3:8.2f} ms ({t_sca[-1] / Q * 1e6:5.2f} µs/query; camera hits {hits / Q:.2f} per query)')
     for name, ts in (('TSA', t_tsa), ('SCA', t_sca)):
         print(f'  {name} fitted exponent (time ∝ Q^k): k = {np.polyfit(np.log(qs), np.log(ts), 1)[0]:.2f}')
 

@@ -807,7 +807,7 @@ class TemporalSelfAttention(nn.Module):
         value = cur if prev is None else torch.where(exists[:, None, None, None], prev, cur)    # (B, 2, Q, C)
         identity = query
         q = torch.cat([value[:, 0], query + query_pos], -1)   # (B, Q, 2C); decision (c): not BF's value[:B]
-        v = self.value_proj(value.reshape(2 * B, Q, C)).view(2 * B, Q, nH, C // nH)              # (2B, Q, nH, Ch)
+        v = project_value(self.value_proj, value.reshape(2 * B, Q, C), nH)                      # (2B, Q, nH, Ch)
         off = self.sampling_offsets(q).view(B, Q, nH, 2, L, P, 2)
         off = off.permute(0, 3, 1, 2, 4, 5, 6).reshape(2 * B, Q, nH, L, P, 2)                    # (2B, Q, nH, L, P, 2)
         aw = self.attention_weights(q).view(B, Q, nH, 2, L * P).softmax(-1)
@@ -884,7 +884,7 @@ class MSDeformableAttention3D(nn.Module):
         """query (M, Lq, C); value (M, S, C); ref (M, Lq, D, 2) normalized (u, v) -> (M, Lq, C)."""
         M, Lq, C = query.shape
         nH, L, P, D = self.nH, self.L, self.P, self.D
-        v = self.value_proj(value).view(M, value.shape[1], nH, C // nH)                        # (M, S, nH, Ch)
+        v = project_value(self.value_proj, value, nH)                                            # (M, S, nH, Ch)
         off = self.sampling_offsets(query).view(M, Lq, nH, L, P, 2)
         aw = self.attention_weights(query).view(M, Lq, nH, L * P).softmax(-1).view(M, Lq, nH, L, P)
         norm = off.new_tensor([[w, h] for h, w in spatial_shapes])                              # (L, 2) = (w, h)
@@ -921,7 +921,7 @@ class CustomMSDeformableAttention(nn.Module):
         B, T, C = query.shape
         nH, L, P = self.nH, self.L, self.P
         q = query + query_pos
-        v = self.value_proj(value).view(B, value.shape[1], nH, C // nH)                        # (B, Q, nH, Ch)
+        v = project_value(self.value_proj, value, nH)                                            # (B, Q, nH, Ch)
         off = self.sampling_offsets(q).view(B, T, nH, L, P, 2)
         aw = self.attention_weights(q).view(B, T, nH, L * P).softmax(-1).view(B, T, nH, L, P)
         norm = off.new_tensor([[w, h] for h, w in spatial_shapes])
@@ -1076,6 +1076,17 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
             out = o if out is None else out + o
         outs.append(out.view(bs, nH * Ch, -1).transpose(1, 2))                                   # (bs, Qc, nH·Ch)
     return torch.cat(outs, 1) if len(outs) > 1 else outs[0].contiguous()
+
+
+def project_value(linear, value, num_heads):
+    """linear(value) for ms_deform_attn: (bs, S, C) -> (bs, S, nH, Ch), stored channel-planar (bs, C, S).
+
+    Same values as linear(value).view(bs, S, nH, Ch), but ms_deform_attn's per-level (bs·nH, Ch, h, w) maps
+    are then views instead of a transposing copy (TSA at 100² on CPU: 220 -> 148 ms for the sampling).
+    """
+    bs, S, C = value.shape
+    v = torch.baddbmm(linear.bias[None, :, None], linear.weight[None].expand(bs, C, C), value.transpose(1, 2))
+    return v.view(bs, num_heads, C // num_heads, S).permute(0, 3, 1, 2)                      # (bs, S, nH, Ch)
 
 
 #### Initialization (spec §17) ####
