@@ -187,7 +187,8 @@ def sca_tsa_scaling():
         qs.append(Q)
         hits = mask.any(-1).sum().item()
         print(f'  Q = {side}² = {Q:6d}: TSA {t_tsa[-1] * 1e3:8.2f} ms ({t_tsa[-1] / Q * 1e6:5.2f} µs/query)   '
-              f'SCA {t_sca[-1] * 1e3:8.2f} ms ({t_sca[-1] / Q * 1e6:5.2f} µs/query; camera hits {hits / Q:.2f} per query)')
+              f'SCA {t_sca[-1] * 1e3:8.2f} ms ({t_sca[-1] / Q * 1e6:5.2f} µs/query; '
+              f'camera hits {hits / Q:.2f} per query)')
     for name, ts in (('TSA', t_tsa), ('SCA', t_sca)):
         print(f'  {name} fitted exponent (time ∝ Q^k): k = {np.polyfit(np.log(qs), np.log(ts), 1)[0]:.2f}')
 
@@ -215,7 +216,8 @@ def sca_rebatch_vs_dense():
     print(f'  rebatched: max_len {max_len} of 2500 queries per camera; '
           f'max |rebatched - dense| = {(a - b).abs().max():.2e}')
     for name, rb, dn in (('forward', t_rb, t_dn), ('forward+backward', fb_rb, fb_dn)):
-        print(f'  {name:17s} rebatched {rb * 1e3:7.2f} ms, dense {dn * 1e3:7.2f} ms, ratio dense/rebatched {dn / rb:.2f}')
+        print(f'  {name:17s} rebatched {rb * 1e3:7.2f} ms, dense {dn * 1e3:7.2f} ms, '
+              f'ratio dense/rebatched {dn / rb:.2f}')
 
 
 @bench
