@@ -182,8 +182,9 @@ def sca_tsa_scaling():
         q, pos, prev = torch.randn(1, Q, C), torch.randn(1, Q, C), torch.randn(1, 2, Q, C)
         exists = torch.tensor([True])
         with torch.no_grad():
-            t_tsa.append(median_time(lambda: tsa(q, pos, prev, exists, hyb, [(side, side)])))
-            t_sca.append(median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)])))
+            # 15 repeats: the small sizes (~10 ms) decide the fitted exponent, and 5 left it noisy (±0.15)
+            t_tsa.append(median_time(lambda: tsa(q, pos, prev, exists, hyb, [(side, side)]), repeats=15, warmup=2))
+            t_sca.append(median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]), repeats=15, warmup=2))
         qs.append(Q)
         hits = mask.any(-1).sum().item()
         print(f'  Q = {side}² = {Q:6d}: TSA {t_tsa[-1] * 1e3:8.2f} ms ({t_tsa[-1] / Q * 1e6:5.2f} µs/query)   '

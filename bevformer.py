@@ -1032,7 +1032,7 @@ def nms_free_decode(cls_logits, box_code, max_num, post_center_range, score_thre
 
 #### Multi-scale deformable attention (spec §16) ####
 
-MSDA_CHUNK = 1 << 22  # sampled values per chunk of queries (16 MB in float32)
+MSDA_CHUNK_BYTES = 24 << 20  # bytes of sampled values per chunk of queries (below glibc's 32 MiB mmap limit)
 
 
 
@@ -1060,9 +1060,10 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
     _check_tensor('attention_weights', attention_weights, 5, (bs, Q, nH, L, P))
     maps = [v.flatten(2).transpose(1, 2).reshape(bs * nH, Ch, h, w)                           # (bs·nH, Ch, h, w)
             for v, (h, w) in zip(value.split([h * w for h, w in shapes], dim=1), shapes)]
-    # Queries are independent: chunks bound the (bs·nH, Ch, Q, P) samples to MSDA_CHUNK elements. Larger blocks
-    # are fresh pages from the OS on every call (glibc mmap above 32 MB): TSA at 100² ran ~15 % slower on CPU.
-    step = max(1, MSDA_CHUNK // (bs * nH * Ch * P))
+    # Queries are independent: chunks bound the (bs·nH, Ch, Q, P) samples to MSDA_CHUNK_BYTES. Larger blocks are
+    # fresh pages from the OS on every call (glibc mmap above 32 MiB): unchunked, TSA at 100² ran 3x slower on
+    # 2 CPU threads (333 vs 115 ms).
+    step = max(1, MSDA_CHUNK_BYTES // (bs * nH * Ch * P * value.element_size()))
     outs = []
     for q0 in range(0, Q, step):
         grids = 2 * sampling_locations[:, q0:q0 + step] - 1                                      # (bs, Qc, nH, L, P, 2)
