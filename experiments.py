@@ -1,0 +1,1125 @@
+"""The paper's tables on synthetic scenes: `python experiments.py` trains, evaluates and writes EXPERIMENTS.md.
+
+What CLIP-BEVFormer buys, measured the way the paper measures it, on the synthetic nuScenes-shaped scenes of
+scenes.py (not on nuScenes: the numbers are not comparable to the paper's, only the comparisons are).
+
+Protocol
+  1. Training. For every seed s, three runs of `train.py --preset P --seed s` that differ only in the GT flow:
+       baseline  `--baseline`   plain BEVFormer (gt_bev_weight = gt_qi_weight = 0)
+       clip      (default)      CLIP-BEVFormer, MLP GT encoder, GT-BEV + GT-QI, Eq. (6)
+       gtbev     `--no-gt-qi`   GT-BEV only (paper Table 5, "BEV" guidance)
+     Same data (the scenes depend on data_seed only), same steps, same hyperparameters, and the seed gives
+     the same BEVFormer initialization, data order and dropout stream to all three (train.py). No variant
+     is tuned: every `--key=value` given here goes to every run unchanged.
+  2. Robustness (Table 3). `train.py --eval-only --mask-camera random` on the baseline and clip checkpoint
+     of every seed: one camera per val sample, drawn from (seed, sample index), is blanked at inference.
+  3. Efficiency. In this process, one baseline and one CLIP training model built from the same config and
+     seed: parameter counts; inference ms per sample (model.eval() forward with the previous BEV + get_bboxes
+     on rendered val frames) and training ms per step (history + forward + loss + backward + clipping +
+     AdamW step on the rendered step-0 training batch of train.py), each the median over repeats that
+     alternate the two models; peak memory = resource.getrusage maxrss of one subprocess per variant that
+     builds the same model and batch and runs 3 training steps (no tracemalloc).
+  4. The report (EXPERIMENTS.md): the setup, Tables 1, 2, 3, 5 and the efficiency table, each with the command
+     that reproduces it, and an Analysis section of computed facts (differences, paired per seed, against the
+     seed spread). Text between `<!-- analysis:begin -->` and `<!-- analysis:end -->` is written by hand and
+     kept when the file is regenerated.
+
+Resumable: a run with summary.json is skipped, a run with checkpoint.pt but no summary.json is resumed with
+`--resume`, any other run starts fresh; a masked evaluation with its metrics file is skipped; efficiency.json
+is kept unless `--only efficiency` asks for a new measurement. Rerun the same command after an interruption.
+OUT/plan.json records the resolved config of the set; another preset or other overrides with the same --out
+are refused, so tables never mix runs of different configs.
+
+    python experiments.py                                  # the tiny set: 9 trainings, 6 masked evaluations
+    python experiments.py --jobs 2                         # two trainings at a time, 1 thread each
+    python experiments.py --only efficiency                # re-measure the efficiency table only
+    python experiments.py --preset smoke --seeds 0 1       # seconds per run: the pipeline end to end
+    python experiments.py --dry-run                        # what would run, nothing written
+
+Shape legend: B samples per step, T queue frames, N cameras, (H, W) padded image size (as in train.py).
+"""
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict
+
+import numpy as np
+import torch
+
+import nuscenes_metrics as nm
+import scenes
+import train
+
+ROOT = os.path.dirname(os.path.abspath(__file__))
+TRAIN_PY = os.path.join(ROOT, 'train.py')
+
+#### The set: variants, runs and what each run directory needs ####
+
+# variant -> (train.py flags, table label, GT encoder, GT guidance) (paper Tables 1 and 5)
+VARIANTS = {
+    'baseline': (['--baseline'], 'BEVFormer (baseline)', '-', '-'),
+    'clip': ([], 'CLIP-BEVFormer', 'MLP', 'BEV & Dec'),
+    'gtbev': (['--no-gt-qi'], 'CLIP-BEVFormer, GT-BEV only', 'MLP', 'BEV'),
+}
+MASK_VARIANTS = ('baseline', 'clip')       # Table 3
+STAGES = ('train', 'mask', 'efficiency')
+MASK_TAG = train.mask_tag('random')        # '_maskrandom'
+# Keys that the set itself sets per run: a pass-through override of them would break the comparison.
+RESERVED_KEYS = {'seed': '--seeds', 'gt_bev_weight': 'the variant', 'gt_qi_weight': 'the variant',
+                 'threads': '--threads'}
+# TrainConfig fields that do not change results (left out of the plan.json fingerprint).
+NOT_FINGERPRINTED = ('seed', 'threads', 'cache_mb', 'log_every', 'ckpt_every')
+ANALYSIS_BEGIN, ANALYSIS_END = '<!-- analysis:begin -->', '<!-- analysis:end -->'
+NO_INTERPRETATION = '\n_(No interpretation written yet: write it here by hand; it is kept on regeneration.)_\n'
+
+
+def run_name(variant, seed):
+    return f'{variant}-s{seed}'
+
+
+def train_action(run_dir):
+    """'skip' (summary.json exists), 'resume' (checkpoint.pt but no summary.json) or 'start' (neither)."""
+    if os.path.isfile(os.path.join(run_dir, 'summary.json')):
+        return 'skip'
+    if os.path.isfile(os.path.join(run_dir, 'checkpoint.pt')):
+        return 'resume'
+    return 'start'
+
+
+def mask_action(run_dir):
+    """'wait' (the training is not complete), 'skip' (masked metrics at least as new as its summary.json) or
+    'run' (none, or older ones: they belong to an earlier training of this directory)."""
+    summary, masked = os.path.join(run_dir, 'summary.json'), os.path.join(run_dir, f'metrics_val{MASK_TAG}.json')
+    if not os.path.isfile(summary):
+        return 'wait'
+    if os.path.isfile(masked) and os.path.getmtime(masked) >= os.path.getmtime(summary):
+        return 'skip'
+    return 'run'
+
+
+def shown_path(path):
+    """A path relative to this directory (train.py's cwd) when it lies inside it, so commands read short."""
+    rel = os.path.relpath(path, ROOT)
+    return path if rel.startswith('..') else rel
+
+
+def train_argv(preset, variant, seed, run_dir, threads, overrides, resume):
+    """The train.py command of one training run (threads = 0: train.py's default, cores / processes)."""
+    argv = [sys.executable, TRAIN_PY, '--preset', preset, *VARIANTS[variant][0], '--seed', str(seed),
+            '--out', shown_path(run_dir), *overrides]
+    if threads:
+        argv.append(f'--threads={threads}')
+    return argv + (['--resume'] if resume else [])
+
+
+def mask_argv(run_dir, threads):
+    """The masked-camera evaluation of a finished run: the checkpoint's own config, val split and seed."""
+    argv = [sys.executable, TRAIN_PY, '--eval-only', '--ckpt', shown_path(os.path.join(run_dir, 'checkpoint.pt')),
+            '--mask-camera', 'random']
+    return argv + ([f'--threads={threads}'] if threads else [])
+
+
+#### Statistics ####
+
+
+def mean_std(values):
+    """-> (mean, sample standard deviation (ddof 1) or None when n < 2, n). Empty -> (None, None, 0)."""
+    v = [float(x) for x in values]
+    if not v:
+        return None, None, 0
+    mean = sum(v) / len(v)
+    std = math.sqrt(sum((x - mean) ** 2 for x in v) / (len(v) - 1)) if len(v) > 1 else None
+    return mean, std, len(v)
+
+
+def fmt_mean_std(values, digits=3, signed=False):
+    """'0.123 ± 0.004' (sample std), '0.123' for one value, '–' for none."""
+    mean, std, n = mean_std(values)
+    if n == 0:
+        return '–'
+    spec = f'{"+" if signed else ""}.{digits}f'
+    return format(mean, spec) + ('' if std is None else f' ± {std:.{digits}f}')
+
+
+def paired_difference(a, b, higher_is_better=True):
+    """Differences a − b over the seeds both dicts {seed: value} hold.
+
+    -> dict(mean, std (sample, None if n < 2), n, better (seeds where a is better than b), p (two-sided
+    paired t-test, None if n < 2 or all differences are equal), seeds).
+    """
+    seeds = sorted(set(a) & set(b))
+    d = [float(a[s]) - float(b[s]) for s in seeds]
+    mean, std, n = mean_std(d)
+    better = sum(1 for x in d if (x > 0 if higher_is_better else x < 0))
+    p = None
+    if n >= 2 and std is not None and std > 0:
+        from scipy import stats
+        t = mean / (std / math.sqrt(n))
+        p = float(2 * stats.t.sf(abs(t), n - 1))
+    elif n >= 2 and std == 0 and mean != 0:
+        p = 0.0  # identical non-zero differences in every seed
+    return {'mean': mean, 'std': std, 'n': n, 'better': better, 'p': p, 'seeds': seeds}
+
+
+def spread_verdict(d):
+    """The plain-fact wording of a paired difference: within / beyond the seed spread (|mean| vs its std)."""
+    if d['n'] == 0:
+        return 'no paired seeds'
+    if d['n'] == 1:
+        return 'one seed: no spread to compare with'
+    if d['std'] == 0:
+        return 'the same difference in every seed' if d['mean'] != 0 else 'no difference in any seed'
+    return 'beyond the seed spread' if abs(d['mean']) > d['std'] else 'within the seed spread'
+
+
+def fmt_difference(d, digits=3):
+    """'+0.012 ± 0.020 (n=3, paired)'."""
+    if d['n'] == 0:
+        return '–'
+    s = f'{d["mean"]:+.{digits}f}'
+    if d['std'] is not None:
+        s += f' ± {d["std"]:.{digits}f}'
+    return s + f' (n={d["n"]}, paired)'
+
+
+def long_tail_map(metrics):
+    """Mean AP (over the 4 distance thresholds, then the classes) of the long-tail classes (paper Table 3)."""
+    return float(np.mean([metrics['mean_dist_aps'][c] for c in nm.LONG_TAIL]))
+
+
+def metric(metrics, key):
+    """A table value of a metrics_summary dict: 'NDS', 'mAP', 'mATE' ... 'mAAE', 'LT mAP' or a class AP."""
+    if key == 'NDS':
+        return metrics['nd_score']
+    if key == 'mAP':
+        return metrics['mean_ap']
+    if key == 'LT mAP':
+        return long_tail_map(metrics)
+    for m, short in nm.TP_SHORT.items():
+        if key == short:
+            return metrics['tp_errors'][m]
+    return metrics['mean_dist_aps'][key]
+
+
+TABLE1_KEYS = ('NDS', 'mAP') + tuple(nm.TP_SHORT[m] for m in nm.TP_METRICS)
+HIGHER_IS_BETTER = {'NDS': True, 'mAP': True, 'LT mAP': True, **{nm.TP_SHORT[m]: False for m in nm.TP_METRICS}}
+
+
+def class_order(instances):
+    """Classes for Table 2: the long-tail classes first, then the others, each group by ascending instance
+    count (the paper's order on nuScenes), ties in CLASS_NAMES order."""
+    def by_count(names):
+        return sorted(names, key=lambda c: (instances.get(c, 0), nm.CLASS_NAMES.index(c)))
+    return by_count(nm.LONG_TAIL) + by_count([c for c in nm.CLASS_NAMES if c not in nm.LONG_TAIL])
+
+
+#### The val split: instance and box counts (Table 2) ####
+
+
+def val_counts(ds):
+    """Per class of the val split: instances = unique (scene, instance id) seen (num_pts > 0) in some frame;
+    boxes = GT boxes with num_pts > 0; evaluated = those also closer to the ego than the class range, the
+    boxes the evaluator scores (nuscenes_metrics._keep on gt_json: the same float operations).
+
+    ds: anything with len(ds) and ds.frame_data(i) -> dict(gt_labels, gt_instance_ids, num_pts, scene_idx,
+    gt_boxes (G, 9) lidar frame, lidar2ego, ego2global), as scenes.SyntheticScenes.
+    """
+    seen = {c: set() for c in nm.CLASS_NAMES}
+    boxes = dict.fromkeys(nm.CLASS_NAMES, 0)
+    evaluated = dict.fromkeys(nm.CLASS_NAMES, 0)
+    max_dist = np.array([nm.CLASS_RANGE[c] for c in nm.CLASS_NAMES])
+    for i in range(len(ds)):
+        d = ds.frame_data(i)
+        labels = np.asarray(d['gt_labels'], np.int64)
+        if len(labels) == 0:
+            continue
+        ids, num_pts = np.asarray(d['gt_instance_ids']), np.asarray(d['num_pts'])
+        # the GT JSON's global centres (gt_entry -> boxes_to_global) and the evaluator's ego distance
+        t = nm.boxes_to_global(d['gt_boxes'], d['lidar2ego'], d['ego2global'])['translation']
+        ego = np.asarray(d['ego2global'], np.float64)[:3, 3]
+        dx, dy = t[:, 0] - ego[0], t[:, 1] - ego[1]
+        inside = np.sqrt(dx * dx + dy * dy) < max_dist[labels]
+        for k, lab in enumerate(labels.tolist()):
+            if num_pts[k] > 0:
+                c = nm.CLASS_NAMES[lab]
+                seen[c].add((int(d['scene_idx']), int(ids[k])))
+                boxes[c] += 1
+                evaluated[c] += bool(inside[k])
+    return {c: {'instances': len(seen[c]), 'boxes': boxes[c], 'evaluated': evaluated[c]} for c in nm.CLASS_NAMES}
+
+
+#### Collecting the results of a set ####
+
+
+def read_json(path):
+    """The JSON file, or None when it does not exist (a run not done yet). NaN literals are accepted."""
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def read_losses(path):
+    """losses.jsonl -> list of dicts (an unfinished last line is ignored)."""
+    out = []
+    if os.path.isfile(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:
+                    pass
+    return out
+
+
+def collect(out_dir, seeds):
+    """{(variant, seed): dict(summary, metrics, mask (masked metrics or None), losses)} for the runs that
+    have a summary.json; runs without one are left out."""
+    runs = {}
+    for seed in seeds:
+        for variant in VARIANTS:
+            d = os.path.join(out_dir, run_name(variant, seed))
+            summary = read_json(os.path.join(d, 'summary.json'))
+            if summary is None:
+                continue
+            runs[(variant, seed)] = {
+                'summary': summary, 'metrics': read_json(os.path.join(d, 'metrics_val.json')),
+                'mask': read_json(os.path.join(d, f'metrics_val{MASK_TAG}.json')) if mask_action(d) == 'skip' else None,
+                'losses': read_losses(os.path.join(d, 'losses.jsonl'))}
+    return runs
+
+
+def by_seed(runs, variant, key, which='metrics'):
+    """{seed: value} of one variant's metric over the runs that have it."""
+    return {s: metric(r[which], key) for (v, s), r in sorted(runs.items())
+            if v == variant and r.get(which) is not None}
+
+
+def loss_groups(entry):
+    """One losses.jsonl entry -> (L_base, L_GT-BEV, L_GT-QI), unweighted sums over decoder layers (None if off)."""
+    base = sum(v for k, v in entry.items() if k not in ('step', 'loss', 'loss_gt_bev') and not k.startswith('gt_qi.'))
+    qi = [v for k, v in entry.items() if k.startswith('gt_qi.')]
+    return base, entry.get('loss_gt_bev'), (sum(qi) if qi else None)
+
+
+def final_losses(losses):
+    """Means of (L_base, L_GT-BEV, L_GT-QI) over the logged steps of the last quarter of training."""
+    if not losses:
+        return None
+    last = max(e['step'] for e in losses)
+    tail = [loss_groups(e) for e in losses if e['step'] > 0.75 * last] or [loss_groups(losses[-1])]
+    return tuple(None if col[0] is None else float(np.mean(col)) for col in zip(*tail))
+
+
+#### The report (EXPERIMENTS.md) ####
+
+
+def extract_analysis(text):
+    """The hand-written text between the analysis markers of an existing report, or None if it has none.
+    Raises ValueError if the markers are not exactly one begin followed by one end (nothing is overwritten)."""
+    nb, ne = text.count(ANALYSIS_BEGIN), text.count(ANALYSIS_END)
+    if nb == 0 and ne == 0:
+        return None
+    if nb != 1 or ne != 1 or text.index(ANALYSIS_BEGIN) > text.index(ANALYSIS_END):
+        raise ValueError(f'the report has {nb} {ANALYSIS_BEGIN} and {ne} {ANALYSIS_END} markers (need one pair, '
+                         f'begin first); fix them by hand so the hand-written analysis is not lost')
+    return text[text.index(ANALYSIS_BEGIN) + len(ANALYSIS_BEGIN):text.index(ANALYSIS_END)]
+
+
+def md_table(header, rows):
+    lines = ['| ' + ' | '.join(header) + ' |', '|' + '|'.join('---' for _ in header) + '|']
+    return '\n'.join(lines + ['| ' + ' | '.join(str(c) for c in r) + ' |' for r in rows])
+
+
+def command_block(cmd):
+    return f'```\n{cmd}\n```'
+
+
+def fmt_p(p):
+    if p is None:
+        return 'p n/a'
+    return f'paired t-test p = {p:.3f}' + (' (< 0.05)' if p < 0.05 else '')
+
+
+def fact(label, d, higher_is_better=True, digits=3):
+    """One line of the analysis: the difference, its spread verdict, the seed wins and the t-test."""
+    if d['n'] == 0:
+        return f'- {label}: no paired seeds yet.'
+    wins = f'better in {d["better"]}/{d["n"]} seeds' + ('' if higher_is_better else ' (lower is better)')
+    return f'- {label} = {fmt_difference(d, digits)}: {spread_verdict(d)}; {wins}; {fmt_p(d["p"])}.'
+
+
+def render_report(ctx, analysis=None):
+    """The whole EXPERIMENTS.md from the collected set (pure: ctx holds everything, see `report_context`).
+
+    ctx keys: runs ({(variant, seed): dict(summary, metrics, mask, losses)}), seeds, setup (dict of strings),
+    commands (dict: all, table1, table2, table3, table5, efficiency), counts (val_counts), efficiency
+    (dict or None), missing (list of run / evaluation names not done). analysis: the hand-written text kept
+    between the markers (None: the default line).
+    """
+    runs, setup, cmds = ctx['runs'], ctx['setup'], ctx['commands']
+    counts, eff = ctx['counts'], ctx['efficiency']
+    lab = {v: VARIANTS[v][1] for v in VARIANTS}
+    out = ['# Experiments: CLIP-BEVFormer vs BEVFormer on synthetic scenes', '',
+           'The paper\'s Tables 1, 2, 3, 5 and its efficiency table, reproduced on the synthetic nuScenes-shaped '
+           'scenes of `scenes.py` (not nuScenes: compare the variants with each other, not with the paper\'s '
+           'numbers). Generated by `experiments.py` (protocol in its docstring); every value below is read from '
+           'the run directories. Metrics are the devkit\'s (nuscenes_metrics.py), as fractions; ± is the sample '
+           'standard deviation over seeds; "n" is the number of seeds.', '',
+           'The whole set, resumable (rerun the same command after an interruption):', '',
+           command_block(cmds['all']), '']
+
+    # ---- setup ----
+    out += ['## Setup', '']
+    out += [f'- {k}: {v}' for k, v in setup.items()]
+    if ctx['missing']:
+        out += [f'- Not done yet (left out of the tables): {", ".join(ctx["missing"])}']
+    out.append('')
+
+    # ---- Table 1 ----
+    out += ['## Table 1: BEVFormer vs CLIP-BEVFormer (MLP GT encoder)', '', command_block(cmds['table1']), '']
+    head = ['Method', 'GT Enc', 'n'] + [f'{k} {"↑" if HIGHER_IS_BETTER[k] else "↓"}' for k in TABLE1_KEYS]
+    rows = []
+    for v in ('baseline', 'clip'):
+        vals = [by_seed(runs, v, k) for k in TABLE1_KEYS]
+        rows.append([lab[v], VARIANTS[v][2], len(vals[0])] + [fmt_mean_std(x.values()) for x in vals])
+    out += [md_table(head, rows), '', 'Per seed:', '']
+    rows = []
+    for (v, s), r in sorted(runs.items(), key=lambda kv: (kv[0][1], list(VARIANTS).index(kv[0][0]))):
+        if v not in ('baseline', 'clip') or r['metrics'] is None:
+            continue
+        sm = r['summary']
+        rows.append([s, lab[v]] + [f'{metric(r["metrics"], k):.3f}' for k in TABLE1_KEYS]
+                    + [sm.get('steps', '–'), f'{sm["wall_seconds"]:.0f}' if sm.get('wall_seconds') else '–'])
+    out += [md_table(['Seed', 'Method'] + list(TABLE1_KEYS) + ['Steps', 'Wall s'], rows), '']
+
+    # ---- Table 2 ----
+    out += ['## Table 2: per-class AP, long-tail classes first', '', command_block(cmds['table2']), '',
+            'Counts of the synthetic val split: instances = distinct objects seen (num_pts > 0) in some frame; '
+            'boxes = GT boxes with num_pts > 0; evaluated = those within the class range, the boxes the AP '
+            'is computed on. AP = mean over the 0.5/1/2/4 m thresholds, mean ± std over seeds. '
+            '* = long-tail class (the paper\'s rare classes).', '']
+    total = sum(c['instances'] for c in counts.values()) or 1
+    rows = []
+    for c in class_order({k: v['instances'] for k, v in counts.items()}):
+        a, b = by_seed(runs, 'clip', c), by_seed(runs, 'baseline', c)
+        d = paired_difference(a, b)
+        rows.append([c + (' *' if c in nm.LONG_TAIL else ''), counts[c]['instances'],
+                     f'{100 * counts[c]["instances"] / total:.1f} %', counts[c]['boxes'], counts[c]['evaluated'],
+                     fmt_mean_std(b.values()), fmt_mean_std(a.values()), fmt_difference(d)])
+    a, b = by_seed(runs, 'clip', 'LT mAP'), by_seed(runs, 'baseline', 'LT mAP')
+    rows.append(['long-tail mAP', '', '', '', '', fmt_mean_std(b.values()), fmt_mean_std(a.values()),
+                 fmt_difference(paired_difference(a, b))])
+    out += [md_table(['Class', 'Instances', 'Share', 'Boxes', 'Evaluated', f'{lab["baseline"]} AP',
+                      f'{lab["clip"]} AP', 'Δ (CLIP − baseline)'], rows), '']
+
+    # ---- Table 3 ----
+    keys3 = TABLE1_KEYS + ('LT mAP',)
+    out += ['## Table 3: robustness, one random camera masked at inference', '', command_block(cmds['table3']),
+            '', 'Each val sample has one camera, drawn from (seed, sample index), blanked (zero after '
+            'normalization) at inference; the same draws for both methods. Drop = masked − all cameras, paired '
+            'per seed.', '']
+    rows = []
+    for v in MASK_VARIANTS:
+        full = [by_seed(runs, v, k) for k in keys3]
+        masked = [by_seed(runs, v, k, 'mask') for k in keys3]
+        rows.append([lab[v], 'all 6', len(full[0])] + [fmt_mean_std(x.values()) for x in full])
+        rows.append([lab[v], 'one masked', len(masked[0])] + [fmt_mean_std(x.values()) for x in masked])
+        drops = [paired_difference(m, f) for m, f in zip(masked, full)]
+        rows.append([lab[v], 'drop', drops[0]['n']] + [fmt_mean_std(
+            [float(m[s]) - float(f[s]) for s in d['seeds']], signed=True) for m, f, d in zip(masked, full, drops)])
+    out += [md_table(['Method', 'Cameras', 'n'] + [f'{k} {"↑" if HIGHER_IS_BETTER[k] else "↓"}' for k in keys3],
+                     rows), '']
+
+    # ---- Table 5 ----
+    out += ['## Table 5: ablation, GT-BEV only vs GT-BEV + GT-QI', '', command_block(cmds['table5']), '']
+    rows = [[VARIANTS[v][2], VARIANTS[v][3], len(by_seed(runs, v, 'NDS'))]
+            + [fmt_mean_std(by_seed(runs, v, k).values()) for k in ('NDS', 'mAP', 'LT mAP')]
+            for v in ('baseline', 'gtbev', 'clip')]
+    out += [md_table(['GT Enc', 'GT guidance', 'n', 'NDS ↑', 'mAP ↑', 'LT mAP ↑'], rows), '']
+
+    # ---- Efficiency ----
+    out += ['## Efficiency: baseline vs CLIP-BEVFormer, measured in one run', '', command_block(cmds['efficiency']),
+            '']
+    if eff is None:
+        out += ['Not measured yet.', '']
+    else:
+        b, c = eff['baseline'], eff['clip']
+
+        def ratio(x, y):
+            return f'{y / x:.3f}' if x else '–'
+        rows = [['Inference parameters', f'{b["inference_params"]:,}', f'{c["inference_params"]:,}',
+                 ratio(b['inference_params'], c['inference_params'])],
+                ['Training-only parameters (GT flow)', f'{b["training_only_params"]:,}',
+                 f'{c["training_only_params"]:,}', '–'],
+                ['Inference ms / sample', f'{b["infer_ms"]:.1f}', f'{c["infer_ms"]:.1f}',
+                 ratio(b['infer_ms'], c['infer_ms'])],
+                ['Training ms / step', f'{b["train_ms"]:.1f}', f'{c["train_ms"]:.1f}',
+                 ratio(b['train_ms'], c['train_ms'])],
+                *[[what, f'{b["memory"][k]:.0f}', f'{c["memory"][k]:.0f}', ratio(b['memory'][k], c['memory'][k])]
+                  for what, k in (('Peak RSS during the training steps, MB', 'step_peak_mb'),
+                                  ('RSS growth during the training steps, MB', 'step_growth_mb'),
+                                  ('Peak RSS while building the model and batch, MB', 'setup_peak_mb'))]]
+        reset = b['memory']['peak_reset'] and c['memory']['peak_reset']
+        out += [md_table(['', lab['baseline'], lab['clip'], 'CLIP / baseline'], rows), '',
+                f'Measured {eff["when"]} on {eff["machine"]}, {eff["threads"]} torch thread(s), preset '
+                f'`{eff["preset"]}`, seed {eff["seed"]}. Times: median of {eff["repeats"]} repeats after '
+                f'{eff["warmup"]} warm-up, the two models alternating (ABBA). Inference: model.eval() forward of '
+                f'val frame 1 with the BEV of frame 0 as history + get_bboxes, batch 1. Training: the real step '
+                f'of train.py (history of {eff["history_frames"]} frames + forward + loss + backward + gradient '
+                f'clipping + AdamW) on its rendered step-0 batch ({eff["gt_boxes"]} GT boxes). Memory: '
+                f'one subprocess per variant builds the model and the batch (peak: resource.getrusage ru_maxrss) '
+                f'and runs {eff["probe_steps"]} training steps, '
+                + ('with the peak reset just before the steps (/proc/self/clear_refs) and read as VmHWM after '
+                   'them; growth = step peak − RSS before the steps' if reset
+                   else 'without a peak reset (not available here): the step peak '
+                   'is the whole-process peak and the growth a lower bound')
+                + f'; no tracemalloc. Inference parameters equal: {"yes" if eff["equal_inference_params"] else "NO"}.',
+                '']
+
+    # ---- Analysis ----
+    out += ['## Analysis', '', '### Computed facts (generated)', '',
+            'Δ = CLIP-BEVFormer − baseline unless stated, paired by seed (same initialization and data order), '
+            'as mean ± sample std of the per-seed differences. "Beyond the seed spread" means |mean Δ| > std of '
+            'the per-seed differences; the two-sided paired t-test p-value is given beside it.', '']
+    out += analysis_facts(ctx)
+    out += ['', '### Interpretation (hand-written, kept when this file is regenerated)', '', ANALYSIS_BEGIN
+            + (NO_INTERPRETATION if analysis is None else analysis) + ANALYSIS_END, '']
+    return '\n'.join(out)
+
+
+def analysis_facts(ctx):
+    """The generated facts: differences for Tables 1, 2, 3, 5, efficiency ratios, training length, loss scale."""
+    runs, counts, eff, setup = ctx['runs'], ctx['counts'], ctx['efficiency'], ctx['setup']
+    lines = ['Table 1 (CLIP − baseline):']
+    for k in TABLE1_KEYS:
+        lines.append(fact(k, paired_difference(by_seed(runs, 'clip', k), by_seed(runs, 'baseline', k),
+                                               HIGHER_IS_BETTER[k]), HIGHER_IS_BETTER[k]))
+    lines += ['', 'Table 2 (CLIP − baseline AP):']
+    for c in nm.LONG_TAIL + ('LT mAP',):
+        d = paired_difference(by_seed(runs, 'clip', c), by_seed(runs, 'baseline', c))
+        note = '' if c == 'LT mAP' else f' [{counts[c]["evaluated"]} evaluated val boxes, ' \
+                                          f'{counts[c]["instances"]} instances]'
+        lines.append(fact(c + note, d))
+    zero = [c for c in nm.CLASS_NAMES if counts[c]['evaluated'] == 0]
+    if zero:
+        lines.append(f'- Classes without any evaluated val box (AP 0 by definition, also in the mAP): '
+                     f'{", ".join(zero)}.')
+    both0 = []
+    for c in nm.CLASS_NAMES:
+        aps = list(by_seed(runs, 'clip', c).values()) + list(by_seed(runs, 'baseline', c).values())
+        if aps and counts[c]['evaluated'] > 0 and all(ap == 0 for ap in aps):
+            both0.append(c)
+    if both0:
+        lines.append(f'- Classes with AP 0 in every run of both methods: {", ".join(both0)}.')
+    lines += ['', 'Table 3 (one camera masked):']
+    for k in ('NDS', 'mAP', 'LT mAP'):
+        lines.append(fact(f'masked {k}, CLIP − baseline', paired_difference(
+            by_seed(runs, 'clip', k, 'mask'), by_seed(runs, 'baseline', k, 'mask'))))
+        drops = {}
+        for v in MASK_VARIANTS:
+            m, f = by_seed(runs, v, k, 'mask'), by_seed(runs, v, k)
+            drops[v] = {s: m[s] - f[s] for s in set(m) & set(f)}
+        lines.append(fact(f'{k} drop when masked, CLIP drop − baseline drop (> 0: CLIP loses less)',
+                          paired_difference(drops['clip'], drops['baseline'])))
+    lines += ['', 'Table 5 (ablation):']
+    for a, b, what in (('gtbev', 'baseline', 'GT-BEV only − baseline'),
+                       ('clip', 'gtbev', 'GT-BEV + GT-QI − GT-BEV only'),
+                       ('clip', 'baseline', 'GT-BEV + GT-QI − baseline')):
+        for k in ('NDS', 'mAP'):
+            lines.append(fact(f'{what}, {k}', paired_difference(by_seed(runs, a, k), by_seed(runs, b, k))))
+    if eff is not None:
+        b, c = eff['baseline'], eff['clip']
+        lines += ['', 'Efficiency:',
+                  f'- Inference parameters: {b["inference_params"]:,} vs {c["inference_params"]:,} '
+                  f'({"equal" if eff["equal_inference_params"] else "DIFFERENT"}); the GT flow adds '
+                  f'{c["training_only_params"]:,} training-only parameters.',
+                  f'- CLIP / baseline: inference time {c["infer_ms"] / b["infer_ms"]:.3f}, training step time '
+                  f'{c["train_ms"] / b["train_ms"]:.3f}, peak RSS during the training steps '
+                  f'{c["memory"]["step_peak_mb"] / b["memory"]["step_peak_mb"]:.3f}.']
+    lines += ['', 'Training length, data and loss scale:']
+    lines += [f'- {setup[k]}.' for k in ('Training', 'Data') if k in setup]
+    lt = ', '.join(f'{c} {counts[c]["instances"]}' for c in nm.LONG_TAIL)
+    lines.append(f'- Long-tail instances in the val split: {lt}.')
+    for v in VARIANTS:
+        fl = [final_losses(r['losses']) for (vv, _), r in runs.items() if vv == v and r['losses']]
+        if not fl:
+            continue
+        parts = [f'L_base {np.mean([x[0] for x in fl]):.3f}']
+        if fl[0][1] is not None:
+            parts.append(f'L_GT-BEV {np.mean([x[1] for x in fl]):.3f}')
+        if fl[0][2] is not None:
+            parts.append(f'L_GT-QI {np.mean([x[2] for x in fl]):.3f}')
+        lines.append(f'- {VARIANTS[v][1]}: last-quarter mean of the logged, unweighted loss terms (sums over '
+                     f'decoder layers, mean over {len(fl)} seed(s)): {", ".join(parts)}.')
+    return lines
+
+
+def write_atomic(path, text):
+    """Write text to path through a temp file in the same directory + os.replace."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.tmp-')
+    umask = os.umask(0)
+    os.umask(umask)
+    try:
+        with os.fdopen(fd, 'w') as f:
+            f.write(text)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def write_report(path, ctx):
+    """Render and write the report, keeping the hand-written analysis of an existing file (ValueError, and the
+    file untouched, if its markers are broken)."""
+    kept = None
+    if os.path.isfile(path):
+        with open(path) as f:
+            kept = extract_analysis(f.read())
+    write_atomic(path, render_report(ctx, kept))
+
+
+#### Efficiency (measured in one process, alternating the two models) ####
+
+
+def machine_info():
+    cpu = platform.processor() or 'unknown CPU'
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                if line.startswith('model name'):
+                    cpu = line.split(':', 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        nproc = len(os.sched_getaffinity(0))
+    except AttributeError:
+        nproc = os.cpu_count()
+    return f'{nproc} CPU(s) (nproc), {cpu}, torch {torch.__version__}, Python {platform.python_version()}'
+
+
+def variant_config(preset, variant, seed, overrides):
+    """The resolved TrainConfig of one run, exactly as train.py resolves its command line."""
+    _, cfg, _ = train.parse_args(['--preset', preset, *VARIANTS[variant][0], '--seed', str(seed), *overrides])
+    return cfg
+
+
+def build_trainer(cfg):
+    """train.py's model construction: the seeded BEVFormer, the CLIP-BEVFormer wrapper, AdamW."""
+    torch.manual_seed(cfg.seed)
+    model = train.bevformer.BEVFormer(train.model_config(cfg))
+    trainer = train.CLIPBEVFormer(model, cfg)
+    return trainer, train.make_optimizer(trainer, cfg)
+
+
+def step0_batch(cfg):
+    """train.py's first training batch (step 0, rank 0, one process), rendered -> (batch, num_norm)."""
+    mcfg = train.model_config(cfg)
+    ds = scenes.SyntheticScenes('train', cfg.train_scenes, cfg.frames_per_scene, seed=cfg.data_seed,
+                                scale=cfg.image_scale, density=cfg.density)
+    epoch, items = train.step_items(0, 0, 1, cfg, len(ds))
+    queues = [[ds.sample(j, normalize=False)
+               for j in train.queue_indices(i, mcfg.queue_length, np.random.default_rng([cfg.seed, epoch, i]))]
+              for i in items]
+    batch = train.make_batch(queues, torch.device('cpu'))
+    num_gt = float(sum(len(b) for b in batch['gt_labels']))
+    return batch, torch.tensor(num_gt).clamp(min=1.0)
+
+
+def training_step(trainer, optimizer, cfg, batch, num_norm):
+    """One step of train.py's loop: history + forward + loss (Eq. 6) + backward + clipping + AdamW."""
+    losses = trainer(batch, num_norm=num_norm)
+    loss = train.total_loss(losses, cfg)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(trainer.parameters(), cfg.grad_clip)
+    optimizer.step()
+
+
+def val_frames(cfg):
+    """Val frames 0 and 1 of scene 0 as inference inputs (img, lidar2img, can_bus in delta form)."""
+    if cfg.frames_per_scene < 2:
+        raise train.UsageError('the efficiency measurement needs frames_per_scene >= 2 (a frame with history)')
+    ds = scenes.SyntheticScenes('val', cfg.val_scenes, cfg.frames_per_scene, seed=cfg.data_seed,
+                                scale=cfg.image_scale, density=cfg.density)
+    deltas, frames = train.CanBusDeltas(), []
+    for i in (0, 1):
+        s = ds[i]
+        cb, _ = deltas(s)
+        frames.append((s['img'][None], s['lidar2img'].float()[None], cb.float()[None]))  # (1, N, 3, H, W) ...
+    return frames
+
+
+def alternating_medians(fns, repeats, warmup):
+    """{name: median seconds} of fns {name: fn}, calls alternating ABBA, after warmup rounds."""
+    names, times = list(fns), {n: [] for n in fns}
+    for r in range(warmup + repeats):
+        for n in (names if r % 2 == 0 else names[::-1]):
+            t = time.perf_counter()
+            fns[n]()
+            if r >= warmup:
+                times[n].append(time.perf_counter() - t)
+    return {n: float(np.median(v)) for n, v in times.items()}
+
+
+PROBE_STEPS = 3
+
+
+def _rss_mb(key):
+    """VmRSS / VmHWM of this process from /proc/self/status, in MB."""
+    with open('/proc/self/status') as f:
+        for line in f:
+            if line.startswith(key + ':'):
+                return int(line.split()[1]) / 1024
+    raise OSError(f'{key} not in /proc/self/status')
+
+
+def memory_probe(preset, variant, seed, overrides):
+    """Subprocess body: build the model and the batch, then run PROBE_STEPS training steps -> RSS in MB.
+
+    Rendering the batch can peak above the training steps, so the peak is reset before the steps (Linux
+    /proc/self/clear_refs '5' resets VmHWM): step_peak = VmHWM after the steps, step_growth = step_peak −
+    VmRSS before them. (ru_maxrss also keeps the maximum of exited threads, so it is not reset reliably.)
+    Without that reset (peak_reset False) the step peak is ru_maxrss, the whole-process peak, and the
+    growth a lower bound.
+    """
+    cfg = variant_config(preset, variant, seed, overrides)
+    trainer, optimizer = build_trainer(cfg)
+    trainer.train()
+    batch, num_norm = step0_batch(cfg)
+    setup_peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
+    try:
+        with open('/proc/self/clear_refs', 'w') as f:
+            f.write('5')
+        before, reset = _rss_mb('VmRSS'), True
+    except OSError:
+        before, reset = setup_peak, False
+    for _ in range(PROBE_STEPS):
+        training_step(trainer, optimizer, cfg, batch, num_norm)
+    step_peak = _rss_mb('VmHWM') if reset else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {'variant': variant, 'setup_peak_mb': setup_peak, 'rss_before_steps_mb': before,
+            'step_peak_mb': step_peak, 'step_growth_mb': step_peak - before, 'peak_reset': reset}
+
+
+def measure_efficiency(preset, seed, overrides, threads, repeats, warmup=2, log=print):
+    """The efficiency table's numbers (see the module docstring, step 3) -> dict."""
+    torch.set_num_threads(threads)
+    cfgs = {v: variant_config(preset, v, seed, overrides) for v in ('baseline', 'clip')}
+    built = {v: build_trainer(cfgs[v]) for v in cfgs}
+    res = {v: {'inference_params': sum(p.numel() for p in t.model.parameters()),
+               'training_only_params': sum(p.numel() for m in t.gt_modules().values() for p in m.parameters())}
+           for v, (t, _) in built.items()}
+    # inference: the same two val frames for both models; the history BEV is each model's own frame-0 BEV
+    (img0, l2i0, cb0), (img1, l2i1, cb1) = val_frames(cfgs['clip'])
+    exists = torch.tensor([True])
+    infer = {}
+    for v, (t, _) in built.items():
+        m = t.model.eval()
+        with torch.no_grad():
+            prev = m.encode(img0, l2i0, cb0)
+
+        def run(m=m, prev=prev):
+            with torch.no_grad():
+                out = m(img1, l2i1, cb1, prev, exists)
+                m.get_bboxes(out['cls_logits'], out['box_code'])
+        infer[v] = run
+    log(f'efficiency: inference, {repeats} repeats per model')
+    for v, sec in alternating_medians(infer, repeats, warmup).items():
+        res[v]['infer_ms'] = sec * 1e3
+    # training: train.py's step-0 batch, the same for both
+    batch, num_norm = step0_batch(cfgs['clip'])
+    steps = {}
+    for v, (t, opt) in built.items():
+        t.train()
+        steps[v] = (lambda t=t, opt=opt, cfg=cfgs[v]: training_step(t, opt, cfg, batch, num_norm))
+    log(f'efficiency: training steps, {repeats} repeats per model')
+    for v, sec in alternating_medians(steps, repeats, warmup).items():
+        res[v]['train_ms'] = sec * 1e3
+    # memory: one subprocess per variant
+    for v in ('baseline', 'clip'):
+        log(f'efficiency: peak memory of {v} (subprocess)')
+        proc = subprocess.run([sys.executable, os.path.abspath(__file__), '--memory-probe', v, '--preset', preset,
+                               '--seeds', str(seed), f'--threads={threads}', *overrides],
+                              capture_output=True, text=True, cwd=ROOT)
+        if proc.returncode != 0:
+            tail = (proc.stderr.strip().splitlines() or ['no output'])[-1]
+            raise RuntimeError(f'memory probe of {v} failed (exit {proc.returncode}): {tail}')
+        probe = json.loads(proc.stdout.strip().splitlines()[-1])
+        res[v]['memory'] = probe
+    res.update({'preset': preset, 'seed': seed, 'threads': threads, 'repeats': repeats, 'warmup': warmup,
+                'history_frames': train.model_config(cfgs['clip']).queue_length - 1,
+                'gt_boxes': int(sum(len(b) for b in batch['gt_labels'])), 'probe_steps': PROBE_STEPS,
+                'equal_inference_params': res['baseline']['inference_params'] == res['clip']['inference_params'],
+                'machine': machine_info(), 'when': time.strftime('%Y-%m-%d %H:%M')})
+    return res
+
+
+#### Running the set: tasks, a small scheduler, progress lines ####
+
+
+class Task:
+    """One subprocess of the set: a training run or the masked evaluation of one."""
+
+    def __init__(self, kind, variant, seed, run_dir, depends=None):
+        self.kind, self.variant, self.seed, self.run_dir, self.depends = kind, variant, seed, run_dir, depends
+        self.name = f'{kind} {run_name(variant, seed)}'
+        self.result = None  # 'done', 'skipped', 'failed', 'not run'
+
+
+def plan_tasks(out_dir, seeds, stages, variants):
+    """The tasks in launch order: baseline and clip of each seed (Table 1 first), then GT-BEV only, then the
+    masked evaluations."""
+    order = [(v, s) for s in seeds for v in ('baseline', 'clip') if v in variants] + \
+            [(v, s) for s in seeds for v in ('gtbev',) if v in variants]
+    trains = {(v, s): Task('train', v, s, os.path.join(out_dir, run_name(v, s))) for v, s in order}
+    tasks = list(trains.values()) if 'train' in stages else []
+    if 'mask' in stages:
+        tasks += [Task('mask', v, s, os.path.join(out_dir, run_name(v, s)), trains[(v, s)] if 'train' in stages
+                       else None) for v, s in order if v in MASK_VARIANTS]
+    return tasks
+
+
+def task_state(task):
+    """-> (action, argv-kind): train: skip/resume/start; mask: skip/run/wait/blocked (dependency running)."""
+    if task.kind == 'train':
+        return train_action(task.run_dir)
+    if task.depends is not None and task.depends.result is None:
+        return 'blocked'
+    return mask_action(task.run_dir)
+
+
+def outcome(task):
+    """The metrics part of a progress line."""
+    if task.kind == 'train':
+        s = read_json(os.path.join(task.run_dir, 'summary.json'))
+        return '' if s is None else f'NDS {s["nd_score"]:.4f}  mAP {s["mean_ap"]:.4f}'
+    m = read_json(os.path.join(task.run_dir, f'metrics_val{MASK_TAG}.json'))
+    return '' if m is None else f'NDS {m["nd_score"]:.4f}  mAP {m["mean_ap"]:.4f}  (one camera masked)'
+
+
+def last_line(path):
+    try:
+        with open(path, errors='replace') as f:
+            lines = [x.strip() for x in f if x.strip()]
+        return lines[-1] if lines else 'no output'
+    except OSError:
+        return 'no output'
+
+
+def run_tasks(tasks, preset, threads, overrides, jobs, log=print, poll=0.5):
+    """Run the tasks, at most `jobs` at a time, one progress line each. -> number of failed tasks."""
+    n, k, failed = len(tasks), 0, 0
+    pending, running = list(tasks), {}
+
+    def line(task, status, wall, extra=''):
+        nonlocal k
+        k += 1
+        log(f'[{k:>{len(str(n))}}/{n}] {task.name:<20} {status:<22} {wall:>8}  {extra}'.rstrip())
+
+    try:
+        while pending or running:
+            for task in list(pending):
+                if len(running) >= jobs:
+                    break
+                state = task_state(task)
+                if state == 'blocked':
+                    continue
+                pending.remove(task)
+                if state == 'skip':
+                    task.result = 'skipped'
+                    s = read_json(os.path.join(task.run_dir, 'summary.json' if task.kind == 'train'
+                                               else f'summary_eval{MASK_TAG}.json')) or {}
+                    wall = f'{s["wall_seconds"]:.0f} s' if s.get('wall_seconds') else ''
+                    line(task, 'skipped (done before)', wall, outcome(task))
+                    continue
+                if state == 'wait':
+                    task.result = 'not run'
+                    line(task, 'not run (no training)', '', 'train it first')
+                    continue
+                os.makedirs(task.run_dir, exist_ok=True)
+                argv = (train_argv(preset, task.variant, task.seed, task.run_dir, threads, overrides,
+                                   state == 'resume') if task.kind == 'train' else mask_argv(task.run_dir, threads))
+                out_path = os.path.join(task.run_dir, f'{task.kind}_stdout.txt')
+                with open(out_path, 'a') as f:
+                    f.write(f'$ {shlex.join(argv)}\n')
+                    f.flush()
+                    proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
+                running[task] = (proc, time.time(), state, out_path)
+            for task, (proc, t0, state, out_path) in list(running.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                del running[task]
+                wall = f'{time.time() - t0:.0f} s'
+                if rc == 0:
+                    task.result = 'done'
+                    line(task, 'done' + (' (resumed)' if state == 'resume' else ''), wall, outcome(task))
+                else:
+                    task.result, failed = 'failed', failed + 1
+                    line(task, f'FAILED (exit {rc})', wall, f'{last_line(out_path)}  [{out_path}]')
+            if running:
+                time.sleep(poll)
+    except KeyboardInterrupt:
+        for proc, *_ in running.values():
+            proc.terminate()
+        for proc, *_ in running.values():
+            proc.wait()
+        raise
+    return failed
+
+
+#### Command line ####
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one clear line and exit 2, no usage dump
+        print(f'experiments.py: error: {message}', file=sys.stderr)
+        sys.exit(2)
+
+
+def build_parser():
+    p = Parser(allow_abbrev=False,
+               description='Train and evaluate BEVFormer vs CLIP-BEVFormer over seeds on synthetic scenes and '
+                           'write the paper\'s tables to EXPERIMENTS.md (resumable).',
+               epilog='Any other --key=value (a TrainConfig or BEVFormerConfig field) is passed to every train.py '
+                      'run unchanged; seed, gt_bev_weight, gt_qi_weight and threads are set by the set itself.')
+    # * What to run
+    p.add_argument('--preset', choices=sorted(train.TRAIN_PRESETS), default='tiny', help='train.py preset (tiny)')
+    p.add_argument('--seeds', type=train.nonneg_int, nargs='+', default=[0, 1, 2], help='run seeds (0 1 2)')
+    p.add_argument('--only', nargs='+', metavar='NAME',
+                   help='stages (train, mask, efficiency) and/or variants (baseline, clip, gtbev) to run; '
+                        'variants alone mean their train and mask stages; "--only efficiency" re-measures. '
+                        'The report is always rewritten.')
+    p.add_argument('--dry-run', action='store_true', help='print what would run; write nothing')
+    # * Where
+    p.add_argument('--out', help='directory of the runs (default runs/experiments, runs/experiments-<preset> '
+                                 'for another preset)')
+    p.add_argument('--report', help='report path (default EXPERIMENTS.md beside this script for the tiny preset, '
+                                    'OUT/EXPERIMENTS.md otherwise)')
+    # * Resources
+    p.add_argument('--jobs', type=int, choices=(1, 2), default=1, help='trainings at once (2: one thread each)')
+    p.add_argument('--threads', type=train.nonneg_int,
+                   help='torch threads per train.py run and for the efficiency measurement (default: 1 with '
+                        '--jobs 2, else train.py\'s default)')
+    p.add_argument('--repeats', type=int, default=20, help='timing repeats per model for the efficiency table')
+    p.add_argument('--memory-probe', choices=('baseline', 'clip'), help=argparse.SUPPRESS)  # internal
+    return p
+
+
+def parse_args(argv):
+    """-> (args, overrides): overrides = the --key=value tokens, checked the way train.py checks them."""
+    args, rest = build_parser().parse_known_args(argv)
+    for token in rest:
+        if not (token.startswith('--') and '=' in token):
+            raise train.UsageError(f'unrecognized argument {token!r}')
+        key = token[2:].partition('=')[0]
+        if key not in train.TRAIN_FIELDS | train.MODEL_FIELDS:
+            raise train.UsageError(f'unknown config key {key!r} (in {token})')
+        if key in RESERVED_KEYS:
+            raise train.UsageError(f'--{key}=... is set by {RESERVED_KEYS[key]}, not as a pass-through override')
+    if args.repeats < 1:
+        raise train.UsageError(f'--repeats must be >= 1, got {args.repeats}')
+    if len(set(args.seeds)) != len(args.seeds):
+        raise train.UsageError(f'--seeds must be distinct, got {args.seeds}')
+    names = set(args.only or ())
+    unknown = names - set(STAGES) - set(VARIANTS)
+    if unknown:
+        raise train.UsageError(f'--only: unknown name {sorted(unknown)[0]!r} (choose from '
+                               f'{", ".join(STAGES + tuple(VARIANTS))})')
+    for variant in VARIANTS:  # resolve every config now: a bad override fails before anything runs
+        variant_config(args.preset, variant, args.seeds[0], rest)
+    return args, rest
+
+
+def selection(only):
+    """--only names -> (stages, variants)."""
+    names = set(only or ())
+    stages = [s for s in STAGES if s in names]
+    variants = [v for v in VARIANTS if v in names] or list(VARIANTS)
+    if not stages:
+        stages = ['train', 'mask'] if names else list(STAGES)
+    return stages, variants
+
+
+def fingerprint(preset, overrides, seed):
+    cfg = asdict(variant_config(preset, 'clip', seed, overrides))
+    for k in NOT_FINGERPRINTED:
+        cfg.pop(k)
+    return json.loads(json.dumps({'preset': preset, 'config': cfg}))
+
+
+def check_plan(out_dir, preset, overrides, seed, write):
+    """Refuse an OUT made with another config; record the config (and machine) of a new one."""
+    path = os.path.join(out_dir, 'plan.json')
+    fp = fingerprint(preset, overrides, seed)
+    old = read_json(path)
+    if old is not None:
+        if {k: old.get(k) for k in fp} != fp:
+            diff = sorted(k for k in set(fp['config']) | set(old.get('config', {}))
+                          if fp['config'].get(k) != old.get('config', {}).get(k))
+            what = 'preset' if old.get('preset') != preset else ', '.join(diff)
+            raise train.UsageError(f'{out_dir} holds runs of another config (differs in: {what}); '
+                                   f'use another --out')
+        return old
+    plan = {**fp, 'overrides': list(overrides), 'machine': machine_info(), 'created': time.strftime('%Y-%m-%d %H:%M')}
+    if write:
+        os.makedirs(out_dir, exist_ok=True)
+        write_atomic(path, json.dumps(plan, indent=2))
+    return plan
+
+
+def commands(args, overrides, default_out):
+    base = ['python', 'experiments.py', '--preset', args.preset, '--seeds', *map(str, args.seeds)]
+    if os.path.normpath(args.out_shown) != os.path.normpath(default_out):
+        base += ['--out', args.out_shown]
+    tail = list(overrides)
+
+    def cmd(*only):
+        return shlex.join(base + (['--only', *only] if only else []) + tail)
+    return {'all': cmd(), 'table1': cmd('train', 'baseline', 'clip'), 'table2': cmd('train', 'baseline', 'clip'),
+            'table3': cmd('train', 'mask', 'baseline', 'clip'), 'table5': cmd('train'),
+            'efficiency': cmd('efficiency')}
+
+
+def setup_lines(args, overrides, plan, runs):
+    cfg = variant_config(args.preset, 'clip', args.seeds[0], overrides)
+    mcfg = train.model_config(cfg)
+    n_train, n_val = cfg.train_scenes * cfg.frames_per_scene, cfg.val_scenes * cfg.frames_per_scene
+    epochs = cfg.steps * cfg.batch_size / n_train
+    example = {}
+    for (v, s), r in sorted(runs.items(), key=lambda kv: kv[0][1]):
+        example.setdefault(v, r['summary'].get('command', ''))
+    wrong = sorted(run_name(v, s) for (v, s), r in runs.items() if r['summary'].get('steps') != cfg.steps)
+    lines = {
+        'Preset': f'`{args.preset}`' + (f' with {" ".join(overrides)}' if overrides else ''),
+        'Seeds': f'{", ".join(map(str, args.seeds))} (initialization, data order and dropout; the data is '
+                 f'fixed by data_seed {cfg.data_seed})',
+        'Training': f'{cfg.steps} steps at batch {cfg.batch_size} = {epochs:.2f} epochs of the {n_train} train '
+                    f'samples; AdamW lr {cfg.lr:g} (backbone x{cfg.backbone_lr_mult:g}), weight decay '
+                    f'{cfg.weight_decay:g}, {cfg.warmup_steps} warm-up steps, cosine over {cfg.schedule_steps} '
+                    f'steps, gradient clip {cfg.grad_clip:g}',
+        'Data': f'{cfg.train_scenes} train scenes and {cfg.val_scenes} val scenes of {cfg.frames_per_scene} '
+                f'frames ({n_train} train / {n_val} val samples), images 1600x900 x {cfg.image_scale:g} padded '
+                f'to {mcfg.img_size[1]}x{mcfg.img_size[0]}, object density x{cfg.density:g}',
+        'Model': f'bevformer preset `{cfg.model}`: C = {mcfg.embed_dims}, BEV {mcfg.bev_h}x{mcfg.bev_w}, '
+                 f'{mcfg.num_encoder_layers} encoder / {mcfg.num_decoder_layers} decoder layers, {mcfg.num_query} '
+                 f'queries, queue {mcfg.queue_length} frames, backbone {mcfg.backbone}',
+        'Losses': f'L_perc cls {cfg.cls_weight:g} / bbox {cfg.bbox_weight:g}; CLIP-BEVFormer adds GT-BEV x '
+                  f'{cfg.gt_bev_weight:g} (footprint grid {cfg.gt_pool_grid}) and GT-QI x {cfg.gt_qi_weight:g}; '
+                  f'the baseline sets both weights to 0, GT-BEV only sets the GT-QI weight to 0; all else is equal',
+        'Machine (set created on)': plan.get('machine', machine_info()),
+    }
+    for v, c in example.items():
+        lines[f'train.py command ({v}, as recorded)'] = f'`{c}`'
+    if wrong:
+        lines['WARNING'] = f'runs with another step count than {cfg.steps}: {", ".join(wrong)}'
+    return lines
+
+
+def report_context(args, overrides, plan, default_out):
+    cfg = variant_config(args.preset, 'clip', args.seeds[0], overrides)
+    runs = collect(args.out, args.seeds)
+    val = scenes.SyntheticScenes('val', cfg.val_scenes, cfg.frames_per_scene, seed=cfg.data_seed,
+                                 scale=cfg.image_scale, density=cfg.density)
+    missing = [run_name(v, s) for s in args.seeds for v in VARIANTS if (v, s) not in runs]
+    missing += [f'{run_name(v, s)} masked' for s in args.seeds for v in MASK_VARIANTS
+                if (v, s) in runs and runs[(v, s)]['mask'] is None]
+    return {'runs': runs, 'seeds': list(args.seeds), 'setup': setup_lines(args, overrides, plan, runs),
+            'commands': commands(args, overrides, default_out), 'counts': val_counts(val),
+            'efficiency': read_json(os.path.join(args.out, 'efficiency.json')), 'missing': missing}
+
+
+def main(argv=None):
+    try:
+        return run(sys.argv[1:] if argv is None else argv)
+    except train.UsageError as e:
+        print(f'experiments.py: error: {e}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print('experiments.py: interrupted; rerun the same command to resume', file=sys.stderr)
+        return 130
+
+
+def run(argv):
+    args, overrides = parse_args(argv)
+    if args.memory_probe:
+        torch.set_num_threads(args.threads or 1)
+        print(json.dumps(memory_probe(args.preset, args.memory_probe, args.seeds[0], overrides)))
+        return 0
+    default_out = os.path.join('runs', 'experiments' if args.preset == 'tiny' else f'experiments-{args.preset}')
+    args.out_shown = args.out or default_out           # as typed, for the report's commands
+    args.out = os.path.abspath(args.out_shown)         # train.py runs with cwd = this directory
+    report = args.report or (os.path.join(ROOT, 'EXPERIMENTS.md') if args.preset == 'tiny'
+                             else os.path.join(args.out, 'EXPERIMENTS.md'))
+    if os.path.isfile(report):  # broken analysis markers: stop before hours of training, not after
+        with open(report) as f:
+            try:
+                extract_analysis(f.read())
+            except ValueError as e:
+                raise train.UsageError(f'{report}: {e}') from None
+    stages, variants = selection(args.only)
+    threads = args.threads if args.threads is not None else (1 if args.jobs == 2 else 0)
+    plan = check_plan(args.out, args.preset, overrides, args.seeds[0], write=not args.dry_run)
+    tasks = plan_tasks(args.out, args.seeds, stages, variants)
+    eff_path = os.path.join(args.out, 'efficiency.json')
+    measure = 'efficiency' in stages and (not os.path.isfile(eff_path) or 'efficiency' in (args.only or ()))
+
+    if args.dry_run:
+        for t in tasks:
+            state = task_state(t)
+            if state == 'blocked':  # what it will do once its training task has run
+                state = 'skip' if mask_action(t.run_dir) == 'skip' and train_action(t.run_dir) == 'skip' \
+                    else 'run (after its training)'
+            argv = (train_argv(args.preset, t.variant, t.seed, t.run_dir, threads, overrides, state == 'resume')
+                    if t.kind == 'train' else mask_argv(t.run_dir, threads))
+            shown = shlex.join(['python', 'train.py'] + argv[2:]) if state not in ('skip', 'wait') else ''
+            print(f'{t.name:<20} {state:<24} {shown}'.rstrip())
+        if 'efficiency' in stages:
+            print(f'efficiency           {"measure" if measure else "skip (efficiency.json exists)"}')
+        print(f'report               {report} (dry run: nothing written)')
+        return 0
+
+    print(f'experiments: preset {args.preset}, seeds {" ".join(map(str, args.seeds))}, {len(tasks)} task(s), '
+          f'{args.jobs} at a time -> {args.out} (each run logs to its log.txt)', flush=True)
+    failed = run_tasks(tasks, args.preset, threads, overrides, args.jobs, log=lambda m: print(m, flush=True))
+    if 'efficiency' in stages and not measure:
+        print('efficiency           skipped (efficiency.json exists; --only efficiency measures again)', flush=True)
+    if measure:
+        eff_threads = threads or len(os.sched_getaffinity(0))
+        t0 = time.time()
+        try:
+            eff = measure_efficiency(args.preset, args.seeds[0], overrides, eff_threads, args.repeats,
+                                     log=lambda m: print(m, flush=True))
+        except (RuntimeError, train.UsageError) as e:
+            print(f'efficiency FAILED: {e}', flush=True)
+            failed += 1
+        else:
+            write_atomic(eff_path, json.dumps(eff, indent=2))
+            b, c = eff['baseline'], eff['clip']
+            print(f'efficiency           done {time.time() - t0:8.0f} s  CLIP/baseline: inference '
+                  f'{c["infer_ms"] / b["infer_ms"]:.3f}, training step {c["train_ms"] / b["train_ms"]:.3f}, '
+                  f'step peak RSS {c["memory"]["step_peak_mb"] / b["memory"]["step_peak_mb"]:.3f}; '
+                  f'inference parameters '
+                  f'{"equal" if eff["equal_inference_params"] else "DIFFERENT"}', flush=True)
+    try:
+        write_report(report, report_context(args, overrides, plan, default_out))
+    except ValueError as e:
+        raise train.UsageError(f'{report}: {e}') from None
+    print(f'report -> {report}' + (f' ({failed} task(s) failed)' if failed else ''), flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

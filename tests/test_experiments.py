@@ -1,0 +1,317 @@
+"""experiments.py without training: statistics against hand values, the Table 2 order and counts, the report
+(tables, analysis markers), resumability decisions on fake run directories, the scheduler on stand-in
+subprocesses, and the command line's bad-input handling."""
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import experiments as ex
+import nuscenes_metrics as nm
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def fake_metrics(nds, mean_ap, tp=0.5, aps=None):
+    """A metrics_summary-shaped dict: given NDS / mAP, every TP error = tp, per-class AP from aps (default 0)."""
+    aps = aps or {}
+    return {'nd_score': nds, 'mean_ap': mean_ap, 'tp_errors': {m: tp for m in nm.TP_METRICS},
+            'mean_dist_aps': {c: aps.get(c, 0.0) for c in nm.CLASS_NAMES}}
+
+
+def fake_run(metrics, mask=None, steps=10):
+    return {'summary': {'steps': steps, 'wall_seconds': 12.0, 'command': 'python train.py'}, 'metrics': metrics,
+            'mask': mask, 'losses': [{'step': s, 'loss': 3.0, 'loss_cls': 1.0, 'd0.loss_cls': 2.0} for s in (5, 10)]}
+
+
+def fake_ctx(runs, seeds=(0, 1, 2)):
+    counts = {c: {'instances': i + 1, 'boxes': 3 * (i + 1), 'evaluated': 2 * (i + 1)}
+              for i, c in enumerate(nm.CLASS_NAMES)}
+    return {'runs': runs, 'seeds': list(seeds), 'setup': {'Preset': '`smoke`', 'Training': '10 steps'},
+            'commands': {k: f'python experiments.py #{k}' for k in
+                         ('all', 'table1', 'table2', 'table3', 'table5', 'efficiency')},
+            'counts': counts, 'efficiency': None, 'missing': []}
+
+
+def three_seed_runs():
+    """baseline NDS 0.1/0.2/0.3, clip 0.13/0.22/0.31 (Δ 0.03/0.02/0.01); gtbev = baseline + 0.01."""
+    runs = {}
+    for s, (b, c) in enumerate(((0.1, 0.13), (0.2, 0.22), (0.3, 0.31))):
+        runs[('baseline', s)] = fake_run(fake_metrics(b, b / 2, aps={'bus': b}), mask=fake_metrics(b - 0.05, b / 4))
+        runs[('clip', s)] = fake_run(fake_metrics(c, c / 2, aps={'bus': c}), mask=fake_metrics(c - 0.02, c / 4))
+        runs[('gtbev', s)] = fake_run(fake_metrics(b + 0.01, b / 2))
+    return runs
+
+
+#### Statistics ####
+
+
+def test_mean_std_against_hand_values():
+    mean, std, n = ex.mean_std([0.1, 0.2, 0.3])
+    assert (n, mean) == (3, pytest.approx(0.2)) and std == pytest.approx(0.1)  # sqrt(((.1)² + 0 + (.1)²) / 2)
+    assert ex.mean_std([0.5]) == (0.5, None, 1) and ex.mean_std([]) == (None, None, 0)
+    assert ex.fmt_mean_std([0.1, 0.2, 0.3]) == '0.200 ± 0.100'
+    assert ex.fmt_mean_std([0.5]) == '0.500' and ex.fmt_mean_std([]) == '–'
+    assert ex.fmt_mean_std([-0.01, -0.03], signed=True) == '-0.020 ± 0.014'
+
+
+def test_paired_difference_and_t_test_against_hand_values():
+    a, b = {0: 0.30, 1: 0.50, 2: 0.40, 7: 9.0}, {0: 0.29, 1: 0.48, 2: 0.37}  # seed 7 unpaired: ignored
+    d = ex.paired_difference(a, b)
+    assert d['seeds'] == [0, 1, 2] and d['n'] == 3 and d['better'] == 3
+    assert d['mean'] == pytest.approx(0.02) and d['std'] == pytest.approx(0.01)
+    t = 0.02 / (0.01 / math.sqrt(3))
+    assert d['p'] == pytest.approx(1 - t / math.sqrt(t * t + 2), rel=1e-6)  # Student t, 2 dof: closed form
+    assert ex.spread_verdict(d) == 'beyond the seed spread'
+    assert ex.fmt_difference(d) == '+0.020 ± 0.010 (n=3, paired)'
+    # lower is better (TP errors): a − b > 0 is worse
+    assert ex.paired_difference(a, b, higher_is_better=False)['better'] == 0
+    wide = ex.paired_difference({0: 0.1, 1: 0.3}, {0: 0.2, 1: 0.1})  # Δ = -0.1, +0.2: mean 0.05, std 0.212
+    assert ex.spread_verdict(wide) == 'within the seed spread' and wide['better'] == 1
+    assert ex.spread_verdict(ex.paired_difference({0: 1.0}, {0: 0.5})) == 'one seed: no spread to compare with'
+    assert ex.spread_verdict(ex.paired_difference({}, {0: 0.5})) == 'no paired seeds'
+
+
+def test_long_tail_map_and_class_order():
+    m = fake_metrics(0.3, 0.2, aps={'construction_vehicle': 0.1, 'bus': 0.2, 'motorcycle': 0.3, 'bicycle': 0.4,
+                                    'trailer': 0.5, 'car': 0.9})
+    assert ex.long_tail_map(m) == pytest.approx(0.3)
+    assert ex.metric(m, 'LT mAP') == pytest.approx(0.3) and ex.metric(m, 'mATE') == 0.5 and ex.metric(m, 'car') == 0.9
+    counts = {'car': 50, 'truck': 9, 'construction_vehicle': 3, 'bus': 1, 'trailer': 3, 'barrier': 20,
+              'motorcycle': 2, 'bicycle': 0, 'pedestrian': 30, 'traffic_cone': 9}
+    # long-tail first by ascending count (ties: CLASS_NAMES order, construction_vehicle before trailer)
+    assert ex.class_order(counts) == ['bicycle', 'bus', 'motorcycle', 'construction_vehicle', 'trailer',
+                                      'truck', 'traffic_cone', 'barrier', 'pedestrian', 'car']
+
+
+#### Val split counts ####
+
+
+class FakeScenes:
+    """Two scenes; lidar = ego = global frames (identity), so the ego distance is the lidar xy norm."""
+
+    def __init__(self):
+        I = np.eye(4)
+
+        def frame(scene, labels, ids, num_pts, xy):
+            boxes = np.zeros((len(labels), 9))
+            boxes[:, :2] = xy
+            boxes[:, 3:6] = 1.0
+            return {'gt_labels': np.array(labels), 'gt_instance_ids': np.array(ids), 'num_pts': np.array(num_pts),
+                    'scene_idx': scene, 'gt_boxes': boxes, 'lidar2ego': I, 'ego2global': I}
+        car, cone = nm.CLASS_NAMES.index('car'), nm.CLASS_NAMES.index('traffic_cone')
+        self.frames = [
+            # scene 0: car 1 seen twice, car 2 never seen, a cone at 35 m (beyond its 30 m range)
+            frame(0, [car, car, cone], [1, 2, 3], [10, 0, 5], [(10, 0), (5, 5), (35, 0)]),
+            frame(0, [car, car], [1, 2], [4, 0], [(49.9, 0), (5, 5)]),
+            # scene 1: an instance id equal to scene 0's car 1 is another object; a car at 50 m (range is strict)
+            frame(1, [car, cone], [1, 4], [7, 3], [(30, 40), (3, 4)]),
+            frame(1, [], [], [], np.zeros((0, 2))),
+        ]
+
+    def __len__(self):
+        return len(self.frames)
+
+    def frame_data(self, i):
+        return self.frames[i]
+
+
+def test_val_counts_of_a_hand_made_split():
+    counts = ex.val_counts(FakeScenes())
+    assert counts['car'] == {'instances': 2, 'boxes': 3, 'evaluated': 2}
+    assert counts['traffic_cone'] == {'instances': 2, 'boxes': 2, 'evaluated': 1}
+    assert all(counts[c] == {'instances': 0, 'boxes': 0, 'evaluated': 0} for c in nm.CLASS_NAMES
+               if c not in ('car', 'traffic_cone'))
+
+
+#### Report ####
+
+
+def test_report_tables_hold_the_hand_computed_values():
+    text = ex.render_report(fake_ctx(three_seed_runs()))
+    t1 = text[text.index('## Table 1'):text.index('## Table 2')]
+    assert '| BEVFormer (baseline) | - | 3 | 0.200 ± 0.100 | 0.100 ± 0.050 | 0.500 ± 0.000 |' in t1
+    assert '| CLIP-BEVFormer | MLP | 3 | 0.220 ± 0.090 |' in t1
+    t2 = text[text.index('## Table 2'):text.index('## Table 3')]
+    rows = [r.split(' | ')[0].lstrip('| ') for r in t2.splitlines() if r.startswith('| ') and 'Class' not in r]
+    assert rows[:5] == [c + ' *' for c in ex.class_order({c: i + 1 for i, c in enumerate(nm.CLASS_NAMES)})[:5]]
+    assert '| bus * | 4 | 7.3 % | 12 | 8 | 0.200 ± 0.100 | 0.220 ± 0.090 | +0.020 ± 0.010 (n=3, paired) |' in t2
+    t3 = text[text.index('## Table 3'):text.index('## Table 5')]
+    assert '| BEVFormer (baseline) | drop | 3 | -0.050 ± 0.000 |' in t3
+    assert '| CLIP-BEVFormer | drop | 3 | -0.020 ± 0.000 |' in t3
+    t5 = text[text.index('## Table 5'):text.index('## Efficiency')]
+    assert '| MLP | BEV | 3 | 0.210 ± 0.100 |' in t5
+    facts = text[text.index('### Computed facts'):]
+    assert '- NDS = +0.020 ± 0.010 (n=3, paired): beyond the seed spread; better in 3/3 seeds;' in facts
+    assert 'NDS drop when masked, CLIP drop − baseline drop (> 0: CLIP loses less) = +0.030 ± 0.000' in facts
+    assert 'L_base 3.000' in facts  # loss_cls + d0.loss_cls of the last quarter
+    assert ex.ANALYSIS_BEGIN + ex.NO_INTERPRETATION + ex.ANALYSIS_END in text
+
+
+def test_hand_written_analysis_survives_regeneration(tmp_path):
+    path = str(tmp_path / 'EXPERIMENTS.md')
+    ctx = fake_ctx(three_seed_runs())
+    ex.write_report(path, ctx)
+    text = open(path).read()
+    mine = '\nCLIP wins here because ... (hand-written)\n\n| a | b |\n'
+    open(path, 'w').write(text.replace(ex.NO_INTERPRETATION, mine))
+    ctx['runs'][('clip', 0)]['metrics']['nd_score'] = 0.5  # new numbers, same hand-written text
+    ex.write_report(path, ctx)
+    new = open(path).read()
+    assert ex.ANALYSIS_BEGIN + mine + ex.ANALYSIS_END in new and '0.500' in new
+    assert ex.extract_analysis(new) == mine and ex.extract_analysis('no markers') is None
+    for broken in (ex.ANALYSIS_BEGIN + 'x', ex.ANALYSIS_END + 'x' + ex.ANALYSIS_BEGIN,
+                   ex.ANALYSIS_BEGIN * 2 + ex.ANALYSIS_END):
+        open(path, 'w').write(broken)
+        with pytest.raises(ValueError, match='markers'):
+            ex.write_report(path, ctx)
+        assert open(path).read() == broken  # untouched
+    assert [p for p in os.listdir(tmp_path) if p.startswith('.tmp')] == []
+
+
+#### Resumability and the scheduler ####
+
+
+def make_dir(root, name, files):
+    d = os.path.join(root, name)
+    os.makedirs(d, exist_ok=True)
+    for f in files:
+        with open(os.path.join(d, f), 'w') as fh:
+            fh.write(json.dumps({'nd_score': 0.25, 'mean_ap': 0.125, 'wall_seconds': 3.0, 'steps': 4}))
+    return d
+
+
+def test_resume_decisions_from_the_directory_state(tmp_path):
+    root = str(tmp_path)
+    done = make_dir(root, 'baseline-s0', ['summary.json', 'checkpoint.pt'])
+    half = make_dir(root, 'clip-s0', ['checkpoint.pt', 'log.txt'])
+    fresh = make_dir(root, 'gtbev-s0', ['log.txt'])  # crashed before its first checkpoint
+    masked = make_dir(root, 'clip-s1', ['summary.json', 'checkpoint.pt', 'metrics_val_maskrandom.json'])
+    assert [ex.train_action(d) for d in (done, half, fresh, masked)] == ['skip', 'resume', 'start', 'skip']
+    assert ex.train_action(os.path.join(root, 'missing')) == 'start'
+    assert [ex.mask_action(d) for d in (done, half, fresh, masked)] == ['run', 'wait', 'wait', 'skip']
+    t = os.path.getmtime(os.path.join(masked, 'summary.json'))
+    os.utime(os.path.join(masked, 'metrics_val_maskrandom.json'), (t - 60, t - 60))
+    assert ex.mask_action(masked) == 'run'  # masked metrics of an earlier training: evaluate again
+    os.utime(os.path.join(masked, 'metrics_val_maskrandom.json'), (t, t))
+    tasks = ex.plan_tasks(root, [0, 1], ['train', 'mask'], list(ex.VARIANTS))
+    assert [t.name for t in tasks] == [
+        'train baseline-s0', 'train clip-s0', 'train baseline-s1', 'train clip-s1', 'train gtbev-s0',
+        'train gtbev-s1', 'mask baseline-s0', 'mask clip-s0', 'mask baseline-s1', 'mask clip-s1']
+    assert ex.task_state(tasks[6]) == 'blocked'  # its training has not been looked at yet
+    tasks[0].result = 'skipped'
+    assert ex.task_state(tasks[6]) == 'run'
+    only_mask = ex.plan_tasks(root, [0], ['mask'], ['clip'])
+    assert [t.name for t in only_mask] == ['mask clip-s0'] and ex.task_state(only_mask[0]) == 'wait'
+    cmd = ex.train_argv('smoke', 'gtbev', 3, fresh, 1, ['--steps=5'], resume=True)
+    assert cmd[2:] == ['--preset', 'smoke', '--no-gt-qi', '--seed', '3', '--out', fresh, '--steps=5',
+                       '--threads=1', '--resume']
+    assert ex.selection(None) == (list(ex.STAGES), list(ex.VARIANTS))
+    assert ex.selection(['clip']) == (['train', 'mask'], ['clip'])
+    assert ex.selection(['efficiency']) == (['efficiency'], list(ex.VARIANTS))
+
+
+def test_scheduler_runs_skips_resumes_and_reports_failures(tmp_path, monkeypatch):
+    """Stand-in train.py: a tiny Python command that writes the files a real run writes (or fails)."""
+    root = str(tmp_path)
+    make_dir(root, 'baseline-s0', ['summary.json', 'checkpoint.pt'])
+    make_dir(root, 'clip-s0', ['checkpoint.pt'])
+    calls = []
+
+    def fake_train(preset, variant, seed, run_dir, threads, overrides, resume):
+        calls.append((variant, seed, resume))
+        if variant == 'gtbev':
+            return [sys.executable, '-c', 'import sys; print("train.py: error: boom", file=sys.stderr); sys.exit(2)']
+        body = f'open({os.path.join(run_dir, "summary.json")!r}, "w").write(\'{{"nd_score": 0.5, "mean_ap": 0.25}}\')'
+        return [sys.executable, '-c', body]
+
+    def fake_mask(run_dir, threads):
+        body = f'open({os.path.join(run_dir, "metrics_val_maskrandom.json")!r}, "w").write(\'{{"nd_score": 0.4, ' \
+               f'"mean_ap": 0.2}}\')'
+        return [sys.executable, '-c', body]
+    monkeypatch.setattr(ex, 'train_argv', fake_train)
+    monkeypatch.setattr(ex, 'mask_argv', fake_mask)
+    lines = []
+    tasks = ex.plan_tasks(root, [0], ['train', 'mask'], list(ex.VARIANTS))
+    failed = ex.run_tasks(tasks, 'smoke', 1, [], jobs=2, log=lines.append, poll=0.01)
+    assert failed == 1 and calls == [('clip', 0, True), ('gtbev', 0, False)]  # baseline-s0 skipped
+    by_name = {t.name: t.result for t in tasks}
+    assert by_name == {'train baseline-s0': 'skipped', 'train clip-s0': 'done', 'train gtbev-s0': 'failed',
+                       'mask baseline-s0': 'done', 'mask clip-s0': 'done'}
+    assert len(lines) == 5 and all(line.startswith(f'[{i + 1}/5]') for i, line in enumerate(lines))
+    assert any('FAILED (exit 2)' in x and 'train.py: error: boom' in x for x in lines)
+    assert any('clip-s0' in x and 'done (resumed)' in x and 'NDS 0.5000' in x for x in lines)
+    # second pass: everything done is skipped; the failed run is started again
+    calls.clear()
+    lines.clear()
+    ex.run_tasks(ex.plan_tasks(root, [0], ['train', 'mask'], list(ex.VARIANTS)), 'smoke', 1, [], jobs=1,
+                 log=lines.append, poll=0.01)
+    assert calls == [('gtbev', 0, False)] and sum('skipped' in x for x in lines) == 4
+
+
+def test_plan_refuses_another_config_in_the_same_out(tmp_path):
+    out = str(tmp_path / 'set')
+    ex.check_plan(out, 'smoke', ['--steps=3'], 0, write=True)
+    assert ex.check_plan(out, 'smoke', ['--steps=3', '--log_every=2'], 1, write=True)['preset'] == 'smoke'
+    with pytest.raises(ex.train.UsageError, match='steps'):
+        ex.check_plan(out, 'smoke', ['--steps=4'], 0, write=True)
+    with pytest.raises(ex.train.UsageError, match='preset'):
+        ex.check_plan(out, 'tiny', [], 0, write=True)
+
+
+#### Command line ####
+
+
+def cli(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, os.path.join(ROOT, 'experiments.py'), *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=120)
+
+
+@pytest.mark.parametrize('args, message', [
+    (['--jobs', '3'], '--jobs'),
+    (['--seed=1'], '--seeds'),
+    (['--gt_qi_weight=0.5'], 'variant'),
+    (['--lr=fast'], '--lr'),
+    (['--no_such_key=1'], 'no_such_key'),
+    (['--only', 'table9'], 'table9'),
+    (['--seeds', '1', '1'], 'distinct'),
+])
+def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, capsys):
+    argv = ['--preset', 'smoke', '--out', str(tmp_path / 'o'), '--dry-run', *args]
+    try:
+        rc = ex.main(argv)
+    except SystemExit as e:  # argparse's errors leave through Parser.error -> sys.exit(2)
+        rc = e.code
+    out, err = capsys.readouterr()
+    assert rc == 2 and out == '' and len(err.strip().splitlines()) == 1 and message in err
+    assert err.startswith('experiments.py: error: ') and not os.path.exists(tmp_path / 'o')
+
+
+def test_command_line_exit_status_and_broken_report_markers(tmp_path):
+    proc = cli('--preset', 'smoke', '--jobs', '3')
+    assert proc.returncode == 2 and proc.stderr.count('\n') == 1 and '--jobs' in proc.stderr
+    report = tmp_path / 'r.md'
+    report.write_text(ex.ANALYSIS_BEGIN + ' unfinished')
+    proc = cli('--preset', 'smoke', '--out', str(tmp_path / 'o'), '--report', str(report), '--only', 'mask')
+    assert proc.returncode == 2 and proc.stderr.count('\n') == 1 and 'markers' in proc.stderr
+    assert report.read_text() == ex.ANALYSIS_BEGIN + ' unfinished' and not os.path.exists(tmp_path / 'o')
+
+
+def test_dry_run_shows_the_plan_and_writes_nothing(tmp_path):
+    out = str(tmp_path / 'o')
+    make_dir(out, 'baseline-s0', ['summary.json', 'checkpoint.pt'])
+    make_dir(out, 'clip-s0', ['checkpoint.pt'])
+    before = sorted(os.walk(out))
+    proc = cli('--preset', 'smoke', '--seeds', '0', '--out', out, '--threads', '1', '--dry-run')
+    assert proc.returncode == 0, proc.stderr
+    lines = {' '.join(line.split()[:2]): line for line in proc.stdout.splitlines()
+             if line.startswith(('train', 'mask'))}
+    assert lines['train baseline-s0'].split()[2] == 'skip' and '--resume' in lines['train clip-s0']
+    gtbev = lines['train gtbev-s0']
+    assert gtbev.split()[2] == 'start' and '--no-gt-qi' in gtbev and '--threads=1' in gtbev
+    assert lines['mask baseline-s0'].split()[2] == 'run' and 'mask gtbev-s0' not in lines
+    assert sorted(os.walk(out)) == before  # no plan.json, no report
