@@ -695,6 +695,7 @@ def memory_probe(preset, variant, seed, overrides):
     Without that reset (peak_reset False) the step peak is ru_maxrss, the whole-process peak, and the
     growth a lower bound.
     """
+    torch.set_flush_denormal(True)  # as train.py runs
     cfg = variant_config(preset, variant, seed, overrides)
     trainer, optimizer = build_trainer(cfg)
     trainer.train()
@@ -716,6 +717,7 @@ def memory_probe(preset, variant, seed, overrides):
 def measure_efficiency(preset, seed, overrides, threads, repeats, warmup=2, log=print):
     """The efficiency table's numbers (see the module docstring, step 3) -> dict."""
     torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)  # as train.py runs: denormal AdamW moments would otherwise slow the steps
     cfgs = {v: variant_config(preset, v, seed, overrides) for v in ('baseline', 'clip')}
     built = {v: build_trainer(cfgs[v]) for v in cfgs}
     res = {v: {'inference_params': sum(p.numel() for p in t.model.parameters()),
