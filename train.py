@@ -621,6 +621,7 @@ def run(argv):
     rank, world, local, device = setup_distributed(args.device)
     local_world = int(os.environ.get('LOCAL_WORLD_SIZE', str(world)))
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // local_world))
+    torch.set_flush_denormal(True)  # CPU: denormal optimizer moments otherwise slow AdamW's sqrt by ~100x
     master = rank == 0
     if master:
         os.makedirs(out_dir, exist_ok=True)
