@@ -131,11 +131,13 @@ class BEVFormerConfig:
 
 PRESETS = {
     # CPU preset: the paper's BEV geometry (50×50 over ±51.2 m, 4 Z anchors, TSA 4 / SCA 8 / decoder 4 points),
-    # narrow widths (64-d, 4 heads, FFN 2×C), 1 encoder and 3 decoder layers, 300 queries, 320×192 images
-    # (scenes.py renders 1600×900 × 0.2 = 320×180, padded to 192) through a stride-16 CNN (12×20 features).
-    # Sized for a training step (2 history frames + current frame with backward) of about 0.15 s on 2 cores.
+    # narrow widths (64-d, 4 heads, FFN 2×C), 1 encoder and 3 decoder layers, 480×288 images (scenes.py renders
+    # 1600×900 × 0.3 = 480×270, padded to 288) through a stride-16 CNN (18×30 features). Sized and tuned for the
+    # 10-minute CPU run (README "The tiny CPU preset"): 100 queries (≤ 40 objects per frame), no dropout (2400
+    # steps do not overfit), one history frame (queue_length 2: one BEV pass less per step).
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
-                            num_query=300, img_size=(192, 320), backbone='tiny_cnn', frozen_stages=0, frozen_bn=False),
+                            num_query=100, dropout=0.0, queue_length=2, img_size=(288, 480), backbone='tiny_cnn',
+                            frozen_stages=0, frozen_bn=False),
     # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).
     'bevformer-tiny': BEVFormerConfig(),
     # BF bevformer_base.py without DCN (the official R101 has DCNv2 in stages 3-4 and caffe style; here plain

@@ -7,7 +7,7 @@ BEVFormer's dataset gives it (image tensor, lidar2img, can_bus, lidar-frame GT b
 
 One generated example, walked through (values printed by a real run, rounded):
 
-    ds = SyntheticScenes('train', num_scenes=2, frames_per_scene=4)  # seed 0, scale 0.2
+    ds = SyntheticScenes('train', num_scenes=2, frames_per_scene=4, scale=0.2)  # seed 0
     s = ds[1]                                   # scene 0, keyframe 1
     s['sample_token'], s['prev_token']          -> 'train-0-0000-01', 'train-0-0000-00'; timestamp 0.5 s
     s['img'].shape, s['img_shape']              -> (6, 3, 192, 320), (192, 320): 320x180 + 12 padding rows
@@ -128,16 +128,18 @@ LIDAR2EGO = transform_matrix((0.943713, 0.0, 1.84023),
 CAM2EGO = np.stack([transform_matrix(c.translation, c.rotation) for c in CAMERAS])  # (N, 4, 4)
 PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 SIZE_DIVISOR = 32
-DEFAULT_SCALE = 0.2
+DEFAULT_SCALE = 0.3
 
 
 def image_sizes(scale=DEFAULT_SCALE):
     """Rendered (h, w) = 1600x900 scaled by `scale` (mmcv rounding), and (H, W) padded to a multiple of 32.
 
-    Default 0.2 gives (180, 320) -> (192, 320). Why 0.2: the CPU cost grows with the pixel count (345,600
-    per sample at 0.2), while the smallest objects must stay visible at their eval range. At 0.2,
-    f ≈ 253 px: a traffic cone (0.41 x 1.07 m) at 30 m covers ≈ 3.5 x 9 px, a pedestrian (0.67 x 1.77 m)
-    at 40 m ≈ 4 x 11 px and a car at 50 m ≈ 10-23 x 9 px. At 0.1 a cone at 30 m would be < 2 px wide.
+    Default 0.3 gives (270, 480) -> (288, 480). Why 0.3: the CPU cost grows with the pixel count (777,600
+    per sample at 0.3), while the smallest objects must stay visible at their eval range: at 0.3, f ≈ 380 px,
+    a traffic cone (0.41 x 1.07 m) at 30 m covers ≈ 5 x 14 px and a pedestrian (0.67 x 1.77 m) at 40 m
+    ≈ 6 x 17 px. Measured in the 10-minute tiny run (README): 0.2 (cone ≈ 3.5 x 9 px) rendered 2x faster but
+    reached half the mAP at the same wall time; 0.4 gave fewer steps and a lower mAP. At 0.1 a cone at 30 m
+    would be < 2 px wide.
     """
     if isinstance(scale, bool) or not isinstance(scale, (int, float)):
         raise TypeError(f'scale must be a number, got {type(scale).__name__}')
@@ -704,11 +706,11 @@ class SyntheticScenes(torch.utils.data.Dataset):
     """num_scenes scenes x frames_per_scene keyframes; sample i = frame i % F of scene i // F.
 
     split 'train' or 'val' (disjoint scenes: the split is part of every scene's seed); seed >= 0;
-    scale: image scale of 1600x900 (0.2 -> 320x180, padded 320x192); density: multiplies the number of
+    scale: image scale of 1600x900 (0.3 -> 480x270, padded 480x288); density: multiplies the number of
     objects (1.0 gives ≈ 10-40 GT per sample); noise_std: Gaussian pixel noise (0-255 units);
     cache_scenes: how many generated scenes to keep (a scene is ≈ 20 ms to generate).
     The same (split, seed, index) and settings always give bit-identical samples. Cost on one core at
-    scale 0.2 (bench.py scenes_sample): ≈ 15-20 ms per rendered sample, ≈ 8 ms for meta(i).
+    scale 0.3 (bench.py scenes_sample): ≈ 28 ms per rendered uint8 sample (37 ms normalized), ≈ 14 ms for meta(i).
     """
 
     def __init__(self, split='train', num_scenes=10, frames_per_scene=20, seed=0, *, scale=DEFAULT_SCALE,

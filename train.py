@@ -45,24 +45,27 @@ from matcher import HungarianMatcher, detection_losses
 
 @dataclass
 class TrainConfig:
-    """Everything a run needs besides the model (bevformer.BEVFormerConfig, chosen by `model`)."""
+    """Everything a run needs besides the model (bevformer.BEVFormerConfig, chosen by `model`).
+
+    Optimization defaults are BEVFormer's (bevformer.md §18); the presets below say where they depart.
+    """
     model: str = 'tiny'                 # preset name in bevformer.PRESETS
     model_overrides: dict = field(default_factory=dict)  # BEVFormerConfig fields set by this train preset
     # data: scenes.SyntheticScenes
-    train_scenes: int = 60
+    train_scenes: int = 40
     val_scenes: int = 10
     frames_per_scene: int = 20
     data_seed: int = 0                  # the scenes; fixed across run seeds so every variant sees the same data
-    image_scale: float = 0.2            # 1600x900 x s, padded to a multiple of 32
+    image_scale: float = 0.3            # 1600x900 x s, padded to a multiple of 32
     density: float = 1.0                # objects per frame, x scenes' default
     # optimization (bevformer.md §18)
-    steps: int = 3000                   # train until this step
-    schedule_steps: int = 3000          # cosine horizon: lr is a function of the step only (resume-safe)
+    steps: int = 2400                   # train until this step
+    schedule_steps: int = 2400          # cosine horizon: lr is a function of the step only (resume-safe)
     batch_size: int = 1                 # samples per step and process
     lr: float = 2e-4
     backbone_lr_mult: float = 0.1
     weight_decay: float = 0.01
-    warmup_steps: int = 150
+    warmup_steps: int = 500
     warmup_ratio: float = 1.0 / 3
     min_lr_ratio: float = 1e-3
     grad_clip: float = 35.0
@@ -82,23 +85,26 @@ class TrainConfig:
 
 BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb')
 
+# What the CPU preset changes from BEVFormer's recipe, and why (measured, see README "The tiny CPU preset"):
+# the backbone is trained from scratch (nothing is downloaded), so it gets the full lr instead of x0.1; one
+# sample per step for 2400 steps instead of 8 per step for 84k takes a 5x higher lr and a short warm-up.
+CPU_RECIPE = dict(lr=1e-3, backbone_lr_mult=1.0, warmup_steps=150)
+
 TRAIN_PRESETS = {
-    # The CPU run of the README: 60 scenes x 20 frames, 3000 steps at batch 1 on 2 cores.
-    'tiny': TrainConfig(),
+    # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, < 10 min on 2 cores.
+    'tiny': TrainConfig(**CPU_RECIPE),
     # Seconds, for tests: a narrow model on 160x96 images, a handful of frames.
     'smoke': TrainConfig(
         model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,
                              num_query=20, max_num=20, tiny_cnn_channels=(8, 16, 32, 32)),
         train_scenes=2, val_scenes=1, frames_per_scene=3, image_scale=0.1, steps=4, schedule_steps=8,
-        warmup_steps=2, log_every=1, ckpt_every=2),
+        log_every=1, ckpt_every=2, **{**CPU_RECIPE, 'warmup_steps': 2}),
     # The paper's schedules (GPU): 24 epochs of 28k samples at a global batch of 8 (BF bevformer_tiny.py /
     # bevformer_base.py), here on synthetic scenes of the nuScenes size.
     'bevformer-tiny': TrainConfig(model='bevformer-tiny', train_scenes=700, val_scenes=150, frames_per_scene=40,
-                                  image_scale=0.5, steps=84000, schedule_steps=84000, warmup_steps=500,
-                                  log_every=50, ckpt_every=1000),
+                                  image_scale=0.5, steps=84000, schedule_steps=84000, log_every=50, ckpt_every=1000),
     'bevformer-base': TrainConfig(model='bevformer-base', train_scenes=700, val_scenes=150, frames_per_scene=40,
-                                  image_scale=1.0, steps=84000, schedule_steps=84000, warmup_steps=500,
-                                  log_every=50, ckpt_every=1000),
+                                  image_scale=1.0, steps=84000, schedule_steps=84000, log_every=50, ckpt_every=1000),
 }
 
 MODEL_FIELDS = {f.name for f in fields(bevformer.BEVFormerConfig)}

@@ -597,7 +597,7 @@ def test_presets_forward_shapes():
     torch.manual_seed(0)
     assert sum(p.numel() for p in bf.BEVFormer(bf.get_config('bevformer-base')).parameters()) == 67_230_203
     for name, img_size, feat_shapes, kw in [
-            ('tiny', None, [(12, 20)], {}), ('bevformer-tiny', (64, 96), [(2, 3)], {}),
+            ('tiny', None, [(18, 30)], {}), ('bevformer-tiny', (64, 96), [(2, 3)], {}),
             ('bevformer-base', (128, 160), [(16, 20), (8, 10), (4, 5), (2, 3)], dict(bev_h=50, bev_w=50))]:
         torch.manual_seed(0)
         cfg = bf.get_config(name, **kw)
@@ -652,7 +652,7 @@ def test_config_errors_and_overrides():
     with pytest.raises(ValueError, match='sca_points'):
         bf.get_config('tiny', sca_points=6)
     cfg = bf.get_config('tiny', dropout=0, img_size=[96, 160], score_threshold=0.2)
-    assert cfg.dropout == 0 and cfg.img_size == (96, 160) and bf.PRESETS['tiny'].img_size == (192, 320)
+    assert cfg.dropout == 0 and cfg.img_size == (96, 160) and bf.PRESETS['tiny'].img_size == (288, 480)
     m = bf.BEVFormer(small_cfg())
     with pytest.raises(ValueError, match='img'):
         m.extract_feats(torch.zeros(1, 6, 3, 60, 96))

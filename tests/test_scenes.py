@@ -58,7 +58,7 @@ def box_corners_global(centre, size, yaw):
 
 @pytest.fixture(scope='module')
 def ds():
-    return scenes.SyntheticScenes('train', num_scenes=3, frames_per_scene=6, seed=0)
+    return scenes.SyntheticScenes('train', num_scenes=3, frames_per_scene=6, seed=0, scale=0.2)
 
 
 # ---------------------------------------------------------------------------------------------------

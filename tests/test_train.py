@@ -211,7 +211,11 @@ def test_queue_and_lr_schedule():
     rng = np.random.default_rng(0)
     for i in range(6):
         q = train.queue_indices(i, 3, rng)
-        assert len(q) == 3 and q[-1] == i and q == sorted(q) and all(max(0, i - 3) <= j < i for j in q[:-1])
+        # 2 of the 3 previous indices, sorted, negative ones clamped to 0 (BF prepare_train_data)
+        assert len(q) == 3 and q[-1] == i and q == sorted(q)
+        assert all(max(0, i - 3) <= j <= max(0, i - 1) for j in q[:-1])
+        if i >= 3:
+            assert len(set(q)) == 3
     cfg = train.TRAIN_PRESETS['tiny']
     f = [train.lr_factor(s, cfg) for s in range(0, cfg.schedule_steps + 10)]
     assert f[0] == pytest.approx(1 / 3, rel=1e-3) and max(f) <= 1.0
