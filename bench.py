@@ -119,12 +119,21 @@ def metrics_eval():
 
 @bench
 def scenes_sample():
-    """ms per sample of scenes.SyntheticScenes at scale 0.2 (320x180 x 6 cameras), one thread:
-    ds[i] (ray casting + shading + normalization), the uint8 render, the GT path (ray casting for num_pts,
-    no shading), the GT path with num_pts cached, and the world generation per scene."""
+    """ms per sample of scenes.SyntheticScenes at the default scale (0.3: 480x270 x 6 cameras), one thread
+    (as a data-loading worker): ds[i] (ray casting + shading + normalization), the uint8 render, the GT path
+    (ray casting for num_pts, no shading), the GT path with num_pts cached, and the world generation per scene.
+    The thread count is restored after, so the benchmarks that follow run with torch's default."""
     import torch
-    import scenes
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    try:
+        _scenes_sample()
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _scenes_sample():
+    import scenes
     ds = scenes.SyntheticScenes('train', num_scenes=10, frames_per_scene=20, seed=0)
     idx = list(range(0, len(ds), 5))  # 40 samples over the 10 scenes
     fresh = scenes.SyntheticScenes('train', num_scenes=10, frames_per_scene=20, seed=0, cache_scenes=0)
@@ -223,18 +232,21 @@ def sca_rebatch_vs_dense():
 
 @bench
 def tiny_step():
-    """The `tiny` preset on random normalized images with the nuScenes rig at scale 0.2 (320×192): inference
-    forward (eval, no grad) and training forward+backward (train mode) in ms per sample at B = 1 and 2, and
-    a training-like step at B = 1: history_bev over 2 frames + forward + backward of the current frame. The
-    loss is a stand-in (mean of the outputs); Hungarian matching is timed in matcher_gt_flow."""
+    """The `tiny` preset on random normalized images with the nuScenes rig at the preset's size (480×288,
+    scale 0.3): inference forward (eval, no grad) and training forward+backward (train mode) in ms per sample
+    at B = 1 and 2, and a training-like step at B = 1: history_bev over the preset's queue_length - 1 frames
+    + forward + backward of the current frame. The loss is a stand-in (mean of the outputs); Hungarian
+    matching is timed in matcher_gt_flow, the whole train.py step in experiments.py's efficiency table."""
     import torch
     import bevformer as bf
     import scenes
     torch.manual_seed(0)
     cfg = bf.get_config('tiny')
     model = bf.BEVFormer(cfg)
-    print(f'  torch threads {torch.get_num_threads()}, parameters {sum(p.numel() for p in model.parameters()):,d}')
-    rig = torch.tensor(scenes.build_lidar2img(0.2), dtype=torch.float32)
+    scale = cfg.img_size[1] / scenes.FULL_SIZE[1]
+    print(f'  torch threads {torch.get_num_threads()}, parameters {sum(p.numel() for p in model.parameters()):,d}, '
+          f'images {cfg.img_size[1]}x{cfg.img_size[0]} (scale {scale:g})')
+    rig = torch.tensor(scenes.build_lidar2img(scale), dtype=torch.float32)
     for B in (1, 2):
         img, _, can_bus = bf.random_inputs(cfg, B)
         l2i = rig[None].repeat(B, 1, 1, 1)
@@ -250,14 +262,15 @@ def tiny_step():
         t_fb = median_time(train_fb)
         print(f'  B = {B}: forward {t_fwd / B * 1e3:7.1f} ms/sample, forward+backward {t_fb / B * 1e3:7.1f} ms/sample')
     img, _, can_bus = bf.random_inputs(cfg, 1)
-    hist_img, hist_l2i = img[:, None].repeat(1, 2, 1, 1, 1, 1), rig[None, None].repeat(1, 2, 1, 1, 1)
-    hist_cb, hist_exists = can_bus[:, None].repeat(1, 2, 1), torch.tensor([[False, True]])
+    T = cfg.queue_length - 1
+    hist_img, hist_l2i = img[:, None].repeat(1, T, 1, 1, 1, 1), rig[None, None].repeat(1, T, 1, 1, 1)
+    hist_cb, hist_exists = can_bus[:, None].repeat(1, T, 1), torch.tensor([[False] + [True] * (T - 1)])
 
     def step():
         prev = model.history_bev(hist_img, hist_l2i, hist_cb, hist_exists)
         out = model(img, rig[None], can_bus, prev, torch.tensor([True]))
         (out['cls_logits'].sigmoid().mean() + out['box_code'].abs().mean()).backward()
-    print(f'  training-like step (2 history frames + current, B = 1): {median_time(step) * 1e3:7.1f} ms')
+    print(f'  training-like step ({T} history frame(s) + current, B = 1): {median_time(step) * 1e3:7.1f} ms')
 
 
 #### Matcher and GT flow (matcher.py, gt_bev.py, gt_qi.py) ####
