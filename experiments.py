@@ -47,7 +47,6 @@ import resource
 import shlex
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import asdict
 
@@ -563,23 +562,6 @@ def analysis_facts(ctx):
     return lines
 
 
-def write_atomic(path, text):
-    """Write text to path through a temp file in the same directory + os.replace."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.tmp-')
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        with os.fdopen(fd, 'w') as f:
-            f.write(text)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def write_report(path, ctx):
     """Render and write the report, keeping the hand-written analysis of an existing file (ValueError, and the
     file untouched, if its markers are broken)."""
@@ -587,7 +569,8 @@ def write_report(path, ctx):
     if os.path.isfile(path):
         with open(path) as f:
             kept = extract_analysis(f.read())
-    write_atomic(path, render_report(ctx, kept))
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    nm.write_atomic(path, render_report(ctx, kept))
 
 
 #### Efficiency (measured in one process, alternating the two models) ####
@@ -978,7 +961,7 @@ def check_plan(out_dir, preset, overrides, seed, write):
     plan = {**fp, 'overrides': list(overrides), 'machine': machine_info(), 'created': time.strftime('%Y-%m-%d %H:%M')}
     if write:
         os.makedirs(out_dir, exist_ok=True)
-        write_atomic(path, json.dumps(plan, indent=2))
+        train.write_json(path, plan)
     return plan
 
 
@@ -1108,7 +1091,7 @@ def run(argv):
             print(f'efficiency FAILED: {e}', flush=True)
             failed += 1
         else:
-            write_atomic(eff_path, json.dumps(eff, indent=2))
+            train.write_json(eff_path, eff)
             b, c = eff['baseline'], eff['clip']
             print(f'efficiency           done {time.time() - t0:8.0f} s  CLIP/baseline: inference '
                   f'{c["infer_ms"] / b["infer_ms"]:.3f}, training step {c["train_ms"] / b["train_ms"]:.3f}, '

@@ -768,18 +768,28 @@ def format_summary(metrics):
     return '\n'.join(lines)
 
 
-def write_metrics(metrics, path):
-    """Write a metrics dict as JSON (indent 2, NaN as the literal NaN, as the devkit), atomically."""
+def write_atomic(path, data):
+    """Write data (str or bytes) to path through a temp file in the same directory + os.replace, so a reader
+    never sees a partial file. The project's one atomic writer (scenes.py, train.py, experiments.py use it)."""
     import tempfile
+    path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix='.metrics-', suffix='.json', dir=folder)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.tmp-')
+    umask = os.umask(0)
+    os.umask(umask)
     try:
-        with os.fdopen(fd, 'w') as f:
-            json.dump(metrics, f, indent=2)
+        with os.fdopen(fd, 'wb' if isinstance(data, bytes) else 'w') as f:
+            f.write(data)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+def write_metrics(metrics, path):
+    """Write a metrics dict as JSON (indent 2, NaN as the literal NaN, as the devkit), atomically."""
+    write_atomic(path, json.dumps(metrics, indent=2))
 
 
 #### Command line ####

@@ -77,14 +77,13 @@ import math
 import os
 import struct
 import sys
-import tempfile
 import zlib
 
 import numpy as np
 import torch
 
 from nuscenes_metrics import (CLASS_NAMES, boxes_from_global, gt_entry, quaternion_yaw,
-                              transform_matrix, yaw_to_quat)
+                              transform_matrix, write_atomic, yaw_to_quat)
 
 #### Rig: the scene-0061 cameras and LIDAR_TOP (nuscenes.md §2.1) ####
 
@@ -838,21 +837,9 @@ def gt_json(ds):
     return out
 
 
-def _write_atomic(path, data):
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix='.tmp-')
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def write_gt_json(ds, path):
     """Write gt_json(ds) to path atomically (temp file in the same directory + os.replace)."""
-    _write_atomic(path, json.dumps(gt_json(ds)).encode())
+    write_atomic(path, json.dumps(gt_json(ds)).encode())
 
 
 #### Statistics and previews (the CLI) ####
@@ -932,7 +919,7 @@ def main(argv=None):
             for k, v in d.items():
                 print(f'{k}: {tuple(v.shape) if k == "img" else v}')
         if a.png:
-            _write_atomic(a.png, png_bytes(preview(ds.sample(a.index, normalize=False)['img'].numpy(), ds.valid_shape)))
+            write_atomic(a.png, png_bytes(preview(ds.sample(a.index, normalize=False)['img'].numpy(), ds.valid_shape)))
         if a.gt_json:
             write_gt_json(ds, a.gt_json)
     except (ValueError, TypeError, OSError) as e:

@@ -444,10 +444,7 @@ def evaluate_split(model, ds, device, mask_camera='none', seed=0, log=print):
 
 def write_json(path, obj):
     """Atomic JSON write (NaN written as the literal NaN, as the devkit's json.dump does)."""
-    tmp = f'{path}.tmp.{os.getpid()}'
-    with open(tmp, 'w') as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
+    nuscenes_metrics.write_atomic(path, json.dumps(obj, indent=2))
 
 
 def run_eval(model, cfg, out_dir, device, mask_camera, log):
