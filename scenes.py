@@ -14,13 +14,14 @@ One generated example, walked through (values printed by a real run, rounded):
     s['can_bus'][:3], s['can_bus'][3:7]         -> (1114.78, 1704.42, 0), (0.60, 0, 0, 0.80): the ego pose
     s['can_bus'][13], [12], [7]                 -> 3.74 m/s, -0.269 rad/s (turning right), -0.46 m/s²
     s['can_bus'][16], s['can_bus'][17]          -> 1.855 rad, 106.27°: the ego heading
-    len(s['gt_labels'])                         -> 24 GT boxes (of the scene's 41 objects), 23 seen
-    s['gt_boxes'][20]                           -> (13.89, -6.98, -0.66, 1.61, 7.67, 2.53, -2.38, -4.22, -4.02)
-        a truck (label 1) 13.9 m to the right, 7.0 m behind the lidar, 7.67 m long, heading -2.38 rad
-        and moving along it at 5.8 m/s; cz = -0.66: its bottom is on the (tilted) ground, h = 2.53
-    s['gt_attrs'][20], s['num_pts'][20]         -> 'vehicle.moving', 5940 pixels
-    s['gt_boxes'][8], s['num_pts'][8]           -> a moving car at (-31.9, 42.1): 0 pixels, it is hidden
-        behind nearer objects (alone it would cover 119 pixels of CAM_FRONT_LEFT)
+    len(s['gt_labels'])                         -> 16 GT boxes (of the scene's 27 objects), 14 seen
+    s['gt_boxes'][11]                           -> (-6.51, 2.19, -0.91, 1.99, 4.56, 1.83, -1.65, -0.86, -11.09)
+        a car (label 0) 6.5 m to the left, 2.2 m ahead of the lidar (lidar x points right, y forward),
+        heading -1.65 rad: it comes towards us in the oncoming lane at 11.1 m/s; cz = -0.91: its bottom
+        is on the (tilted) ground, h = 1.83
+    s['gt_attrs'][11], s['num_pts'][11]         -> 'vehicle.moving', 25173 pixels
+    s['gt_boxes'][2], s['num_pts'][2]           -> a moving car at (11.6, 44.6): 0 pixels, it is hidden
+        behind nearer objects (alone it would cover 168 pixels of CAM_FRONT)
 
 (`python scenes.py --example` prints such a sample in full.) How a sample comes about:
 
@@ -29,9 +30,15 @@ One generated example, walked through (values printed by a real run, rounded):
    (1-12 m/s; in 10 % of the scenes it stands still), a constant acceleration and a path
    curvature (70 % straight, 30 % with a turn). Its pose is integrated at 40 Hz and read at the 2 Hz
    keyframes. Instances are drawn with the classes in the proportions of the paper's Table 2 (instance
-   counts), sizes from nuscenes.md §3.3, a heading, and a motion state (parked / stopped / moving ...).
-   Each one is placed uniformly in the region within 80 m of the ego path. A placement is kept only if
-   its footprint, at every keyframe, touches neither the ego nor another object.
+   counts), sizes from nuscenes.md §3.3, and a motion state (parked / stopped / moving ...). Three
+   quarters of them stand on the scene's street (`Street`): the ego path, extended straight 80 m at both
+   ends, with two lanes each way (right-hand traffic, the ego in the inner lane), a parking strip and a
+   sidewalk on each side. Moving and stopped vehicles keep to a lane and head its way, parked ones stand
+   in a parking strip, pedestrians walk or stand on a sidewalk or cross, barriers and cones line kerbs
+   and lane lines (`street_spot`). The other quarter stands anywhere within 80 m of the ego path with
+   any heading (lots, side streets). Where a thing stands thus hints at its heading and motion, as on a
+   real street. A placement is kept only if its footprint, at every keyframe, touches neither the ego
+   nor another object.
 2. The keyframe. Each object's global centre moves as c(t) = c(0) + v·t (constant velocity, along the
    heading), with z = h/2 on the ground. The GT is every object whose lidar-frame centre lies strictly
    inside the pc_range square |x|, |y| < 51.2 m, as BEVFormer's ObjectRangeFilter keeps it.
@@ -422,24 +429,105 @@ def _draw_size(rng, name):
     return [float(np.clip(rng.normal(m, s), max(m - 2 * s, 0.2 * m), m + 2 * s)) for m, s in stats]
 
 
-def sample_world(rng, ego, density=1.0, margin=REGION_MARGIN, max_tries=30):
+# The street (project decision): nuScenes is driven on streets, and where an object stands says much about
+# its heading and motion. Each scene's street follows the ego path, extended straight by the region margin
+# at both ends; the ego drives in the inner lane of right-hand traffic. Lateral offsets d, m, left of the
+# ego path positive: two lanes each way, a parking strip and a sidewalk beyond each curb.
+LANES = ((0.0, 1), (-3.5, 1), (3.5, -1), (7.0, -1))  # (lane centre d, direction: +1 with the ego, -1 oncoming)
+CURBS = (-5.25, 8.75)                                  # right, left kerb lines
+PARKING = ((-6.45, 1), (9.95, -1))                     # parking strip centres, with their side's traffic direction
+SIDEWALKS = ((-10.5, -7.7), (10.2, 13.0))             # (d_min, d_max) right, left
+CONE_LINES = (-5.0, -1.75, 1.75, 5.25, 8.5)            # lane lines and kerbs
+P_OFF_STREET = 0.25  # share of the objects placed anywhere in the region with any heading (lots, side streets)
+P_PARKED_REVERSED = 0.15  # parked against their side's traffic direction
+P_CROSSING = 0.2  # moving pedestrians crossing the street (the others walk along a sidewalk)
+
+
+class Street:
+    """A scene's street: the ego path as a polyline, extended straight by `margin` at both ends.
+
+    `at(s, d)` gives the global point at arc length s along it, d to its left, and the tangent's heading.
+    """
+
+    def __init__(self, ego, margin):
+        head = lambda yaw: np.array([math.cos(yaw), math.sin(yaw)])
+        pts = np.concatenate([[ego.xy[0] - margin * head(ego.yaw[0])], ego.xy, [ego.xy[-1] + margin * head(ego.yaw[-1])]])
+        seg = np.diff(pts, axis=0)
+        seg_len = np.hypot(seg[:, 0], seg[:, 1])
+        keep = seg_len > 1e-6  # a standing ego adds zero-length segments
+        self.start, self.dir = pts[:-1][keep], seg[keep] / seg_len[keep, None]
+        self.cum = np.concatenate([[0.0], np.cumsum(seg_len[keep])])
+        self.length = float(self.cum[-1])
+
+    def at(self, s, d):
+        i = int(np.clip(np.searchsorted(self.cum, s, 'right') - 1, 0, len(self.dir) - 1))
+        t = self.dir[i]
+        return self.start[i] + t * (s - self.cum[i]) + np.array([-t[1], t[0]]) * d, math.atan2(t[1], t[0])
+
+
+def street_spot(name, attr, street, rng):
+    """One candidate (global xy, yaw) on the street for an instance of class `name` with attribute `attr`.
+
+    Moving and stopped vehicles keep to a lane and head its way; parked ones stand in a parking strip
+    (mostly with their side's traffic); cycles with a rider ride by the kerb, without one they stand on a
+    sidewalk; pedestrians walk along a sidewalk or cross the street, or stand on a sidewalk facing
+    anywhere; barriers line a kerb (their long side along it); cones stand on lane lines and kerbs.
+    """
+    vehicle = name in ('car', 'truck', 'bus', 'trailer', 'construction_vehicle')
+    yaw_noise, turn = 0.03, None  # turn: heading relative to the street tangent; None = any heading
+    if vehicle and attr != 'vehicle.parked':
+        d, way = LANES[rng.integers(len(LANES))]
+        d, turn = d + rng.normal(0.0, 0.25), 0.0 if way > 0 else math.pi
+    elif vehicle:
+        d, way = PARKING[rng.integers(len(PARKING))]
+        way = -way if rng.random() < P_PARKED_REVERSED else way
+        d, turn, yaw_noise = d + rng.normal(0.0, 0.15), 0.0 if way > 0 else math.pi, 0.08
+    elif name in ('motorcycle', 'bicycle') and attr == 'cycle.with_rider':
+        right = rng.random() < 0.5
+        d = CURBS[0] + 0.9 if right else CURBS[1] - 0.9
+        d, turn, yaw_noise = d + rng.normal(0.0, 0.2), 0.0 if right else math.pi, 0.05
+    elif name == 'pedestrian' and attr == 'pedestrian.moving' and rng.random() < P_CROSSING:
+        d, turn, yaw_noise = rng.uniform(*CURBS), rng.choice([0.5, -0.5]) * math.pi, 0.15
+    elif name in ('motorcycle', 'bicycle', 'pedestrian'):
+        d = rng.uniform(*SIDEWALKS[rng.integers(2)])
+        if attr == 'pedestrian.moving':
+            turn, yaw_noise = rng.choice([0.0, math.pi]), 0.15
+    elif name == 'barrier':
+        d = CURBS[0] + 0.4 if rng.random() < 0.5 else CURBS[1] - 0.4
+        d, turn, yaw_noise = d + rng.normal(0.0, 0.1), 0.5 * math.pi, 0.05
+    else:  # traffic_cone
+        d = CONE_LINES[rng.integers(len(CONE_LINES))] + rng.normal(0.0, 0.2)
+    xy, tangent = street.at(rng.uniform(0.0, street.length), d)
+    yaw = rng.uniform(-np.pi, np.pi) if turn is None else tangent + turn + rng.normal(0.0, yaw_noise)
+    return xy, float(np.arctan2(np.sin(yaw), np.cos(yaw)))
+
+
+def sample_world(rng, ego, density=1.0, margin=REGION_MARGIN, max_tries=30, off_street=P_OFF_STREET):
     """Draw and place the objects of one scene around the ego track (see the module docstring).
 
-    The count is Poisson(ρ·A): A = the area within `margin` of a keyframe ego position and
-    ρ = λ/102.4² with λ ~ U(GT_PER_FRAME)·density, the mean number of objects in the ±51.2 m square.
-    Moving objects are placed first (their whole path must be clear), then by footprint size; an
-    instance that finds no free spot in `max_tries` draws is dropped (rare).
+    λ ~ U(GT_PER_FRAME)·density is the mean number of objects in the ±51.2 m square; a share `off_street`
+    of it stands anywhere within `margin` of a keyframe ego position (area A: Poisson(off_street·λ·A/102.4²)
+    objects, uniform, any heading), the rest on the street (length L: Poisson((1 - off_street)·λ·L/102.4)
+    objects, placed by `street_spot`). off_street=1 gives the street-less world. Moving objects are placed
+    first (their whole path must be clear), then by footprint size; an instance that finds no free spot in
+    `max_tries` draws is dropped (rare).
     """
+    if not 0.0 <= off_street <= 1.0:
+        raise ValueError(f'off_street must be in [0, 1], got {off_street!r}')
     F = len(ego.xy)
     times = np.arange(F) * DT
     lam = rng.uniform(*GT_PER_FRAME) * density
+    side = PC_RANGE[3] - PC_RANGE[0]
     lo, hi = ego.xy.min(0) - margin, ego.xy.max(0) + margin
     gx, gy = np.meshgrid(np.arange(lo[0] + 1, hi[0], 2.0), np.arange(lo[1] + 1, hi[1], 2.0))
     cells = np.stack([gx.ravel(), gy.ravel()], 1)
     near = np.zeros(len(cells), bool)
     for p in ego.xy:
         near |= ((cells - p) ** 2).sum(1) < margin ** 2
-    n = int(rng.poisson(lam / (PC_RANGE[3] - PC_RANGE[0]) ** 2 * near.sum() * 4.0))
+    street = Street(ego, margin)
+    n_off = int(rng.poisson(off_street * lam / side ** 2 * near.sum() * 4.0))
+    n = n_off + int(rng.poisson((1.0 - off_street) * lam / side * street.length))
+    on_street = np.arange(n) >= n_off
     labels = rng.choice(len(CLASS_NAMES), size=n, p=CLASS_PROBS)
     size = np.array([_draw_size(rng, CLASS_NAMES[c]) for c in labels]).reshape(n, 3)
     yaw = rng.uniform(-np.pi, np.pi, n)
@@ -447,7 +535,6 @@ def sample_world(rng, ego, density=1.0, margin=REGION_MARGIN, max_tries=30):
     speed = np.array([rng.uniform(*MOTION[CLASS_NAMES[c]][1]) if m else 0.0 for c, m in zip(labels, moving)])
     attrs = [attribute_of(CLASS_NAMES[c], m, rng) for c, m in zip(labels, moving)]
     brightness = rng.uniform(0.85, 1.1, n)
-    velocity = speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], 1)
     half = size[:, [1, 0]] / 2 + OBJECT_GAP / 2  # (l/2, w/2) + half the clearance
     # The ego footprint at every keyframe, with its keep-out margin.
     ego_c = ego.xy + EGO_CENTER_X * np.stack([np.cos(ego.yaw), np.sin(ego.yaw)], 1)
@@ -457,11 +544,14 @@ def sample_world(rng, ego, density=1.0, margin=REGION_MARGIN, max_tries=30):
     for k in order:
         for _ in range(max_tries):
             t_ref = rng.uniform(0, times[-1]) if moving[k] else 0.0
-            p = lo + rng.random(2) * (hi - lo)
+            if on_street[k]:
+                p, yaw_k = street_spot(CLASS_NAMES[labels[k]], attrs[k], street, rng)
+            else:
+                p, yaw_k = lo + rng.random(2) * (hi - lo), yaw[k]
             if (((ego.xy - p) ** 2).sum(1) >= margin ** 2).all():
                 continue
-            path = p + velocity[k] * (times - t_ref)[:, None]  # (F, 2)
-            if rects_overlap(path, yaw[k], half[k], ego_c, ego.yaw, ego_half).any():
+            path = p + speed[k] * np.array([math.cos(yaw_k), math.sin(yaw_k)]) * (times - t_ref)[:, None]  # (F, 2)
+            if rects_overlap(path, yaw_k, half[k], ego_c, ego.yaw, ego_half).any():
                 continue
             if placed_xy:
                 ids = np.fromiter(placed_xy, int)
@@ -470,14 +560,15 @@ def sample_world(rng, ego, density=1.0, margin=REGION_MARGIN, max_tries=30):
                 close = (((other - path) ** 2).sum(-1) < radius[:, None] ** 2).any(1)
                 if close.any():
                     j = ids[close]
-                    if rects_overlap(path, yaw[k], half[k], other[close], yaw[j][:, None], half[j][:, None]).any():
+                    if rects_overlap(path, yaw_k, half[k], other[close], yaw[j][:, None], half[j][:, None]).any():
                         continue
-            placed_xy[k] = path
+            placed_xy[k], yaw[k] = path, yaw_k
             break
     keep = np.array(sorted(placed_xy), int)
     xy0 = np.array([placed_xy[k][0] for k in keep]).reshape(-1, 2)
+    velocity = speed[keep, None] * np.stack([np.cos(yaw[keep]), np.sin(yaw[keep])], 1)
     return World(ego=ego, labels=labels[keep].astype(np.int64), size=size[keep], yaw=yaw[keep],
-                 velocity=velocity[keep], xy0=xy0, attrs=tuple(attrs[k] for k in keep),
+                 velocity=velocity.reshape(-1, 2), xy0=xy0, attrs=tuple(attrs[k] for k in keep),
                  brightness=brightness[keep], num_dropped=n - len(keep))
 
 

@@ -1,4 +1,5 @@
 """Tests of scenes.py: rig geometry, rendering, GT, motion, can_bus, determinism, statistics."""
+import collections
 import json
 import math
 
@@ -517,3 +518,56 @@ def test_gt_json_scores_perfect_predictions_as_one(ds):
     for c in present:
         assert abs(m['mean_dist_aps'][c] - 1) < 1e-9
         assert m['label_tp_errors'][c]['trans_err'] < 1e-9 and m['label_tp_errors'][c]['scale_err'] < 1e-9
+
+
+def test_street_layout():
+    """With every object on the street (off_street=0), each stands in its zone with its zone's heading.
+
+    The ego stands still at a hand-made pose, so the street is the straight line through it; d and the
+    heading relative to the street are computed here from that line alone."""
+    yaw0 = 0.4
+    tangent = np.array([math.cos(yaw0), math.sin(yaw0)])
+    ego = scenes.EgoTrack(xy=np.array([[50.0, -20.0]] * 6), yaw=np.full(6, yaw0), speed=np.zeros(6),
+                          yaw_rate=np.zeros(6), accel=np.zeros(6))
+    street = scenes.Street(ego, 80.0)
+    assert street.length == pytest.approx(160.0)
+    xy, heading = street.at(100.0, 2.0)  # 20 m past the ego, 2 m to its left
+    np.testing.assert_allclose(xy, ego.xy[0] + 20.0 * tangent + 2.0 * np.array([-tangent[1], tangent[0]]))
+    assert heading == pytest.approx(yaw0)
+    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi
+    T = 5 * scenes.DT
+    seen = collections.Counter()
+    for s in range(12):
+        w = scenes.sample_world(np.random.default_rng([5, s]), ego, off_street=0.0)
+        normal = np.array([-tangent[1], tangent[0]])
+        d0, vd = (w.xy0 - ego.xy[0]) @ normal, w.velocity @ normal  # lateral offset at t = 0 and its rate
+        lo, hi = d0 + np.minimum(vd * T, 0), d0 + np.maximum(vd * T, 0)  # the offsets swept over the scene
+        in_zone = lambda k, zones: any(lo[k] <= b and hi[k] >= a for a, b in zones)
+        around = lambda centres, tol: [(c - tol, c + tol) for c in centres]
+        turn = wrap(w.yaw - yaw0)
+        speed = np.hypot(*w.velocity.T)
+        moving_dir = np.where(speed > 0, wrap(np.arctan2(w.velocity[:, 1], w.velocity[:, 0]) - w.yaw), 0.0)
+        assert np.abs(moving_dir).max() < 1e-9  # everything moves along its heading
+        for k, (label, attr) in enumerate(zip(w.labels, w.attrs)):
+            name = scenes.CLASS_NAMES[label]
+            if name in ('car', 'truck', 'bus', 'trailer', 'construction_vehicle'):
+                if attr == 'vehicle.parked':
+                    assert speed[k] == 0 and in_zone(k, around([-6.45, 9.95], 0.6)), (name, d0[k])
+                    assert min(abs(turn[k]), abs(wrap(turn[k] - np.pi))) < 0.4
+                else:  # moving or stopped: in a lane, heading its way (oncoming left of the ego)
+                    assert in_zone(k, around([0.0, -3.5, 3.5, 7.0], 1.0)), (name, d0[k])
+                    want = 0.0 if (lo[k] + hi[k]) / 2 < 1.75 else np.pi
+                    assert abs(wrap(turn[k] - want)) < 0.2, (name, d0[k], turn[k])
+                seen['vehicle'] += 1
+            elif name == 'barrier':
+                assert in_zone(k, around([-4.85, 8.35], 0.5)) and abs(abs(turn[k]) - np.pi / 2) < 0.25
+                seen[name] += 1
+            elif name == 'pedestrian':
+                sidewalk = in_zone(k, [(-10.5, -7.7), (10.2, 13.0)])
+                crossing = in_zone(k, [(-5.25, 8.75)]) and abs(abs(turn[k]) - np.pi / 2) < 0.7
+                assert sidewalk or (attr == 'pedestrian.moving' and crossing), (attr, d0[k], turn[k])
+                seen['crossing'] += crossing and not sidewalk
+                seen[name] += 1
+    assert seen['vehicle'] > 100 and seen['barrier'] > 20 and seen['pedestrian'] > 5 and seen['crossing'] > 2
+    with pytest.raises(ValueError, match='off_street'):
+        scenes.sample_world(np.random.default_rng(0), ego, off_street=1.5)
