@@ -54,7 +54,6 @@ import numpy as np
 import torch
 
 import nuscenes_metrics as nm
-import scenes
 import train
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
@@ -610,8 +609,7 @@ def build_trainer(cfg):
 def step0_batch(cfg):
     """train.py's first training batch (step 0, rank 0, one process), rendered -> (batch, num_norm)."""
     mcfg = train.model_config(cfg)
-    ds = scenes.SyntheticScenes('train', cfg.train_scenes, cfg.frames_per_scene, seed=cfg.data_seed,
-                                scale=cfg.image_scale, density=cfg.density)
+    ds = train.synthetic_split(cfg, 'train')
     epoch, items = train.step_items(0, 0, 1, cfg, len(ds))
     queues = [[ds.sample(j, normalize=False)
                for j in train.queue_indices(i, mcfg.queue_length, np.random.default_rng([cfg.seed, epoch, i]))]
@@ -635,8 +633,7 @@ def val_frames(cfg):
     """Val frames 0 and 1 of scene 0 as inference inputs (img, lidar2img, can_bus in delta form)."""
     if cfg.frames_per_scene < 2:
         raise train.UsageError('the efficiency measurement needs frames_per_scene >= 2 (a frame with history)')
-    ds = scenes.SyntheticScenes('val', cfg.val_scenes, cfg.frames_per_scene, seed=cfg.data_seed,
-                                scale=cfg.image_scale, density=cfg.density)
+    ds = train.synthetic_split(cfg, 'val')
     deltas, frames = train.CanBusDeltas(), []
     for i in (0, 1):
         s = ds[i]
@@ -1016,8 +1013,7 @@ def setup_lines(args, overrides, plan, runs):
 def report_context(args, overrides, plan, default_out):
     cfg = variant_config(args.preset, 'clip', args.seeds[0], overrides)
     runs = collect(args.out, args.seeds)
-    val = scenes.SyntheticScenes('val', cfg.val_scenes, cfg.frames_per_scene, seed=cfg.data_seed,
-                                 scale=cfg.image_scale, density=cfg.density)
+    val = train.synthetic_split(cfg, 'val')
     missing = [run_name(v, s) for s in args.seeds for v in VARIANTS if (v, s) not in runs]
     missing += [f'{run_name(v, s)} masked' for s in args.seeds for v in MASK_VARIANTS
                 if (v, s) in runs and runs[(v, s)]['mask'] is None]

@@ -797,14 +797,15 @@ class SyntheticScenes(torch.utils.data.Dataset):
 
     split 'train' or 'val' (disjoint scenes: the split is part of every scene's seed); seed >= 0;
     scale: image scale of 1600x900 (0.3 -> 480x270, padded 480x288); density: multiplies the number of
-    objects (1.0 gives ≈ 10-40 GT per sample); noise_std: Gaussian pixel noise (0-255 units);
+    objects (1.0 gives ≈ 10-40 GT per sample); off_street: the share of objects placed anywhere instead of
+    on the street (1.0: no street, every position and heading uniform); noise_std: Gaussian pixel noise (0-255 units);
     cache_scenes: how many generated scenes to keep (a scene is ≈ 20 ms to generate).
     The same (split, seed, index) and settings always give bit-identical samples. Cost on one core at
     scale 0.3 (bench.py scenes_sample): ≈ 28 ms per rendered uint8 sample (37 ms normalized), ≈ 14 ms for meta(i).
     """
 
     def __init__(self, split='train', num_scenes=10, frames_per_scene=20, seed=0, *, scale=DEFAULT_SCALE,
-                 density=1.0, noise_std=6.0, cache_scenes=64):
+                 density=1.0, off_street=P_OFF_STREET, noise_std=6.0, cache_scenes=64):
         if split not in SPLITS:
             raise ValueError(f'split must be one of {SPLITS}, got {split!r}')
         self.split = split
@@ -812,6 +813,9 @@ class SyntheticScenes(torch.utils.data.Dataset):
         self.frames_per_scene = _check_int('frames_per_scene', frames_per_scene, 1)
         self.seed = _check_int('seed', seed, 0)
         self.density = _check_float('density', density, 0.0)
+        self.off_street = _check_float('off_street', off_street, 0.0)
+        if self.off_street > 1.0:
+            raise ValueError(f'off_street must be in [0, 1], got {off_street!r}')
         self.noise_std = _check_float('noise_std', noise_std, 0.0)
         self.cache_scenes = _check_int('cache_scenes', cache_scenes, 0)
         self.renderer = Renderer(scale)
@@ -842,7 +846,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
             self._worlds.move_to_end(scene)
             return self._worlds[scene]
         ego = sample_ego(self._seed(scene, 0), self.frames_per_scene)
-        w = sample_world(self._seed(scene, 1), ego, self.density)
+        w = sample_world(self._seed(scene, 1), ego, self.density, off_street=self.off_street)
         if self.cache_scenes:
             self._worlds[scene] = w
             while len(self._worlds) > self.cache_scenes:
@@ -992,6 +996,7 @@ def main(argv=None):
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--scale', type=float, default=DEFAULT_SCALE)
     p.add_argument('--density', type=float, default=1.0)
+    p.add_argument('--off-street', type=float, default=P_OFF_STREET, help='share of objects off the street')
     p.add_argument('--stats', type=int, default=0, metavar='N', help='print statistics over N samples')
     p.add_argument('--png', metavar='PATH', help='write a 6-camera mosaic of --index as PNG')
     p.add_argument('--index', type=int, default=0)
@@ -999,7 +1004,8 @@ def main(argv=None):
     p.add_argument('--gt-json', metavar='PATH', help="write the split's GT JSON")
     a = p.parse_args(argv)
     try:
-        ds = SyntheticScenes(a.split, a.num_scenes, a.frames, a.seed, scale=a.scale, density=a.density)
+        ds = SyntheticScenes(a.split, a.num_scenes, a.frames, a.seed, scale=a.scale, density=a.density,
+                             off_street=a.off_street)
         if (a.png or a.example) and not -len(ds) <= a.index < len(ds):
             raise ValueError(f'--index {a.index} out of range for {len(ds)} samples')
         if a.stats:

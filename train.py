@@ -58,6 +58,7 @@ class TrainConfig:
     data_seed: int = 0                  # the scenes; fixed across run seeds so every variant sees the same data
     image_scale: float = 0.3            # 1600x900 x s, padded to a multiple of 32
     density: float = 1.0                # objects per frame, x scenes' default
+    off_street: float = 0.25            # share of objects off the street (1.0: the street-less world)
     # optimization (bevformer.md §18)
     steps: int = 2400                   # train until this step
     schedule_steps: int = 2400          # cosine horizon: lr is a function of the step only (resume-safe)
@@ -311,7 +312,8 @@ class CLIPBEVFormer(nn.Module):
         if not (torch.isfinite(out['cls_logits']).all() and torch.isfinite(out['box_code']).all()):
             raise NonFinite('non-finite model outputs (the matcher cannot assign them)')
 
-        loss_kw = dict(weight_cls=self.cfg.cls_weight, weight_bbox=self.cfg.bbox_weight)
+        loss_kw = dict(weight_cls=self.cfg.cls_weight, weight_bbox=self.cfg.bbox_weight,
+                       code_weights=m.cfg.code_weights)
         if self.gt_qi is not None:
             out, gt_out = split_outputs(out, Nq)
         losses = detection_losses(out['cls_logits'], out['box_code'], gt_labels, gt_codes, matcher=self.matcher,
@@ -447,9 +449,15 @@ def write_json(path, obj):
     nuscenes_metrics.write_atomic(path, json.dumps(obj, indent=2))
 
 
+def synthetic_split(cfg, split):
+    """The synthetic 'train' or 'val' split of a run (scenes.py), as its config sets it."""
+    return scenes.SyntheticScenes(split, cfg.train_scenes if split == 'train' else cfg.val_scenes,
+                                  cfg.frames_per_scene, seed=cfg.data_seed, scale=cfg.image_scale,
+                                  density=cfg.density, off_street=cfg.off_street)
+
+
 def run_eval(model, cfg, out_dir, device, mask_camera, log):
-    val = scenes.SyntheticScenes('val', cfg.val_scenes, cfg.frames_per_scene, seed=cfg.data_seed,
-                                 scale=cfg.image_scale, density=cfg.density)
+    val = synthetic_split(cfg, 'val')
     results, gt, metrics = evaluate_split(model, val, device, mask_camera, cfg.seed, log)
     tag = mask_tag(mask_camera)
     write_json(os.path.join(out_dir, f'results_val{tag}.json'), results)
@@ -561,6 +569,8 @@ def parse_args(argv):
                  'threads', 'cache_mb', 'steps', 'seed', 'data_seed'):
         if getattr(cfg, name) < 0:
             raise UsageError(f'--{name} must be >= 0, got {getattr(cfg, name)}')
+    if not 0 <= cfg.off_street <= 1:
+        raise UsageError(f'--off_street must be in [0, 1], got {cfg.off_street}')
     return args, cfg, explicit
 
 
@@ -683,8 +693,7 @@ def run(argv):
     ddp = trainer if world == 1 else nn.parallel.DistributedDataParallel(
         trainer, device_ids=[device.index] if device.type == 'cuda' else None)
 
-    train_ds = scenes.SyntheticScenes('train', cfg.train_scenes, cfg.frames_per_scene, seed=cfg.data_seed,
-                                      scale=cfg.image_scale, density=cfg.density)
+    train_ds = synthetic_split(cfg, 'train')
     frames = FrameCache(train_ds, cfg.cache_mb)
     T = mcfg.queue_length
 

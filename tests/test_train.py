@@ -145,6 +145,7 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(tmp_path):
     (['--smoke', '--no_such_key=3'], 'no_such_key'),
     (['--smoke', '--lr=fast'], '--lr'),
     (['--smoke', '--embed_dims=1.5'], '--embed_dims'),
+    (['--smoke', '--off_street=1.5'], '--off_street'),
     (['--smoke', '--device', 'tpu'], '--device'),
     (['--tiny', '--smoke'], 'preset'),
     (['--eval-only'], '--ckpt'),
@@ -221,3 +222,24 @@ def test_queue_and_lr_schedule():
     assert f[0] == pytest.approx(1 / 3, rel=1e-3) and max(f) <= 1.0
     assert f[cfg.schedule_steps] == pytest.approx(cfg.min_lr_ratio) and f[-1] == f[cfg.schedule_steps]
     assert all(a >= b for a, b in zip(f[cfg.warmup_steps:], f[cfg.warmup_steps + 1:]))
+
+
+def test_config_code_weights_reach_the_loss():
+    """BEVFormerConfig.code_weights (a --code_weights=... override) weighs the L1 terms of L_base and GT-QI.
+
+    Same weights, same batch: loss_bbox with velocity weights w equals the weight-0 loss plus w times the
+    velocity part measured at weight 1 (the L1 is linear in the code weights)."""
+    import experiments
+    losses = {}
+    for w in (0.0, 0.2, 1.0):
+        cfg = experiments.variant_config('smoke', 'clip', 0, [f'--code_weights={(1.0,) * 8 + (w, w)}'])
+        trainer, _ = experiments.build_trainer(cfg)
+        assert trainer.model.cfg.code_weights[8:] == (w, w)
+        batch, num_norm = experiments.step0_batch(cfg)
+        with torch.no_grad():
+            losses[w] = trainer(batch, num_norm=num_norm)
+    for key in ('loss_bbox', 'd0.loss_bbox', 'gt_qi.loss_bbox'):
+        vel = losses[1.0][key] - losses[0.0][key]
+        assert vel > 0, key
+        torch.testing.assert_close(losses[0.2][key], losses[0.0][key] + 0.2 * vel, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(losses[0.2]['loss_cls'], losses[1.0]['loss_cls'])
