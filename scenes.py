@@ -48,9 +48,10 @@ One generated example, walked through (values printed by a real run, rounded):
    by two overlapping cameras counts twice; the count is for the rendered size (it scales with s²).
 
 Simplifications (project decisions): collisions between objects are excluded at the keyframes only
-(moving objects may cross between two keyframes); cycles are drawn without a rider, and stopped and
-parked vehicles look alike (those attributes are not visible, as BEVFormer-tiny does not train them);
-the ego car itself is not drawn. The GT JSON velocity is the xy of R_l2g·(vx, vy, 0) of the lidar-frame
+(moving objects may cross between two keyframes); objects move straight, so on a curved street a moving
+one leaves its lane; the street itself is not drawn (no markings); cycles are drawn without a rider, and
+stopped and parked vehicles look alike (those attributes are not visible, as BEVFormer-tiny does not train
+them); the ego car itself is not drawn. The GT JSON velocity is the xy of R_l2g·(vx, vy, 0) of the lidar-frame
 velocity (nuscenes_metrics.gt_entry), which differs from the true global velocity by < 1e-3·|v|
 because of the lidar tilt; predictions exported by result_boxes carry the same convention.
 
