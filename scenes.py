@@ -802,7 +802,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
     on the street (1.0: no street, every position and heading uniform); noise_std: Gaussian pixel noise (0-255 units);
     cache_scenes: how many generated scenes to keep (a scene is ≈ 20 ms to generate).
     The same (split, seed, index) and settings always give bit-identical samples. Cost on one core at
-    scale 0.3 (bench.py scenes_sample): ≈ 28 ms per rendered uint8 sample (37 ms normalized), ≈ 14 ms for meta(i).
+    scale 0.3 (bench.py scenes_sample): ≈ 38 ms per rendered uint8 sample (53 ms normalized), ≈ 21 ms for meta(i).
     """
 
     def __init__(self, split='train', num_scenes=10, frames_per_scene=20, seed=0, *, scale=DEFAULT_SCALE,
