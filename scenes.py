@@ -90,7 +90,7 @@ import zlib
 import numpy as np
 import torch
 
-from nuscenes_metrics import (CLASS_NAMES, boxes_from_global, gt_entry, quaternion_yaw,
+from nuscenes_metrics import (CLASS_NAMES, VEHICLES, boxes_from_global, gt_entry, quaternion_yaw,
                               transform_matrix, write_atomic, yaw_to_quat)
 
 #### Rig: the scene-0061 cameras and LIDAR_TOP (nuscenes.md §2.1) ####
@@ -283,7 +283,7 @@ def attribute_of(name, moving, rng):
     pedestrian.moving. Stationary: vehicles parked or stopped (bus mostly stopped); cycles mostly without
     rider; pedestrians standing or sitting_lying_down. Barrier and traffic cone: ''.
     """
-    if name in ('car', 'truck', 'bus', 'trailer', 'construction_vehicle'):
+    if name in VEHICLES:
         if moving:
             return 'vehicle.moving'
         return 'vehicle.stopped' if rng.random() < P_STOPPED.get(name, 0.25) else 'vehicle.parked'
@@ -452,7 +452,8 @@ class Street:
 
     def __init__(self, ego, margin):
         head = lambda yaw: np.array([math.cos(yaw), math.sin(yaw)])
-        pts = np.concatenate([[ego.xy[0] - margin * head(ego.yaw[0])], ego.xy, [ego.xy[-1] + margin * head(ego.yaw[-1])]])
+        pts = np.concatenate([[ego.xy[0] - margin * head(ego.yaw[0])], ego.xy,
+                              [ego.xy[-1] + margin * head(ego.yaw[-1])]])
         seg = np.diff(pts, axis=0)
         seg_len = np.hypot(seg[:, 0], seg[:, 1])
         keep = seg_len > 1e-6  # a standing ego adds zero-length segments
@@ -474,7 +475,7 @@ def street_spot(name, attr, street, rng):
     sidewalk; pedestrians walk along a sidewalk or cross the street, or stand on a sidewalk facing
     anywhere; barriers line a kerb (their long side along it); cones stand on lane lines and kerbs.
     """
-    vehicle = name in ('car', 'truck', 'bus', 'trailer', 'construction_vehicle')
+    vehicle = name in VEHICLES
     yaw_noise, turn = 0.03, None  # turn: heading relative to the street tangent; None = any heading
     if vehicle and attr != 'vehicle.parked':
         d, way = LANES[rng.integers(len(LANES))]
