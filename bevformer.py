@@ -83,6 +83,7 @@ class BEVFormerConfig:
     frozen_stages: int = 1               # stem + layer1 frozen (ResNet only)
     frozen_bn: bool = True               # BN affine requires_grad=False and BN always in eval (norm_eval)
     tiny_cnn_channels: tuple = (16, 32, 64, 128)  # one stride-2 stage per entry (backbone='tiny_cnn')
+    tiny_cnn_depth: tuple = ()           # 3×3 convs per stage (first one stride 2); () = 1 in every stage
     # temporal
     queue_length: int = 3                # frames per training sample: queue_length - 1 history frames
     use_can_bus: bool = True
@@ -100,7 +101,8 @@ class BEVFormerConfig:
         def need(ok, name, what):
             if not ok:
                 raise ValueError(f'BEVFormerConfig.{name} {what}, got {getattr(self, name)!r}')
-        for name in ('pc_range', 'img_size', 'out_indices', 'tiny_cnn_channels', 'post_center_range', 'code_weights'):
+        for name in ('pc_range', 'img_size', 'out_indices', 'tiny_cnn_channels', 'tiny_cnn_depth', 'post_center_range',
+                     'code_weights'):
             setattr(self, name, tuple(getattr(self, name)))
         pc = self.pc_range
         need(len(pc) == 6 and pc[3] > pc[0] and pc[4] > pc[1] and pc[5] > pc[2], 'pc_range',
@@ -116,6 +118,9 @@ class BEVFormerConfig:
         if self.backbone == 'tiny_cnn':
             need(len(self.out_indices) == 1, 'out_indices', 'must have one entry for tiny_cnn (its last stage)')
             need(len(self.tiny_cnn_channels) >= 1, 'tiny_cnn_channels', 'must not be empty')
+            need(self.tiny_cnn_depth == () or (len(self.tiny_cnn_depth) == len(self.tiny_cnn_channels)
+                                               and min(self.tiny_cnn_depth) >= 1), 'tiny_cnn_depth',
+                 'must be () or one count >= 1 per entry of tiny_cnn_channels')
         else:
             need(len(self.out_indices) >= 1 and all(0 <= i <= 3 for i in self.out_indices)
                  and list(self.out_indices) == sorted(set(self.out_indices)), 'out_indices',
@@ -266,17 +271,20 @@ class ResNet(nn.Module):
 
 
 class TinyCNN(nn.Module):
-    """CPU backbone of the `tiny` preset: per entry of `channels` one 3×3 stride-2 conv + BN + ReLU.
+    """CPU backbone of the `tiny` preset: per entry of `channels` a stage of `depth` 3×3 conv + BN + ReLU, the
+    first of stride 2 (depth () = one conv per stage).
 
     Output stride 2^len(channels); returns [last stage]. BN is trained (there are no pretrained weights).
     """
 
-    def __init__(self, channels=(16, 32, 64, 128)):
+    def __init__(self, channels=(16, 32, 64, 128), depth=()):
         super().__init__()
         mods, cin = [], 3
-        for c in channels:
-            mods += [nn.Conv2d(cin, c, 3, 2, 1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
-            cin = c
+        for c, d in zip(channels, depth or [1] * len(channels)):
+            for k in range(d):
+                mods += [nn.Conv2d(cin, c, 3, 2 if k == 0 else 1, 1, bias=False), nn.BatchNorm2d(c),
+                         nn.ReLU(inplace=True)]
+                cin = c
         self.body = nn.Sequential(*mods)
         self.out_channels, self.stride = [cin], 2 ** len(channels)
         for m in self.modules():
@@ -331,7 +339,7 @@ class BEVFormer(nn.Module):
         C, nH, Q = cfg.embed_dims, cfg.num_heads, cfg.bev_h * cfg.bev_w
         # image backbone + neck
         if cfg.backbone == 'tiny_cnn':
-            self.img_backbone = TinyCNN(cfg.tiny_cnn_channels)
+            self.img_backbone = TinyCNN(cfg.tiny_cnn_channels, cfg.tiny_cnn_depth)
         else:
             self.img_backbone = ResNet(50 if cfg.backbone == 'resnet50' else 101, cfg.out_indices,
                                        cfg.frozen_stages, cfg.frozen_bn)

@@ -76,6 +76,8 @@ class TrainConfig:
     gt_bev_weight: float = 1.0
     gt_qi_weight: float = 1.0
     gt_pool_grid: int = 4               # K x K bilinear reads inside each rotated GT footprint (Eq. 3)
+    history: str = 'random'             # training queue: 'random' (BF: queue_length - 1 of the last queue_length
+                                        # frames) or 'last' (the frames right before, as at inference)
     # bookkeeping (may change on --resume)
     seed: int = 0
     log_every: int = 25
@@ -201,8 +203,12 @@ class CanBusDeltas:
         return cb, exists
 
 
-def queue_indices(i, queue_length, rng):
-    """BF prepare_train_data: 2 random frames of the queue_length previous ones, sorted, then i (clamped >= 0)."""
+def queue_indices(i, queue_length, rng, history='random'):
+    """The frames of sample i's training queue, clamped >= 0. history 'random' (BF prepare_train_data):
+    queue_length - 1 random frames of the queue_length previous ones, sorted, then i; 'last': i - queue_length
+    + 1, ..., i (the gap to the last history frame is then always one keyframe, as at inference)."""
+    if history == 'last':
+        return [max(0, c) for c in range(i - queue_length + 1, i + 1)]
     cand = list(range(i - queue_length, i))
     rng.shuffle(cand)
     return [max(0, c) for c in sorted(cand[1:])] + [i]
@@ -571,6 +577,8 @@ def parse_args(argv):
             raise UsageError(f'--{name} must be >= 0, got {getattr(cfg, name)}')
     if not 0 <= cfg.off_street <= 1:
         raise UsageError(f'--off_street must be in [0, 1], got {cfg.off_street}')
+    if cfg.history not in ('random', 'last'):
+        raise UsageError(f"--history must be 'random' or 'last', got {cfg.history!r}")
     return args, cfg, explicit
 
 
@@ -710,7 +718,7 @@ def run(argv):
     while step < cfg.steps:
         t0 = time.time()
         epoch, items = step_items(step, rank, world, cfg, len(train_ds))
-        queues = [[frames[j] for j in queue_indices(i, T, np.random.default_rng([cfg.seed, epoch, i]))] for i in items]
+        queues = [[frames[j] for j in queue_indices(i, T, np.random.default_rng([cfg.seed, epoch, i]), cfg.history)] for i in items]
         batch = make_batch(queues, device)
         num_gt = torch.tensor(float(sum(len(b) for b in batch['gt_labels'])), device=device)
         if world > 1:  # BEVFormer's reduce_mean of the positives (sync_cls_avg_factor)

@@ -642,6 +642,20 @@ def test_bevformer_tiny_parameter_count_and_init():
     assert 0.9 < m.level_embeds.std().item() < 1.1 and m.positional_encoding.row_embed.weight.min() >= 0
 
 
+def test_tiny_cnn_depth():
+    """tiny_cnn_depth: stage i has depth[i] 3×3 conv + BN + ReLU, only its first of stride 2; () = one each."""
+    convs = lambda net: [(m.in_channels, m.out_channels, m.stride[0]) for m in net.modules()
+                         if isinstance(m, torch.nn.Conv2d)]
+    assert convs(bf.TinyCNN((8, 16))) == convs(bf.TinyCNN((8, 16), (1, 1))) == [(3, 8, 2), (8, 16, 2)]
+    net = bf.TinyCNN((8, 16, 24), (1, 3, 2))
+    assert convs(net) == [(3, 8, 2), (8, 16, 2), (16, 16, 1), (16, 16, 1), (16, 24, 2), (24, 24, 1)]
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules()) == 6
+    assert net.stride == 8 and net(torch.zeros(2, 3, 64, 96))[0].shape == (2, 24, 8, 12)
+    for bad in ((1, 1), (1, 0, 1)):
+        with pytest.raises(ValueError, match='tiny_cnn_depth'):
+            bf.get_config('tiny', tiny_cnn_channels=(8, 16, 24), tiny_cnn_depth=bad)
+
+
 def test_config_errors_and_overrides():
     with pytest.raises(ValueError, match='nope'):
         bf.get_config('nope')

@@ -146,6 +146,7 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(tmp_path):
     (['--smoke', '--lr=fast'], '--lr'),
     (['--smoke', '--embed_dims=1.5'], '--embed_dims'),
     (['--smoke', '--off_street=1.5'], '--off_street'),
+    (['--smoke', '--history=first'], '--history'),
     (['--smoke', '--device', 'tpu'], '--device'),
     (['--tiny', '--smoke'], 'preset'),
     (['--eval-only'], '--ckpt'),
@@ -217,6 +218,9 @@ def test_queue_and_lr_schedule():
         assert all(max(0, i - 3) <= j <= max(0, i - 1) for j in q[:-1])
         if i >= 3:
             assert len(set(q)) == 3
+    # 'last': the frames right before i, whatever the rng (the gap of inference)
+    assert [train.queue_indices(i, 3, rng, 'last') for i in (0, 1, 5)] == [[0, 0, 0], [0, 0, 1], [3, 4, 5]]
+    assert train.queue_indices(7, 2, rng, 'last') == [6, 7]
     cfg = train.TRAIN_PRESETS['tiny']
     f = [train.lr_factor(s, cfg) for s in range(0, cfg.schedule_steps + 10)]
     assert f[0] == pytest.approx(1 / 3, rel=1e-3) and max(f) <= 1.0
