@@ -611,9 +611,7 @@ def step0_batch(cfg):
     mcfg = train.model_config(cfg)
     ds = train.synthetic_split(cfg, 'train')
     epoch, items = train.step_items(0, 0, 1, cfg, len(ds))
-    queues = [[ds.sample(j, normalize=False)
-               for j in train.queue_indices(i, mcfg.queue_length, np.random.default_rng([cfg.seed, epoch, i]),
-                                         cfg.history)]
+    queues = [[ds.sample(j, normalize=False) for j in train.training_queue(i, epoch, cfg, mcfg.queue_length)]
               for i in items]
     batch = train.make_batch(queues, torch.device('cpu'))
     num_gt = float(sum(len(b) for b in batch['gt_labels']))

@@ -209,9 +209,17 @@ def queue_indices(i, queue_length, rng, history='random'):
     + 1, ..., i (the gap to the last history frame is then always one keyframe, as at inference)."""
     if history == 'last':
         return [max(0, c) for c in range(i - queue_length + 1, i + 1)]
+    if history != 'random':
+        raise ValueError(f"history must be 'random' or 'last', got {history!r}")
     cand = list(range(i - queue_length, i))
     rng.shuffle(cand)
     return [max(0, c) for c in sorted(cand[1:])] + [i]
+
+
+def training_queue(i, epoch, cfg, queue_length):
+    """Dataset indices of sample i's queue at an epoch, its random pick seeded by (seed, epoch, i), so a run
+    (and experiments.py rebuilding its first batch) always draws the same queue for the same sample."""
+    return queue_indices(i, queue_length, np.random.default_rng([cfg.seed, epoch, i]), cfg.history)
 
 
 class FrameCache:
@@ -718,7 +726,7 @@ def run(argv):
     while step < cfg.steps:
         t0 = time.time()
         epoch, items = step_items(step, rank, world, cfg, len(train_ds))
-        queues = [[frames[j] for j in queue_indices(i, T, np.random.default_rng([cfg.seed, epoch, i]), cfg.history)] for i in items]
+        queues = [[frames[j] for j in training_queue(i, epoch, cfg, T)] for i in items]
         batch = make_batch(queues, device)
         num_gt = torch.tensor(float(sum(len(b) for b in batch['gt_labels'])), device=device)
         if world > 1:  # BEVFormer's reduce_mean of the positives (sync_cls_avg_factor)

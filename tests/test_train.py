@@ -221,6 +221,8 @@ def test_queue_and_lr_schedule():
     # 'last': the frames right before i, whatever the rng (the gap of inference)
     assert [train.queue_indices(i, 3, rng, 'last') for i in (0, 1, 5)] == [[0, 0, 0], [0, 0, 1], [3, 4, 5]]
     assert train.queue_indices(7, 2, rng, 'last') == [6, 7]
+    with pytest.raises(ValueError, match='history'):
+        train.queue_indices(7, 2, rng, 'first')
     cfg = train.TRAIN_PRESETS['tiny']
     f = [train.lr_factor(s, cfg) for s in range(0, cfg.schedule_steps + 10)]
     assert f[0] == pytest.approx(1 / 3, rel=1e-3) and max(f) <= 1.0
