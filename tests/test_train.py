@@ -143,9 +143,9 @@ def test_eval_only_with_a_masked_camera(smoke):
     assert a['nd_score'] == b['nd_score'] and a['mean_ap'] == b['mean_ap']
 
 
-def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(tmp_path):
+def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(smoke, tmp_path):
     out = str(tmp_path / 'nan')
-    ok(run('--smoke', '--steps', '2', '--out', out))
+    shutil.copytree(smoke[0], out)  # a finished run's good checkpoint
     good = open(os.path.join(out, 'checkpoint.pt'), 'rb').read()
     for bad in ('--gt_qi_weight=1e400', '--lr=1e30'):  # an infinite loss term; weights blown up by one step
         proc = run('--smoke', '--overwrite', bad, '--out', out)
