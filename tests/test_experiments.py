@@ -271,17 +271,6 @@ def cli(*args, cwd=ROOT):
                           text=True, cwd=cwd, timeout=120)
 
 
-def main(capsys, *argv):
-    """experiments.main(argv) in this process -> (exit status, stdout, stderr)."""
-    capsys.readouterr()
-    try:
-        rc = ex.main(list(argv))
-    except SystemExit as e:  # argparse's errors leave through Parser.error -> sys.exit(2)
-        rc = e.code
-    out, err = capsys.readouterr()
-    return rc, out, err
-
-
 @pytest.mark.parametrize('args, message', [
     (['--jobs', '3'], '--jobs'),
     (['--seed=1'], '--seeds'),
@@ -291,28 +280,30 @@ def main(capsys, *argv):
     (['--only', 'table9'], 'table9'),
     (['--seeds', '1', '1'], 'distinct'),
 ])
-def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, capsys):
-    rc, out, err = main(capsys, '--preset', 'smoke', '--out', str(tmp_path / 'o'), '--dry-run', *args)
+def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, call_main):
+    rc, out, err = call_main(ex.main, '--preset', 'smoke', '--out', str(tmp_path / 'o'), '--dry-run', *args)
     assert rc == 2 and out == '' and len(err.strip().splitlines()) == 1 and message in err
     assert err.startswith('experiments.py: error: ') and not os.path.exists(tmp_path / 'o')
 
 
-def test_command_line_exit_status_and_broken_report_markers(tmp_path, capsys):
+def test_command_line_exit_status_and_broken_report_markers(tmp_path, call_main):
     proc = cli('--preset', 'smoke', '--jobs', '3')  # the real command line, once
     assert proc.returncode == 2 and proc.stderr.count('\n') == 1 and '--jobs' in proc.stderr
     report = tmp_path / 'r.md'
     report.write_text(ex.ANALYSIS_BEGIN + ' unfinished')
-    rc, _, err = main(capsys, '--preset', 'smoke', '--out', str(tmp_path / 'o'), '--report', str(report), '--only', 'mask')
+    rc, _, err = call_main(ex.main, '--preset', 'smoke', '--out', str(tmp_path / 'o'), '--report', str(report),
+                           '--only', 'mask')
     assert rc == 2 and err.count('\n') == 1 and 'markers' in err
     assert report.read_text() == ex.ANALYSIS_BEGIN + ' unfinished' and not os.path.exists(tmp_path / 'o')
 
 
-def test_dry_run_shows_the_plan_and_writes_nothing(tmp_path, capsys):
+def test_dry_run_shows_the_plan_and_writes_nothing(tmp_path, call_main):
     out = str(tmp_path / 'o')
     make_dir(out, 'baseline-s0', ['summary.json', 'checkpoint.pt'])
     make_dir(out, 'clip-s0', ['checkpoint.pt'])
     before = sorted(os.walk(out))
-    rc, stdout, err = main(capsys, '--preset', 'smoke', '--seeds', '0', '--out', out, '--threads', '1', '--dry-run')
+    rc, stdout, err = call_main(ex.main, '--preset', 'smoke', '--seeds', '0', '--out', out, '--threads', '1',
+                                '--dry-run')
     assert rc == 0, err
     lines = {' '.join(line.split()[:2]): line for line in stdout.splitlines()
              if line.startswith(('train', 'mask'))}

@@ -1,8 +1,8 @@
 """train.py end to end: --smoke runs (seconds each) through the real command line, as users run it.
 
 Runs that train go through a subprocess (`run`); inputs rejected before any training are checked in-process
-(`cli`: the same train.main, without the seconds of a fresh interpreter importing torch), and one of them
-through the real command line too."""
+(conftest.py's `call_main`: the same train.main, without the seconds of a fresh interpreter importing torch),
+and one of them through the real command line too."""
 import json
 import os
 import shutil
@@ -23,17 +23,6 @@ def run(*args, env_extra=None, cmd=None):
     proc = subprocess.run((cmd or [sys.executable, os.path.join(ROOT, 'train.py')]) + list(args), cwd=ROOT,
                           capture_output=True, text=True, env=env, timeout=300)
     return proc
-
-
-def cli(capsys, *args):
-    """train.main(args) in this process -> (exit status, stdout, stderr), as the command line would end."""
-    capsys.readouterr()
-    try:
-        rc = train.main(list(args))
-    except SystemExit as e:  # argparse errors exit from inside main, as they do on the command line
-        rc = e.code
-    out, err = capsys.readouterr()
-    return rc, out, err
 
 
 def ok(proc):
@@ -166,8 +155,8 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(smoke, tmp_path):
     (['--tiny', '--smoke'], 'preset'),
     (['--eval-only'], '--ckpt'),
 ])
-def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, capsys):
-    rc, _, err = cli(capsys, *args, '--out', str(tmp_path / 'x'))
+def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, call_main):
+    rc, _, err = call_main(train.main, *args, '--out', str(tmp_path / 'x'))
     assert rc == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and 'Traceback' not in err, err
@@ -182,19 +171,19 @@ def test_bad_flag_on_the_real_command_line(tmp_path):
     assert not os.path.exists(tmp_path / 'x')
 
 
-def test_bad_checkpoints_exit_2_and_touch_nothing(smoke, tmp_path, capsys):
+def test_bad_checkpoints_exit_2_and_touch_nothing(smoke, tmp_path, call_main):
     clip, _ = smoke
     # missing
-    rc, _, err = cli(capsys, '--eval-only', '--ckpt', str(tmp_path / 'none.pt'))
+    rc, _, err = call_main(train.main, '--eval-only', '--ckpt', str(tmp_path / 'none.pt'))
     assert rc == 2 and 'does not exist' in err
-    rc, _, err = cli(capsys, '--smoke', '--resume', '--out', str(tmp_path / 'empty'))
+    rc, _, err = call_main(train.main, '--smoke', '--resume', '--out', str(tmp_path / 'empty'))
     assert rc == 2 and 'does not exist' in err
     # corrupt
     bad = tmp_path / 'bad'
     bad.mkdir()
     (bad / 'checkpoint.pt').write_bytes(b'not a checkpoint')
     for args in (['--eval-only', '--ckpt', str(bad / 'checkpoint.pt')], ['--smoke', '--resume', '--out', str(bad)]):
-        rc, _, err = cli(capsys, *args)
+        rc, _, err = call_main(train.main, *args)
         assert rc == 2 and 'cannot be read' in err and 'Traceback' not in err
         assert len(err.strip().splitlines()) == 1
     assert (bad / 'checkpoint.pt').read_bytes() == b'not a checkpoint' and sorted(os.listdir(bad)) == ['checkpoint.pt']
@@ -204,12 +193,12 @@ def test_bad_checkpoints_exit_2_and_touch_nothing(smoke, tmp_path, capsys):
     before = (other / 'checkpoint.pt').read_bytes()
     for args, message in ((['--tiny', '--resume'], 'preset'), (['--smoke', '--baseline', '--resume'], 'gt_bev_weight'),
                           (['--smoke', '--resume', '--lr=0.1'], 'lr')):
-        rc, _, err = cli(capsys, *args, '--out', str(other))
+        rc, _, err = call_main(train.main, *args, '--out', str(other))
         assert rc == 2 and message in err, err
         assert len(err.strip().splitlines()) == 1
     assert (other / 'checkpoint.pt').read_bytes() == before
     # a fresh run never overwrites an existing checkpoint
-    rc, _, err = cli(capsys, '--smoke', '--out', str(other))
+    rc, _, err = call_main(train.main, '--smoke', '--out', str(other))
     assert rc == 2 and '--resume' in err
     assert (other / 'checkpoint.pt').read_bytes() == before
 
