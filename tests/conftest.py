@@ -1,9 +1,8 @@
+import pytest
 import torch
 
 # Tests are small: two threads match the 2-core CI machine and avoid oversubscription.
 torch.set_num_threads(2)
-
-import pytest
 
 
 @pytest.fixture
