@@ -2,7 +2,7 @@
 
 Re-implements nuscenes-devkit 1.2.0 `DetectionEval` with the `detection_cvpr_2019` config, numpy only:
 mAP, per-class AP at 0.5/1/2/4 m, the TP errors ATE/ASE/AOE/AVE/AAE, TP scores and NDS, with the devkit's
-rules (spec nuscenes.md §6): score ties processed later-in-file first, greedy nearest-GT matching with
+rules (DESIGN.md N1-N17): score ties processed later-in-file first, greedy nearest-GT matching with
 strict thresholds, the 101-point recall grid of np.linspace with no precision envelope, TP errors as the
 NaN-aware running mean interpolated in confidence, the cone/barrier NaNs, and classes without GT or
 matches counted as AP 0 / error 1. It also holds the constants and the frame conversions (lidar-frame boxes
@@ -20,7 +20,7 @@ GT JSON (this project's format; global frame):
                                "detection_name": str,     -- one of CLASS_NAMES
                                "attribute_name": str,     -- one of CLASS_ATTRIBUTES[name], or '' (none)
                                "num_pts": int}, ...]}}    -- optional; missing = unknown (kept), 0 = dropped
-Results JSON: the official format {"meta": {...}, "results": {sample_token: [box, ...]}} (spec §7.1): each
+Results JSON: the official format {"meta": {...}, "results": {sample_token: [box, ...]}} (DESIGN.md N17): each
 box has the GT box fields, plus "sample_token" (must equal its key) and "detection_score" (finite, >= 0;
 above 1 is accepted, as by the devkit; a num_pts, if present, is filtered on as the devkit does). At most
 500 boxes per sample; a GT sample absent from "results" has no predictions; a "results" sample absent
@@ -30,7 +30,7 @@ Filtering (filter=True, the default; the devkit's add_center_dist + filter_eval_
 are kept iff their 2D distance from the sample's ego_translation is < CLASS_RANGE[name] (strict), and boxes
 with num_pts == 0 are dropped. There is no bike-rack step (no map). filter=False / --no-filter keeps all.
 
-Project decisions, where the devkit crashes or this module is stricter (nuscenes.md §6.3, §6.11):
+Project decisions, where the devkit crashes or this module is stricter (DESIGN.md J, K, L):
 - an empty GT or prediction set evaluates (the devkit raises in filter_eval_boxes): classes get AP 0 and
   TP error 1, so an empty submission scores mAP 0 and NDS 0;
 - bad input raises ValueError naming the source, the sample, the box and the field (CLI: one line on stderr,
@@ -58,6 +58,8 @@ import sys
 import time
 
 import numpy as np
+
+from utils import Parser, write_atomic  # write_atomic is re-exported here for code that imports it from this module
 
 #### Constants (nuscenes-devkit 1.2.0, detection_cvpr_2019) ####
 
@@ -154,7 +156,7 @@ def transform_matrix(translation, rotation):
     return T
 
 
-#### Lidar-frame boxes <-> global-frame boxes (nuscenes.md §1.4: what devkit Box.rotate/translate do) ####
+#### Lidar-frame boxes <-> global-frame boxes (DESIGN.md: Boxes and the box code; devkit Box.rotate/translate) ####
 
 
 def boxes_to_global(boxes, lidar2ego, ego2global):
@@ -260,7 +262,7 @@ TP_SHORT = {'trans_err': 'mATE', 'scale_err': 'mASE', 'orient_err': 'mAOE', 'vel
             'attr_err': 'mAAE'}
 # By-design NaN errors, written over calc_tp's values (devkit DetectionEval.evaluate).
 NAN_ERRORS = {'traffic_cone': ('orient_err', 'vel_err', 'attr_err'), 'barrier': ('vel_err', 'attr_err')}
-# np.linspace(0, 1, 101) is k·0.01 in double (one ulp above k/100 for ten k), not k/100: spec §6.5.
+# np.linspace(0, 1, 101) is k·0.01 in double (one ulp above k/100 for ten k), not k/100: DESIGN.md N6.
 RECALL_GRID = np.linspace(0, 1, 101)
 FIRST_IND = round(100 * MIN_RECALL) + 1  # 11: the min-recall bin itself is excluded
 
@@ -622,7 +624,7 @@ def _greedy_match(p, g, d, th, n_pred, n_gt):
 
 
 def _errors(gt, pred, p, g, d, barrier):
-    """Per-match TP errors (M,) for matched pairs (p, g, d) (spec §6.8)."""
+    """Per-match TP errors (M,) for matched pairs (p, g, d) (DESIGN.md N8)."""
     dv = pred['velocity'][p] - gt['velocity'][g]
     s_gt, s_pr = gt['size'][g], pred['size'][p]
     s_min = np.minimum(s_gt, s_pr)
@@ -768,25 +770,6 @@ def format_summary(metrics):
     return '\n'.join(lines)
 
 
-def write_atomic(path, data):
-    """Write data (str or bytes) to path through a temp file in the same directory + os.replace, so a reader
-    never sees a partial file. The project's one atomic writer (scenes.py, train.py, experiments.py use it)."""
-    import tempfile
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix='.tmp-')
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        with os.fdopen(fd, 'wb' if isinstance(data, bytes) else 'w') as f:
-            f.write(data)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def write_metrics(metrics, path):
     """Write a metrics dict as JSON (indent 2, NaN as the literal NaN, as the devkit), atomically."""
     write_atomic(path, json.dumps(metrics, indent=2))
@@ -796,13 +779,7 @@ def write_metrics(metrics, path):
 
 
 def main(argv=None):
-    import argparse
     import gc
-
-    class Parser(argparse.ArgumentParser):
-        def error(self, message):  # one line, not usage + traceback-like noise
-            print(f'{self.prog}: error: {message} (see --help)', file=sys.stderr)
-            sys.exit(2)
 
     parser = Parser(prog='nuscenes_metrics.py', description='nuScenes detection metrics (re-implementation '
                     'of nuscenes-devkit 1.2.0 DetectionEval, detection_cvpr_2019).')

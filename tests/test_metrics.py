@@ -248,11 +248,11 @@ def test_parity_with_devkit(tmp_path):
     assert max(diffs) <= 1e-9, f'case {worst}: max abs diff {diffs[worst]}'
 
 
-#### Independent slow reference (explicit loops, written from the spec's rules) ####
+#### Independent slow reference (explicit loops, written from the devkit's rules, DESIGN.md N1-N11) ####
 
 
 def ref_interp(x, xp, fp, right=None):
-    """np.interp as spec §6.5 states it: j = the largest index with xp[j] <= x, exact hits take fp[j]."""
+    """np.interp as DESIGN.md N6 states it: j = the largest index with xp[j] <= x, exact hits take fp[j]."""
     out = []
     for v in x:
         if v < xp[0]:
@@ -299,7 +299,7 @@ def ref_errors(g, p, name):
 
 
 def ref_evaluate(gt, results, filter=True):
-    """nuScenes detection metrics by explicit loops over boxes (spec nuscenes.md §6.3-§6.9)."""
+    """nuScenes detection metrics by explicit loops over boxes (DESIGN.md N2-N11)."""
     grid = [k * 0.01 for k in range(100)] + [1.0]
 
     def kept(box, tok):
@@ -460,7 +460,7 @@ def test_devkit_tp_cases():
 
 
 def test_score_ties_follow_file_order():
-    """One GT, a TP and an FP at the same score: the box later in the file is processed first (§6.11.1)."""
+    """One GT, a TP and an FP at the same score: the box later in the file is processed first (DESIGN.md N3)."""
     tp, fp = pred('a', 0, 0, 0.5), pred('a', 10, 0, 0.5)
     # FP last -> FP first: prec 0.5 r_k -> 0.2.  TP last -> TP first: prec 1 until r_100 = 1 takes 0.5.
     assert car_ap({'a': [box(0, 0)]}, {'a': [tp, fp]}) == pytest.approx(0.2, abs=1e-12)
@@ -511,7 +511,7 @@ def test_borderline_distances_decided_like_center_distance():
 
 
 def test_recall_grid_ulps():
-    """r_k = k·0.01 (one ulp above k/100 for ten k): 7 of 10 found never reaches r_70 (§6.5)."""
+    """r_k = k·0.01 (one ulp above k/100 for ten k): 7 of 10 found never reaches r_70 (DESIGN.md N6)."""
     assert [nm.RECALL_GRID[k] == k * 0.01 for k in range(100)] == [True] * 100 and nm.RECALL_GRID[100] == 1.0
     assert [k for k in range(101) if nm.RECALL_GRID[k] > k / 100] == [35, 41, 47, 57, 69, 70, 82, 83, 94, 95]
     gts = {'a': [box(5 * i, 0) for i in range(10)]}
@@ -767,7 +767,7 @@ EGO2GLOBAL = nm.transform_matrix([600.0, 1600.0, 0.0], nm.yaw_to_quat(math.radia
 
 
 def test_export_fixture():
-    """nuscenes.md §1.4 export fixture (derived with the devkit Box class)."""
+    """Export fixture (DESIGN.md: Boxes and the box code; values derived with the devkit Box class)."""
     lidar_box = [[0.0, 20.0, -0.94, 1.95, 4.62, 1.73, math.pi / 2, 0.0, 5.0]]
     g = nm.boxes_to_global(lidar_box, N015_LIDAR2EGO, EGO2GLOBAL)
     assert g['translation'][0] == pytest.approx([618.088422, 1610.499948, 0.415935], abs=1e-6)

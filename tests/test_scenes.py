@@ -12,7 +12,7 @@ import scenes
 from nuscenes_metrics import (CLASS_ATTRIBUTES, CLASS_NAMES, boxes_from_global, matrix_to_quat,
                               quat_to_matrix, quaternion_yaw)
 
-# nuscenes.md §2.3: the static lidar2img at 1600x900, rows 1-3 per camera.
+# The static lidar2img at 1600x900, rows 1-3 per camera (derived from the scene-0061 calibration, no ego-motion term).
 SPEC_LIDAR2IMG = {
     'CAM_FRONT': [[1263.4307, 820.5382, 23.7570, -604.4696], [6.7408, 514.9645, -1257.0433, -784.6231],
                   [-0.003614, 0.999821, 0.018568, -0.759002]],
