@@ -2,10 +2,13 @@
 
 CLIP-BEVFormer's baseline detector, Eq. (1): z_bev = BEVEnc(X_views), q'_dec = Dec(z_bev, q_dec),
 q_pred = Match(Head(q'_dec), y). This file is BEVEnc, Dec and Head (Match and L_perc are matcher.py).
-It follows fundamentalvision/BEVFormer (BF; P/ = projects/mmdet3d_plugin/) number by number as recorded in
-shared/spec/bevformer.md (§n below); the banners follow that spec's section order. No compiled ops, no mm*
-packages: the deformable attention is the grid_sample form of mmcv's multi_scale_deformable_attn_pytorch,
-on CPU and GPU alike. Project decisions (a)-(f) of spec §22 are marked where they act.
+It follows fundamentalvision/BEVFormer (BF; P/ = projects/mmdet3d_plugin/) number by number: DESIGN.md lists
+the official behaviours reproduced here (O1-O24) and the project decisions (A-I) where the code departs from
+them; both are cited where they act, e.g. "(DESIGN.md O12)". No compiled ops, no mm* packages: the
+deformable attention is the grid_sample form of mmcv's multi_scale_deformable_attn_pytorch, on CPU and GPU.
+Read top to bottom, each piece defined before its use: config and presets; primitives (input check, box coder,
+deformable attention, init, temporal alignment); TSA, SCA and the decoder's cross-attention; encoder,
+decoder, head; backbone and neck; the model (BEVFormer, VideoInference); official checkpoints; command line.
 
 Shape legend
   B   batch size                        N   cameras (6: FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT)
@@ -13,42 +16,34 @@ Shape legend
   H, W  BEV rows (<-> lidar y), BEV columns (<-> lidar x); Q = H·W BEV queries, q = i·W + j
   D   Z anchors per pillar              h, w  image feature map of one level; S = Σ h·w over L levels
   L   feature levels                    P   sampling points per head and level
-  Nq  learned object queries            G   extra (GT) queries; T = Nq + G decoder queries
+  Nq  learned object queries            G   GT queries; Nt queries of one decoder pass (Nq, G or Nq + G)
   Ld  decoder layers                    K   classes
-  T'  history frames                    M   rebatched (sample, camera) pairs = B·N
+  T   frames of a training queue        T'  = T - 1 history frames
+  M   rebatched (sample, camera) pairs = B·N
 Boxes (..., 9) = (cx, cy, cz, w, l, h, yaw, vx, vy) in the LIDAR_TOP frame (devkit convention: cz the centre,
 l along the heading, yaw of the length axis from lidar +x, counter-clockwise); box code (..., 10) =
 (cx, cy, log w, log l, cz, log h, sin yaw, cos yaw, vx, vy) with centres in metres.
 The BEV map is (B, C, H, W); the centre of cell (i, j) is (x_min + (j + .5)·Δx, y_min + (i + .5)·Δy).
 Images enter normalized and zero-padded at the bottom/right to img_size = (H_pad, W_pad), a multiple of the
-backbone stride; projected pixels are normalized by that padded size (spec §4.3).
+backbone stride; projected pixels are normalized by that padded size (DESIGN.md O10, I).
 """
 import ast
+import io
 import math
+import os
+import re
 import sys
 from dataclasses import dataclass, fields, replace
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-#### Box coder ####
+from utils import PC_RANGE, write_atomic
 
 
-def encode_boxes(boxes):
-    """(..., 9) boxes -> (..., 10) code (BEVFormer normalize_bbox; centres stay in metres)."""
-    cx, cy, cz, w, l, h, yaw, vx, vy = boxes.unbind(-1)
-    return torch.stack([cx, cy, w.log(), l.log(), cz, h.log(), yaw.sin(), yaw.cos(), vx, vy], -1)
-
-
-def decode_boxes(code):
-    """(..., 10) code -> (..., 9) boxes (BEVFormer denormalize_bbox: yaw = atan2(sin, cos))."""
-    cx, cy, lw, ll, cz, lh, s, c, vx, vy = code.unbind(-1)
-    return torch.stack([cx, cy, cz, lw.exp(), ll.exp(), lh.exp(), torch.atan2(s, c), vx, vy], -1)
-
-
-#### Config and presets (spec §1-3) ####
+#### Config and presets (DESIGN.md O1, G, H) ####
 
 
 @dataclass
@@ -56,7 +51,7 @@ class BEVFormerConfig:
     """Every size of the model. Defaults = BEVFormer-tiny (BF projects/configs/bevformer/bevformer_tiny.py)."""
     # BEV grid and classes
     num_classes: int = 10
-    pc_range: tuple = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    pc_range: tuple = PC_RANGE
     bev_h: int = 50
     bev_w: int = 50
     num_z_anchors: int = 4               # D: pillar heights for SCA (num_points_in_pillar)
@@ -79,7 +74,7 @@ class BEVFormerConfig:
     backbone: str = 'resnet50'           # 'tiny_cnn' | 'resnet50' | 'resnet101' (no DCN)
     out_indices: tuple = (3,)            # ResNet stages fed to the FPN: 0..3 = C2..C5
     num_fpn_levels: int = 1              # L; outputs beyond len(out_indices) come from stride-2 convs
-    num_level_embeds: int = 4            # official keeps 4 rows even with 1 level (quirk 11: parameter parity)
+    num_level_embeds: int = 4            # official keeps 4 rows even with 1 level (DESIGN.md O6: parity)
     frozen_stages: int = 1               # stem + layer1 frozen (ResNet only)
     frozen_bn: bool = True               # BN affine requires_grad=False and BN always in eval (norm_eval)
     tiny_cnn_channels: tuple = (16, 32, 64, 128)  # one stride-2 stage per entry (backbone='tiny_cnn')
@@ -89,6 +84,10 @@ class BEVFormerConfig:
     use_can_bus: bool = True
     use_shift: bool = True
     rotate_prev_bev: bool = True
+    # True: the temporal behaviours the official checkpoints were trained with, for evaluating them
+    # (load_official), undoing DESIGN.md A, B, E: the previous BEV rotates about BF's rotate_center pixel
+    # (100, 100), both TSA queue halves sample at ref + shift, Δyaw unwrapped (train.evaluate_split)
+    official_quirks: bool = False
     # NMS-free decoding (BF NMSFreeCoder)
     max_num: int = 300
     score_threshold: Optional[float] = None
@@ -138,7 +137,7 @@ PRESETS = {
     # CPU preset: the paper's BEV geometry (50×50 over ±51.2 m, 4 Z anchors, TSA 4 / SCA 8 / decoder 4 points),
     # narrow widths (64-d, 4 heads, FFN 2×C), 1 encoder and 3 decoder layers, 480×288 images (scenes.py renders
     # 1600×900 × 0.3 = 480×270, padded to 288) through a stride-16 CNN (18×30 features). Sized and tuned for the
-    # 10-minute CPU run (README "The tiny CPU preset"): 100 queries (≤ 40 objects per frame), no dropout (2400
+    # 10-minute CPU run (TUNING.md): 100 queries (≤ 40 objects per frame), no dropout (2400
     # steps do not overfit), one history frame (queue_length 2: one BEV pass less per step).
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
                             num_query=100, dropout=0.0, queue_length=2, img_size=(288, 480), backbone='tiny_cnn',
@@ -176,7 +175,579 @@ def get_config(name, **overrides):
     return replace(base, **overrides)
 
 
-#### Image backbone and neck (spec §1, §5 extract_img_feat) ####
+#### Input checks ####
+
+
+def _check_tensor(name, t, ndim, shape=None, kind=None):
+    """Raise TypeError/ValueError naming `name` unless t is a tensor of ndim dims matching shape (None = any)
+    and, with kind 'float', 'int' or 'bool', of that kind of dtype. The project's one input check: the public
+    entry points (this model's methods, matcher.py, gt_bev.py, gt_qi.py) call it; internal functions trust them."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f'{name} must be a torch.Tensor, got {type(t).__name__}')
+    if t.dim() != ndim or (shape is not None and any(s is not None and s != d for s, d in zip(shape, t.shape))):
+        want = '(' + ', '.join('·' if s is None else str(s) for s in shape) + ')' if shape else f'{ndim}-D'
+        raise ValueError(f'{name} must have shape {want}, got {tuple(t.shape)}')
+    if kind is not None:
+        is_float, is_bool = t.is_floating_point(), t.dtype == torch.bool
+        if not {'float': is_float, 'bool': is_bool, 'int': not (is_float or is_bool or t.is_complex())}[kind]:
+            raise TypeError(f'{name} must be a {kind} tensor, got {t.dtype}')
+
+
+#### Box coder ####
+
+
+def encode_boxes(boxes):
+    """(..., 9) boxes -> (..., 10) code (BEVFormer normalize_bbox; centres stay in metres)."""
+    cx, cy, cz, w, l, h, yaw, vx, vy = boxes.unbind(-1)
+    return torch.stack([cx, cy, w.log(), l.log(), cz, h.log(), yaw.sin(), yaw.cos(), vx, vy], -1)
+
+
+def decode_boxes(code):
+    """(..., 10) code -> (..., 9) boxes (BEVFormer denormalize_bbox: yaw = atan2(sin, cos))."""
+    cx, cy, lw, ll, cz, lh, s, c, vx, vy = code.unbind(-1)
+    return torch.stack([cx, cy, cz, lw.exp(), ll.exp(), lh.exp(), torch.atan2(s, c), vx, vy], -1)
+
+
+#### Multi-scale deformable attention (DESIGN.md O20) ####
+
+MSDA_CHUNK_BYTES = 24 << 20  # bytes of sampled values per chunk of queries (below glibc's 32 MiB mmap limit)
+
+
+
+def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights):
+    """mmcv multi_scale_deformable_attn_pytorch, the grid_sample form (used on CPU and GPU alike).
+
+    value (bs, S = Σ H_l·W_l, heads, C_h), levels concatenated; spatial_shapes (L, 2) as (H, W) (tensor or
+    sequence); sampling_locations (bs, Q, heads, L, P, 2) as (x, y) in [0, 1] of each level; attention_weights
+    (bs, Q, heads, L, P) -> (bs, Q, heads·C_h), channels head-major:
+        out[b, q, m·C_h + c] = Σ_l Σ_p A[b, q, m, l, p] · bilinear(V_l[b, :, m, c], x·W_l - 0.5, y·H_l - 0.5)
+    with pixel centres at integers, corners outside the map counted as 0 (align_corners=False, zero padding).
+    Levels are accumulated one at a time (the official code stacks them first: same sum, less memory).
+    """
+    _check_tensor('value', value, 4)
+    bs, S, nH, Ch = value.shape
+    shapes = spatial_shapes.tolist() if isinstance(spatial_shapes, torch.Tensor) else list(spatial_shapes)
+    if not shapes or any(len(s) != 2 for s in shapes):
+        raise ValueError(f'spatial_shapes must be (L, 2) rows of (H, W), got {spatial_shapes!r}')
+    shapes = [(int(h), int(w)) for h, w in shapes]
+    L = len(shapes)
+    if sum(h * w for h, w in shapes) != S:
+        raise ValueError(f'spatial_shapes {shapes} cover {sum(h * w for h, w in shapes)} cells but value has S = {S}')
+    _check_tensor('sampling_locations', sampling_locations, 6, (bs, None, nH, L, None, 2))
+    Q, P = sampling_locations.shape[1], sampling_locations.shape[4]
+    _check_tensor('attention_weights', attention_weights, 5, (bs, Q, nH, L, P))
+    maps = [v.flatten(2).transpose(1, 2).reshape(bs * nH, Ch, h, w)                           # (bs·nH, Ch, h, w)
+            for v, (h, w) in zip(value.split([h * w for h, w in shapes], dim=1), shapes)]
+    # Queries are independent: chunks bound the (bs·nH, Ch, Q, P) samples to MSDA_CHUNK_BYTES. Larger blocks are
+    # fresh pages from the OS on every call (glibc mmap above 32 MiB): unchunked, TSA at 100² ran 3x slower on
+    # 2 CPU threads (333 vs 115 ms).
+    step = max(1, MSDA_CHUNK_BYTES // (bs * nH * Ch * P * value.element_size()))
+    outs = []
+    for q0 in range(0, Q, step):
+        grids = 2 * sampling_locations[:, q0:q0 + step] - 1                                      # (bs, Qc, nH, L, P, 2)
+        aw = attention_weights[:, q0:q0 + step]
+        out = None
+        for lvl, v in enumerate(maps):
+            g = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)                                # (bs·nH, Qc, P, 2)
+            s = F.grid_sample(v, g, mode='bilinear', padding_mode='zeros', align_corners=False)  # (bs·nH, Ch, Qc, P)
+            a = aw[:, :, :, lvl].transpose(1, 2).reshape(bs * nH, 1, -1, P)
+            o = (s * a).sum(-1)                                                                  # (bs·nH, Ch, Qc)
+            out = o if out is None else out + o
+        outs.append(out.view(bs, nH * Ch, -1).transpose(1, 2))                                   # (bs, Qc, nH·Ch)
+    return torch.cat(outs, 1) if len(outs) > 1 else outs[0].contiguous()
+
+
+def project_value(linear, value, num_heads):
+    """linear(value) for ms_deform_attn: (bs, S, C) -> (bs, S, nH, Ch), stored channel-planar (bs, C, S).
+
+    Same values as linear(value).view(bs, S, nH, Ch), but ms_deform_attn's per-level (bs·nH, Ch, h, w) maps
+    are then views instead of a transposing copy (TSA at 100² on CPU: 220 -> 148 ms for the sampling).
+    """
+    bs, S, C = value.shape
+    v = torch.baddbmm(linear.bias[None, :, None], linear.weight[None].expand(bs, C, C), value.transpose(1, 2))
+    return v.view(bs, num_heads, C // num_heads, S).permute(0, 3, 1, 2)                      # (bs, S, nH, Ch)
+
+
+#### Initialization (DESIGN.md O21) ####
+
+
+def init_deformable_(m, groups):
+    """Deformable module init (BF TSA / MSDA3D / CustomMSDA init_weights): offsets weight 0 and bias a
+    per-head direction (cos, sin)(2πk/nH) scaled to the unit square, ×(i + 1) for point i, repeated over
+    `groups` (levels × queue); attention weights 0 (uniform start); value/output projections Xavier, bias 0."""
+    nH, P = m.nH, m.P
+    thetas = torch.arange(nH, dtype=torch.float64) * (2 * math.pi / nH)
+    grid = torch.stack([thetas.cos(), thetas.sin()], -1)
+    grid = grid / grid.abs().max(-1, keepdim=True)[0]
+    grid = grid.view(nH, 1, 1, 2).repeat(1, groups, P, 1) * torch.arange(1, P + 1, dtype=torch.float64).view(1, 1, P, 1)
+    with torch.no_grad():
+        nn.init.zeros_(m.sampling_offsets.weight)
+        m.sampling_offsets.bias.copy_(grid.reshape(-1))
+        nn.init.zeros_(m.attention_weights.weight)
+        nn.init.zeros_(m.attention_weights.bias)
+        for name in ('value_proj', 'output_proj'):
+            if hasattr(m, name):
+                nn.init.xavier_uniform_(getattr(m, name).weight)
+                nn.init.zeros_(getattr(m, name).bias)
+
+
+#### can_bus and temporal alignment (DESIGN.md O5-O8, A) ####
+
+OFFICIAL_ROTATE_CENTER = (100, 100)  # BF PerceptionTransformer rotate_center default, (column, row) pixels
+
+
+class LearnedPositionalEncoding(nn.Module):
+    """mmdet LearnedPositionalEncoding: pos[:, :, i, j] = [col_embed[j] ‖ row_embed[i]] -> (B, Q, 2·F), U(0, 1) init.
+
+    Channels [0, F) encode x (column), [F, 2F) encode y (row); flattened row-major (q = i·W + j).
+    """
+
+    def __init__(self, num_feats, row_num_embed, col_num_embed):
+        super().__init__()
+        self.row_embed = nn.Embedding(row_num_embed, num_feats)
+        self.col_embed = nn.Embedding(col_num_embed, num_feats)
+        nn.init.uniform_(self.row_embed.weight)
+        nn.init.uniform_(self.col_embed.weight)
+
+    def forward(self, B):
+        H, W = self.row_embed.num_embeddings, self.col_embed.num_embeddings
+        x = self.col_embed.weight[None, :, :].expand(H, W, -1)                                  # (H, W, F)
+        y = self.row_embed.weight[:, None, :].expand(H, W, -1)                                  # (H, W, F)
+        return torch.cat([x, y], -1).reshape(1, H * W, -1).expand(B, -1, -1)                    # (B, Q, 2F)
+
+
+def bev_shift(can_bus, bev_h, bev_w, pc_range):
+    """Ego-motion shift of the previous BEV's reference points, (B, 18) -> (B, 2) = (shift_x, shift_y) in
+    normalized BEV units (BF PerceptionTransformer.get_bev_features; DESIGN.md O7).
+
+    θ = yaw_cur - atan2(Δy, Δx): shift_y = ℓ·cos θ / 102.4 (forward displacement), shift_x = ℓ·sin θ / 102.4
+    (minus the leftward one), i.e. the ego displacement in the current lidar axes: a static point at current
+    lidar p was at R(Δyaw)·(p + shift·extent) in the previous frame.
+    """
+    cb = can_bus.to(torch.promote_types(can_bus.dtype, torch.float32))
+    dx, dy = cb[:, 0], cb[:, 1]
+    grid_y = (pc_range[4] - pc_range[1]) / bev_h
+    grid_x = (pc_range[3] - pc_range[0]) / bev_w
+    length = torch.sqrt(dx ** 2 + dy ** 2)
+    theta = cb[:, 16] - torch.atan2(dy, dx)          # official works in degrees; same angle in radians
+    shift_y = length * torch.cos(theta) / grid_y / bev_h
+    shift_x = length * torch.sin(theta) / grid_x / bev_w
+    return torch.stack([shift_x, shift_y], -1)
+
+
+def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range, center=None):
+    """Rotate each sample's previous BEV (B, Q, C) by Δyaw (B,) degrees -> (B, Q, C) (BF rotate_prev_bev).
+
+    Official sign (DESIGN.md O8): rotated(x, y) = prev(x·cos Δ - y·sin Δ, x·sin Δ + y·cos Δ) about the centre,
+    the right alignment for the row <-> y layout (ego turns left: static content turns clockwise).
+    DESIGN.md A: about the true grid centre (lidar (0, 0) for a symmetric range), not BF's rotate_center
+    [100, 100]. Nearest interpolation, zero fill, as torchvision's rotate. The rotation is metric (cells of
+    unequal size along x and y are handled), which equals torchvision's pixel rotation for square cells.
+    center (official_quirks): BF's rotate_center (x = column, y = row) in pixels from the grid's top-left
+    corner, e.g. OFFICIAL_ROTATE_CENTER; then a pixel rotation about it: rotated(q) = prev(c + R·(q - c)).
+    """
+    B, Q, C = bev.shape
+    ang = torch.deg2rad(angle_deg.to(torch.promote_types(angle_deg.dtype, torch.float32)))
+    cos, sin = torch.cos(ang), torch.sin(ang)
+    ax, ay = (pc_range[3] - pc_range[0]) / 2, (pc_range[4] - pc_range[1]) / 2      # half extents (m)
+    zero = torch.zeros_like(cos)
+    theta = torch.stack([torch.stack([cos, -sin * ay / ax, zero], -1),
+                         torch.stack([sin * ax / ay, cos, zero], -1)], 1).to(bev.dtype)           # (B, 2, 3)
+    if center is not None:  # official_quirks: torchvision's rotate(center=c) in pixels, translation c - R·c
+        cx, cy = center[0] - bev_w / 2, center[1] - bev_h / 2                                 # from the grid centre
+        theta = torch.stack([torch.stack([cos, -sin * bev_h / bev_w, (cx - cos * cx + sin * cy) / (bev_w / 2)], -1),
+                             torch.stack([sin * bev_w / bev_h, cos, (cy - sin * cx - cos * cy) / (bev_h / 2)], -1)],
+                            1).to(bev.dtype)                                                  # (B, 2, 3)
+    m = bev.view(B, bev_h, bev_w, C).permute(0, 3, 1, 2)                                      # (B, C, H, W)
+    grid = F.affine_grid(theta, (B, C, bev_h, bev_w), align_corners=False)                    # (B, H, W, 2)
+    out = F.grid_sample(m, grid, mode='nearest', padding_mode='zeros', align_corners=False)
+    return out.permute(0, 2, 3, 1).reshape(B, Q, C)
+
+
+#### Temporal self-attention (DESIGN.md O12) ####
+
+
+class TemporalSelfAttention(nn.Module):
+    """BF TemporalSelfAttention: deformable attention over the 2-entry queue [previous BEV ‖ current query].
+
+    Offsets and weights of both entries come from [previous BEV (no pos) ‖ query + pos] (2C); softmax over
+    L·P per head and entry; the two sampled results are averaged, then output_proj, dropout, + identity.
+    """
+
+    def __init__(self, C, num_heads, num_levels=1, num_points=4, dropout=0.1, num_bev_queue=2):
+        super().__init__()
+        self.C, self.nH, self.L, self.P, self.num_bev_queue = C, num_heads, num_levels, num_points, num_bev_queue
+        self.sampling_offsets = nn.Linear(C * num_bev_queue, num_bev_queue * num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(C * num_bev_queue, num_bev_queue * num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(C, C)
+        self.output_proj = nn.Linear(C, C)
+        self.dropout = nn.Dropout(dropout)
+        init_deformable_(self, groups=num_levels * num_bev_queue)
+
+    def forward(self, query, query_pos, prev, exists, ref, spatial_shapes):
+        """query (B, Q, C) running layer query; query_pos (B, Q, C); prev (B, 2, Q, C) = [aligned previous BEV
+        ‖ encoder input query] or None; exists (B,) bool; ref (2B, Q, L, 2) hybrid references -> (B, Q, C)."""
+        B, Q, C = query.shape
+        nH, L, P = self.nH, self.L, self.P
+        cur = query[:, None].expand(B, 2, Q, C)
+        # no history: both queue entries are the running query (official value=None rule), per sample (DESIGN.md C)
+        value = cur if prev is None else torch.where(exists[:, None, None, None], prev, cur)    # (B, 2, Q, C)
+        identity = query
+        q = torch.cat([value[:, 0], query + query_pos], -1)   # (B, Q, 2C); DESIGN.md C: not BF's value[:B]
+        v = project_value(self.value_proj, value.reshape(2 * B, Q, C), nH)                      # (2B, Q, nH, Ch)
+        off = self.sampling_offsets(q).view(B, Q, nH, 2, L, P, 2)
+        off = off.permute(0, 3, 1, 2, 4, 5, 6).reshape(2 * B, Q, nH, L, P, 2)                    # (2B, Q, nH, L, P, 2)
+        aw = self.attention_weights(q).view(B, Q, nH, 2, L * P).softmax(-1)
+        aw = aw.view(B, Q, nH, 2, L, P).permute(0, 3, 1, 2, 4, 5).reshape(2 * B, Q, nH, L, P)   # (2B, Q, nH, L, P)
+        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])                              # (L, 2) = (w, h)
+        loc = ref[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]              # offsets in cells
+        out = ms_deform_attn(v, spatial_shapes, loc, aw)                                         # (2B, Q, C)
+        out = out.view(B, 2, Q, C).mean(1)                                                       # queue mean
+        return self.dropout(self.output_proj(out)) + identity
+
+
+#### Spatial cross-attention (DESIGN.md O13) ####
+
+
+class MSDeformableAttention3D(nn.Module):
+    """BF MSDeformableAttention3D: offsets in feature pixels around the projected anchors; point p = a·D + z
+    samples around anchor z = p mod D; softmax over all L·P points jointly. No output_proj, dropout or
+    residual (SCA owns them)."""
+
+    def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors):
+        super().__init__()
+        self.nH, self.L, self.P, self.D = num_heads, num_levels, num_points, num_z_anchors
+        self.sampling_offsets = nn.Linear(C, num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(C, num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(C, C)
+        init_deformable_(self, groups=num_levels)
+
+    def forward(self, query, value, ref, spatial_shapes):
+        """query (M, Lq, C); value (M, S, C); ref (M, Lq, D, 2) normalized (u, v) -> (M, Lq, C)."""
+        M, Lq, C = query.shape
+        nH, L, P, D = self.nH, self.L, self.P, self.D
+        v = project_value(self.value_proj, value, nH)                                            # (M, S, nH, Ch)
+        off = self.sampling_offsets(query).view(M, Lq, nH, L, P, 2)
+        aw = self.attention_weights(query).view(M, Lq, nH, L * P).softmax(-1).view(M, Lq, nH, L, P)
+        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])                              # (L, 2) = (w, h)
+        off = (off / norm[None, None, None, :, None, :]).view(M, Lq, nH, L, P // D, D, 2)
+        loc = (ref[:, :, None, None, None, :, :] + off).view(M, Lq, nH, L, P, 2)
+        return ms_deform_attn(v, spatial_shapes, loc, aw)
+
+
+class SpatialCrossAttention(nn.Module):
+    """BF SpatialCrossAttention: each BEV query attends the cameras its pillar hits, averaged over them.
+
+    A query hits camera n when at least one of its D anchors is visible there. Only the hitting queries are
+    rebatched for a camera, with per-sample indices (DESIGN.md C: BF takes them from sample 0); the
+    outputs are scattered back, divided by the number of hit cameras, projected, dropout, + residual.
+    rebatch=False is the dense form (all queries × all cameras, masked), identical up to rounding.
+    """
+
+    def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors, dropout=0.1):
+        super().__init__()
+        self.deformable_attention = MSDeformableAttention3D(C, num_heads, num_levels, num_points, num_z_anchors)
+        self.output_proj = nn.Linear(C, C)
+        self.dropout = nn.Dropout(dropout)
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
+
+    def forward(self, query, value, ref_cam, bev_mask, spatial_shapes, rebatch=True):
+        """query (B, Q, C); value (B·N, S, C); ref_cam (N, B, Q, D, 2); bev_mask (N, B, Q, D) -> (B, Q, C)."""
+        B, Q, C = query.shape
+        N, D = ref_cam.shape[0], ref_cam.shape[3]
+        hit = bev_mask.any(-1).permute(1, 0, 2)                                                  # (B, N, Q)
+        if rebatch:
+            counts = hit.sum(-1)                                                                 # (B, N)
+            max_len = max(int(counts.max()), 1)
+            # per (sample, camera): the hit queries first, in ascending order, then padding
+            order = torch.sort((~hit).to(torch.uint8), dim=-1, stable=True).indices[..., :max_len]  # (B, N, max_len)
+            valid = torch.arange(max_len, device=query.device) < counts[..., None]                # (B, N, max_len)
+            rows = (order + torch.arange(B, device=order.device)[:, None, None] * Q).flatten()    # (B·N·max_len,)
+            q_rb = query.reshape(B * Q, C).index_select(0, rows)                                  # rebatched queries
+            cams = torch.arange(N, device=order.device)[None, :, None].expand(B, N, max_len).flatten()
+            r_rb = ref_cam.reshape(N, B * Q, D, 2)[cams, rows]                                  # (B·N·max_len, D, 2)
+            out = self.deformable_attention(q_rb.view(B * N, max_len, C), value, r_rb.view(B * N, max_len, D, 2),
+                                            spatial_shapes)
+            out = out.reshape(-1, C) * valid.reshape(-1, 1).to(out.dtype)                       # padding adds 0
+            slots = query.new_zeros(B * Q, C).index_add_(0, rows, out).view(B, Q, C)
+        else:
+            out = self.deformable_attention(query[:, None].expand(B, N, Q, C).reshape(B * N, Q, C), value,
+                                            ref_cam.transpose(0, 1).reshape(B * N, Q, D, 2), spatial_shapes)
+            slots = (out.view(B, N, Q, C) * hit[..., None].to(out.dtype)).sum(1)                # (B, Q, C)
+        count = hit.sum(1).clamp(min=1).to(slots.dtype)                                         # (B, Q) hit cameras
+        slots = slots / count[..., None]
+        return self.dropout(self.output_proj(slots)) + query
+
+
+#### Decoder cross-attention over the BEV (DESIGN.md O14) ####
+
+
+class CustomMSDeformableAttention(nn.Module):
+    """BF CustomMSDeformableAttention: the decoder's cross-attention over the BEV (value without pos),
+    offsets in BEV cells around the reference (x, y), softmax over L·P, output_proj, dropout, + identity."""
+
+    def __init__(self, C, num_heads, num_levels=1, num_points=4, dropout=0.1):
+        super().__init__()
+        self.nH, self.L, self.P = num_heads, num_levels, num_points
+        self.sampling_offsets = nn.Linear(C, num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(C, num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(C, C)
+        self.output_proj = nn.Linear(C, C)
+        self.dropout = nn.Dropout(dropout)
+        init_deformable_(self, groups=num_levels)
+
+    def forward(self, query, query_pos, value, ref, spatial_shapes):
+        """query, query_pos (B, Nt, C); value (B, Q, C) the BEV; ref (B, Nt, L, 2) -> (B, Nt, C)."""
+        B, Nt, C = query.shape
+        nH, L, P = self.nH, self.L, self.P
+        q = query + query_pos
+        v = project_value(self.value_proj, value, nH)                                            # (B, Q, nH, Ch)
+        off = self.sampling_offsets(q).view(B, Nt, nH, L, P, 2)
+        aw = self.attention_weights(q).view(B, Nt, nH, L * P).softmax(-1).view(B, Nt, nH, L, P)
+        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])
+        loc = ref[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]
+        out = self.output_proj(ms_deform_attn(v, spatial_shapes, loc, aw))
+        return self.dropout(out) + query
+
+
+#### Encoder (DESIGN.md O9-O11) ####
+
+
+def reference_points_3d(H, W, D, B, device, dtype, Z=8.0):
+    """Pillar anchors for SCA, normalized (x, y, z) in [0, 1]: (B, D, Q, 3) (BF get_reference_points '3d').
+
+    Cell-centred x, y; z = linspace(0.5, Z - 0.5, D) / Z with Z = z_max - z_min of pc_range (the official
+    formula), i.e. [-4.5, -2.1667, 0.1667, 2.5] m for [-5, 3] and D = 4.
+    """
+    zs = torch.linspace(0.5, Z - 0.5, D, dtype=dtype, device=device) / Z
+    xs = (torch.arange(W, dtype=dtype, device=device) + 0.5) / W
+    ys = (torch.arange(H, dtype=dtype, device=device) + 0.5) / H
+    ref = torch.stack([xs[None, None, :].expand(D, H, W), ys[None, :, None].expand(D, H, W),
+                       zs[:, None, None].expand(D, H, W)], -1)                                # (D, H, W, 3)
+    return ref.reshape(1, D, H * W, 3).expand(B, D, H * W, 3)
+
+
+def reference_points_2d(H, W, B, device, dtype):
+    """BEV cell centres, normalized (x, y): (B, Q, 1, 2) (BF get_reference_points '2d')."""
+    ys, xs = torch.meshgrid((torch.arange(H, dtype=dtype, device=device) + 0.5) / H,
+                            (torch.arange(W, dtype=dtype, device=device) + 0.5) / W, indexing='ij')
+    return torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)[None, :, None, :].expand(B, H * W, 1, 2)
+
+
+def point_sampling(ref_3d, pc_range, lidar2img, img_shape, eps=1e-5):
+    """Project the pillar anchors into every camera (BF BEVFormerEncoder.point_sampling; DESIGN.md O10).
+
+    ref_3d (B, D, Q, 3) normalized, lidar2img (B, N, 4, 4), img_shape (H_pad, W_pad) ->
+    reference_points_cam (N, B, Q, D, 2) as (u, v) / padded size, bev_mask (N, B, Q, D) bool:
+    depth > eps and strictly inside (0, 1)² (DESIGN.md O10). At least float32 and without TF32 (explicit
+    multiply-adds, never a matmul), as officially.
+    """
+    dt = torch.promote_types(lidar2img.dtype, torch.float32)
+    ref = ref_3d.to(dt)
+    lo = ref.new_tensor(pc_range[:3])
+    size = ref.new_tensor([pc_range[3] - pc_range[0], pc_range[4] - pc_range[1], pc_range[5] - pc_range[2]])
+    pts = (ref * size + lo)[:, None, :, :, None, :]                                          # (B, 1, D, Q, 1, 3)
+    m = lidar2img.to(dt)[:, :, None, None, :3, :]                                           # (B, N, 1, 1, 3, 4)
+    cam = m[..., 3] + m[..., 0] * pts[..., 0] + m[..., 1] * pts[..., 1] + m[..., 2] * pts[..., 2]  # (B, N, D, Q, 3)
+    depth = cam[..., 2:3]
+    mask = depth > eps
+    uv = cam[..., 0:2] / torch.clamp(depth, min=eps)
+    uv = uv / uv.new_tensor([img_shape[1], img_shape[0]])
+    mask = mask & (uv > 0).all(-1, keepdim=True) & (uv < 1).all(-1, keepdim=True)
+    # invalid anchors (behind the camera) project to huge (u, v); bounded so grid_sample's pixel indices stay
+    # small integers on every backend. Anything beyond ±1e4 image widths samples zero either way.
+    uv = torch.nan_to_num(uv).clamp(-1e4, 1e4)
+    return uv.permute(1, 0, 3, 2, 4), mask[..., 0].permute(1, 0, 3, 2)                       # (N, B, Q, D, ·)
+
+
+class CameraProjection(NamedTuple):
+    """What SCA reads from the cameras, built once per frame (BEVFormer._encode_feats) and shared by every
+    encoder layer: value (B·N, S, C) the image features of all levels (+ camera and level embeddings),
+    ref_cam (N, B, Q, D, 2) and bev_mask (N, B, Q, D) from point_sampling, img_shapes the L (h, w) sizes."""
+    value: torch.Tensor
+    ref_cam: torch.Tensor
+    bev_mask: torch.Tensor
+    img_shapes: list
+
+
+class FFN(nn.Module):
+    """mmcv FFN: Linear(C, F) -> ReLU -> Dropout -> Linear(F, C) -> Dropout, plus the identity."""
+
+    def __init__(self, C, ffn_dims, dropout):
+        super().__init__()
+        self.layers = nn.Sequential(nn.Linear(C, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                    nn.Linear(ffn_dims, C), nn.Dropout(dropout))
+
+    def forward(self, x):
+        return x + self.layers(x)
+
+
+class EncoderLayer(nn.Module):
+    """BF BEVFormerLayer, post-norm: TSA -> LN -> SCA -> LN -> FFN -> LN; SCA gets no positional
+    embedding (DESIGN.md O11)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        C = cfg.embed_dims
+        self.tsa = TemporalSelfAttention(C, cfg.num_heads, 1, cfg.tsa_points, cfg.dropout)
+        self.sca = SpatialCrossAttention(C, cfg.num_heads, cfg.num_fpn_levels, cfg.sca_points, cfg.num_z_anchors,
+                                         cfg.dropout)
+        self.ffn = FFN(C, cfg.ffn_dims, cfg.dropout)
+        self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
+
+    def forward(self, query, *, bev_pos, prev, exists, hybrid_ref, bev_shapes, cams):
+        """query, bev_pos (B, Q, C); prev, exists, hybrid_ref, bev_shapes: TSA's; cams a CameraProjection -> (B, Q, C)."""
+        query = self.norms[0](self.tsa(query, bev_pos, prev=prev, exists=exists, ref=hybrid_ref,
+                                       spatial_shapes=bev_shapes))
+        query = self.norms[1](self.sca(query, value=cams.value, ref_cam=cams.ref_cam, bev_mask=cams.bev_mask,
+                                       spatial_shapes=cams.img_shapes))
+        return self.norms[2](self.ffn(query))
+
+
+def hybrid_reference(ref_2d, shift, exists, shift_both=False):
+    """TSA references (B, Q, 1, 2), shift (B, 2), exists (B,) -> (2B, Q, 1, 2) ordered [b0_prev, b0_cur, b1_prev, ..].
+
+    Queue 0 (previous BEV) samples at ref + shift, queue 1 (current) at ref: DESIGN.md B, BF's fixed code
+    (the released checkpoints shifted both halves). A sample without history gets [ref, ref] (DESIGN.md C).
+    shift_both (official_quirks): [ref + shift, ref + shift], the aliased shift_ref_2d the checkpoints had.
+    """
+    B, Q = ref_2d.shape[:2]
+    shift = shift * exists[:, None].to(shift.dtype)
+    prev = ref_2d + shift[:, None, None, :]
+    return torch.stack([prev, prev if shift_both else ref_2d], 1).reshape(2 * B, Q, *ref_2d.shape[2:])
+
+
+class Encoder(nn.Module):
+    """BF BEVFormerEncoder.forward (DESIGN.md O11): the hybrid TSA references and the layer loop (no final norm)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.bev_h, self.bev_w, self.official_quirks = cfg.bev_h, cfg.bev_w, cfg.official_quirks
+        self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.num_encoder_layers))
+
+    def forward(self, bev_query, *, bev_pos, prev, exists, ref_2d, shift, cams):
+        """bev_query, bev_pos (B, Q, C); prev (B, 2, Q, C) or None; exists (B,) bool; ref_2d (B, Q, 1, 2);
+        shift (B, 2); cams a CameraProjection (the image features and where each pillar hits them) -> (B, Q, C)."""
+        hybrid_ref = hybrid_reference(ref_2d, shift, exists, self.official_quirks)              # (2B, Q, 1, 2)
+        bev_shapes = [(self.bev_h, self.bev_w)]
+        x = bev_query
+        for layer in self.layers:
+            x = layer(x, bev_pos=bev_pos, prev=prev, exists=exists, hybrid_ref=hybrid_ref, bev_shapes=bev_shapes,
+                      cams=cams)
+        return x
+
+
+#### Decoder (DESIGN.md O14, O15) ####
+
+
+def inverse_sigmoid(x, eps=1e-5):
+    """BF inverse_sigmoid: log(clamp(x, eps) / clamp(1 - x, eps)) of x clamped to [0, 1]."""
+    x = x.clamp(0, 1)
+    return torch.log(x.clamp(min=eps) / (1 - x).clamp(min=eps))
+
+
+class DecoderLayer(nn.Module):
+    """mmdet DetrTransformerDecoderLayer as BEVFormer configures it: self-attn (q = k = x + pos, v = x;
+    attn dropout + output dropout) -> LN -> CustomMSDeformableAttention -> LN -> FFN -> LN."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        C = cfg.embed_dims
+        self.num_heads = cfg.num_heads
+        self.self_attn = nn.MultiheadAttention(C, cfg.num_heads, dropout=cfg.dropout, batch_first=True)
+        self.self_attn_drop = nn.Dropout(cfg.dropout)
+        self.cross_attn = CustomMSDeformableAttention(C, cfg.num_heads, 1, cfg.dec_points, cfg.dropout)
+        self.ffn = FFN(C, cfg.ffn_dims, cfg.dropout)
+        self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
+
+    def forward(self, query, query_pos, ref_xy, bev, bev_shapes, mask):
+        """query, query_pos (B, Nt, C); ref_xy (B, Nt, 1, 2); bev (B, Q, C); mask (B, Nt, Nt) bool or None."""
+        m = None if mask is None else mask.repeat_interleave(self.num_heads, 0)                # (B·nH, Nt, Nt)
+        sa = self.self_attn(query + query_pos, query + query_pos, query, attn_mask=m, need_weights=False)[0]
+        query = self.norms[0](query + self.self_attn_drop(sa))
+        query = self.norms[1](self.cross_attn(query, query_pos, bev, ref_xy, bev_shapes))
+        return self.norms[2](self.ffn(query))
+
+
+class Decoder(nn.Module):
+    """BF DetectionTransformerDecoder with iterative refinement (DESIGN.md O15) fused with the head (O16).
+
+    Layer lid samples the BEV at its input reference (x, y); t = reg_branches[lid](output) refines x, y
+    (code 0:2) and z (code 4) in logit space; the next reference is sigmoid(.) detached (O15). The head's
+    centre is that same refined reference before the detach, in metres: computed once here (BF evaluates
+    the reg branch twice, in the decoder and in the head, with the same values and gradients).
+    """
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
+        self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
+
+    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None):
+        """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None ->
+        dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10))."""
+        pc = self.pc_range
+        lo = ref.new_tensor([pc[0], pc[1], pc[2]])
+        size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
+        bev_shapes = [(self.bev_h, self.bev_w)]
+        cls_all, code_all = [], []
+        for lid, layer in enumerate(self.layers):
+            query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask)   # (B, Nt, C)
+            t = reg_branches[lid](query)                                                         # (B, Nt, 10)
+            new = torch.cat([t[..., 0:2], t[..., 4:5]], -1) + inverse_sigmoid(ref)               # (B, Nt, 3) logits
+            new = new.sigmoid()
+            xyz = new * size + lo                                                                # metres
+            code_all.append(torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1))
+            cls_all.append(cls_branches[lid](query))
+            ref = new.detach()
+        return dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all))
+
+
+#### Head (DESIGN.md O16) ####
+
+
+def cls_branch(C, num_classes):
+    """[Linear(C, C), LayerNorm, ReLU] × 2 -> Linear(C, K) (BEVFormerHead, Sequential indices 0-6)."""
+    return nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C), nn.ReLU(inplace=True), nn.Linear(C, C), nn.LayerNorm(C),
+                         nn.ReLU(inplace=True), nn.Linear(C, num_classes))
+
+
+def reg_branch(C, code_size):
+    """[Linear(C, C), ReLU] × 2 -> Linear(C, 10) (BEVFormerHead, Sequential indices 0-4)."""
+    return nn.Sequential(nn.Linear(C, C), nn.ReLU(), nn.Linear(C, C), nn.ReLU(), nn.Linear(C, code_size))
+
+
+#### NMS-free decoding (DESIGN.md O19) ####
+
+
+def nms_free_decode(cls_logits, box_code, max_num, post_center_range, score_threshold=None):
+    """BF NMSFreeCoder.decode_single: (Nq, K) logits, (Nq, 10) code -> dict(boxes (n, 9), scores, labels).
+
+    Top-max_num over sigmoid scores of every (query, class) pair (a query may appear with several labels);
+    optional score threshold relaxed ×0.9 until something survives (below 0.01 keep all); centres inside
+    post_center_range, bounds inclusive.
+    """
+    K = cls_logits.shape[-1]
+    scores, idx = cls_logits.sigmoid().flatten().topk(min(max_num, cls_logits.numel()))
+    labels = idx % K
+    boxes = decode_boxes(box_code[torch.div(idx, K, rounding_mode='floor')])
+    pcr = boxes.new_tensor(post_center_range)
+    mask = (boxes[:, :3] >= pcr[:3]).all(1) & (boxes[:, :3] <= pcr[3:]).all(1)
+    if score_threshold is not None:
+        thr = score_threshold
+        keep = scores > thr
+        while not bool(keep.any()):
+            thr *= 0.9
+            if thr < 0.01:
+                keep = scores > -1
+                break
+            keep = scores >= thr
+        mask = mask & keep
+    return dict(boxes=boxes[mask], scores=scores[mask], labels=labels[mask])
+
+
+#### Image backbone and neck (DESIGN.md O2) ####
 
 
 class Bottleneck(nn.Module):
@@ -322,13 +893,45 @@ class FPN(nn.Module):
         return outs
 
 
-#### Detector (spec §5) ####
+#### Initialization of the whole model (DESIGN.md O21) ####
+
+
+def init_bevformer_(model):
+    """BF PerceptionTransformer.init_weights then BEVFormerHead.init_weights, in their order:
+    1. Xavier-uniform on every transformer parameter with dim > 1 (encoder, decoder, reference_points,
+       can_bus_mlp, level/cams embeds); 2. each deformable module's own init (and SCA output_proj Xavier);
+    3. normal_ on level_embeds and cams_embeds; 4. reference_points Xavier with bias 0;
+    head: branches keep torch's Linear default, the last cls bias = -log(0.99/0.01) ≈ -4.595 (prior 0.01).
+    bev_embedding / query_embedding stay N(0, 1); the positional tables U(0, 1) (set in their module)."""
+    transformer = [model.encoder, model.decoder, model.reference_points, model.can_bus_mlp]
+    with torch.no_grad():
+        for part in transformer:
+            for p in part.parameters():
+                if p.dim() > 1:
+                    nn.init.xavier_uniform_(p)
+        nn.init.xavier_uniform_(model.level_embeds)
+        nn.init.xavier_uniform_(model.cams_embeds)
+        for m in model.modules():
+            if isinstance(m, (TemporalSelfAttention, MSDeformableAttention3D, CustomMSDeformableAttention)):
+                init_deformable_(m, groups=m.L * getattr(m, 'num_bev_queue', 1))
+            elif isinstance(m, SpatialCrossAttention):
+                nn.init.xavier_uniform_(m.output_proj.weight)
+                nn.init.zeros_(m.output_proj.bias)
+        nn.init.normal_(model.level_embeds)
+        nn.init.normal_(model.cams_embeds)
+        nn.init.xavier_uniform_(model.reference_points.weight)
+        nn.init.zeros_(model.reference_points.bias)
+        for branch in model.cls_branches:
+            nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
+
+
+#### Detector (DESIGN.md O3, O6, O23) ####
 
 
 class BEVFormer(nn.Module):
     """BEVFormer (BF P/bevformer/detectors/bevformer.py + PerceptionTransformer + BEVFormerHead), flat.
 
-    No GridMask (decision (e)). Nothing is placed on a device in __init__; float32 and float64 both work.
+    No GridMask (DESIGN.md D). Nothing is placed on a device in __init__; float32 and float64 both work.
     """
 
     def __init__(self, cfg: BEVFormerConfig):
@@ -345,7 +948,7 @@ class BEVFormer(nn.Module):
                                        cfg.frozen_stages, cfg.frozen_bn)
         self.img_neck = FPN(self.img_backbone.out_channels, C, cfg.num_fpn_levels)
         self.stride = self.img_backbone.stride  # padded image size must be a multiple (extra FPN levels round up)
-        # BEV queries and their embeddings (BEVFormerHead, PerceptionTransformer.init_layers §7.1)
+        # BEV queries and their embeddings (BEVFormerHead, PerceptionTransformer.init_layers; DESIGN.md O6)
         self.bev_embedding = nn.Embedding(Q, C)
         self.positional_encoding = LearnedPositionalEncoding(C // 2, cfg.bev_h, cfg.bev_w)
         self.can_bus_mlp = nn.Sequential(nn.Linear(18, C // 2), nn.ReLU(inplace=True), nn.Linear(C // 2, C),
@@ -358,10 +961,14 @@ class BEVFormer(nn.Module):
         self.query_embedding = nn.Embedding(cfg.num_query, 2 * C)  # [query_pos ‖ content]
         self.reference_points = nn.Linear(C, 3)
         self.decoder = Decoder(cfg)
-        # one cls / reg branch per decoder layer (with_box_refine=True), BEVFormerHead._init_layers §12.1
+        # one cls / reg branch per decoder layer (with_box_refine=True), BEVFormerHead._init_layers (DESIGN.md O16)
         self.cls_branches = nn.ModuleList(cls_branch(C, cfg.num_classes) for _ in range(cfg.num_decoder_layers))
         self.reg_branches = nn.ModuleList(reg_branch(C, 10) for _ in range(cfg.num_decoder_layers))
         init_bevformer_(self)
+        # convolutions run channels-last (NHWC): oneDNN's fast layout on the CPU (the tiny backbone's forward +
+        # backward 1.8x faster, bench.py train_step) and cuDNN's on tensor cores; same values up to rounding
+        self.img_backbone.to(memory_format=torch.channels_last)
+        self.img_neck.to(memory_format=torch.channels_last)
 
     # ---- images ----
 
@@ -372,7 +979,8 @@ class BEVFormer(nn.Module):
         if N != self.cfg.num_cams or c != 3 or H % self.stride or W % self.stride:
             raise ValueError(f'img must be (B, {self.cfg.num_cams}, 3, H, W) with H and W multiples of the stride '
                              f'{self.stride} (pad at the bottom/right), got {tuple(img.shape)}')
-        feats = self.img_neck(self.img_backbone(img.reshape(B * N, 3, H, W)))
+        x = img.reshape(B * N, 3, H, W).contiguous(memory_format=torch.channels_last)
+        feats = self.img_neck(self.img_backbone(x))
         return [f.view(B, N, *f.shape[1:]) for f in feats]
 
     # ---- BEV encoder, Eq. (1) z_bev = BEVEnc(X_views) ----
@@ -383,11 +991,12 @@ class BEVFormer(nn.Module):
         lidar2img (B, N, 4, 4) maps lidar points to padded-image pixels; can_bus (B, 18) in BEVFormer's delta
         form ([0:3] Δ translation in the global frame, [16] absolute yaw in rad, [17] Δyaw in degrees);
         prev_bev (B, Q, C) the previous frame's BEV in that frame, or None; prev_exists (B,) bool, per sample
-        (decision (c)): a sample with False (or any sample when prev_bev is None) uses the official
+        (DESIGN.md C): a sample with False (or any sample when prev_bev is None) uses the official
         no-history rule for itself (TSA over [running query, running query], zero shift, no rotation).
         prev_exists=None with a prev_bev means every sample has history.
         """
-        return self._encode_feats(self.extract_feats(img), lidar2img, can_bus, img.shape[-2:], prev_bev, prev_exists)
+        return self._encode_feats(self.extract_feats(img), lidar2img, can_bus, img.shape[-2:], prev_bev=prev_bev,
+                                  prev_exists=prev_exists)
 
     def _encode_feats(self, feats, lidar2img, can_bus, img_shape, prev_bev, prev_exists):
         cfg = self.cfg
@@ -399,16 +1008,14 @@ class BEVFormer(nn.Module):
         if prev_bev is not None:
             _check_tensor('prev_bev', prev_bev, 3, (B, Q, C))
         if prev_exists is not None:
-            _check_tensor('prev_exists', prev_exists, 1, (B,))
-            if prev_exists.dtype != torch.bool:
-                raise TypeError(f'prev_exists must be a bool tensor, got {prev_exists.dtype}')
+            _check_tensor('prev_exists', prev_exists, 1, (B,), kind='bool')
             if prev_bev is None and bool(prev_exists.any()):
                 raise ValueError('prev_exists is True for a sample but prev_bev is None')
         can_bus = can_bus.to(device)
         exists = (torch.zeros(B, dtype=torch.bool, device=device) if prev_bev is None else
                   torch.ones(B, dtype=torch.bool, device=device) if prev_exists is None else prev_exists.to(device))
 
-        # BEV queries + learned positional embedding + can_bus MLP (§7.2)
+        # BEV queries + learned positional embedding + can_bus MLP (DESIGN.md O6-O8)
         bev_query = self.bev_embedding.weight[None].expand(B, Q, C)                              # (B, Q, C)
         bev_pos = self.positional_encoding(B).to(dtype)                                          # (B, Q, C)
         if cfg.use_can_bus:
@@ -418,10 +1025,11 @@ class BEVFormer(nn.Module):
         if prev_bev is not None:
             prev_bev = prev_bev.to(dtype)
             if cfg.rotate_prev_bev:
-                prev_bev = rotate_bev(prev_bev, can_bus[:, 17], H, W, cfg.pc_range)
-            prev = torch.stack([prev_bev, bev_query], 1)  # (B, 2, Q, C): the current half is the encoder input (d)
+                prev_bev = rotate_bev(prev_bev, can_bus[:, 17], H, W, cfg.pc_range,
+                                      OFFICIAL_ROTATE_CENTER if cfg.official_quirks else None)
+            prev = torch.stack([prev_bev, bev_query], 1)  # (B, 2, Q, C): the current half is the encoder input (O12)
 
-        # image features: + camera and level embeddings, levels concatenated (§7.2 flattening)
+        # image features: + camera and level embeddings, levels concatenated (DESIGN.md O6)
         flat, img_shapes = [], []
         for lvl, f in enumerate(feats):                                                          # (B, N, C, h, w)
             img_shapes.append(tuple(f.shape[-2:]))
@@ -433,8 +1041,9 @@ class BEVFormer(nn.Module):
                                      cfg.pc_range[5] - cfg.pc_range[2])                         # (B, D, Q, 3)
         ref_2d = reference_points_2d(H, W, B, device, dtype)                                   # (B, Q, 1, 2)
         ref_cam, bev_mask = point_sampling(ref_3d, cfg.pc_range, lidar2img.to(device), img_shape)
-        return self.encoder(bev_query, bev_pos, prev, exists, ref_2d, shift, value, ref_cam.to(dtype), bev_mask,
-                            img_shapes)
+        cams = CameraProjection(value=value, ref_cam=ref_cam.to(dtype), bev_mask=bev_mask, img_shapes=img_shapes)
+        return self.encoder(bev_query, bev_pos=bev_pos, prev=prev, exists=exists, ref_2d=ref_2d, shift=shift,
+                            cams=cams)
 
     def bev_map(self, bev):
         """(B, Q, C) -> (B, C, H, W): row i <-> lidar y, column j <-> lidar x (q = i·W + j)."""
@@ -443,63 +1052,56 @@ class BEVFormer(nn.Module):
 
     # ---- decoder + head, Eq. (1) q'_dec = Dec(z_bev, q_dec); Head ----
 
-    def decode(self, bev, extra_queries=None, self_attn_mask=None):
-        """Decoder + head over the BEV (B, Q, C) -> dict(cls_logits (Ld, B, T, K), box_code (Ld, B, T, 10)).
+    def learned_queries(self, batch_size):
+        """The Nq learned object queries of official BEVFormer for a batch: (query (B, Nq, C), query_pos (B, Nq, C),
+        reference_points (B, Nq, 3) in (0, 1)); query_embedding = [query_pos ‖ content], ref = σ(Linear(pos))."""
+        C, Nq = self.cfg.embed_dims, self.cfg.num_query
+        query_pos, query = self.query_embedding.weight.split(C, dim=1)                          # (Nq, C) each
+        query_pos, query = query_pos[None].expand(batch_size, Nq, C), query[None].expand(batch_size, Nq, C)
+        return query, query_pos, self.reference_points(query_pos).sigmoid()                    # ref (B, Nq, 3)
 
-        Per-layer outputs of iterative refinement; box_code (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy)
-        with cx, cy, cz = sigmoid(t + inverse_sigmoid(ref)) in metres (§12.2).
-        GT-flow hook (CLIP-BEVFormer Eq. (5)): extra_queries = dict(query (B, G, C), query_pos (B, G, C),
-        reference_points (B, G, 3) in (0, 1)) are appended after the Nq learned queries (T = Nq + G) and go
-        through the same layers; self_attn_mask (B, T, T) bool, True = blocked, repeated per head inside.
-        A mask that blocks learned <-> extra both ways makes the two sets independent (every other op acts per
-        query): they are then decoded as two passes of the same layers ("executed in a parallel manner"), so the
-        learned outputs are bit-identical to a decode without extra queries on any device and dtype.
-        Otherwise one joint pass over T (a row blocked everywhere would give NaN: let padded rows attend
-        themselves). With neither: exactly official BEVFormer.
+    def decode(self, bev):
+        """Decoder + head over the BEV (B, Q, C) -> dict(cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10)).
+
+        Exactly official BEVFormer: the Nq learned queries through the decoder with iterative refinement.
+        Per-layer outputs; box_code (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy) with
+        cx, cy, cz = sigmoid(t + inverse_sigmoid(ref)) in metres (DESIGN.md O16).
+        """
+        _check_tensor('bev', bev, 3, (None, self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims))
+        return self.decode_queries(bev, *self.learned_queries(bev.shape[0]))
+
+    def decode_queries(self, bev, query, query_pos, reference_points, self_attn_mask=None):
+        """A given query set through the same decoder layers, refinement and head as decode(bev).
+
+        bev (B, Q, C); query, query_pos (B, G, C); reference_points (B, G, 3) in (0, 1); self_attn_mask
+        (B, G, G) bool, True = blocked (repeated per head inside), or None -> dict(cls_logits (Ld, B, G, K),
+        box_code (Ld, B, G, 10)). GT-QI (CLIP-BEVFormer Eq. (5)) decodes its GT queries here, a pass of their
+        own beside decode(bev) (train.CLIPBEVFormer.forward): the paper's "parallel manner" without leakage, as
+        every decoder op other than self-attention acts per query. A row blocked everywhere would give NaN:
+        let padded rows attend themselves (gt_qi.build_gt_self_attn_mask). An all-False mask is no mask.
         """
         cfg = self.cfg
-        C, Nq = cfg.embed_dims, cfg.num_query
+        C, dtype = cfg.embed_dims, self.query_embedding.weight.dtype
         _check_tensor('bev', bev, 3, (None, cfg.bev_h * cfg.bev_w, C))
         B = bev.shape[0]
-        query_pos, query = self.query_embedding.weight.split(C, dim=1)                          # (Nq, C) each
-        query_pos, query = query_pos[None].expand(B, Nq, C), query[None].expand(B, Nq, C)
-        ref = self.reference_points(query_pos).sigmoid()                                        # (B, Nq, 3)
-        if extra_queries is not None:
-            if not isinstance(extra_queries, dict) or \
-                    not {'query', 'query_pos', 'reference_points'} <= set(extra_queries):
-                raise ValueError("extra_queries must be a dict with 'query', 'query_pos' and 'reference_points'")
-            eq = extra_queries['query']
-            _check_tensor("extra_queries['query']", eq, 3, (B, None, C))
-            G = eq.shape[1]
-            _check_tensor("extra_queries['query_pos']", extra_queries['query_pos'], 3, (B, G, C))
-            _check_tensor("extra_queries['reference_points']", extra_queries['reference_points'], 3, (B, G, 3))
-            extra = (eq.to(query.dtype), extra_queries['query_pos'].to(query.dtype),
-                     extra_queries['reference_points'].to(ref.dtype)) if G else None
-        else:
-            G, extra = 0, None
-        T, mask = Nq + G, self_attn_mask
+        _check_tensor('query', query, 3, (B, None, C))
+        G = query.shape[1]
+        _check_tensor('query_pos', query_pos, 3, (B, G, C))
+        _check_tensor('reference_points', reference_points, 3, (B, G, 3))
+        mask = self_attn_mask
         if mask is not None:
-            _check_tensor('self_attn_mask', mask, 3, (B, T, T))
-            if mask.dtype != torch.bool:
-                raise TypeError(f'self_attn_mask must be bool (True = blocked), got {mask.dtype}')
+            _check_tensor('self_attn_mask', mask, 3, (B, G, G), kind='bool')
+            mask = mask if bool(mask.any()) else None  # the very ops of official BEVFormer
+        if G == 0:  # nothing to decode (a batch without GT)
+            return dict(cls_logits=bev.new_zeros(cfg.num_decoder_layers, B, 0, cfg.num_classes),
+                        box_code=bev.new_zeros(cfg.num_decoder_layers, B, 0, 10))
+        return self.decoder(query.to(dtype), query_pos.to(dtype), reference_points.to(dtype), bev, self.reg_branches,
+                            self.cls_branches, mask)
 
-        def run(q, p, r, m):  # an all-False mask is no mask: the very ops of official BEVFormer
-            return self.decoder(q, p, r, bev, self.reg_branches, self.cls_branches,
-                                m if m is not None and bool(m.any()) else None)
-        if extra is None:
-            return run(query, query_pos, ref, mask)
-        if mask is not None and bool(mask[:, :Nq, Nq:].all()) and bool(mask[:, Nq:, :Nq].all()):
-            learned = run(query, query_pos, ref, mask[:, :Nq, :Nq])
-            gt = run(*extra, mask[:, Nq:, Nq:])
-            return {k: torch.cat([learned[k], gt[k]], 2) for k in learned}
-        return run(torch.cat([query, extra[0]], 1), torch.cat([query_pos, extra[1]], 1),    # (B, T, ·)
-                   torch.cat([ref, extra[2]], 1), mask)
-
-    def forward(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None, extra_queries=None,
-                self_attn_mask=None):
-        """One frame: encode + decode -> dict(bev (B, Q, C), cls_logits (Ld, B, T, K), box_code (Ld, B, T, 10))."""
+    def forward(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None):
+        """One frame: encode + decode -> dict(bev (B, Q, C), cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10))."""
         bev = self.encode(img, lidar2img, can_bus, prev_bev, prev_exists)
-        return dict(bev=bev, **self.decode(bev, extra_queries, self_attn_mask))
+        return dict(bev=bev, **self.decode(bev))
 
     # ---- history (BF obtain_history_bev) ----
 
@@ -518,9 +1120,7 @@ class BEVFormer(nn.Module):
         B, Tp = imgs.shape[:2]
         _check_tensor('lidar2imgs', lidar2imgs, 5, (B, Tp, imgs.shape[2], 4, 4))
         _check_tensor('can_buses', can_buses, 3, (B, Tp, 18))
-        _check_tensor('exists', exists, 2, (B, Tp))
-        if exists.dtype != torch.bool:
-            raise TypeError(f'exists must be a bool tensor, got {exists.dtype}')
+        _check_tensor('exists', exists, 2, (B, Tp), kind='bool')
         if Tp == 0:
             return None
         was_training = self.training
@@ -531,19 +1131,20 @@ class BEVFormer(nn.Module):
             prev = None
             for i in range(Tp):
                 prev = self._encode_feats([f[:, i] for f in feats], lidar2imgs[:, i], can_buses[:, i],
-                                          imgs.shape[-2:], prev, None if prev is None else exists[:, i])
+                                          imgs.shape[-2:], prev_bev=prev,
+                                          prev_exists=None if prev is None else exists[:, i])
         finally:
             self.train(was_training)
         return prev
 
-    # ---- NMS-free decoding (§15) ----
+    # ---- NMS-free decoding (DESIGN.md O19) ----
 
     @torch.no_grad()
     def get_bboxes(self, cls_logits, box_code):
         """Last-layer (B, Nq, K), (B, Nq, 10) -> list over B of dict(boxes (n, 9), scores (n,), labels (n,)).
 
-        Also accepts the (Ld, B, T, ·) decode outputs: the last layer is taken and only the Nq learned queries
-        are decoded (extra queries never are). Top-k (cfg.max_num) over the sigmoid scores of all
+        Also accepts (Ld, B, Nt, ·) decoder outputs, Nt >= Nq: the last layer is taken and only the first Nq
+        (the learned queries) are decoded (GT queries never are). Top-k (cfg.max_num) over the sigmoid scores of all
         (query, class) pairs, decode_boxes, centres inside post_center_range (inclusive).
         """
         cfg = self.cfg
@@ -603,556 +1204,191 @@ class VideoInference:
         return self.model.get_bboxes(out['cls_logits'], out['box_code']), out['bev']
 
 
-def _check_tensor(name, t, ndim, shape=None):
-    """Raise TypeError/ValueError naming `name` unless t is a tensor of ndim dims matching shape (None = any)."""
-    if not isinstance(t, torch.Tensor):
-        raise TypeError(f'{name} must be a torch.Tensor, got {type(t).__name__}')
-    if t.dim() != ndim or (shape is not None and any(s is not None and s != d for s, d in zip(shape, t.shape))):
-        want = '(' + ', '.join('·' if s is None else str(s) for s in shape) + ')' if shape else f'{ndim}-D'
-        raise ValueError(f'{name} must have shape {want}, got {tuple(t.shape)}')
+#### Official checkpoints: BF's bevformer_tiny_epoch_24.pth -> a state_dict of BEVFormer(cfg) ####
+# mmcv's save_checkpoint writes {'meta', 'state_dict', 'optimizer'}. BF's tools/train.py and mmcv fill the meta
+# with plain types only (env_info, config text, seed, exp_name, mm* versions, CLASSES tuple, PALETTE None,
+# epoch, iter, mmcv_version, time, hook_msgs), so torch.load(weights_only=True) reads the whole file.
+# The official names differ from this file's by module paths only, one name for one name; the values differ
+# in one place, the yaw rows of the regression branches (official_yaw_rows).
+
+OFFICIAL_CODE_WEIGHTS = 'pts_bbox_head.code_weights'  # the head's frozen loss weights: checked, not loaded
+_HEAD, _TF = 'pts_bbox_head.', 'pts_bbox_head.transformer.'
+_OFFICIAL_NAMES = [  # (this file's name, the official name); the first matching pattern wins
+    (r'img_backbone\.(.+)', r'img_backbone.\1'),                                    # mmdet ResNet = torchvision
+    (r'img_neck\.(lateral_convs|fpn_convs)\.(\d+)\.(.+)', r'img_neck.\1.\2.conv.\3'),  # mmcv ConvModule
+    (r'(encoder|decoder)\.layers\.(\d+)\.ffn\.layers\.0\.(.+)', _TF + r'\1.layers.\2.ffns.0.layers.0.0.\3'),
+    (r'(encoder|decoder)\.layers\.(\d+)\.ffn\.layers\.3\.(.+)', _TF + r'\1.layers.\2.ffns.0.layers.1.\3'),
+    (r'(encoder|decoder)\.layers\.(\d+)\.norms\.(.+)', _TF + r'\1.layers.\2.norms.\3'),
+    (r'encoder\.layers\.(\d+)\.tsa\.(.+)', _TF + r'encoder.layers.\1.attentions.0.\2'),
+    (r'encoder\.layers\.(\d+)\.sca\.(.+)', _TF + r'encoder.layers.\1.attentions.1.\2'),
+    (r'decoder\.layers\.(\d+)\.self_attn\.(.+)', _TF + r'decoder.layers.\1.attentions.0.attn.\2'),
+    (r'decoder\.layers\.(\d+)\.cross_attn\.(.+)', _TF + r'decoder.layers.\1.attentions.1.\2'),
+    (r'(level_embeds|cams_embeds|reference_points\..+|can_bus_mlp\..+)', _TF + r'\1'),
+    (r'((bev_embedding|query_embedding|positional_encoding|cls_branches|reg_branches)\..+)', _HEAD + r'\1'),
+]
+_YAW_ROWS = r'reg_branches\.\d+\.4\.(weight|bias)'  # the last Linear of every reg_branch (Sequential index 4)
+_EXPECTED = {}  # repr(cfg) -> {name: (shape, dtype)} of BEVFormer(cfg).state_dict()
 
 
-#### can_bus and temporal alignment (spec §6-7) ####
+def official_name(name):
+    """This file's state_dict name -> the official checkpoint's name, or None if the official layout has none."""
+    for pattern, template in _OFFICIAL_NAMES:
+        if re.fullmatch(pattern, name):
+            return re.sub(pattern, template, name)
+    return None
 
 
-class LearnedPositionalEncoding(nn.Module):
-    """mmdet LearnedPositionalEncoding: pos[:, :, i, j] = [col_embed[j] ‖ row_embed[i]] -> (B, Q, 2·F), U(0, 1) init.
+def official_yaw_rows(t):
+    """Rows of the last reg-branch Linear, weight (10, C) or bias (10,): official -> devkit yaw.
 
-    Channels [0, F) encode x (column), [F, 2F) encode y (row); flattened row-major (q = i·W + j).
+    The official head regresses sin/cos of mmdet3d v0.x's yaw_o = -yaw - π/2 (its info converter; the
+    export back to nuScenes is yaw = -yaw_o - π/2). sin(-yaw - π/2) = -cos yaw and cos(-yaw - π/2) = -sin yaw,
+    so sin yaw = -(row 7) and cos yaw = -(row 6): the two rows swap and change sign. Linear in the rows,
+    hence exact on the outputs. Every other code entry means the same in both (official normalize_bbox /
+    denormalize_bbox / NMSFreeCoder, BEVFormerHead.forward and get_bboxes, mmdet3d v0.17 output_to_nusc_box):
+    order (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy), w l h = nuScenes wlh (no swap), cz the box
+    centre (get_bboxes subtracts h/2 for mmdet3d's bottom-centre boxes, which add it back on export),
+    velocity in the lidar frame, the same 10 classes in the same order.
     """
-
-    def __init__(self, num_feats, row_num_embed, col_num_embed):
-        super().__init__()
-        self.row_embed = nn.Embedding(row_num_embed, num_feats)
-        self.col_embed = nn.Embedding(col_num_embed, num_feats)
-        nn.init.uniform_(self.row_embed.weight)
-        nn.init.uniform_(self.col_embed.weight)
-
-    def forward(self, B):
-        H, W = self.row_embed.num_embeddings, self.col_embed.num_embeddings
-        x = self.col_embed.weight[None, :, :].expand(H, W, -1)                                  # (H, W, F)
-        y = self.row_embed.weight[:, None, :].expand(H, W, -1)                                  # (H, W, F)
-        return torch.cat([x, y], -1).reshape(1, H * W, -1).expand(B, -1, -1)                    # (B, Q, 2F)
+    out = t.clone()
+    out[6], out[7] = -t[7], -t[6]
+    return out
 
 
-def bev_shift(can_bus, bev_h, bev_w, pc_range):
-    """Ego-motion shift of the previous BEV's reference points, (B, 18) -> (B, 2) = (shift_x, shift_y) in
-    normalized BEV units (BF PerceptionTransformer.get_bev_features, §7.2).
+def is_official_checkpoint(obj):
+    """True for mmcv's checkpoint layout ({'state_dict': {...}, 'meta': ...}) or a bare official state_dict."""
+    if not isinstance(obj, dict) or 'model' in obj:
+        return False
+    state = obj.get('state_dict', obj)
+    return isinstance(state, dict) and len(state) > 0 and all(
+        isinstance(k, str) and k.startswith(('img_backbone.', 'img_neck.', 'pts_bbox_head.')) for k in state)
 
-    θ = yaw_cur - atan2(Δy, Δx): shift_y = ℓ·cos θ / 102.4 (forward displacement), shift_x = ℓ·sin θ / 102.4
-    (minus the leftward one), i.e. the ego displacement in the current lidar axes: a static point at current
-    lidar p was at R(Δyaw)·(p + shift·extent) in the previous frame.
+
+def read_official(path):
+    """torch.load(path, weights_only=True) -> the loaded object; ValueError (one line) if it cannot be read."""
+    if not os.path.isfile(path):
+        raise ValueError(f'{path}: no such file')
+    try:
+        return torch.load(path, map_location='cpu', weights_only=True)
+    except Exception as e:  # truncated, corrupt, not a torch file, or an object weights_only refuses
+        msg = (str(e).strip().splitlines() or [''])[0][:200]
+        raise ValueError(f'{path}: cannot be read with torch.load(weights_only=True) ({type(e).__name__}: {msg})') \
+            from None
+
+
+def _expected_state(cfg, model=None):
+    """{name: (shape, dtype)} of BEVFormer(cfg).state_dict(), from `model` or one built here, once per config
+    (a CPU build: the meta device would be cheaper in memory but imports torch._dynamo, seconds more)."""
+    if model is not None and (not isinstance(model, BEVFormer) or model.cfg != cfg):
+        raise TypeError('model must be a BEVFormer built from cfg')
+    key = repr(cfg)
+    if key not in _EXPECTED:
+        sd = (model if model is not None else BEVFormer(cfg)).state_dict()
+        _EXPECTED[key] = {k: (tuple(v.shape), v.dtype) for k, v in sd.items()}
+    return _EXPECTED[key]
+
+
+def official_state_dict(obj, cfg, source='checkpoint', model=None):
+    """An official checkpoint (read_official's object) -> (state_dict for BEVFormer(cfg), report lines).
+
+    Every name of BEVFormer(cfg) must come from exactly one official key with the same shape; the official
+    code_weights must equal cfg.code_weights and is then dropped; floating tensors are cast to the model's
+    dtype (an fp16 file loads too); the yaw rows are converted (official_yaw_rows). ValueError naming
+    `source` and the first unknown, missing or misshapen key otherwise.
     """
-    cb = can_bus.to(torch.promote_types(can_bus.dtype, torch.float32))
-    dx, dy = cb[:, 0], cb[:, 1]
-    grid_y = (pc_range[4] - pc_range[1]) / bev_h
-    grid_x = (pc_range[3] - pc_range[0]) / bev_w
-    length = torch.sqrt(dx ** 2 + dy ** 2)
-    theta = cb[:, 16] - torch.atan2(dy, dx)          # official works in degrees; same angle in radians
-    shift_y = length * torch.cos(theta) / grid_y / bev_h
-    shift_x = length * torch.sin(theta) / grid_x / bev_w
-    return torch.stack([shift_x, shift_y], -1)
+    from nuscenes_metrics import CLASS_NAMES  # here: the model file needs the metrics module for this check only
+    if not is_official_checkpoint(obj):
+        raise ValueError(f'{source}: not an official BEVFormer checkpoint (no mmcv state_dict of '
+                         f'img_backbone./img_neck./pts_bbox_head. keys)')
+    state, meta = obj.get('state_dict', obj), obj.get('meta') if 'state_dict' in obj else None
+    meta = meta if isinstance(meta, dict) else {}
+    classes = meta.get('CLASSES')
+    if classes is not None and tuple(classes) != CLASS_NAMES[:cfg.num_classes]:
+        raise ValueError(f'{source}: its classes {tuple(classes)} are not the project order {CLASS_NAMES}')
+    expected = _expected_state(cfg, model)
+    names = {}  # official name -> this file's name
+    for name in expected:
+        off = official_name(name)
+        if off is None:
+            raise ValueError(f'{source}: this config\'s {name!r} has no counterpart in the official layout')
+        names[off] = name
+    if len(names) != len(expected):
+        raise ValueError(f'{source}: two names of this config map to one official key')  # cannot happen
+    unknown = [k for k in state if k not in names and k != OFFICIAL_CODE_WEIGHTS]
+    missing = [k for k in list(names) + [OFFICIAL_CODE_WEIGHTS] if k not in state]
+    for what, keys in (('unknown key', unknown), ('missing key', missing)):
+        if keys:
+            more = f' (and {len(keys) - 1} more)' if len(keys) > 1 else ''
+            raise ValueError(f'{source}: {what} {keys[0]!r}{more} for this config (a file of another preset?)')
+    cw = state[OFFICIAL_CODE_WEIGHTS]
+    if not isinstance(cw, torch.Tensor) or tuple(cw.shape) != (len(cfg.code_weights),) or not torch.allclose(
+            cw.double(), torch.tensor(cfg.code_weights, dtype=torch.float64)):
+        raise ValueError(f'{source}: {OFFICIAL_CODE_WEIGHTS} = {cw.tolist() if isinstance(cw, torch.Tensor) else cw} '
+                         f'differs from the config\'s code_weights {list(cfg.code_weights)}')
+    out, values = {}, 0
+    for off, name in names.items():
+        t, (shape, dtype) = state[off], expected[name]
+        if not isinstance(t, torch.Tensor):
+            raise ValueError(f'{source}: key {off!r} holds a {type(t).__name__}, not a tensor')
+        if tuple(t.shape) != shape:
+            raise ValueError(f'{source}: key {off!r} has shape {tuple(t.shape)}, this config needs {shape} '
+                             f'for {name!r} (a file of another preset?)')
+        if t.is_floating_point() != dtype.is_floating_point:
+            raise ValueError(f'{source}: key {off!r} has dtype {t.dtype}, this config needs {dtype}')
+        t = t.detach().to(dtype)
+        out[name] = official_yaw_rows(t) if re.fullmatch(_YAW_ROWS, name) else t
+        values += t.numel()
+    yaw = sum(1 for n in out if re.fullmatch(_YAW_ROWS, n))
+    report = [f'{len(out)} tensors mapped one to one ({values:,} values); {OFFICIAL_CODE_WEIGHTS} '
+              f'{[round(x, 4) for x in cw.tolist()]} equals the config and is dropped',
+              f'yaw rows 6, 7 of the last layer of {yaw // 2} reg branches (weight, bias) converted to the devkit '
+              f'yaw: sin, cos of yaw = -row 7, -row 6']
+    shown = {k: meta[k] for k in ('mmcv_version', 'mmdet3d_version', 'exp_name', 'epoch', 'iter', 'time') if k in meta}
+    if shown or classes is not None:
+        report.append(f'meta: {shown}' + ('; CLASSES match the project order' if classes is not None else ''))
+    return out, report
 
 
-def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range):
-    """Rotate each sample's previous BEV (B, Q, C) by Δyaw (B,) degrees -> (B, Q, C) (BF rotate_prev_bev).
+def load_official(path, cfg, model=None):
+    """The official BEVFormer checkpoint at `path` -> a state_dict for BEVFormer(cfg) (strict load).
 
-    Official sign (quirk 16): rotated(x, y) = prev(x·cos Δ - y·sin Δ, x·sin Δ + y·cos Δ) about the centre,
-    the right alignment for the row <-> y layout (ego turns left: static content turns clockwise).
-    Decision (a): about the true grid centre (lidar (0, 0) for a symmetric range), not BF's rotate_center
-    [100, 100]. Nearest interpolation, zero fill, as torchvision's rotate. The rotation is metric (cells of
-    unequal size along x and y are handled), which equals torchvision's pixel rotation for square cells.
+    Read with torch.load(weights_only=True); see official_state_dict for the checks. Evaluate it with
+    cfg.official_quirks=True: the temporal behaviours the weights were trained with. model: a BEVFormer(cfg)
+    to read the expected names and shapes from (default: one is built here, once per config).
     """
-    B, Q, C = bev.shape
-    ang = torch.deg2rad(angle_deg.to(torch.promote_types(angle_deg.dtype, torch.float32)))
-    cos, sin = torch.cos(ang), torch.sin(ang)
-    ax, ay = (pc_range[3] - pc_range[0]) / 2, (pc_range[4] - pc_range[1]) / 2      # half extents (m)
-    zero = torch.zeros_like(cos)
-    theta = torch.stack([torch.stack([cos, -sin * ay / ax, zero], -1),
-                         torch.stack([sin * ax / ay, cos, zero], -1)], 1).to(bev.dtype)           # (B, 2, 3)
-    m = bev.view(B, bev_h, bev_w, C).permute(0, 3, 1, 2)                                      # (B, C, H, W)
-    grid = F.affine_grid(theta, (B, C, bev_h, bev_w), align_corners=False)                    # (B, H, W, 2)
-    out = F.grid_sample(m, grid, mode='nearest', padding_mode='zeros', align_corners=False)
-    return out.permute(0, 2, 3, 1).reshape(B, Q, C)
+    return official_state_dict(read_official(path), cfg, str(path), model)[0]
 
 
-#### Encoder (spec §8) ####
+def official_main(path, save_path, preset, overrides):
+    """--load-official PATH [--save OUT.pt]: map and report; -> exit status.
 
-
-def reference_points_3d(H, W, D, B, device, dtype, Z=8.0):
-    """Pillar anchors for SCA, normalized (x, y, z) in [0, 1]: (B, D, Q, 3) (BF get_reference_points '3d').
-
-    Cell-centred x, y; z = linspace(0.5, Z - 0.5, D) / Z with Z = z_max - z_min of pc_range (the official
-    formula), i.e. [-4.5, -2.1667, 0.1667, 2.5] m for [-5, 3] and D = 4.
+    The mapped names and shapes are those of BEVFormer(cfg).state_dict(), so it loads with strict=True.
+    OUT.pt = {'model': state_dict, 'config': BEVFormerConfig fields (official_quirks=True)}, read back with
+    torch.load(OUT, weights_only=True) and no mm* package.
     """
-    zs = torch.linspace(0.5, Z - 0.5, D, dtype=dtype, device=device) / Z
-    xs = (torch.arange(W, dtype=dtype, device=device) + 0.5) / W
-    ys = (torch.arange(H, dtype=dtype, device=device) + 0.5) / H
-    ref = torch.stack([xs[None, None, :].expand(D, H, W), ys[None, :, None].expand(D, H, W),
-                       zs[:, None, None].expand(D, H, W)], -1)                                # (D, H, W, 3)
-    return ref.reshape(1, D, H * W, 3).expand(B, D, H * W, 3)
-
-
-def reference_points_2d(H, W, B, device, dtype):
-    """BEV cell centres, normalized (x, y): (B, Q, 1, 2) (BF get_reference_points '2d')."""
-    ys, xs = torch.meshgrid((torch.arange(H, dtype=dtype, device=device) + 0.5) / H,
-                            (torch.arange(W, dtype=dtype, device=device) + 0.5) / W, indexing='ij')
-    return torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)[None, :, None, :].expand(B, H * W, 1, 2)
-
-
-def point_sampling(ref_3d, pc_range, lidar2img, img_shape, eps=1e-5):
-    """Project the pillar anchors into every camera (BF BEVFormerEncoder.point_sampling, §8.2).
-
-    ref_3d (B, D, Q, 3) normalized, lidar2img (B, N, 4, 4), img_shape (H_pad, W_pad) ->
-    reference_points_cam (N, B, Q, D, 2) as (u, v) / padded size, bev_mask (N, B, Q, D) bool:
-    depth > eps and strictly inside (0, 1)² (quirk 10). At least float32 and without TF32 (explicit
-    multiply-adds, never a matmul), as officially.
-    """
-    dt = torch.promote_types(lidar2img.dtype, torch.float32)
-    ref = ref_3d.to(dt)
-    lo = ref.new_tensor(pc_range[:3])
-    size = ref.new_tensor([pc_range[3] - pc_range[0], pc_range[4] - pc_range[1], pc_range[5] - pc_range[2]])
-    pts = (ref * size + lo)[:, None, :, :, None, :]                                          # (B, 1, D, Q, 1, 3)
-    m = lidar2img.to(dt)[:, :, None, None, :3, :]                                           # (B, N, 1, 1, 3, 4)
-    cam = m[..., 3] + m[..., 0] * pts[..., 0] + m[..., 1] * pts[..., 1] + m[..., 2] * pts[..., 2]  # (B, N, D, Q, 3)
-    depth = cam[..., 2:3]
-    mask = depth > eps
-    uv = cam[..., 0:2] / torch.clamp(depth, min=eps)
-    uv = uv / uv.new_tensor([img_shape[1], img_shape[0]])
-    mask = mask & (uv > 0).all(-1, keepdim=True) & (uv < 1).all(-1, keepdim=True)
-    # invalid anchors (behind the camera) project to huge (u, v); bounded so grid_sample's pixel indices stay
-    # small integers on every backend. Anything beyond ±1e4 image widths samples zero either way.
-    uv = torch.nan_to_num(uv).clamp(-1e4, 1e4)
-    return uv.permute(1, 0, 3, 2, 4), mask[..., 0].permute(1, 0, 3, 2)                       # (N, B, Q, D, ·)
-
-
-class FFN(nn.Module):
-    """mmcv FFN: Linear(C, F) -> ReLU -> Dropout -> Linear(F, C) -> Dropout, plus the identity."""
-
-    def __init__(self, C, ffn_dims, dropout):
-        super().__init__()
-        self.layers = nn.Sequential(nn.Linear(C, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
-                                    nn.Linear(ffn_dims, C), nn.Dropout(dropout))
-
-    def forward(self, x):
-        return x + self.layers(x)
-
-
-class EncoderLayer(nn.Module):
-    """BF BEVFormerLayer, post-norm: TSA -> LN -> SCA -> LN -> FFN -> LN (§8.4). SCA gets no positional
-    embedding (quirk 9)."""
-
-    def __init__(self, cfg):
-        super().__init__()
-        C = cfg.embed_dims
-        self.tsa = TemporalSelfAttention(C, cfg.num_heads, 1, cfg.tsa_points, cfg.dropout)
-        self.sca = SpatialCrossAttention(C, cfg.num_heads, cfg.num_fpn_levels, cfg.sca_points, cfg.num_z_anchors,
-                                         cfg.dropout)
-        self.ffn = FFN(C, cfg.ffn_dims, cfg.dropout)
-        self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
-
-    def forward(self, query, bev_pos, prev, exists, hybrid_ref, bev_shapes, value, ref_cam, bev_mask, img_shapes):
-        query = self.norms[0](self.tsa(query, bev_pos, prev, exists, hybrid_ref, bev_shapes))
-        query = self.norms[1](self.sca(query, value, ref_cam, bev_mask, img_shapes))
-        return self.norms[2](self.ffn(query))
-
-
-def hybrid_reference(ref_2d, shift, exists):
-    """TSA references (B, Q, 1, 2), shift (B, 2), exists (B,) -> (2B, Q, 1, 2) ordered [b0_prev, b0_cur, b1_prev, ..].
-
-    Queue 0 (previous BEV) samples at ref + shift, queue 1 (current) at ref: decision (b), BF's fixed code
-    (the released checkpoints shifted both halves). A sample without history gets [ref, ref] (decision (c)).
-    """
-    B, Q = ref_2d.shape[:2]
-    shift = shift * exists[:, None].to(shift.dtype)
-    return torch.stack([ref_2d + shift[:, None, None, :], ref_2d], 1).reshape(2 * B, Q, *ref_2d.shape[2:])
-
-
-class Encoder(nn.Module):
-    """BF BEVFormerEncoder.forward (§8.3): the hybrid TSA references and the layer loop (no final norm)."""
-
-    def __init__(self, cfg):
-        super().__init__()
-        self.bev_h, self.bev_w = cfg.bev_h, cfg.bev_w
-        self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.num_encoder_layers))
-
-    def forward(self, bev_query, bev_pos, prev, exists, ref_2d, shift, value, ref_cam, bev_mask, img_shapes):
-        """bev_query, bev_pos (B, Q, C); prev (B, 2, Q, C) or None; exists (B,) bool; ref_2d (B, Q, 1, 2);
-        shift (B, 2); value (B·N, S, C); ref_cam (N, B, Q, D, 2); bev_mask (N, B, Q, D) -> (B, Q, C)."""
-        hybrid_ref = hybrid_reference(ref_2d, shift, exists)                                    # (2B, Q, 1, 2)
-        bev_shapes = [(self.bev_h, self.bev_w)]
-        x = bev_query
-        for layer in self.layers:
-            x = layer(x, bev_pos, prev, exists, hybrid_ref, bev_shapes, value, ref_cam, bev_mask, img_shapes)
-        return x
-
-
-#### Temporal self-attention (spec §9) ####
-
-
-class TemporalSelfAttention(nn.Module):
-    """BF TemporalSelfAttention: deformable attention over the 2-entry queue [previous BEV ‖ current query].
-
-    Offsets and weights of both entries come from [previous BEV (no pos) ‖ query + pos] (2C); softmax over
-    L·P per head and entry; the two sampled results are averaged, then output_proj, dropout, + identity.
-    """
-
-    def __init__(self, C, num_heads, num_levels=1, num_points=4, dropout=0.1, num_bev_queue=2):
-        super().__init__()
-        self.C, self.nH, self.L, self.P, self.nQ = C, num_heads, num_levels, num_points, num_bev_queue
-        self.sampling_offsets = nn.Linear(C * num_bev_queue, num_bev_queue * num_heads * num_levels * num_points * 2)
-        self.attention_weights = nn.Linear(C * num_bev_queue, num_bev_queue * num_heads * num_levels * num_points)
-        self.value_proj = nn.Linear(C, C)
-        self.output_proj = nn.Linear(C, C)
-        self.dropout = nn.Dropout(dropout)
-        init_deformable_(self, groups=num_levels * num_bev_queue)
-
-    def forward(self, query, query_pos, prev, exists, ref, spatial_shapes):
-        """query (B, Q, C) running layer query; query_pos (B, Q, C); prev (B, 2, Q, C) = [aligned previous BEV
-        ‖ encoder input query] or None; exists (B,) bool; ref (2B, Q, L, 2) hybrid references -> (B, Q, C)."""
-        B, Q, C = query.shape
-        nH, L, P = self.nH, self.L, self.P
-        cur = query[:, None].expand(B, 2, Q, C)
-        # no history: both queue entries are the running query (official value=None rule), per sample (c)
-        value = cur if prev is None else torch.where(exists[:, None, None, None], prev, cur)    # (B, 2, Q, C)
-        identity = query
-        q = torch.cat([value[:, 0], query + query_pos], -1)   # (B, Q, 2C); decision (c): not BF's value[:B]
-        v = project_value(self.value_proj, value.reshape(2 * B, Q, C), nH)                      # (2B, Q, nH, Ch)
-        off = self.sampling_offsets(q).view(B, Q, nH, 2, L, P, 2)
-        off = off.permute(0, 3, 1, 2, 4, 5, 6).reshape(2 * B, Q, nH, L, P, 2)                    # (2B, Q, nH, L, P, 2)
-        aw = self.attention_weights(q).view(B, Q, nH, 2, L * P).softmax(-1)
-        aw = aw.view(B, Q, nH, 2, L, P).permute(0, 3, 1, 2, 4, 5).reshape(2 * B, Q, nH, L, P)   # (2B, Q, nH, L, P)
-        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])                              # (L, 2) = (w, h)
-        loc = ref[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]              # offsets in cells
-        out = ms_deform_attn(v, spatial_shapes, loc, aw)                                         # (2B, Q, C)
-        out = out.view(B, 2, Q, C).mean(1)                                                       # queue mean
-        return self.dropout(self.output_proj(out)) + identity
-
-
-#### Spatial cross-attention (spec §10) ####
-
-
-class SpatialCrossAttention(nn.Module):
-    """BF SpatialCrossAttention: each BEV query attends the cameras its pillar hits, averaged over them.
-
-    A query hits camera n when at least one of its D anchors is visible there. Only the hitting queries are
-    rebatched for a camera, with per-sample indices (decision (c): BF takes them from sample 0); the
-    outputs are scattered back, divided by the number of hit cameras, projected, dropout, + residual.
-    rebatch=False is the dense form (all queries × all cameras, masked), identical up to rounding.
-    """
-
-    def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors, dropout=0.1):
-        super().__init__()
-        self.deformable_attention = MSDeformableAttention3D(C, num_heads, num_levels, num_points, num_z_anchors)
-        self.output_proj = nn.Linear(C, C)
-        self.dropout = nn.Dropout(dropout)
-        nn.init.xavier_uniform_(self.output_proj.weight)
-        nn.init.zeros_(self.output_proj.bias)
-
-    def forward(self, query, value, ref_cam, bev_mask, spatial_shapes, rebatch=True):
-        """query (B, Q, C); value (B·N, S, C); ref_cam (N, B, Q, D, 2); bev_mask (N, B, Q, D) -> (B, Q, C)."""
-        B, Q, C = query.shape
-        N, D = ref_cam.shape[0], ref_cam.shape[3]
-        hit = bev_mask.any(-1).permute(1, 0, 2)                                                  # (B, N, Q)
-        if rebatch:
-            counts = hit.sum(-1)                                                                 # (B, N)
-            max_len = max(int(counts.max()), 1)
-            # per (sample, camera): the hit queries first, in ascending order, then padding
-            order = torch.sort((~hit).to(torch.uint8), dim=-1, stable=True).indices[..., :max_len]  # (B, N, max_len)
-            valid = torch.arange(max_len, device=query.device) < counts[..., None]                # (B, N, max_len)
-            rows = (order + torch.arange(B, device=order.device)[:, None, None] * Q).flatten()    # (B·N·max_len,)
-            q_rb = query.reshape(B * Q, C).index_select(0, rows)                                  # rebatched queries
-            cams = torch.arange(N, device=order.device)[None, :, None].expand(B, N, max_len).flatten()
-            r_rb = ref_cam.reshape(N, B * Q, D, 2)[cams, rows]                                  # (B·N·max_len, D, 2)
-            out = self.deformable_attention(q_rb.view(B * N, max_len, C), value, r_rb.view(B * N, max_len, D, 2),
-                                            spatial_shapes)
-            out = out.reshape(-1, C) * valid.reshape(-1, 1).to(out.dtype)                       # padding adds 0
-            slots = query.new_zeros(B * Q, C).index_add_(0, rows, out).view(B, Q, C)
-        else:
-            out = self.deformable_attention(query[:, None].expand(B, N, Q, C).reshape(B * N, Q, C), value,
-                                            ref_cam.transpose(0, 1).reshape(B * N, Q, D, 2), spatial_shapes)
-            slots = (out.view(B, N, Q, C) * hit[..., None].to(out.dtype)).sum(1)                # (B, Q, C)
-        count = hit.sum(1).clamp(min=1).to(slots.dtype)                                         # (B, Q) hit cameras
-        slots = slots / count[..., None]
-        return self.dropout(self.output_proj(slots)) + query
-
-
-class MSDeformableAttention3D(nn.Module):
-    """BF MSDeformableAttention3D: offsets in feature pixels around the projected anchors; point p = a·D + z
-    samples around anchor z = p mod D; softmax over all L·P points jointly. No output_proj, dropout or
-    residual (SCA owns them)."""
-
-    def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors):
-        super().__init__()
-        self.nH, self.L, self.P, self.D = num_heads, num_levels, num_points, num_z_anchors
-        self.sampling_offsets = nn.Linear(C, num_heads * num_levels * num_points * 2)
-        self.attention_weights = nn.Linear(C, num_heads * num_levels * num_points)
-        self.value_proj = nn.Linear(C, C)
-        init_deformable_(self, groups=num_levels)
-
-    def forward(self, query, value, ref, spatial_shapes):
-        """query (M, Lq, C); value (M, S, C); ref (M, Lq, D, 2) normalized (u, v) -> (M, Lq, C)."""
-        M, Lq, C = query.shape
-        nH, L, P, D = self.nH, self.L, self.P, self.D
-        v = project_value(self.value_proj, value, nH)                                            # (M, S, nH, Ch)
-        off = self.sampling_offsets(query).view(M, Lq, nH, L, P, 2)
-        aw = self.attention_weights(query).view(M, Lq, nH, L * P).softmax(-1).view(M, Lq, nH, L, P)
-        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])                              # (L, 2) = (w, h)
-        off = (off / norm[None, None, None, :, None, :]).view(M, Lq, nH, L, P // D, D, 2)
-        loc = (ref[:, :, None, None, None, :, :] + off).view(M, Lq, nH, L, P, 2)
-        return ms_deform_attn(v, spatial_shapes, loc, aw)
-
-
-#### Decoder (spec §11) ####
-
-
-def inverse_sigmoid(x, eps=1e-5):
-    """BF inverse_sigmoid: log(clamp(x, eps) / clamp(1 - x, eps)) of x clamped to [0, 1]."""
-    x = x.clamp(0, 1)
-    return torch.log(x.clamp(min=eps) / (1 - x).clamp(min=eps))
-
-
-class CustomMSDeformableAttention(nn.Module):
-    """BF CustomMSDeformableAttention: the decoder's cross-attention over the BEV (value without pos),
-    offsets in BEV cells around the reference (x, y), softmax over L·P, output_proj, dropout, + identity."""
-
-    def __init__(self, C, num_heads, num_levels=1, num_points=4, dropout=0.1):
-        super().__init__()
-        self.nH, self.L, self.P = num_heads, num_levels, num_points
-        self.sampling_offsets = nn.Linear(C, num_heads * num_levels * num_points * 2)
-        self.attention_weights = nn.Linear(C, num_heads * num_levels * num_points)
-        self.value_proj = nn.Linear(C, C)
-        self.output_proj = nn.Linear(C, C)
-        self.dropout = nn.Dropout(dropout)
-        init_deformable_(self, groups=num_levels)
-
-    def forward(self, query, query_pos, value, ref, spatial_shapes):
-        """query, query_pos (B, T, C); value (B, Q, C) the BEV; ref (B, T, L, 2) -> (B, T, C)."""
-        B, T, C = query.shape
-        nH, L, P = self.nH, self.L, self.P
-        q = query + query_pos
-        v = project_value(self.value_proj, value, nH)                                            # (B, Q, nH, Ch)
-        off = self.sampling_offsets(q).view(B, T, nH, L, P, 2)
-        aw = self.attention_weights(q).view(B, T, nH, L * P).softmax(-1).view(B, T, nH, L, P)
-        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])
-        loc = ref[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]
-        out = self.output_proj(ms_deform_attn(v, spatial_shapes, loc, aw))
-        return self.dropout(out) + query
-
-
-class DecoderLayer(nn.Module):
-    """mmdet DetrTransformerDecoderLayer as BEVFormer configures it: self-attn (q = k = x + pos, v = x;
-    attn dropout + output dropout) -> LN -> CustomMSDeformableAttention -> LN -> FFN -> LN."""
-
-    def __init__(self, cfg):
-        super().__init__()
-        C = cfg.embed_dims
-        self.num_heads = cfg.num_heads
-        self.self_attn = nn.MultiheadAttention(C, cfg.num_heads, dropout=cfg.dropout, batch_first=True)
-        self.self_attn_drop = nn.Dropout(cfg.dropout)
-        self.cross_attn = CustomMSDeformableAttention(C, cfg.num_heads, 1, cfg.dec_points, cfg.dropout)
-        self.ffn = FFN(C, cfg.ffn_dims, cfg.dropout)
-        self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
-
-    def forward(self, query, query_pos, ref_xy, bev, bev_shapes, mask):
-        """query, query_pos (B, T, C); ref_xy (B, T, 1, 2); bev (B, Q, C); mask (B, T, T) bool or None."""
-        m = None if mask is None else mask.repeat_interleave(self.num_heads, 0)                # (B·nH, T, T)
-        sa = self.self_attn(query + query_pos, query + query_pos, query, attn_mask=m, need_weights=False)[0]
-        query = self.norms[0](query + self.self_attn_drop(sa))
-        query = self.norms[1](self.cross_attn(query, query_pos, bev, ref_xy, bev_shapes))
-        return self.norms[2](self.ffn(query))
-
-
-class Decoder(nn.Module):
-    """BF DetectionTransformerDecoder with iterative refinement (§11.1) fused with the head (§12.2).
-
-    Layer lid samples the BEV at its input reference (x, y); t = reg_branches[lid](output) refines x, y
-    (code 0:2) and z (code 4) in logit space; the next reference is sigmoid(.) detached (quirk 13). The head's
-    centre is that same refined reference before the detach, in metres: computed once here (BF evaluates
-    the reg branch twice, in the decoder and in the head, with the same values and gradients).
-    """
-
-    def __init__(self, cfg):
-        super().__init__()
-        self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
-        self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
-
-    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None):
-        """query, query_pos (B, T, C); ref (B, T, 3) in (0, 1); bev (B, Q, C); mask (B, T, T) or None ->
-        dict(cls_logits (Ld, B, T, K), box_code (Ld, B, T, 10))."""
-        pc = self.pc_range
-        lo = ref.new_tensor([pc[0], pc[1], pc[2]])
-        size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
-        bev_shapes = [(self.bev_h, self.bev_w)]
-        cls_all, code_all = [], []
-        for lid, layer in enumerate(self.layers):
-            query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask)   # (B, T, C)
-            t = reg_branches[lid](query)                                                         # (B, T, 10)
-            new = torch.cat([t[..., 0:2], t[..., 4:5]], -1) + inverse_sigmoid(ref)               # (B, T, 3) logits
-            new = new.sigmoid()
-            xyz = new * size + lo                                                                # metres
-            code_all.append(torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1))
-            cls_all.append(cls_branches[lid](query))
-            ref = new.detach()
-        return dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all))
-
-
-#### Head (spec §12) ####
-
-
-def cls_branch(C, num_classes):
-    """[Linear(C, C), LayerNorm, ReLU] × 2 -> Linear(C, K) (BEVFormerHead, Sequential indices 0-6)."""
-    return nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C), nn.ReLU(inplace=True), nn.Linear(C, C), nn.LayerNorm(C),
-                         nn.ReLU(inplace=True), nn.Linear(C, num_classes))
-
-
-def reg_branch(C, code_size):
-    """[Linear(C, C), ReLU] × 2 -> Linear(C, 10) (BEVFormerHead, Sequential indices 0-4)."""
-    return nn.Sequential(nn.Linear(C, C), nn.ReLU(), nn.Linear(C, C), nn.ReLU(), nn.Linear(C, code_size))
-
-
-#### NMS-free decoding (spec §15) ####
-
-
-def nms_free_decode(cls_logits, box_code, max_num, post_center_range, score_threshold=None):
-    """BF NMSFreeCoder.decode_single: (Nq, K) logits, (Nq, 10) code -> dict(boxes (n, 9), scores, labels).
-
-    Top-max_num over sigmoid scores of every (query, class) pair (a query may appear with several labels);
-    optional score threshold relaxed ×0.9 until something survives (below 0.01 keep all); centres inside
-    post_center_range, bounds inclusive.
-    """
-    K = cls_logits.shape[-1]
-    scores, idx = cls_logits.sigmoid().flatten().topk(min(max_num, cls_logits.numel()))
-    labels = idx % K
-    boxes = decode_boxes(box_code[torch.div(idx, K, rounding_mode='floor')])
-    pcr = boxes.new_tensor(post_center_range)
-    mask = (boxes[:, :3] >= pcr[:3]).all(1) & (boxes[:, :3] <= pcr[3:]).all(1)
-    if score_threshold is not None:
-        thr = score_threshold
-        keep = scores > thr
-        while not bool(keep.any()):
-            thr *= 0.9
-            if thr < 0.01:
-                keep = scores > -1
-                break
-            keep = scores >= thr
-        mask = mask & keep
-    return dict(boxes=boxes[mask], scores=scores[mask], labels=labels[mask])
-
-
-#### Multi-scale deformable attention (spec §16) ####
-
-MSDA_CHUNK_BYTES = 24 << 20  # bytes of sampled values per chunk of queries (below glibc's 32 MiB mmap limit)
-
-
-
-def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights):
-    """mmcv multi_scale_deformable_attn_pytorch, the grid_sample form (used on CPU and GPU alike).
-
-    value (bs, S = Σ H_l·W_l, heads, C_h), levels concatenated; spatial_shapes (L, 2) as (H, W) (tensor or
-    sequence); sampling_locations (bs, Q, heads, L, P, 2) as (x, y) in [0, 1] of each level; attention_weights
-    (bs, Q, heads, L, P) -> (bs, Q, heads·C_h), channels head-major:
-        out[b, q, m·C_h + c] = Σ_l Σ_p A[b, q, m, l, p] · bilinear(V_l[b, :, m, c], x·W_l - 0.5, y·H_l - 0.5)
-    with pixel centres at integers, corners outside the map counted as 0 (align_corners=False, zero padding).
-    Levels are accumulated one at a time (the official code stacks them first: same sum, less memory).
-    """
-    _check_tensor('value', value, 4)
-    bs, S, nH, Ch = value.shape
-    shapes = spatial_shapes.tolist() if isinstance(spatial_shapes, torch.Tensor) else list(spatial_shapes)
-    if not shapes or any(len(s) != 2 for s in shapes):
-        raise ValueError(f'spatial_shapes must be (L, 2) rows of (H, W), got {spatial_shapes!r}')
-    shapes = [(int(h), int(w)) for h, w in shapes]
-    L = len(shapes)
-    if sum(h * w for h, w in shapes) != S:
-        raise ValueError(f'spatial_shapes {shapes} cover {sum(h * w for h, w in shapes)} cells but value has S = {S}')
-    _check_tensor('sampling_locations', sampling_locations, 6, (bs, None, nH, L, None, 2))
-    Q, P = sampling_locations.shape[1], sampling_locations.shape[4]
-    _check_tensor('attention_weights', attention_weights, 5, (bs, Q, nH, L, P))
-    maps = [v.flatten(2).transpose(1, 2).reshape(bs * nH, Ch, h, w)                           # (bs·nH, Ch, h, w)
-            for v, (h, w) in zip(value.split([h * w for h, w in shapes], dim=1), shapes)]
-    # Queries are independent: chunks bound the (bs·nH, Ch, Q, P) samples to MSDA_CHUNK_BYTES. Larger blocks are
-    # fresh pages from the OS on every call (glibc mmap above 32 MiB): unchunked, TSA at 100² ran 3x slower on
-    # 2 CPU threads (333 vs 115 ms).
-    step = max(1, MSDA_CHUNK_BYTES // (bs * nH * Ch * P * value.element_size()))
-    outs = []
-    for q0 in range(0, Q, step):
-        grids = 2 * sampling_locations[:, q0:q0 + step] - 1                                      # (bs, Qc, nH, L, P, 2)
-        aw = attention_weights[:, q0:q0 + step]
-        out = None
-        for lvl, v in enumerate(maps):
-            g = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)                                # (bs·nH, Qc, P, 2)
-            s = F.grid_sample(v, g, mode='bilinear', padding_mode='zeros', align_corners=False)  # (bs·nH, Ch, Qc, P)
-            a = aw[:, :, :, lvl].transpose(1, 2).reshape(bs * nH, 1, -1, P)
-            o = (s * a).sum(-1)                                                                  # (bs·nH, Ch, Qc)
-            out = o if out is None else out + o
-        outs.append(out.view(bs, nH * Ch, -1).transpose(1, 2))                                   # (bs, Qc, nH·Ch)
-    return torch.cat(outs, 1) if len(outs) > 1 else outs[0].contiguous()
-
-
-def project_value(linear, value, num_heads):
-    """linear(value) for ms_deform_attn: (bs, S, C) -> (bs, S, nH, Ch), stored channel-planar (bs, C, S).
-
-    Same values as linear(value).view(bs, S, nH, Ch), but ms_deform_attn's per-level (bs·nH, Ch, h, w) maps
-    are then views instead of a transposing copy (TSA at 100² on CPU: 220 -> 148 ms for the sampling).
-    """
-    bs, S, C = value.shape
-    v = torch.baddbmm(linear.bias[None, :, None], linear.weight[None].expand(bs, C, C), value.transpose(1, 2))
-    return v.view(bs, num_heads, C // num_heads, S).permute(0, 3, 1, 2)                      # (bs, S, nH, Ch)
-
-
-#### Initialization (spec §17) ####
-
-
-def init_deformable_(m, groups):
-    """Deformable module init (BF TSA / MSDA3D / CustomMSDA init_weights): offsets weight 0 and bias a
-    per-head direction (cos, sin)(2πk/nH) scaled to the unit square, ×(i + 1) for point i, repeated over
-    `groups` (levels × queue); attention weights 0 (uniform start); value/output projections Xavier, bias 0."""
-    nH, P = m.nH, m.P
-    thetas = torch.arange(nH, dtype=torch.float64) * (2 * math.pi / nH)
-    grid = torch.stack([thetas.cos(), thetas.sin()], -1)
-    grid = grid / grid.abs().max(-1, keepdim=True)[0]
-    grid = grid.view(nH, 1, 1, 2).repeat(1, groups, P, 1) * torch.arange(1, P + 1, dtype=torch.float64).view(1, 1, P, 1)
-    with torch.no_grad():
-        nn.init.zeros_(m.sampling_offsets.weight)
-        m.sampling_offsets.bias.copy_(grid.reshape(-1))
-        nn.init.zeros_(m.attention_weights.weight)
-        nn.init.zeros_(m.attention_weights.bias)
-        for name in ('value_proj', 'output_proj'):
-            if hasattr(m, name):
-                nn.init.xavier_uniform_(getattr(m, name).weight)
-                nn.init.zeros_(getattr(m, name).bias)
-
-
-def init_bevformer_(model):
-    """BF PerceptionTransformer.init_weights then BEVFormerHead.init_weights, in their order:
-    1. Xavier-uniform on every transformer parameter with dim > 1 (encoder, decoder, reference_points,
-       can_bus_mlp, level/cams embeds); 2. each deformable module's own init (and SCA output_proj Xavier);
-    3. normal_ on level_embeds and cams_embeds; 4. reference_points Xavier with bias 0;
-    head: branches keep torch's Linear default, the last cls bias = -log(0.99/0.01) ≈ -4.595 (prior 0.01).
-    bev_embedding / query_embedding stay N(0, 1); the positional tables U(0, 1) (set in their module)."""
-    transformer = [model.encoder, model.decoder, model.reference_points, model.can_bus_mlp]
-    with torch.no_grad():
-        for part in transformer:
-            for p in part.parameters():
-                if p.dim() > 1:
-                    nn.init.xavier_uniform_(p)
-        nn.init.xavier_uniform_(model.level_embeds)
-        nn.init.xavier_uniform_(model.cams_embeds)
-        for m in model.modules():
-            if isinstance(m, (TemporalSelfAttention, MSDeformableAttention3D, CustomMSDeformableAttention)):
-                init_deformable_(m, groups=m.L * getattr(m, 'nQ', 1))
-            elif isinstance(m, SpatialCrossAttention):
-                nn.init.xavier_uniform_(m.output_proj.weight)
-                nn.init.zeros_(m.output_proj.bias)
-        nn.init.normal_(model.level_embeds)
-        nn.init.normal_(model.cams_embeds)
-        nn.init.xavier_uniform_(model.reference_points.weight)
-        nn.init.zeros_(model.reference_points.bias)
-        for branch in model.cls_branches:
-            nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
-
-
-#### Parameter count (spec §19) and command line ####
+    try:
+        cfg = get_config(preset, **{'official_quirks': True, **overrides})
+        sd, report = official_state_dict(read_official(path), cfg, path)
+    except (ValueError, TypeError) as e:
+        print(f'bevformer.py: {e}', file=sys.stderr)
+        return 2
+    print(f'{path} -> BEVFormer({preset}, official_quirks={cfg.official_quirks}): every name and shape of its '
+          f'state_dict')
+    for line in report:
+        print(f'  {line}')
+    if save_path:
+        buf = io.BytesIO()
+        torch.save({'model': sd, 'config': {f.name: getattr(cfg, f.name) for f in fields(cfg)}}, buf)
+        try:
+            write_atomic(save_path, buf.getvalue())
+        except OSError as e:
+            print(f'bevformer.py: cannot write {save_path} ({e.strerror or e})', file=sys.stderr)
+            return 2
+        print(f'saved {save_path}')
+    return 0
+
+
+#### Parameter count (DESIGN.md O24) and command line ####
 
 
 def parameter_breakdown(model):
@@ -1194,14 +1430,17 @@ def random_inputs(cfg, batch_size=1, img_size=None, dtype=torch.float32, generat
 
 
 def main(argv):
-    """python bevformer.py [--preset NAME] [--key=value ...]: build, one random forward, print parameters."""
-    preset, overrides, args = 'tiny', {}, list(argv)
+    """python bevformer.py [--preset NAME] [--key=value ...]: build, one random forward, print parameters.
+    python bevformer.py [--preset bevformer-tiny] --load-official PATH [--save OUT.pt]: official_main."""
+    preset, overrides, args, official, save_path = None, {}, list(argv), None, None
     while args:
         a = args.pop(0)
         if a == '--preset' and args:
             preset = args.pop(0)
         elif a.startswith('--preset='):
             preset = a.split('=', 1)[1]
+        elif a in ('--load-official', '--save') and args:
+            official, save_path = (args.pop(0), save_path) if a == '--load-official' else (official, args.pop(0))
         elif a.startswith('--') and '=' in a:
             key, val = a[2:].split('=', 1)
             try:
@@ -1210,8 +1449,14 @@ def main(argv):
                 overrides[key] = val
         else:
             print(f'bevformer.py: unexpected argument {a!r}; usage: python bevformer.py [--preset NAME] '
-                  f'[--key=value ...]', file=sys.stderr)
+                  f'[--key=value ...] [--load-official PATH [--save OUT.pt]]', file=sys.stderr)
             return 2
+    if official is not None:
+        return official_main(official, save_path, preset or 'bevformer-tiny', overrides)
+    if save_path is not None:
+        print('bevformer.py: --save goes with --load-official PATH', file=sys.stderr)
+        return 2
+    preset = preset or 'tiny'
     try:
         cfg = get_config(preset, **overrides)
     except (ValueError, TypeError) as e:
@@ -1226,7 +1471,7 @@ def main(argv):
     img, lidar2img, can_bus = random_inputs(cfg)
     with torch.no_grad():
         feats = model.extract_feats(img)
-        bev = model._encode_feats(feats, lidar2img, can_bus, img.shape[-2:], None, None)
+        bev = model._encode_feats(feats, lidar2img, can_bus, img.shape[-2:], prev_bev=None, prev_exists=None)
         out = model.decode(bev)
         dets = model.get_bboxes(out['cls_logits'], out['box_code'])
     print(f'img {tuple(img.shape)}  lidar2img {tuple(lidar2img.shape)}  can_bus {tuple(can_bus.shape)}')

@@ -17,41 +17,52 @@ import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
+from bevformer import _check_tensor
+
 CODE_WEIGHTS = (1.0,) * 8 + (0.2, 0.2)  # BEVFormer code_weights: velocity counts 0.2 in the L1 loss
 
-#### Checks ####
+#### Input check of the public entry points (the matcher, perception_loss, detection_losses) ####
 
 
-def _check_preds(cls_logits, box_preds, batched):
-    dims = 3 if batched else 2
-    shape = '(B, Q, K)' if batched else '(Q, K)'
-    if not isinstance(cls_logits, torch.Tensor) or cls_logits.dim() != dims or not cls_logits.is_floating_point():
-        raise ValueError(f'cls_logits must be a float tensor of shape {shape}, got '
-                         f'{getattr(cls_logits, "shape", type(cls_logits).__name__)}')
-    if (not isinstance(box_preds, torch.Tensor) or box_preds.shape != cls_logits.shape[:-1] + (10,)
-            or not box_preds.is_floating_point()):
-        raise ValueError(f'box_preds must be a float tensor of shape {shape[:-2]}10), matching cls_logits '
-                         f'{tuple(cls_logits.shape)}, got {getattr(box_preds, "shape", type(box_preds).__name__)}')
+def _check_inputs(cls_logits, box_preds, gt_labels, gt_boxes, batched):
+    """cls_logits (B, Q, K) / (Q, K) float, box_preds of the same (B, Q) / (Q,) with 10 code entries; GT of
+    each sample: labels (G,) integer in [0, K), boxes (G, 10); batched: lists of B, else one sample's tensors."""
+    lead = (None,) * (2 if batched else 1)
+    _check_tensor('cls_logits', cls_logits, len(lead) + 1, lead + (None,), kind='float')
+    _check_tensor('box_preds', box_preds, cls_logits.dim(), tuple(cls_logits.shape[:-1]) + (10,), kind='float')
+    if batched:
+        for name, v in (('gt_labels', gt_labels), ('gt_boxes', gt_boxes)):
+            if not isinstance(v, (list, tuple)) or len(v) != len(cls_logits):
+                raise ValueError(f'{name} must be a list of {len(cls_logits)} tensors (one per sample), got '
+                                 f'{len(v) if isinstance(v, (list, tuple)) else type(v).__name__}')
+    K = cls_logits.shape[-1]
+    for b, (labels, boxes) in enumerate(zip(gt_labels, gt_boxes) if batched else [(gt_labels, gt_boxes)]):
+        tag = f'[{b}]' if batched else ''
+        _check_tensor(f'gt_labels{tag}', labels, 1, kind='int')
+        _check_tensor(f'gt_boxes{tag}', boxes, 2, (labels.shape[0], 10))
+        if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) >= K):
+            raise ValueError(f'gt_labels{tag} must lie in [0, {K}), got values in [{int(labels.min())}, '
+                             f'{int(labels.max())}]')
 
 
-def _check_gt(gt_labels, gt_boxes, num_classes, name='gt_labels'):
-    """One sample's GT: labels (G,) integer in [0, K), boxes (G, 10) code."""
-    if not isinstance(gt_labels, torch.Tensor) or gt_labels.dim() != 1 or gt_labels.is_floating_point():
-        raise ValueError(f'{name} must be an integer tensor of shape (G,), got '
-                         f'{getattr(gt_labels, "shape", type(gt_labels).__name__)}')
-    if not isinstance(gt_boxes, torch.Tensor) or gt_boxes.shape != (gt_labels.shape[0], 10):
-        raise ValueError(f'gt_boxes must be a tensor of shape (G, 10) with G = {gt_labels.shape[0]} '
-                         f'({name}), got {getattr(gt_boxes, "shape", type(gt_boxes).__name__)}')
-    if gt_labels.numel() and (int(gt_labels.min()) < 0 or int(gt_labels.max()) >= num_classes):
-        raise ValueError(f'{name} must lie in [0, {num_classes}), got values in '
-                         f'[{int(gt_labels.min())}, {int(gt_labels.max())}]')
-
-
-def _check_lists(gt_labels, gt_boxes, batch_size):
-    for name, v in (('gt_labels', gt_labels), ('gt_boxes', gt_boxes)):
-        if not isinstance(v, (list, tuple)) or len(v) != batch_size:
-            raise ValueError(f'{name} must be a list of {batch_size} tensors (one per sample), got '
-                             f'{len(v) if isinstance(v, (list, tuple)) else type(v).__name__}')
+def _check_indices(indices, batch_size, num_query, gt_labels, query_valid):
+    if not isinstance(indices, (list, tuple)) or len(indices) != batch_size:
+        raise ValueError(f'indices must be a list of {batch_size} (pred_idx, gt_idx) pairs, got '
+                         f'{len(indices) if isinstance(indices, (list, tuple)) else type(indices).__name__}')
+    for b, pair in enumerate(indices):
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+            raise ValueError(f'indices[{b}] must be a (pred_idx, gt_idx) pair')
+        p, g = pair
+        if p.dim() != 1 or p.shape != g.shape:
+            raise ValueError(f'indices[{b}]: pred_idx and gt_idx must be 1-d of equal length, got '
+                             f'{tuple(p.shape)} and {tuple(g.shape)}')
+        if p.numel() == 0:
+            continue
+        G = gt_labels[b].shape[0]
+        if int(p.min()) < 0 or int(p.max()) >= num_query or int(g.min()) < 0 or int(g.max()) >= G:
+            raise ValueError(f'indices[{b}] out of range (Q = {num_query}, G = {G})')
+        if query_valid is not None and not bool(query_valid[b, p.to(query_valid.device)].all()):
+            raise ValueError(f'indices[{b}] selects a query that query_valid marks invalid')
 
 
 #### Matching cost (HungarianAssigner3D) ####
@@ -103,8 +114,7 @@ class HungarianMatcher:
 
     @torch.no_grad()
     def __call__(self, cls_logits, box_preds, gt_labels, gt_boxes):
-        _check_preds(cls_logits, box_preds, batched=False)
-        _check_gt(gt_labels, gt_boxes, cls_logits.shape[1])
+        _check_inputs(cls_logits, box_preds, gt_labels, gt_boxes, batched=False)
         cost = self.cost(cls_logits, box_preds, gt_labels, gt_boxes)
         return self._assign(cost.float().cpu(), cls_logits.device, 'cls_logits/box_preds')
 
@@ -115,11 +125,8 @@ class HungarianMatcher:
         One cost over all queries × all GT of the batch, one copy to the CPU, then one assignment per sample
         on its diagonal block (DETR models/matcher.py); identical to calling the matcher per sample.
         """
-        _check_preds(cls_logits, box_preds, batched=True)
+        _check_inputs(cls_logits, box_preds, gt_labels, gt_boxes, batched=True)
         B, Q, K = cls_logits.shape
-        _check_lists(gt_labels, gt_boxes, B)
-        for b in range(B):
-            _check_gt(gt_labels[b], gt_boxes[b], K, name=f'gt_labels[{b}]')
         sizes = [int(t.shape[0]) for t in gt_labels]
         if sum(sizes) == 0:
             return [self._assign(torch.zeros(Q, 0), cls_logits.device, '') for _ in range(B)]
@@ -145,26 +152,6 @@ def sigmoid_focal_loss(logits, targets, alpha=0.25, gamma=2.0):
     return F.binary_cross_entropy_with_logits(logits, targets, reduction='none') * weight
 
 
-def _check_indices(indices, batch_size, num_query, gt_labels, query_valid):
-    if not isinstance(indices, (list, tuple)) or len(indices) != batch_size:
-        raise ValueError(f'indices must be a list of {batch_size} (pred_idx, gt_idx) pairs, got '
-                         f'{len(indices) if isinstance(indices, (list, tuple)) else type(indices).__name__}')
-    for b, pair in enumerate(indices):
-        if not isinstance(pair, (list, tuple)) or len(pair) != 2:
-            raise ValueError(f'indices[{b}] must be a (pred_idx, gt_idx) pair')
-        p, g = pair
-        if p.dim() != 1 or p.shape != g.shape:
-            raise ValueError(f'indices[{b}]: pred_idx and gt_idx must be 1-d of equal length, got '
-                             f'{tuple(p.shape)} and {tuple(g.shape)}')
-        if p.numel() == 0:
-            continue
-        G = gt_labels[b].shape[0]
-        if int(p.min()) < 0 or int(p.max()) >= num_query or int(g.min()) < 0 or int(g.max()) >= G:
-            raise ValueError(f'indices[{b}] out of range (Q = {num_query}, G = {G})')
-        if query_valid is not None and not bool(query_valid[b, p.to(query_valid.device)].all()):
-            raise ValueError(f'indices[{b}] selects a query that query_valid marks invalid')
-
-
 def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_norm=None, query_valid=None,
                     weight_cls=2.0, weight_bbox=0.25, alpha=0.25, gamma=2.0, code_weights=CODE_WEIGHTS):
     """L_perc of Eq. (1) for one decoder layer, given the assignment -> {'loss_cls', 'loss_bbox'}.
@@ -180,15 +167,10 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
       num_total_pos, which train.py replaces by the DDP-averaged count).
     Deviation: no nan_to_num on the losses (official does it), so a diverging run is caught by train.py.
     """
-    _check_preds(cls_logits, box_preds, batched=True)
+    _check_inputs(cls_logits, box_preds, gt_labels, gt_boxes, batched=True)
     B, Q, K = cls_logits.shape
-    _check_lists(gt_labels, gt_boxes, B)
-    for b in range(B):
-        _check_gt(gt_labels[b], gt_boxes[b], K, name=f'gt_labels[{b}]')
-    if query_valid is not None and (not isinstance(query_valid, torch.Tensor) or query_valid.shape != (B, Q)
-                                    or query_valid.dtype != torch.bool):
-        raise ValueError(f'query_valid must be a bool tensor of shape ({B}, {Q}), got '
-                         f'{getattr(query_valid, "shape", type(query_valid).__name__)}')
+    if query_valid is not None:
+        _check_tensor('query_valid', query_valid, 2, (B, Q), kind='bool')
     _check_indices(indices, B, Q, gt_labels, query_valid)
     dev = cls_logits.device
 
@@ -225,12 +207,8 @@ def detection_losses(all_cls, all_box, gt_labels, gt_boxes, matcher=None, indice
     Keys: f'{prefix}loss_cls', f'{prefix}loss_bbox' for the last layer and f'{prefix}d{i}.loss_cls',
     f'{prefix}d{i}.loss_bbox' for layers i = 0..L-2 (mmdet DETRHead naming). loss_kwargs go to perception_loss.
     """
-    if not isinstance(all_cls, torch.Tensor) or all_cls.dim() != 4:
-        raise ValueError(f'all_cls must be a tensor of shape (L, B, Q, K), got '
-                         f'{getattr(all_cls, "shape", type(all_cls).__name__)}')
-    if not isinstance(all_box, torch.Tensor) or all_box.shape != all_cls.shape[:-1] + (10,):
-        raise ValueError(f'all_box must be a tensor of shape (L, B, Q, 10) matching all_cls '
-                         f'{tuple(all_cls.shape)}, got {getattr(all_box, "shape", type(all_box).__name__)}')
+    _check_tensor('all_cls', all_cls, 4)
+    _check_tensor('all_box', all_box, 4, tuple(all_cls.shape[:-1]) + (10,))
     if matcher is not None and indices is not None:
         raise ValueError('give either matcher or indices, not both')
     if indices is None and matcher is None:

@@ -1,6 +1,6 @@
 """Tests of bevformer.py against slow explicit references, hand-derived geometry and invariants.
 
-The nuScenes rig (spec/nuscenes.md §2.1) is rebuilt here from its calibration table, independently of scenes.py.
+The nuScenes rig of scene-0061 is rebuilt here from its calibration table, independently of scenes.py.
 """
 import math
 import subprocess
@@ -17,7 +17,7 @@ from nuscenes_metrics import transform_matrix, yaw_to_quat
 PC = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 
 # ---------------------------------------------------------------------------------------------------
-# nuScenes rig of scene-0061 (spec/nuscenes.md §2.1): (translation, rotation (w, x, y, z), f, cx, cy)
+# nuScenes rig of scene-0061 (log n015 calibration, sensor->ego): (translation, rotation (w, x, y, z), f, cx, cy)
 
 RIG = [
     ((1.70079118954, 0.0159456324149, 1.51095763913),
@@ -76,7 +76,7 @@ def bilinear_ref(img, x, y):
 
 
 # ---------------------------------------------------------------------------------------------------
-# Multi-scale deformable attention (spec §16)
+# Multi-scale deformable attention (DESIGN.md O20)
 
 
 def msda_loop(value, shapes, loc, aw):
@@ -142,7 +142,7 @@ def test_ms_deform_attn_bad_input():
 
 
 # ---------------------------------------------------------------------------------------------------
-# Reference points, projection and camera hits (spec §8.1-8.2, §23.2-23.3)
+# Reference points, projection and camera hits (DESIGN.md O9, O10)
 
 
 def test_reference_points_z_anchors_and_layout():
@@ -164,7 +164,7 @@ def test_reference_points_z_anchors_and_layout():
 
 def test_rig_matrix_and_projection_fixture():
     full = rig_lidar2img(1.0)
-    # spec/nuscenes.md §2.3: static CAM_FRONT / CAM_BACK lidar2img rows at 1600×900
+    # static CAM_FRONT / CAM_BACK lidar2img rows at 1600×900, derived by hand from the calibration table
     assert np.allclose(full[0, 0], [1263.4307, 820.5382, 23.7570, -604.4696], atol=2e-3)
     assert np.allclose(full[3, 2], [-0.004620, -0.999961, -0.007514, -0.910892], atol=2e-6)
     # the point (0, 20, -0.94) at tiny (×0.5, padded 800×480): CAM_FRONT at (0.51327, 0.57971); not in FR / FL
@@ -207,7 +207,7 @@ def test_camera_hits_of_pillars():
 
 
 # ---------------------------------------------------------------------------------------------------
-# Temporal alignment: shift, rotation, TSA halves, ego motion (spec §7.2, §9, §23.4-23.6)
+# Temporal alignment: shift, rotation, TSA halves, ego motion (DESIGN.md O7, O8, O12, A, B)
 
 
 def can_bus_from_poses(t0, yaw0, t1, yaw1):
@@ -310,7 +310,7 @@ def test_ego_alignment_lands_world_point(dyaw_deg, d_ego, yaw0):
 
 
 # ---------------------------------------------------------------------------------------------------
-# Spatial cross-attention: rebatching (spec §10)
+# Spatial cross-attention: rebatching (DESIGN.md O13)
 
 
 def test_sca_rebatch_equals_per_sample_loop_and_dense():
@@ -346,7 +346,7 @@ def test_sca_rebatch_equals_per_sample_loop_and_dense():
 
 
 # ---------------------------------------------------------------------------------------------------
-# The whole model: batch 2 = two batch-1 runs, history, video inference (decision (c))
+# The whole model: batch 2 = two batch-1 runs, history, video inference (DESIGN.md C, O23)
 
 
 def yawed(l2i, cam, deg):
@@ -464,8 +464,15 @@ def block_mask(Nq, valid):
     return ~allowed
 
 
-@pytest.mark.parametrize('dtype, exact', [(torch.float64, True), (torch.float32, False)])
-def test_decoder_extra_queries_are_leak_free(dtype, exact):
+def joint_decode(m, bev, extra, mask):
+    """One decoder pass over [learned ‖ extra] queries under `mask` (B, Nq + G, Nq + G)."""
+    learned = m.learned_queries(bev.shape[0])
+    extra = (extra['query'], extra['query_pos'], extra['reference_points'])
+    return m.decode_queries(bev, *[torch.cat(pair, 1) for pair in zip(learned, extra)], self_attn_mask=mask)
+
+
+@pytest.mark.parametrize('dtype, tol', [(torch.float64, 1e-12), (torch.float32, 1e-6)])
+def test_decoder_extra_queries_are_leak_free(dtype, tol):
     torch.manual_seed(7)
     m = bf.BEVFormer(small_cfg()).to(dtype).eval()
     C, Nq, B, G = 32, 30, 2, 3
@@ -475,33 +482,41 @@ def test_decoder_extra_queries_are_leak_free(dtype, exact):
                  query_pos=torch.randn(B, G, C, generator=g).to(dtype),
                  reference_points=torch.rand(B, G, 3, generator=g).to(dtype))
     valid = torch.tensor([[True, True, False], [False, False, False]])
+
+    # GEMMs over Nq + G rows round differently from Nq rows (last bits): box centres are compared in fractions of
+    # the BEV range (the decoder's reference units), everything else as it is
+    unit = torch.tensor([102.4, 102.4, 1, 1, 8.0, 1, 1, 1, 1, 1], dtype=dtype)
+
+    def close(got, want, k):
+        return bool(((got - want) / (unit if k == 'box_code' else 1)).abs().max() <= tol)
     with torch.no_grad():
         plain = m.decode(bev)
-        masked = m.decode(bev, extra, block_mask(Nq, valid))
-        unmasked = m.decode(bev, extra)
+        masked = joint_decode(m, bev, extra, block_mask(Nq, valid))          # the reference: one masked pass
+        unmasked = joint_decode(m, bev, extra, None)
+        alone = m.decode_queries(bev, **extra, self_attn_mask=block_mask(Nq, valid)[:, Nq:, Nq:])  # own pass
     assert masked['cls_logits'].shape == (2, B, Nq + G, 10) and masked['box_code'].shape == (2, B, Nq + G, 10)
+    assert alone['cls_logits'].shape == (2, B, G, 10) and plain['cls_logits'].shape == (2, B, Nq, 10)
     for k in ('cls_logits', 'box_code'):
         assert torch.isfinite(masked[k]).all()                   # padded rows attend only themselves: no NaN
-        got, want = masked[k][:, :, :Nq], plain[k]
-        if exact:
-            assert torch.equal(got, want)
-        else:
-            assert (got - want).abs().max() <= 1e-6
-        assert not torch.allclose(unmasked[k][:, :, :Nq], want, atol=1e-4)   # without the mask they would leak
-    # one-way mask (extra rows may read learned keys): one joint pass, learned rows equal up to rounding
+        assert close(masked[k][:, :, :Nq], plain[k], k)           # learned rows: as if there were no extra queries
+        assert close(alone[k], masked[k][:, :, Nq:], k)           # the extra queries' own pass = the joint pass
+        assert not torch.allclose(unmasked[k][:, :, :Nq], plain[k], atol=1e-4)   # without the mask they would leak
+    # one-way mask (extra rows may read learned keys): learned rows equal up to rounding, extra rows change
     one_way = block_mask(Nq, valid)
     one_way[:, Nq:, :Nq] = False
     with torch.no_grad():
-        joint = m.decode(bev, extra, one_way)
-    assert torch.allclose(joint['box_code'][:, :, :Nq], plain['box_code'], atol=1e-4 if not exact else 1e-9)
+        joint = joint_decode(m, bev, extra, one_way)
+    assert torch.allclose(joint['box_code'][:, :, :Nq], plain['box_code'], atol=1e-4 if dtype == torch.float32 else 1e-9)
     assert not torch.allclose(joint['box_code'][:, 0, Nq:Nq + 2], masked['box_code'][:, 0, Nq:Nq + 2], atol=1e-4)
     # an extra query's outputs do not depend on the other sample's extra queries, nor on padded slots
     extra2 = {k: v.clone() for k, v in extra.items()}
     extra2['query'][1] += 1.0
     extra2['query'][0, 2] += 1.0
     with torch.no_grad():
-        masked2 = m.decode(bev, extra2, block_mask(Nq, valid))
+        masked2 = joint_decode(m, bev, extra2, block_mask(Nq, valid))
+        alone2 = m.decode_queries(bev, **extra2, self_attn_mask=block_mask(Nq, valid)[:, Nq:, Nq:])
     assert torch.equal(masked2['box_code'][:, 0, :Nq + 2], masked['box_code'][:, 0, :Nq + 2])
+    assert torch.equal(alone2['box_code'][:, 0, :2], alone['box_code'][:, 0, :2])
 
 
 def test_extra_queries_receive_gradients():
@@ -510,13 +525,13 @@ def test_extra_queries_receive_gradients():
     bev = torch.randn(1, 400, 32)
     extra = dict(query=torch.randn(1, 2, 32, requires_grad=True), query_pos=torch.randn(1, 2, 32),
                  reference_points=torch.full((1, 2, 3), 0.5))
-    out = m.decode(bev, extra, block_mask(30, torch.tensor([[True, True]])))
-    out['box_code'][:, :, 30:].sum().backward()
+    out = m.decode_queries(bev, **extra, self_attn_mask=block_mask(30, torch.tensor([[True, True]]))[:, 30:, 30:])
+    out['box_code'].sum().backward()
     assert extra['query'].grad is not None and extra['query'].grad.abs().sum() > 0
 
 
 # ---------------------------------------------------------------------------------------------------
-# Head, box code and decoding (spec §12, §15)
+# Head, box code and decoding (DESIGN.md O16, O19)
 
 
 def test_box_code_round_trip_and_head_centres(small_model):
@@ -620,7 +635,7 @@ def test_bevformer_tiny_parameter_count_and_init():
     torch.manual_seed(0)
     m = bf.BEVFormer(bf.get_config('bevformer-tiny'))
     total = sum(p.numel() for p in m.parameters())
-    assert total == 33_521_147                                           # spec §19
+    assert total == 33_521_147                                           # DESIGN.md O24
     assert sum(p.numel() for p in m.img_backbone.parameters()) == 23_508_032
     assert sum(p.numel() for p in m.img_neck.parameters()) == 1_114_624
     assert sum(p.numel() for p in m.parameters() if p.requires_grad) == 33_521_147 - 222_400 - 53_120
@@ -628,7 +643,7 @@ def test_bevformer_tiny_parameter_count_and_init():
     assert not m.img_backbone.bn1.training and not m.img_backbone.layer4[0].bn1.training
     assert not m.img_backbone.layer1.training and m.img_backbone.layer2.training
     assert sum(p.numel() for p in m.parameters()) == total
-    # spec §17
+    # DESIGN.md O21
     for branch in m.cls_branches:
         assert torch.allclose(branch[-1].bias, torch.full((10,), -math.log(99.0)))
     tsa = m.encoder.layers[0].tsa
@@ -676,7 +691,8 @@ def test_config_errors_and_overrides():
     with pytest.raises(TypeError, match='prev_exists'):
         m.encode(img, l2i, cb, torch.zeros(1, 400, 32), torch.tensor([1]))
     with pytest.raises(ValueError, match='self_attn_mask'):
-        m.decode(torch.zeros(1, 400, 32), None, torch.zeros(1, 5, 5, dtype=torch.bool))
+        m.decode_queries(torch.zeros(1, 400, 32), torch.zeros(1, 2, 32), torch.zeros(1, 2, 32), torch.zeros(1, 2, 3),
+                         torch.zeros(1, 5, 5, dtype=torch.bool))
 
 
 def test_command_line():

@@ -14,7 +14,7 @@ import bevformer
 import gt_bev
 from bevformer import BEVFormer, encode_boxes
 from gt_bev import GTBEV, GTEncoder, box_pool, contrastive_loss, footprint_points
-from gt_qi import GTQueries, build_self_attn_mask, gt_qi_loss, split_outputs
+from gt_qi import GTQueries, build_gt_self_attn_mask, build_self_attn_mask, gt_qi_loss, split_outputs
 from matcher import HungarianMatcher, detection_losses
 
 PC = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
@@ -158,12 +158,14 @@ def test_box_pool_samples_read_only_their_own_map_and_reject_bad_input():
     boxes = torch.tensor([[0.0, 0.0, 0.0, 4.0, 4.0, 1.0, 0.0]] * 3)
     alpha = box_pool(bev, boxes, torch.tensor([1, 0, 1]), PC)
     assert torch.equal(alpha[:, 0], torch.tensor([2.0, 1.0, 2.0]))
+    loss = GTBEV(10, 4, PC).loss  # the entry point that checks box_pool's inputs
+    beta = torch.randn(3, 4)
     with pytest.raises(ValueError, match='batch_index'):
-        box_pool(bev, boxes, torch.tensor([0, 2, 1]), PC)
+        loss(bev, boxes, torch.tensor([0, 2, 1]), beta)
     with pytest.raises(ValueError, match='boxes'):
-        box_pool(bev, boxes[:, :6], torch.tensor([0, 0, 1]), PC)
+        loss(bev, boxes[:, :6], torch.tensor([0, 0, 1]), beta)
     with pytest.raises(ValueError, match='bev'):
-        box_pool(bev[0], boxes, torch.tensor([0, 0, 0]), PC)
+        loss(bev[0], boxes, torch.tensor([0, 0, 0]), beta)
 
 
 #### Contrastive loss ####
@@ -210,8 +212,9 @@ def test_contrastive_loss_fewer_than_two_rows_is_a_zero_in_the_graph():
     assert torch.equal(a.grad, torch.zeros_like(a)) and s.grad is not None
     e = torch.zeros(0, 8, requires_grad=True)
     assert contrastive_loss(e, e, s).item() == 0.0
-    with pytest.raises(ValueError, match='beta'):
-        contrastive_loss(torch.randn(3, 8), torch.randn(3, 7), s)
+    with pytest.raises(ValueError, match='beta'):  # GTBEV.loss checks contrastive_loss's inputs: β (N, C) of α
+        GTBEV(10, 8, PC).loss(torch.randn(1, 8, 10, 10), torch.ones(3, 7), torch.zeros(3, dtype=torch.int64),
+                              torch.randn(3, 7))
 
 
 #### GT queries, mask, split, loss ####
@@ -340,12 +343,20 @@ def centres_as_fractions(code, pc):
     return out
 
 
-def decode_with_gt(model, gtb, gtq, bev, labels, boxes):
+def decode_with_gt(model, gtb, gtq, bev, labels, boxes, joint=False):
+    """-> (outputs over [learned ‖ GT], (L, B, Nq + G, ·), valid (B, G)). joint=False: the training flow
+    (train.CLIPBEVFormer.forward), decode(bev) and the GT queries' own pass under build_gt_self_attn_mask;
+    joint=True: the reference, one pass over [learned ‖ GT] under the block mask build_self_attn_mask."""
     beta, bidx, bcat, _ = gtb.encode(labels, boxes)
     extra = gtq(beta, bidx, bcat, batch_size=bev.shape[0])
-    mask = build_self_attn_mask(model.cfg.num_query, extra['valid'])
-    out = model.decode(bev, extra_queries={k: extra[k] for k in ('query', 'query_pos', 'reference_points')},
-                       self_attn_mask=mask)
+    queries = [extra[k] for k in ('query', 'query_pos', 'reference_points')]
+    if joint:
+        both = [torch.cat(pair, 1) for pair in zip(model.learned_queries(bev.shape[0]), queries)]
+        out = model.decode_queries(bev, *both, build_self_attn_mask(model.cfg.num_query, extra['valid']))
+    else:
+        learned = model.decode(bev)
+        gt = model.decode_queries(bev, *queries, build_gt_self_attn_mask(extra['valid']))
+        out = {k: torch.cat([learned[k], gt[k]], 2) for k in learned}
     return out, extra['valid']
 
 
@@ -359,21 +370,22 @@ def test_learned_queries_do_not_see_gt_queries(dtype):
     labels, boxes = random_gt([5, 2], seed=1, dtype=dtype)  # sample 1 has 3 padded slots
     with torch.no_grad():
         plain = model.decode(bev)
-        both, valid = decode_with_gt(model, gtb, gtq, bev, labels, boxes)
+        both, valid = decode_with_gt(model, gtb, gtq, bev, labels, boxes, joint=True)  # the reference pass
+        two, _ = decode_with_gt(model, gtb, gtq, bev, labels, boxes)                    # the training flow
     learned, gt = split_outputs(both, cfg.num_query)
+    learned2, gt2 = split_outputs(two, cfg.num_query)
     for k in ('cls_logits', 'box_code'):
-        assert all(torch.isfinite(v[k]).all() for v in (learned, gt)), k  # padded slots included
-        if dtype == torch.float64:
-            assert torch.equal(learned[k], plain[k]), (learned[k] - plain[k]).abs().max().item()
-        else:
-            # float32 GEMMs over T = Nq + G rows round differently from Nq rows (last bit). Centres are compared
-            # in the decoder's reference units (fractions of the BEV range): 1e-6 m is below float32's
-            # resolution at tens of metres (1 ulp at 40 m = 3.8e-6 m).
-            a, b = learned[k], plain[k]
+        assert all(torch.isfinite(v[k]).all() for v in (learned, gt, gt2)), k  # padded slots included
+        assert torch.equal(learned2[k], plain[k])
+        # the joint pass: its learned rows equal a decode without GT queries, its GT rows the GT queries' own
+        # pass, up to rounding: GEMMs over Nt = Nq + G rows round differently from Nq rows (last bits). Centres
+        # are compared in the decoder's reference units (fractions of the BEV range): 1e-6 m is below float32's
+        # resolution at tens of metres (1 ulp at 40 m = 3.8e-6 m).
+        for a, b in ((learned[k], plain[k]), (gt[k], gt2[k])):
             if k == 'box_code':
                 a, b = centres_as_fractions(a, cfg.pc_range), centres_as_fractions(b, cfg.pc_range)
             diff = (a - b).abs().max().item()
-            assert diff <= 1e-6, diff
+            assert diff <= (1e-12 if dtype == torch.float64 else 1e-6), diff
     assert gt['cls_logits'].shape == (cfg.num_decoder_layers, 2, 5, 10) and valid.sum() == 7
 
 
@@ -422,9 +434,9 @@ def clip_bevformer_step(model, gtb, gtq, img, l2i, can_bus, labels, boxes):
     bev = model.encode(img, l2i, can_bus)
     beta, bidx, bcat, _ = gtb.encode(labels, boxes)
     extra = gtq(beta, bidx, bcat, batch_size=img.shape[0])
-    mask = build_self_attn_mask(model.cfg.num_query, extra['valid'])
-    out = model.decode(bev, {k: extra[k] for k in ('query', 'query_pos', 'reference_points')}, mask)
-    learned, gt = split_outputs(out, model.cfg.num_query)
+    learned = model.decode(bev)
+    gt = model.decode_queries(bev, extra['query'], extra['query_pos'], extra['reference_points'],
+                              build_gt_self_attn_mask(extra['valid']))
     codes = [encode_boxes(b) for b in boxes]
     terms = detection_losses(learned['cls_logits'], learned['box_code'], labels, codes, matcher=HungarianMatcher())
     terms['loss_gt_bev'] = gtb.loss(model.bev_map(bev), bcat, bidx, beta)
