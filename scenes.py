@@ -2,7 +2,7 @@
 
 Each scene is a short drive. The ego car moves over a flat ground plane. Objects of the 10 detection
 classes stand around it, with the nuScenes long tail, sizes and attributes. The six cameras of the real
-scene-0061 rig (nuscenes.md §2) see them, and each keyframe gives one sample laid out the way
+scene-0061 rig (DESIGN.md: The synthetic world) see them, and each keyframe gives one sample laid out the way
 BEVFormer's dataset gives it (image tensor, lidar2img, can_bus, lidar-frame GT boxes).
 
 One generated example, walked through (values printed by a real run, rounded):
@@ -23,14 +23,15 @@ One generated example, walked through (values printed by a real run, rounded):
     s['gt_boxes'][2], s['num_pts'][2]           -> a moving car at (11.6, 44.6): 0 pixels, it is hidden
         behind nearer objects (alone it would cover 168 pixels of CAM_FRONT)
 
-(`python scenes.py --example` prints such a sample in full.) How a sample comes about:
+(`python scenes.py --example` prints such a sample in full; `python scenes.py --export-nuscenes DIR` writes
+the train and val scenes as a nuScenes dataroot, which nuscenes_data.py reads back as these samples.) How a sample comes about:
 
 1. The scene. Its seed is (split, seed, scene index): a scene does not depend on num_scenes (it does on
    frames_per_scene and density, which set its region and object count). The ego gets a speed
    (1-12 m/s; in 10 % of the scenes it stands still), a constant acceleration and a path
    curvature (70 % straight, 30 % with a turn). Its pose is integrated at 40 Hz and read at the 2 Hz
    keyframes. Instances are drawn with the classes in the proportions of the paper's Table 2 (instance
-   counts), sizes from nuscenes.md §3.3, and a motion state (parked / stopped / moving ...). Three
+   counts), sizes of nuScenes trainval, and a motion state (parked / stopped / moving ...). Three
    quarters of them stand on the scene's street (`Street`): the ego path, extended straight 80 m at both
    ends, with two lanes each way (right-hand traffic, the ego in the inner lane), a parking strip and a
    sidewalk on each side. Moving and stopped vehicles keep to a lane and head its way, parked ones stand
@@ -60,7 +61,7 @@ BACK_RIGHT); (h, w) the rendered size = 1600x900 scaled by `scale` (180 x 320 at
 size (multiple of 32: 192 x 320); M the objects of a scene; G the GT boxes of a sample. Boxes follow
 the project convention (cx, cy, cz, w, l, h, yaw, vx, vy), described in nuscenes_metrics.py.
 
-Frames, project decision (nuscenes.md §1.1): the ground is the global plane z = 0. Ego poses are
+Frames, project decision (DESIGN.md M): the ground is the global plane z = 0. Ego poses are
 yaw-only with z = 0, as in nuScenes. Objects stand on the ground, with global centre z = h/2, and are
 flat and yaw-only in the global frame. The lidar keeps the real, tilted lidar2ego, so a box's
 lidar-frame z and yaw come from `boxes_from_global`. Rendering and export use the same transforms.
@@ -77,7 +78,6 @@ Sample keys (`ds[i]`; `ds.sample(i, normalize=False)` gives uint8 images, `ds.me
     sample_token, scene_token, prev_token ('' at a scene start), next_token, frame_idx, scene_idx,
     timestamp (seconds, 0.5 s steps)
 """
-import argparse
 import collections
 import dataclasses
 import json
@@ -91,9 +91,10 @@ import numpy as np
 import torch
 
 from nuscenes_metrics import (CLASS_NAMES, VEHICLES, boxes_from_global, gt_entry, quaternion_yaw,
-                              transform_matrix, write_atomic, yaw_to_quat)
+                              transform_matrix, yaw_to_quat)
+from utils import PC_RANGE, Parser, write_atomic
 
-#### Rig: the scene-0061 cameras and LIDAR_TOP (nuscenes.md §2.1) ####
+#### Rig: the scene-0061 cameras and LIDAR_TOP (DESIGN.md: The synthetic world) ####
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,7 +134,6 @@ LIDAR2EGO = transform_matrix((0.943713, 0.0, 1.84023),
                              (0.7077955119163518, -0.006492242056004365, 0.010646214713995808,
                               -0.7063073142877817))
 CAM2EGO = np.stack([transform_matrix(c.translation, c.rotation) for c in CAMERAS])  # (N, 4, 4)
-PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 SIZE_DIVISOR = 32
 DEFAULT_SCALE = 0.3
 
@@ -144,7 +144,7 @@ def image_sizes(scale=DEFAULT_SCALE):
     Default 0.3 gives (270, 480) -> (288, 480). Why 0.3: the CPU cost grows with the pixel count (777,600
     per sample at 0.3), while the smallest objects must stay visible at their eval range: at 0.3, f ≈ 380 px,
     a traffic cone (0.41 x 1.07 m) at 30 m covers ≈ 5 x 14 px and a pedestrian (0.67 x 1.77 m) at 40 m
-    ≈ 6 x 17 px. Measured in the 10-minute tiny run (README): 0.2 (cone ≈ 3.5 x 9 px) rendered 2x faster but
+    ≈ 6 x 17 px. Measured in the 10-minute tiny run (TUNING.md): 0.2 (cone ≈ 3.5 x 9 px) rendered 2x faster but
     reached half the mAP at the same wall time; 0.4 gave fewer steps and a lower mAP. At 0.1 a cone at 30 m
     would be < 2 px wide.
     """
@@ -208,7 +208,7 @@ def project_points(points, lidar2img, img_shape=None):
     return uv, depth, mask
 
 
-#### Image normalization (BEVFormer-tiny img_norm_cfg, nuscenes.md §5) ####
+#### Image normalization (BEVFormer-tiny img_norm_cfg, DESIGN.md O2) ####
 
 IMG_MEAN = (123.675, 116.28, 103.53)  # RGB
 IMG_STD = (58.395, 57.12, 57.375)
@@ -236,7 +236,7 @@ def normalize_images(img, valid_shape=None):
     return out
 
 
-#### Scene statistics: classes, sizes, motion, attributes (nuscenes.md §3) ####
+#### Scene statistics: classes, sizes, motion, attributes (DESIGN.md: The synthetic world) ####
 
 DT = 0.5  # keyframe period (2 Hz)
 # The paper's Table 2 "Total Num": instance (track) counts, so the class of each drawn instance ∝ these.
@@ -244,7 +244,7 @@ TABLE2_INSTANCES = {'car': 27727, 'truck': 4215, 'construction_vehicle': 650, 'b
                     'barrier': 10263, 'motorcycle': 748, 'bicycle': 857, 'pedestrian': 11564,
                     'traffic_cone': 6591}
 CLASS_PROBS = np.array([TABLE2_INSTANCES[c] for c in CLASS_NAMES], np.float64) / sum(TABLE2_INSTANCES.values())
-# (w, l, h) mean and std, m (nuscenes.md §3.3, trainval). The bus is drawn as rigid or bendy.
+# (w, l, h) mean and std, m (nuScenes v1.0-trainval, all boxes). The bus is drawn as rigid or bendy.
 SIZE_STATS = {
     'car': ((1.95, 0.19), (4.62, 0.46), (1.73, 0.24)),
     'truck': ((2.51, 0.45), (6.93, 2.17), (2.84, 0.84)),
@@ -261,7 +261,7 @@ BUS_BENDY = ((2.96, 0.23), (9.83, 1.70), (3.45, 0.21))
 BUS_BENDY_SHARE = 1820 / 16321
 # Project decision: share of moving instances and their speed range (m/s). The moving shares follow
 # the v1.0-mini attribute mix (vehicles 30 % moving, pedestrians 77 %, cycles with rider 41 %),
-# nuscenes.md §3.5; the speeds are plausible values (§3.6 publishes no distribution).
+# DESIGN.md M; the speeds are plausible values (nuScenes publishes no distribution).
 MOTION = {'car': (0.30, (2.0, 12.0)), 'truck': (0.30, (2.0, 10.0)), 'construction_vehicle': (0.15, (0.5, 3.0)),
           'bus': (0.50, (2.0, 10.0)), 'trailer': (0.20, (2.0, 10.0)), 'barrier': (0.0, (0.0, 0.0)),
           'motorcycle': (0.35, (2.0, 10.0)), 'bicycle': (0.35, (1.5, 6.0)), 'pedestrian': (0.773, (0.6, 2.0)),
@@ -277,7 +277,7 @@ GT_PER_FRAME = (10.0, 40.0)  # per-scene target of GT objects in the ±51.2 m sq
 
 
 def attribute_of(name, moving, rng):
-    """The attribute of one instance from its class and motion state (nuscenes.md §3.5 rules).
+    """The attribute of one instance from its class and motion state (DESIGN.md: The synthetic world).
 
     Moving (speed > 0.2 m/s) vehicles are vehicle.moving, moving cycles cycle.with_rider, moving pedestrians
     pedestrian.moving. Stationary: vehicles parked or stopped (bus mostly stopped); cycles mostly without
@@ -296,7 +296,7 @@ def attribute_of(name, moving, rng):
     return ''
 
 
-#### Ego motion and the can_bus vector (nuscenes.md §4, bevformer.md §6.2) ####
+#### Ego motion and the can_bus vector (DESIGN.md O5, E) ####
 
 
 @dataclasses.dataclass
@@ -572,6 +572,35 @@ def sample_world(rng, ego, density=1.0, margin=REGION_MARGIN, max_tries=30, off_
     return World(ego=ego, labels=labels[keep].astype(np.int64), size=size[keep], yaw=yaw[keep],
                  velocity=velocity.reshape(-1, 2), xy0=xy0, attrs=tuple(attrs[k] for k in keep),
                  brightness=brightness[keep], num_dropped=n - len(keep))
+
+
+# What a scene description names, in nuScenes' words ("Parked cars, peds, turn right, ..."), and how:
+# (phrase, class names, attribute or None for any). The most frequent three present are named.
+SCENE_PHRASES = (('parked cars', VEHICLES, 'vehicle.parked'), ('moving traffic', VEHICLES, 'vehicle.moving'),
+                 ('peds', ('pedestrian',), None), ('cyclists', ('bicycle', 'motorcycle'), 'cycle.with_rider'),
+                 ('parked bikes', ('bicycle', 'motorcycle'), 'cycle.without_rider'),
+                 ('barriers', ('barrier',), None), ('cones', ('traffic_cone',), None),
+                 ('trucks', ('truck', 'trailer', 'construction_vehicle'), None), ('bus', ('bus',), None))
+
+
+def describe_scene(world):
+    """A nuScenes-style scene.description of one synthetic scene, written from its facts (GT encoder 'scene'
+    format, gt_bev.py): the ego's speed ('ego waits' below 0.5 m/s mean, 'low speed' below 5, 'high speed'
+    from 10 m/s), its turn (net heading change beyond ±30°: 'turn left' / 'turn right', else 'straight
+    road'), then the three most frequent kinds of object of the scene (SCENE_PHRASES, at least 2 of each).
+    E.g. 'Low speed, turn right, parked cars, peds, cones'."""
+    ego = world.ego
+    v = float(np.mean(ego.speed))
+    parts = ['ego waits' if v < 0.5 else 'low speed' if v < 5 else 'moderate speed' if v < 10 else 'high speed']
+    turn = math.degrees(float(np.sum(np.angle(np.exp(1j * np.diff(ego.yaw))))))
+    parts.append('turn left' if turn > 30 else 'turn right' if turn < -30 else 'straight road')
+    names = [CLASS_NAMES[k] for k in world.labels]
+    counts = [sum(n in cls and (attr is None or a == attr) for n, a in zip(names, world.attrs))
+              for _, cls, attr in SCENE_PHRASES]
+    order = sorted(range(len(SCENE_PHRASES)), key=lambda k: -counts[k])
+    parts += [SCENE_PHRASES[k][0] for k in order[:3] if counts[k] >= 2]
+    text = ', '.join(parts)
+    return text[0].upper() + text[1:]
 
 
 #### Rendering: per-pixel ray-box intersection with screen-space culling ####
@@ -888,6 +917,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
             'prev_token': self.token(scene, frame - 1) if frame > 0 else '',
             'next_token': self.token(scene, frame + 1) if frame + 1 < F else '',
             'frame_idx': frame, 'scene_idx': scene, 'timestamp': scene * 1000.0 + frame * DT,
+            'scene_description': describe_scene(world),
         })
         return out
 
@@ -912,6 +942,15 @@ class SyntheticScenes(torch.utils.data.Dataset):
     def meta(self, i):
         """Sample i without the image (fast path for GT export)."""
         return self.sample(i, render=False)
+
+    def pixel_counts(self, i):
+        """(M,) int64: how many pixels show each object of sample i's scene, before the pc_range crop (the
+        num_lidar_pts of nuscenes_data's export)."""
+        scene, frame = self._index(i)
+        idx = scene * self.frames_per_scene + frame
+        if idx not in self._num_pts:
+            self.frame_data(i)
+        return self._num_pts[idx].copy()
 
     def __getitem__(self, i):
         return self.sample(i)
@@ -984,16 +1023,11 @@ def preview(img_u8, valid_shape):
     return np.concatenate([np.concatenate([x[i] for i in row], 1) for row in order], 0)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one clear line, exit 2 (no usage dump)
-        print(f'scenes.py: {message}', file=sys.stderr)
-        sys.exit(2)
-
-
 def main(argv=None):
-    p = _Parser(description='Synthetic nuScenes-shaped scenes: statistics, previews, GT JSON.')
+    p = Parser(prog='scenes.py', description='Synthetic nuScenes-shaped scenes: statistics, previews, GT JSON.')
     p.add_argument('--split', default='train', help='train or val')
-    p.add_argument('--num-scenes', type=int, default=10)
+    p.add_argument('--num-scenes', type=int, help='scenes of --split (default 10); with --export-nuscenes: '
+                   "train scenes (default min(10, the version's train list))")
     p.add_argument('--frames', type=int, default=20, help='keyframes per scene')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--scale', type=float, default=DEFAULT_SCALE)
@@ -1004,10 +1038,21 @@ def main(argv=None):
     p.add_argument('--index', type=int, default=0)
     p.add_argument('--example', action='store_true', help='print sample --index')
     p.add_argument('--gt-json', metavar='PATH', help="write the split's GT JSON")
+    p.add_argument('--export-nuscenes', metavar='DIR', help='write the train and val scenes as a nuScenes dataroot')
+    p.add_argument('--version', default='v1.0-mini', help='dataroot version of --export-nuscenes (or v1.0-trainval)')
+    p.add_argument('--val-scenes', type=int, default=2, help='val scenes of --export-nuscenes')
     a = p.parse_args(argv)
     try:
-        ds = SyntheticScenes(a.split, a.num_scenes, a.frames, a.seed, scale=a.scale, density=a.density,
-                             off_street=a.off_street)
+        if a.export_nuscenes:  # nuscenes_data.py holds the tables' schema, for its reader and this writer
+            import nuscenes_data
+            written = nuscenes_data.export_synthetic(
+                a.export_nuscenes, a.version, a.num_scenes, a.val_scenes, a.frames, a.seed, scale=a.scale,
+                density=a.density, off_street=a.off_street)
+            print(f'{a.export_nuscenes}: {a.version}, ' + ', '.join(f'{len(v)} {k} scenes ({v[0]}...)'
+                                                                    for k, v in written.items()))
+            return 0
+        ds = SyntheticScenes(a.split, 10 if a.num_scenes is None else a.num_scenes, a.frames, a.seed,
+                             scale=a.scale, density=a.density, off_street=a.off_street)
         if (a.png or a.example) and not -len(ds) <= a.index < len(ds):
             raise ValueError(f'--index {a.index} out of range for {len(ds)} samples')
         if a.stats:
