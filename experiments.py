@@ -43,7 +43,6 @@ import json
 import math
 import os
 import platform
-import resource
 import shlex
 import subprocess
 import sys
@@ -55,6 +54,7 @@ import torch
 
 import nuscenes_metrics as nm
 import train
+from utils import Parser, peak_rss_mb, write_atomic
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 TRAIN_PY = os.path.join(ROOT, 'train.py')
@@ -67,11 +67,25 @@ VARIANTS = {
     'clip': ([], 'CLIP-BEVFormer', 'MLP', 'BEV & Dec'),
     'gtbev': (['--no-gt-qi'], 'CLIP-BEVFormer, GT-BEV only', 'MLP', 'BEV'),
 }
+# The language-model GT encoder rows, MiniLM (gt_bev.py) standing in for CLIP-LM: Table 4 (MLP digit is 'clip'
+# above; LM digit, LM semantic, LM scene) and the LM rows of Tables 1 and 5 (LM semantic = the paper's "LM",
+# and GT-BEV only). Not in the default set (they need requirements-lm.txt and as many hours again): name them,
+# e.g. `python experiments.py --only lm-digit lm-semantic lm-scene lm-gtbev`.
+LM_VARIANTS = {
+    'lm-digit': (['--gt_encoder=minilm', '--gt_format=digit'], 'CLIP-BEVFormer, LM digit', 'LM (MiniLM)', 'BEV & Dec'),
+    'lm-semantic': (['--gt_encoder=minilm', '--gt_format=semantic'], 'CLIP-BEVFormer, LM', 'LM (MiniLM)',
+                    'BEV & Dec'),
+    'lm-scene': (['--gt_encoder=minilm', '--gt_format=scene'], 'CLIP-BEVFormer, LM scene', 'LM (MiniLM)', 'BEV & Dec'),
+    'lm-gtbev': (['--gt_encoder=minilm', '--gt_format=semantic', '--no-gt-qi'], 'CLIP-BEVFormer, LM, GT-BEV only',
+                 'LM (MiniLM)', 'BEV'),
+}
+ALL_VARIANTS = {**VARIANTS, **LM_VARIANTS}  # VARIANTS: the default set and the report's tables
 MASK_VARIANTS = ('baseline', 'clip')       # Table 3
 STAGES = ('train', 'mask', 'efficiency')
 MASK_TAG = train.mask_tag('random')        # '_maskrandom'
 # Keys that the set itself sets per run: a pass-through override of them would break the comparison.
 RESERVED_KEYS = {'seed': '--seeds', 'gt_bev_weight': 'the variant', 'gt_qi_weight': 'the variant',
+                 'gt_encoder': 'the variant', 'gt_format': 'the variant',
                  'threads': '--threads'}
 # TrainConfig fields that do not change results (left out of the plan.json fingerprint).
 NOT_FINGERPRINTED = ('seed', 'threads', 'cache_mb', 'log_every', 'ckpt_every')
@@ -111,7 +125,7 @@ def shown_path(path):
 
 def train_argv(preset, variant, seed, run_dir, threads, overrides, resume):
     """The train.py command of one training run (threads = 0: train.py's default, cores / processes)."""
-    argv = [sys.executable, TRAIN_PY, '--preset', preset, *VARIANTS[variant][0], '--seed', str(seed),
+    argv = [sys.executable, TRAIN_PY, '--preset', preset, *ALL_VARIANTS[variant][0], '--seed', str(seed),
             '--out', shown_path(run_dir), *overrides]
     if threads:
         argv.append(f'--threads={threads}')
@@ -360,8 +374,8 @@ def render_report(ctx, analysis=None):
 
     ctx keys: runs ({(variant, seed): dict(summary, metrics, mask, losses)}), seeds, setup (dict of strings),
     commands (dict: all, table1, table2, table3, table5, efficiency), counts (val_counts), efficiency
-    (dict or None), missing (list of run / evaluation names not done). analysis: the hand-written text kept
-    between the markers (None: the default line).
+    (dict or None), missing (list of run / evaluation names not done), figures (optional: markdown lines of
+    `comparison_figures`). analysis: the hand-written text kept between the markers (None: the default line).
     """
     runs, setup, cmds = ctx['runs'], ctx['setup'], ctx['commands']
     counts, eff = ctx['counts'], ctx['efficiency']
@@ -398,6 +412,7 @@ def render_report(ctx, analysis=None):
         rows.append([s, lab[v]] + [f'{metric(r["metrics"], k):.3f}' for k in TABLE1_KEYS]
                     + [sm.get('steps', '–'), f'{sm["wall_seconds"]:.0f}' if sm.get('wall_seconds') else '–'])
     out += [md_table(['Seed', 'Method'] + list(TABLE1_KEYS) + ['Steps', 'Wall s'], rows), '']
+    out += ctx.get('figures', [])  # the qualitative figure (comparison_figures), when its runs exist
 
     # ---- Table 2 ----
     out += ['## Table 2: per-class AP, long-tail classes first', '', command_block(cmds['table2']), '',
@@ -569,7 +584,44 @@ def write_report(path, ctx):
         with open(path) as f:
             kept = extract_analysis(f.read())
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    nm.write_atomic(path, render_report(ctx, kept))
+    write_atomic(path, render_report(ctx, kept))
+
+
+#### The qualitative figure (the paper's "visualization results") ####
+
+FIGURE_SCORE_THRESHOLD = 0.3  # predictions drawn at or above it
+
+
+def comparison_figures(out_dir, report_dir, seed, log=print):
+    """GT vs baseline vs CLIP-BEVFormer on the same val samples, cameras and BEV (viz.py), from the seed-`seed`
+    runs of the set -> the report's markdown lines ([] while either run has no checkpoint). PNGs go to
+    REPORT_DIR/figures/compare_s<seed>_sample<i>.png. The samples are viz.fixed_val_samples: a rule fixed
+    before any result is seen, not a choice by how the detections look."""
+    paths = {v: os.path.join(out_dir, run_name(v, seed), 'checkpoint.pt') for v in ('baseline', 'clip')}
+    if not all(os.path.isfile(p) for p in paths.values()):
+        return []
+    import viz  # matplotlib is imported only here
+    runs = [viz.load_run(paths[v]) for v in ('baseline', 'clip')]
+    for r, v in zip(runs, ('baseline', 'clip')):
+        r.name = VARIANTS[v][1]
+    val = train.synthetic_split(runs[1].cfg, 'val')
+    samples = viz.fixed_val_samples(val)
+    pngs = viz.comparison_pngs(runs, val, samples, os.path.join(report_dir, 'figures'),
+                               f'compare_s{seed}_sample{{:04d}}.png', FIGURE_SCORE_THRESHOLD)
+    log(f'figures              {len(pngs)} comparison figure(s) -> {os.path.join(report_dir, "figures")}')
+    lines = ['## Figure: ground truth vs BEVFormer vs CLIP-BEVFormer', '']
+    lines += [f'![val sample {i}: ground truth, {VARIANTS["baseline"][1]}, {VARIANTS["clip"][1]}]'
+              f'({os.path.relpath(p, report_dir)})' for i, p in zip(samples, pngs)]
+    lines += ['', f'Val samples {", ".join(map(str, samples))}: the middle keyframe (frame frames_per_scene // 2, so '
+              f'the BEV carries the history of the frames before it) of the first {len(samples)} val scene(s), a rule '
+              f'fixed before any result was seen. Rows: ground truth, then the seed-{seed} {VARIANTS["baseline"][1]} '
+              f'and {VARIANTS["clip"][1]} runs of the tables above, each the six cameras (3D boxes projected, front '
+              f'face crossed) and the BEV (lidar frame, x right, y forward; heading lines, velocity arrows of 1 s); '
+              f'predictions with score ≥ {FIGURE_SCORE_THRESHOLD:g}. It shows where each model puts boxes on these '
+              f'frames, of which class and heading. It does not show which model is better: two frames of one seed '
+              f'are anecdotes (the tables measure that), and the threshold hides the low-scored detections that the '
+              f'mAP still counts.', '']
+    return lines
 
 
 #### Efficiency (measured in one process, alternating the two models) ####
@@ -594,7 +646,7 @@ def machine_info():
 
 def variant_config(preset, variant, seed, overrides):
     """The resolved TrainConfig of one run, exactly as train.py resolves its command line."""
-    _, cfg, _ = train.parse_args(['--preset', preset, *VARIANTS[variant][0], '--seed', str(seed), *overrides])
+    _, cfg, _ = train.parse_args(['--preset', preset, *ALL_VARIANTS[variant][0], '--seed', str(seed), *overrides])
     return cfg
 
 
@@ -679,7 +731,7 @@ def memory_probe(preset, variant, seed, overrides):
     trainer, optimizer = build_trainer(cfg)
     trainer.train()
     batch, num_norm = step0_batch(cfg)
-    setup_peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
+    setup_peak = peak_rss_mb()  # None on Windows (no resource module): this probe needs Linux or macOS
     try:
         with open('/proc/self/clear_refs', 'w') as f:
             f.write('5')
@@ -688,7 +740,7 @@ def memory_probe(preset, variant, seed, overrides):
         before, reset = setup_peak, False
     for _ in range(PROBE_STEPS):
         training_step(trainer, optimizer, cfg, batch, num_norm)
-    step_peak = _rss_mb('VmHWM') if reset else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    step_peak = _rss_mb('VmHWM') if reset else peak_rss_mb()
     return {'variant': variant, 'setup_peak_mb': setup_peak, 'rss_before_steps_mb': before,
             'step_peak_mb': step_peak, 'step_growth_mb': step_peak - before, 'peak_reset': reset}
 
@@ -763,7 +815,8 @@ def plan_tasks(out_dir, seeds, stages, variants):
     """The tasks in launch order: baseline and clip of each seed (Table 1 first), then GT-BEV only, then the
     masked evaluations."""
     order = [(v, s) for s in seeds for v in ('baseline', 'clip') if v in variants] + \
-            [(v, s) for s in seeds for v in ('gtbev',) if v in variants]
+            [(v, s) for s in seeds for v in ('gtbev',) if v in variants] + \
+            [(v, s) for s in seeds for v in LM_VARIANTS if v in variants]
     trains = {(v, s): Task('train', v, s, os.path.join(out_dir, run_name(v, s))) for v, s in order}
     tasks = list(trains.values()) if 'train' in stages else []
     if 'mask' in stages:
@@ -864,14 +917,8 @@ def run_tasks(tasks, preset, threads, overrides, jobs, log=print, poll=0.5):
 #### Command line ####
 
 
-class Parser(argparse.ArgumentParser):
-    def error(self, message):  # one clear line and exit 2, no usage dump
-        print(f'experiments.py: error: {message}', file=sys.stderr)
-        sys.exit(2)
-
-
 def build_parser():
-    p = Parser(allow_abbrev=False,
+    p = Parser(prog='experiments.py', allow_abbrev=False,
                description='Train and evaluate BEVFormer vs CLIP-BEVFormer over seeds on synthetic scenes and '
                            'write the paper\'s tables to EXPERIMENTS.md (resumable).',
                epilog='Any other --key=value (a TrainConfig or BEVFormerConfig field) is passed to every train.py '
@@ -880,7 +927,8 @@ def build_parser():
     p.add_argument('--preset', choices=sorted(train.TRAIN_PRESETS), default='tiny', help='train.py preset (tiny)')
     p.add_argument('--seeds', type=train.nonneg_int, nargs='+', default=[0, 1, 2], help='run seeds (0 1 2)')
     p.add_argument('--only', nargs='+', metavar='NAME',
-                   help='stages (train, mask, efficiency) and/or variants (baseline, clip, gtbev) to run; '
+                   help='stages (train, mask, efficiency) and/or variants (baseline, clip, gtbev; the LM GT '
+                        'encoder rows lm-digit, lm-semantic, lm-scene, lm-gtbev only when named) to run; '
                         'variants alone mean their train and mask stages; "--only efficiency" re-measures. '
                         'The report is always rewritten.')
     p.add_argument('--dry-run', action='store_true', help='print what would run; write nothing')
@@ -915,10 +963,10 @@ def parse_args(argv):
     if len(set(args.seeds)) != len(args.seeds):
         raise train.UsageError(f'--seeds must be distinct, got {args.seeds}')
     names = set(args.only or ())
-    unknown = names - set(STAGES) - set(VARIANTS)
+    unknown = names - set(STAGES) - set(ALL_VARIANTS)
     if unknown:
         raise train.UsageError(f'--only: unknown name {sorted(unknown)[0]!r} (choose from '
-                               f'{", ".join(STAGES + tuple(VARIANTS))})')
+                               f'{", ".join(STAGES + tuple(ALL_VARIANTS))})')
     for variant in VARIANTS:  # resolve every config now: a bad override fails before anything runs
         variant_config(args.preset, variant, args.seeds[0], rest)
     return args, rest
@@ -928,7 +976,7 @@ def selection(only):
     """--only names -> (stages, variants)."""
     names = set(only or ())
     stages = [s for s in STAGES if s in names]
-    variants = [v for v in VARIANTS if v in names] or list(VARIANTS)
+    variants = [v for v in ALL_VARIANTS if v in names] or list(VARIANTS)
     if not stages:
         stages = ['train', 'mask'] if names else list(STAGES)
     return stages, variants
@@ -1093,8 +1141,13 @@ def run(argv):
                   f'step peak RSS {c["memory"]["step_peak_mb"] / b["memory"]["step_peak_mb"]:.3f}; '
                   f'inference parameters '
                   f'{"equal" if eff["equal_inference_params"] else "DIFFERENT"}', flush=True)
+    ctx = report_context(args, overrides, plan, default_out)
     try:
-        write_report(report, report_context(args, overrides, plan, default_out))
+        ctx['figures'] = comparison_figures(args.out, os.path.dirname(os.path.abspath(report)), args.seeds[0])
+    except (train.UsageError, ValueError, OSError) as e:  # the tables do not depend on the figure
+        print(f'figures FAILED: {e}', flush=True)
+    try:
+        write_report(report, ctx)
     except ValueError as e:
         raise train.UsageError(f'{report}: {e}') from None
     print(f'report -> {report}' + (f' ({failed} task(s) failed)' if failed else ''), flush=True)

@@ -1,5 +1,11 @@
+import os
+import subprocess
+import sys
+
 import pytest
 import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # Tests are small: two threads match the 2-core CI machine and avoid oversubscription.
 torch.set_num_threads(2)
@@ -18,3 +24,20 @@ def call_main(capsys):
         out, err = capsys.readouterr()
         return rc, out, err
     return call
+
+
+@pytest.fixture(scope='session')
+def smoke(tmp_path_factory):
+    """(clip, baseline): the output directories of one CLIP-BEVFormer and one baseline `train.py --smoke` run
+    (subprocesses, as users run it), shared by every test file that needs a trained run (test_train.py,
+    test_viz.py) and paid once per session."""
+    base = tmp_path_factory.mktemp('smoke')
+    dirs = []
+    for name, flags in (('clip', []), ('baseline', ['--baseline'])):
+        out = str(base / name)
+        proc = subprocess.run([sys.executable, os.path.join(ROOT, 'train.py'), '--smoke', *flags, '--out', out],
+                              cwd=ROOT, capture_output=True, text=True, timeout=300,
+                              env={**os.environ, 'PYTHONUNBUFFERED': '1'})
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        dirs.append(out)
+    return tuple(dirs)
