@@ -30,16 +30,6 @@ def ok(proc):
     return proc
 
 
-@pytest.fixture(scope='module')
-def smoke(tmp_path_factory):
-    """One CLIP-BEVFormer and one baseline --smoke run, shared by the tests below."""
-    base = tmp_path_factory.mktemp('train')
-    clip, baseline = str(base / 'clip'), str(base / 'baseline')
-    ok(run('--smoke', '--out', clip))
-    ok(run('--smoke', '--baseline', '--out', baseline))
-    return clip, baseline
-
-
 def load(path):
     return torch.load(path, map_location='cpu', weights_only=True)
 
@@ -89,10 +79,11 @@ def test_baseline_and_clip_checkpoints_share_the_inference_model(smoke):
 
 def test_resume_is_bit_identical(tmp_path):
     once, twice = str(tmp_path / 'once'), str(tmp_path / 'twice')
-    ok(run('--smoke', '--steps', '4', '--out', once))
-    ok(run('--smoke', '--steps', '2', '--out', twice))
+    ok(run('--smoke', '--steps', '4', '--out', once, '--no-viz'))  # --no-viz: no figures (seconds) to wait for
+    ok(run('--smoke', '--steps', '2', '--out', twice, '--no-viz'))
     assert load(os.path.join(twice, 'checkpoint.pt'))['step'] == 2
-    ok(run('--smoke', '--resume', '--steps', '4', '--out', twice))
+    ok(run('--smoke', '--resume', '--steps', '4', '--out', twice, '--no-viz'))
+    assert not os.path.exists(os.path.join(once, 'viz')) and not os.path.exists(os.path.join(twice, 'viz'))
     a, b = load(os.path.join(once, 'checkpoint.pt')), load(os.path.join(twice, 'checkpoint.pt'))
     assert a['step'] == b['step'] == 4
     for k in a['model']:
@@ -105,7 +96,7 @@ def test_resume_is_bit_identical(tmp_path):
 def test_torchrun_two_processes(tmp_path):
     out = str(tmp_path / 'ddp')
     torchrun = [sys.executable, '-m', 'torch.distributed.run', '--nproc_per_node=2', '--master_port=29531']
-    proc = ok(run('--smoke', '--out', out, cmd=torchrun + [os.path.join(ROOT, 'train.py')]))
+    proc = ok(run('--smoke', '--out', out, '--no-viz', cmd=torchrun + [os.path.join(ROOT, 'train.py')]))
     summary = json.load(open(os.path.join(out, 'summary.json')))
     assert summary['steps'] == 4 and summary['command'].startswith('torchrun --nproc_per_node=2')
     assert '2 process(es)' in open(os.path.join(out, 'log.txt')).read()
