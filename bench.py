@@ -29,7 +29,8 @@ def median_time(fn, repeats=5, warmup=1):
 
 #### Metrics (nuscenes_metrics.py) ####
 
-# nuScenes box shares (spec nuscenes.md §3.2 column A) and mean sizes (w, l, h, §3.3), CLASS_NAMES order.
+# nuScenes v1.0-trainval: each class's share (%) of all annotated boxes and its mean size (w, l, h), in
+# CLASS_NAMES order.
 METRICS_CLASS_SHARE = (43.56, 7.82, 1.30, 1.44, 2.20, 13.43, 1.11, 1.05, 19.44, 8.65)
 METRICS_CLASS_SIZE = ((1.95, 4.62, 1.73), (2.51, 6.93, 2.84), (2.85, 6.37, 3.19), (2.93, 11.07, 3.47),
                       (2.90, 12.29, 3.87), (2.53, 0.50, 0.98), (0.77, 2.11, 1.47), (0.60, 1.70, 1.28),
@@ -37,7 +38,7 @@ METRICS_CLASS_SIZE = ((1.95, 4.62, 1.73), (2.51, 6.93, 2.84), (2.85, 6.37, 3.19)
 
 
 def metrics_bench_input(folder, n_samples=500, n_gt=40, n_pred=100, seed=0):
-    """Spec nuscenes.md §8 input: n_samples × n_gt GT; predictions are noisy copies (≈20 % misses, ≈15 %
+    """The metrics benchmark's input: n_samples × n_gt GT; predictions are noisy copies (≈20 % misses, ≈15 %
     duplicates) topped up with false positives to n_pred per sample. Writes (results.json, gt.json)."""
     import json
     import os
@@ -91,7 +92,7 @@ def metrics_bench_input(folder, n_samples=500, n_gt=40, n_pred=100, seed=0):
 @bench
 def metrics_eval():
     """Whole process `python nuscenes_metrics.py RESULTS --gt GT --no-filter` (imports + load + evaluate)
-    on the spec §8 input at 125/250/500 samples (cost should be linear), against the devkit's whole process
+    on metrics_bench_input at 125/250/500 samples (cost should be linear), against the devkit's whole process
     on the 500-sample input when DEVKIT_PYTHON names a python with nuscenes-devkit 1.2.0."""
     import os
     import subprocess
@@ -153,6 +154,35 @@ def _scenes_sample():
     for name, fn in rows:
         print(f'  {name:38s} {median_time(fn, repeats=3) / len(idx) * 1e3:7.2f} ms/sample')
     print(f'  {"world generation":38s} {world * 1e3:7.2f} ms/scene (20 keyframes)')
+
+
+@bench
+def nuscenes_sample():
+    """ms per sample of nuscenes_data.NuScenesDataset on one thread, on a dataroot of nuScenes-sized images: the
+    synthetic world exported at scale 1.0 (6 x 1600x900 JPEG per sample, 1 scene x 4 keyframes), read at the
+    default scale 0.3 (decode + resize + pad + normalize), as uint8, and meta(i) (tables only, no image)."""
+    import os
+    import tempfile
+    import torch
+    import nuscenes_data
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            root = os.path.join(tmp, 'nuscenes')
+            nuscenes_data.export_synthetic(root, 'v1.0-mini', 1, 1, 4, scale=1.0)
+            ds = nuscenes_data.NuScenesDataset(root, 'v1.0-mini', 'mini_train')
+            idx = range(len(ds))
+            jpgs = [os.path.join(root, sd['filename']) for s in ds.samples for sd in s['cams']]
+            print(f'  {len(jpgs)} JPEGs of 1600x900, mean {sum(map(os.path.getsize, jpgs)) / len(jpgs) / 1e3:.0f} kB '
+                  f'(decoding time grows with the file size)')
+            rows = [('ds[i] (1600x900 JPEG -> 480x270, normalized)', lambda: [ds[i] for i in idx]),
+                    ('sample(i, normalize=False) (uint8)', lambda: [ds.sample(i, normalize=False) for i in idx]),
+                    ('meta(i) (no image)', lambda: [ds.meta(i) for i in idx])]
+            for name, fn in rows:
+                print(f'  {name:46s} {median_time(fn, repeats=3) / len(idx) * 1e3:7.2f} ms/sample')
+    finally:
+        torch.set_num_threads(threads)
 
 
 #### Model (bevformer.py) ####
@@ -262,15 +292,15 @@ def tiny_step():
         t_fb = median_time(train_fb)
         print(f'  B = {B}: forward {t_fwd / B * 1e3:7.1f} ms/sample, forward+backward {t_fb / B * 1e3:7.1f} ms/sample')
     img, _, can_bus = bf.random_inputs(cfg, 1)
-    T = cfg.queue_length - 1
-    hist_img, hist_l2i = img[:, None].repeat(1, T, 1, 1, 1, 1), rig[None, None].repeat(1, T, 1, 1, 1)
-    hist_cb, hist_exists = can_bus[:, None].repeat(1, T, 1), torch.tensor([[False] + [True] * (T - 1)])
+    Th = cfg.queue_length - 1  # history frames (T' = T - 1 in bevformer.py's legend)
+    hist_img, hist_l2i = img[:, None].repeat(1, Th, 1, 1, 1, 1), rig[None, None].repeat(1, Th, 1, 1, 1)
+    hist_cb, hist_exists = can_bus[:, None].repeat(1, Th, 1), torch.tensor([[False] + [True] * (Th - 1)])
 
     def step():
         prev = model.history_bev(hist_img, hist_l2i, hist_cb, hist_exists)
         out = model(img, rig[None], can_bus, prev, torch.tensor([True]))
         (out['cls_logits'].sigmoid().mean() + out['box_code'].abs().mean()).backward()
-    print(f'  training-like step ({T} history frame(s) + current, B = 1): {median_time(step) * 1e3:7.1f} ms')
+    print(f'  training-like step ({Th} history frame(s) + current, B = 1): {median_time(step) * 1e3:7.1f} ms')
 
 
 #### Matcher and GT flow (matcher.py, gt_bev.py, gt_qi.py) ####
@@ -304,11 +334,140 @@ def matcher_gt_flow():
     t = median_time(gt_bev_step)
     print(f'GT-BEV loss forward+backward (N={B * G}, grid 4): {t * 1e3:.2f} ms')
     valid = gt_qi.GTQueries(C)(beta, bidx, bcat, B)['valid']
-    t = median_time(lambda: gt_qi.build_self_attn_mask(Q, valid))
-    print(f'GT-QI mask (B={B}, T={Q + G}): {t * 1e3:.2f} ms')
+    t = median_time(lambda: gt_qi.build_gt_self_attn_mask(valid))
+    print(f'GT-QI self-attention mask of the GT queries\' own pass (B={B}, G={G}): {t * 1e3:.2f} ms')
+
+
+@bench
+def lm_gt_encoders():
+    """The LM GT encoders (gt_bev.py; needs requirements-lm.txt): sentences/s of each frozen backend on
+    semantic-format GT sentences (minilm: the real packaged weights; clip: an RN101-sized text tower,
+    width 512, 12 layers, random weights, OpenAI's BPE; gpt2: a GPT-2-small-sized random model fed the same
+    BPE, so its cost is GPT-2's, its vocabulary CLIP's), the precompute over a 1-scene x 20-frame train split
+    (meta, no rendering), and the `tiny` train.py step (experiments.training_step on the rendered step-0 batch)
+    with the MLP vs the cached MiniLM encoder, alternated."""
+    from dataclasses import replace
+
+    import torch
+    import transformers
+    import experiments
+    import gt_bev
+    import train
+    from nuscenes_metrics import CLASS_NAMES
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    n = 64
+    labels = torch.randint(0, 10, (n,), generator=g)
+    boxes = torch.cat([torch.rand(n, 2, generator=g) * 80 - 40, torch.rand(n, 1, generator=g) * 2 - 1,
+                       torch.rand(n, 3, generator=g) * 4 + 0.5, torch.rand(n, 3, generator=g) * 6 - 3], 1)
+    sentences = gt_bev.gt_sentences('semantic', labels, boxes, CLASS_NAMES)
+    print(f'  torch threads {torch.get_num_threads()}, {len(sentences)} semantic sentences, e.g. {sentences[0]!r}')
+    backends = {'minilm': gt_bev.build_text_backend('minilm')}
+    try:
+        tok = gt_bev.clip_tokenizer_from_bpe(gt_bev.openclip_bpe_file())
+        clip_cfg = transformers.CLIPTextConfig(vocab_size=49408, hidden_size=512, intermediate_size=2048,
+                                               projection_dim=512, num_hidden_layers=12, num_attention_heads=8,
+                                               max_position_embeddings=77, hidden_act='quick_gelu',
+                                               bos_token_id=49406, eos_token_id=49407, pad_token_id=49407)
+        backends['clip'] = gt_bev.LMTextBackend('clip', transformers.CLIPTextModelWithProjection(clip_cfg),
+                                                tok, 'clip_eos', 77)
+        gpt_tok = gt_bev.clip_tokenizer_from_bpe(gt_bev.openclip_bpe_file(), 1024)
+        backends['gpt2'] = gt_bev.LMTextBackend('gpt2', transformers.GPT2Model(transformers.GPT2Config(
+            vocab_size=49408, bos_token_id=49406, eos_token_id=49407)), gpt_tok, 'last', 1024)
+    except ImportError as e:
+        print(f'  clip, gpt2 skipped: {e}')
+    for name, b in backends.items():
+        t = median_time(lambda: b.encode(sentences), repeats=1, warmup=0)  # one batch of n: seconds on a CPU
+        print(f'  {name:7s} D = {b.dim:4d}: {len(sentences) / t:7.1f} sentences/s')
+    tiny = train.TRAIN_PRESETS['tiny']
+    ds = train.synthetic_split(replace(tiny, train_scenes=1), 'train')
+    enc = gt_bev.build_gt_encoder('minilm', 'semantic', embed_dims=256)
+    n, sec = enc.precompute(train.training_gt_texts(ds), total=len(ds), progress=False)
+    print(f'  precompute minilm semantic, {len(ds)} train samples: {n} sentences ({len(enc.cache.mem)} distinct) '
+          f'in {sec:.1f} s ({len(ds) / sec:.2f} samples/s, meta included)')
+    steps = {}
+    for name, c in (('mlp', tiny), ('minilm', replace(tiny, gt_encoder='minilm', gt_format='semantic'))):
+        trainer, opt = experiments.build_trainer(c)
+        batch, num_norm = experiments.step0_batch(c)
+        if name == 'minilm':
+            trainer.gt_bev.encoder.features(batch['gt_labels'][0], batch['gt_boxes'][0])  # the step's GT cached
+        steps[name] = (trainer, opt, c, batch, num_norm)
+    times = {k: [] for k in steps}
+    for _ in range(4):  # alternate the two, median of each
+        for k, (tr, op, c, bt, nn_) in steps.items():
+            times[k].append(median_time(lambda: experiments.training_step(tr, op, c, bt, nn_), repeats=1, warmup=0))
+    med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+    print(f'  tiny train step: mlp {med["mlp"] * 1e3:.0f} ms, minilm (cached) {med["minilm"] * 1e3:.0f} ms, '
+          f'ratio {med["minilm"] / med["mlp"]:.3f}')
 
 
 #### Training (train.py) ####
+
+
+@bench
+def train_step(preset='tiny', frames=12, repeats=15):
+    """train.py's real optimization step (train.train_step: history BEV, forward, matching, GT flow, losses,
+    backward, clipping, AdamW) on frames rendered beforehand, as in the second epoch of `python train.py
+    --tiny`, at train.py's thread count. Prints the median ms and the share of each part of one step."""
+    import collections
+    import os
+    import torch
+    import bevformer
+    import train
+    args, cfg, _ = train.parse_args([f'--{preset}'])
+    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+    torch.set_flush_denormal(True)
+    torch.manual_seed(0)
+    model = bevformer.BEVFormer(train.model_config(cfg))
+    trainer = train.CLIPBEVFormer(model, cfg)
+    optimizer = train.make_optimizer(trainer, cfg)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: train.lr_factor(s, cfg))
+    ds = train.synthetic_split(cfg, 'train')
+    cache = train.FrameCache(ds, cfg.cache_mb)
+    queues = [[cache[j] for j in train.training_queue(i, 1, cfg, model.cfg.queue_length)] for i in range(frames)]
+    trainer.train()
+    k = iter(range(1 << 30))
+
+    def step():
+        batch = train.make_batch([queues[next(k) % frames]], 'cpu')
+        train.train_step(trainer, optimizer, scheduler, batch, cfg)
+    step()  # warm-up
+    print(f'  {preset}: torch threads {torch.get_num_threads()}, median step {median_time(step, repeats) * 1e3:.1f} ms '
+          f'over {repeats} steps on {frames} cached frames')
+    # where the time goes: wall time inside each part, one instrumented pass over the same number of steps
+    parts = {}
+    inside_forward = ('history BEV (no grad)', 'encoder, current frame', 'decoder + head', 'matching + perception loss')
+    hooks = ((train, 'make_batch', 'batch (normalize frames)'), (trainer, 'forward', 'forward'),
+             (model, 'history_bev', inside_forward[0]), (model, 'encode', inside_forward[1]),
+             (model, 'decode', inside_forward[2]), (train, 'detection_losses', inside_forward[3]),
+             (torch.Tensor, 'backward', 'backward'), (torch.nn.utils, 'clip_grad_norm_', 'gradient clipping'),
+             (optimizer, 'step', 'AdamW'))
+    missing = object()
+    saved = [(obj, name, vars(obj).get(name, missing)) for obj, name, _ in hooks]
+    for obj, name, label in hooks:
+        parts[label] = 0.0
+
+        def wrapper(*a, _fn=getattr(obj, name), _label=label, **kw):
+            t = time.perf_counter()
+            try:
+                return _fn(*a, **kw)
+            finally:
+                parts[_label] += time.perf_counter() - t
+        setattr(obj, name, wrapper)
+    try:
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            step()
+        total = time.perf_counter() - t0
+    finally:
+        for obj, name, old in saved:
+            setattr(obj, name, old) if old is not missing else delattr(obj, name)
+    parts['forward: GT flow, GT-BEV / GT-QI losses, rest'] = parts['forward'] - sum(parts[k] for k in inside_forward)
+    parts['step, rest (Python, lr schedule)'] = total - sum(v for k, v in parts.items() if k not in inside_forward
+                                                             and not k.startswith('forward:'))
+    for label, sec in parts.items():
+        indent = '    ' if label in inside_forward or label.startswith('forward:') else '  '
+        print(f'{indent}{label:44s} {sec / repeats * 1e3:8.1f} ms {100 * sec / total:5.1f} %')
 
 
 def main(argv):
