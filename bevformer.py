@@ -965,8 +965,9 @@ class BEVFormer(nn.Module):
         self.cls_branches = nn.ModuleList(cls_branch(C, cfg.num_classes) for _ in range(cfg.num_decoder_layers))
         self.reg_branches = nn.ModuleList(reg_branch(C, 10) for _ in range(cfg.num_decoder_layers))
         init_bevformer_(self)
-        # convolutions run channels-last (NHWC): oneDNN's fast layout on the CPU (the tiny backbone's forward +
-        # backward 1.8x faster, bench.py train_step) and cuDNN's on tensor cores; same values up to rounding
+        # convolutions run channels-last (NHWC), oneDNN's preferred layout on the CPU and cuDNN's on tensor cores:
+        # the tiny backbone's forward + backward alone ran 1.8x faster, the whole training step 5-7 % (README,
+        # Benchmarks); same values up to rounding
         self.img_backbone.to(memory_format=torch.channels_last)
         self.img_neck.to(memory_format=torch.channels_last)
 
