@@ -27,6 +27,199 @@ def median_time(fn, repeats=5, warmup=1):
     return times[len(times) // 2]
 
 
+def alternating_medians(fns, repeats, warmup):
+    """{name: median seconds} of fns {name: fn}, calls alternating ABBA, after warmup rounds."""
+    import numpy as np
+    names, times = list(fns), {n: [] for n in fns}
+    for r in range(warmup + repeats):
+        for n in (names if r % 2 == 0 else names[::-1]):
+            t = time.perf_counter()
+            fns[n]()
+            if r >= warmup:
+                times[n].append(time.perf_counter() - t)
+    return {n: float(np.median(v)) for n, v in times.items()}
+
+
+#### Efficiency of baseline vs CLIP-BEVFormer (experiments.py's efficiency table) ####
+
+PROBE_STEPS = 3  # training steps of each memory probe
+
+
+def machine_info():
+    """'N CPU(s) (nproc), <CPU model>, torch X, Python Y' of this machine."""
+    import os
+    import platform
+    import torch
+    cpu = platform.processor() or 'unknown CPU'
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                if line.startswith('model name'):
+                    cpu = line.split(':', 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        nproc = len(os.sched_getaffinity(0))
+    except AttributeError:
+        nproc = os.cpu_count()
+    return f'{nproc} CPU(s) (nproc), {cpu}, torch {torch.__version__}, Python {platform.python_version()}'
+
+
+def build_trainer(cfg):
+    """train.py's model construction: the seeded BEVFormer, the CLIP-BEVFormer wrapper, AdamW."""
+    import torch
+    import train
+    torch.manual_seed(cfg.seed)
+    model = train.bevformer.BEVFormer(train.model_config(cfg))
+    trainer = train.CLIPBEVFormer(model, cfg)
+    return trainer, train.make_optimizer(trainer, cfg)
+
+
+def step0_batch(cfg):
+    """train.py's first training batch (step 0, rank 0, one process), rendered -> (batch, num_norm)."""
+    import torch
+    import train
+    mcfg = train.model_config(cfg)
+    ds = train.synthetic_split(cfg, 'train')
+    epoch, items = train.step_items(0, 0, 1, cfg, len(ds))
+    queues = [[ds.sample(j, normalize=False) for j in train.training_queue(i, epoch, cfg, mcfg.queue_length)]
+              for i in items]
+    batch = train.make_batch(queues, torch.device('cpu'))
+    num_gt = float(sum(len(b) for b in batch['gt_labels']))
+    return batch, torch.tensor(num_gt).clamp(min=1.0)
+
+
+def training_step(trainer, optimizer, cfg, batch, num_norm):
+    """One step of train.py's loop: history + forward + loss (Eq. 6) + backward + clipping + AdamW."""
+    import torch
+    import train
+    losses = trainer(batch, num_norm=num_norm)
+    loss = train.total_loss(losses, cfg)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(trainer.parameters(), cfg.grad_clip)
+    optimizer.step()
+
+
+def val_frames(cfg):
+    """Val frames 0 and 1 of scene 0 as inference inputs (img, lidar2img, can_bus in delta form)."""
+    import train
+    if cfg.frames_per_scene < 2:
+        raise train.UsageError('the efficiency measurement needs frames_per_scene >= 2 (a frame with history)')
+    ds = train.synthetic_split(cfg, 'val')
+    deltas, frames = train.CanBusDeltas(), []
+    for i in (0, 1):
+        s = ds[i]
+        cb, _ = deltas(s)
+        frames.append((s['img'][None], s['lidar2img'].float()[None], cb.float()[None]))  # (1, N, 3, H, W) ...
+    return frames
+
+
+def _rss_mb(key):
+    """VmRSS / VmHWM of this process from /proc/self/status, in MB."""
+    with open('/proc/self/status') as f:
+        for line in f:
+            if line.startswith(key + ':'):
+                return int(line.split()[1]) / 1024
+    raise OSError(f'{key} not in /proc/self/status')
+
+
+def memory_probe(variant, argv):
+    """Subprocess body (a fresh process per variant): build the model and the batch of the train.py command
+    line argv, then run PROBE_STEPS training steps -> RSS in MB.
+
+    Rendering the batch can peak above the training steps, so the peak is reset before the steps (Linux
+    /proc/self/clear_refs '5' resets VmHWM): step_peak = VmHWM after the steps, step_growth = step_peak −
+    VmRSS before them. (ru_maxrss also keeps the maximum of exited threads, so it is not reset reliably.)
+    Without that reset (peak_reset False) the step peak is ru_maxrss, the whole-process peak, and the
+    growth a lower bound.
+    """
+    import torch
+    import train
+    from utils import peak_rss_mb
+    _, cfg, _ = train.parse_args(argv)
+    torch.set_num_threads(cfg.threads or 1)
+    torch.set_flush_denormal(True)  # as train.py runs
+    trainer, optimizer = build_trainer(cfg)
+    trainer.train()
+    batch, num_norm = step0_batch(cfg)
+    setup_peak = peak_rss_mb()  # None on Windows (no resource module): this probe needs Linux or macOS
+    try:
+        with open('/proc/self/clear_refs', 'w') as f:
+            f.write('5')
+        before, reset = _rss_mb('VmRSS'), True
+    except OSError:
+        before, reset = setup_peak, False
+    for _ in range(PROBE_STEPS):
+        training_step(trainer, optimizer, cfg, batch, num_norm)
+    step_peak = _rss_mb('VmHWM') if reset else peak_rss_mb()
+    return {'variant': variant, 'setup_peak_mb': setup_peak, 'rss_before_steps_mb': before,
+            'step_peak_mb': step_peak, 'step_growth_mb': step_peak - before, 'peak_reset': reset}
+
+
+def measure_efficiency(argvs, threads, repeats, warmup=2, log=print):
+    """Baseline vs CLIP-BEVFormer -> dict: parameter counts, inference ms per sample and training ms per step
+    (medians, the two models alternating) and peak memory (one `memory_probe` subprocess per variant).
+
+    argvs: {'baseline': train.py argv, 'clip': train.py argv}, the two command lines (same preset, seed and
+    overrides) whose configs are measured; threads: torch threads here and in the probes."""
+    import json
+    import os
+    import subprocess
+    import torch
+    import train
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)  # as train.py runs: denormal AdamW moments would otherwise slow the steps
+    cfgs = {v: train.parse_args(a)[1] for v, a in argvs.items()}
+    built = {v: build_trainer(cfgs[v]) for v in cfgs}
+    res = {v: {'inference_params': sum(p.numel() for p in t.model.parameters()),
+               'training_only_params': sum(p.numel() for m in t.gt_modules().values() for p in m.parameters())}
+           for v, (t, _) in built.items()}
+    # inference: the same two val frames for both models; the history BEV is each model's own frame-0 BEV
+    (img0, l2i0, cb0), (img1, l2i1, cb1) = val_frames(cfgs['clip'])
+    exists = torch.tensor([True])
+    infer = {}
+    for v, (t, _) in built.items():
+        m = t.model.eval()
+        with torch.no_grad():
+            prev = m.encode(img0, l2i0, cb0)
+
+        def run(m=m, prev=prev):
+            with torch.no_grad():
+                out = m(img1, l2i1, cb1, prev, exists)
+                m.get_bboxes(out['cls_logits'], out['box_code'])
+        infer[v] = run
+    log(f'efficiency: inference, {repeats} repeats per model')
+    for v, sec in alternating_medians(infer, repeats, warmup).items():
+        res[v]['infer_ms'] = sec * 1e3
+    # training: train.py's step-0 batch, the same for both
+    batch, num_norm = step0_batch(cfgs['clip'])
+    steps = {}
+    for v, (t, opt) in built.items():
+        t.train()
+        steps[v] = (lambda t=t, opt=opt, cfg=cfgs[v]: training_step(t, opt, cfg, batch, num_norm))
+    log(f'efficiency: training steps, {repeats} repeats per model')
+    for v, sec in alternating_medians(steps, repeats, warmup).items():
+        res[v]['train_ms'] = sec * 1e3
+    # memory: one fresh process per variant
+    probe = 'import bench, json, sys; print(json.dumps(bench.memory_probe(sys.argv[1], sys.argv[2:])))'
+    for v, argv in argvs.items():
+        log(f'efficiency: peak memory of {v} (subprocess)')
+        proc = subprocess.run([sys.executable, '-c', probe, v, *argv, f'--threads={threads}'], capture_output=True,
+                              text=True, cwd=os.path.dirname(os.path.abspath(__file__)))
+        if proc.returncode != 0:
+            tail = (proc.stderr.strip().splitlines() or ['no output'])[-1]
+            raise RuntimeError(f'memory probe of {v} failed (exit {proc.returncode}): {tail}')
+        res[v]['memory'] = json.loads(proc.stdout.strip().splitlines()[-1])
+    res.update({'threads': threads, 'repeats': repeats, 'warmup': warmup,
+                'history_frames': train.model_config(cfgs['clip']).queue_length - 1,
+                'gt_boxes': int(sum(len(b) for b in batch['gt_labels'])), 'probe_steps': PROBE_STEPS,
+                'equal_inference_params': res['baseline']['inference_params'] == res['clip']['inference_params'],
+                'machine': machine_info(), 'when': time.strftime('%Y-%m-%d %H:%M')})
+    return res
+
+
 #### Metrics (nuscenes_metrics.py) ####
 
 # nuScenes v1.0-trainval: each class's share (%) of all annotated boxes and its mean size (w, l, h), in
@@ -344,13 +537,12 @@ def lm_gt_encoders():
     semantic-format GT sentences (minilm: the real packaged weights; clip: an RN101-sized text tower,
     width 512, 12 layers, random weights, OpenAI's BPE; gpt2: a GPT-2-small-sized random model fed the same
     BPE, so its cost is GPT-2's, its vocabulary CLIP's), the precompute over a 1-scene x 20-frame train split
-    (meta, no rendering), and the `tiny` train.py step (experiments.training_step on the rendered step-0 batch)
+    (meta, no rendering), and the `tiny` train.py step (training_step on the rendered step-0 batch)
     with the MLP vs the cached MiniLM encoder, alternated."""
     from dataclasses import replace
 
     import torch
     import transformers
-    import experiments
     import gt_bev
     import train
     from nuscenes_metrics import CLASS_NAMES
@@ -387,15 +579,15 @@ def lm_gt_encoders():
           f'in {sec:.1f} s ({len(ds) / sec:.2f} samples/s, meta included)')
     steps = {}
     for name, c in (('mlp', tiny), ('minilm', replace(tiny, gt_encoder='minilm', gt_format='semantic'))):
-        trainer, opt = experiments.build_trainer(c)
-        batch, num_norm = experiments.step0_batch(c)
+        trainer, opt = build_trainer(c)
+        batch, num_norm = step0_batch(c)
         if name == 'minilm':
             trainer.gt_bev.encoder.features(batch['gt_labels'][0], batch['gt_boxes'][0])  # the step's GT cached
         steps[name] = (trainer, opt, c, batch, num_norm)
     times = {k: [] for k in steps}
     for _ in range(4):  # alternate the two, median of each
         for k, (tr, op, c, bt, nn_) in steps.items():
-            times[k].append(median_time(lambda: experiments.training_step(tr, op, c, bt, nn_), repeats=1, warmup=0))
+            times[k].append(median_time(lambda: training_step(tr, op, c, bt, nn_), repeats=1, warmup=0))
     med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
     print(f'  tiny train step: mlp {med["mlp"] * 1e3:.0f} ms, minilm (cached) {med["minilm"] * 1e3:.0f} ms, '
           f'ratio {med["minilm"] / med["mlp"]:.3f}')

@@ -18,7 +18,8 @@ Protocol
      on rendered val frames) and training ms per step (history + forward + loss + backward + clipping +
      AdamW step on the rendered step-0 training batch of train.py), each the median over repeats that
      alternate the two models; peak memory = resource.getrusage maxrss of one subprocess per variant that
-     builds the same model and batch and runs 3 training steps (no tracemalloc).
+     builds the same model and batch and runs 3 training steps (no tracemalloc). The measurement is
+     bench.measure_efficiency, beside the benchmarks' other timing helpers.
   4. The report (EXPERIMENTS.md): the setup, Tables 1, 2, 3, 5 and the efficiency table, each with the command
      that reproduces it, and an Analysis section of computed facts (differences, paired per seed, against the
      seed spread). Text between `<!-- analysis:begin -->` and `<!-- analysis:end -->` is written by hand and
@@ -38,23 +39,25 @@ are refused, so tables never mix runs of different configs.
 
 Shape legend: B samples per step, T queue frames, N cameras, (H, W) padded image size (as in train.py).
 """
-import argparse
 import json
 import math
 import os
-import platform
 import shlex
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 
 import numpy as np
-import torch
 
 import nuscenes_metrics as nm
 import train
-from utils import Parser, peak_rss_mb, write_atomic
+# the efficiency measurement lives beside the other timings; build_trainer and step0_batch are also reached
+# through this module (tests/test_train.py)
+from bench import build_trainer, machine_info, measure_efficiency, step0_batch  # noqa: F401
+from utils import Parser, write_atomic
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 TRAIN_PY = os.path.join(ROOT, 'train.py')
@@ -121,6 +124,16 @@ def shown_path(path):
     """A path relative to this directory (train.py's cwd) when it lies inside it, so commands read short."""
     rel = os.path.relpath(path, ROOT)
     return path if rel.startswith('..') else rel
+
+
+def variant_args(preset, variant, seed, overrides):
+    """The train.py flags that fix one run's config (no --out, no threads)."""
+    return ['--preset', preset, *ALL_VARIANTS[variant][0], '--seed', str(seed), *overrides]
+
+
+def variant_config(preset, variant, seed, overrides):
+    """The resolved TrainConfig of one run, exactly as train.py resolves its command line."""
+    return train.parse_args(variant_args(preset, variant, seed, overrides))[1]
 
 
 def train_argv(preset, variant, seed, run_dir, threads, overrides, resume):
@@ -624,186 +637,12 @@ def comparison_figures(out_dir, report_dir, seed, log=print):
     return lines
 
 
-#### Efficiency (measured in one process, alternating the two models) ####
-
-
-def machine_info():
-    cpu = platform.processor() or 'unknown CPU'
-    try:
-        with open('/proc/cpuinfo') as f:
-            for line in f:
-                if line.startswith('model name'):
-                    cpu = line.split(':', 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        nproc = len(os.sched_getaffinity(0))
-    except AttributeError:
-        nproc = os.cpu_count()
-    return f'{nproc} CPU(s) (nproc), {cpu}, torch {torch.__version__}, Python {platform.python_version()}'
-
-
-def variant_config(preset, variant, seed, overrides):
-    """The resolved TrainConfig of one run, exactly as train.py resolves its command line."""
-    _, cfg, _ = train.parse_args(['--preset', preset, *ALL_VARIANTS[variant][0], '--seed', str(seed), *overrides])
-    return cfg
-
-
-def build_trainer(cfg):
-    """train.py's model construction: the seeded BEVFormer, the CLIP-BEVFormer wrapper, AdamW."""
-    torch.manual_seed(cfg.seed)
-    model = train.bevformer.BEVFormer(train.model_config(cfg))
-    trainer = train.CLIPBEVFormer(model, cfg)
-    return trainer, train.make_optimizer(trainer, cfg)
-
-
-def step0_batch(cfg):
-    """train.py's first training batch (step 0, rank 0, one process), rendered -> (batch, num_norm)."""
-    mcfg = train.model_config(cfg)
-    ds = train.synthetic_split(cfg, 'train')
-    epoch, items = train.step_items(0, 0, 1, cfg, len(ds))
-    queues = [[ds.sample(j, normalize=False) for j in train.training_queue(i, epoch, cfg, mcfg.queue_length)]
-              for i in items]
-    batch = train.make_batch(queues, torch.device('cpu'))
-    num_gt = float(sum(len(b) for b in batch['gt_labels']))
-    return batch, torch.tensor(num_gt).clamp(min=1.0)
-
-
-def training_step(trainer, optimizer, cfg, batch, num_norm):
-    """One step of train.py's loop: history + forward + loss (Eq. 6) + backward + clipping + AdamW."""
-    losses = trainer(batch, num_norm=num_norm)
-    loss = train.total_loss(losses, cfg)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(trainer.parameters(), cfg.grad_clip)
-    optimizer.step()
-
-
-def val_frames(cfg):
-    """Val frames 0 and 1 of scene 0 as inference inputs (img, lidar2img, can_bus in delta form)."""
-    if cfg.frames_per_scene < 2:
-        raise train.UsageError('the efficiency measurement needs frames_per_scene >= 2 (a frame with history)')
-    ds = train.synthetic_split(cfg, 'val')
-    deltas, frames = train.CanBusDeltas(), []
-    for i in (0, 1):
-        s = ds[i]
-        cb, _ = deltas(s)
-        frames.append((s['img'][None], s['lidar2img'].float()[None], cb.float()[None]))  # (1, N, 3, H, W) ...
-    return frames
-
-
-def alternating_medians(fns, repeats, warmup):
-    """{name: median seconds} of fns {name: fn}, calls alternating ABBA, after warmup rounds."""
-    names, times = list(fns), {n: [] for n in fns}
-    for r in range(warmup + repeats):
-        for n in (names if r % 2 == 0 else names[::-1]):
-            t = time.perf_counter()
-            fns[n]()
-            if r >= warmup:
-                times[n].append(time.perf_counter() - t)
-    return {n: float(np.median(v)) for n, v in times.items()}
-
-
-PROBE_STEPS = 3
-
-
-def _rss_mb(key):
-    """VmRSS / VmHWM of this process from /proc/self/status, in MB."""
-    with open('/proc/self/status') as f:
-        for line in f:
-            if line.startswith(key + ':'):
-                return int(line.split()[1]) / 1024
-    raise OSError(f'{key} not in /proc/self/status')
-
-
-def memory_probe(preset, variant, seed, overrides):
-    """Subprocess body: build the model and the batch, then run PROBE_STEPS training steps -> RSS in MB.
-
-    Rendering the batch can peak above the training steps, so the peak is reset before the steps (Linux
-    /proc/self/clear_refs '5' resets VmHWM): step_peak = VmHWM after the steps, step_growth = step_peak −
-    VmRSS before them. (ru_maxrss also keeps the maximum of exited threads, so it is not reset reliably.)
-    Without that reset (peak_reset False) the step peak is ru_maxrss, the whole-process peak, and the
-    growth a lower bound.
-    """
-    torch.set_flush_denormal(True)  # as train.py runs
-    cfg = variant_config(preset, variant, seed, overrides)
-    trainer, optimizer = build_trainer(cfg)
-    trainer.train()
-    batch, num_norm = step0_batch(cfg)
-    setup_peak = peak_rss_mb()  # None on Windows (no resource module): this probe needs Linux or macOS
-    try:
-        with open('/proc/self/clear_refs', 'w') as f:
-            f.write('5')
-        before, reset = _rss_mb('VmRSS'), True
-    except OSError:
-        before, reset = setup_peak, False
-    for _ in range(PROBE_STEPS):
-        training_step(trainer, optimizer, cfg, batch, num_norm)
-    step_peak = _rss_mb('VmHWM') if reset else peak_rss_mb()
-    return {'variant': variant, 'setup_peak_mb': setup_peak, 'rss_before_steps_mb': before,
-            'step_peak_mb': step_peak, 'step_growth_mb': step_peak - before, 'peak_reset': reset}
-
-
-def measure_efficiency(preset, seed, overrides, threads, repeats, warmup=2, log=print):
-    """The efficiency table's numbers (see the module docstring, step 3) -> dict."""
-    torch.set_num_threads(threads)
-    torch.set_flush_denormal(True)  # as train.py runs: denormal AdamW moments would otherwise slow the steps
-    cfgs = {v: variant_config(preset, v, seed, overrides) for v in ('baseline', 'clip')}
-    built = {v: build_trainer(cfgs[v]) for v in cfgs}
-    res = {v: {'inference_params': sum(p.numel() for p in t.model.parameters()),
-               'training_only_params': sum(p.numel() for m in t.gt_modules().values() for p in m.parameters())}
-           for v, (t, _) in built.items()}
-    # inference: the same two val frames for both models; the history BEV is each model's own frame-0 BEV
-    (img0, l2i0, cb0), (img1, l2i1, cb1) = val_frames(cfgs['clip'])
-    exists = torch.tensor([True])
-    infer = {}
-    for v, (t, _) in built.items():
-        m = t.model.eval()
-        with torch.no_grad():
-            prev = m.encode(img0, l2i0, cb0)
-
-        def run(m=m, prev=prev):
-            with torch.no_grad():
-                out = m(img1, l2i1, cb1, prev, exists)
-                m.get_bboxes(out['cls_logits'], out['box_code'])
-        infer[v] = run
-    log(f'efficiency: inference, {repeats} repeats per model')
-    for v, sec in alternating_medians(infer, repeats, warmup).items():
-        res[v]['infer_ms'] = sec * 1e3
-    # training: train.py's step-0 batch, the same for both
-    batch, num_norm = step0_batch(cfgs['clip'])
-    steps = {}
-    for v, (t, opt) in built.items():
-        t.train()
-        steps[v] = (lambda t=t, opt=opt, cfg=cfgs[v]: training_step(t, opt, cfg, batch, num_norm))
-    log(f'efficiency: training steps, {repeats} repeats per model')
-    for v, sec in alternating_medians(steps, repeats, warmup).items():
-        res[v]['train_ms'] = sec * 1e3
-    # memory: one subprocess per variant
-    for v in ('baseline', 'clip'):
-        log(f'efficiency: peak memory of {v} (subprocess)')
-        proc = subprocess.run([sys.executable, os.path.abspath(__file__), '--memory-probe', v, '--preset', preset,
-                               '--seeds', str(seed), f'--threads={threads}', *overrides],
-                              capture_output=True, text=True, cwd=ROOT)
-        if proc.returncode != 0:
-            tail = (proc.stderr.strip().splitlines() or ['no output'])[-1]
-            raise RuntimeError(f'memory probe of {v} failed (exit {proc.returncode}): {tail}')
-        probe = json.loads(proc.stdout.strip().splitlines()[-1])
-        res[v]['memory'] = probe
-    res.update({'preset': preset, 'seed': seed, 'threads': threads, 'repeats': repeats, 'warmup': warmup,
-                'history_frames': train.model_config(cfgs['clip']).queue_length - 1,
-                'gt_boxes': int(sum(len(b) for b in batch['gt_labels'])), 'probe_steps': PROBE_STEPS,
-                'equal_inference_params': res['baseline']['inference_params'] == res['clip']['inference_params'],
-                'machine': machine_info(), 'when': time.strftime('%Y-%m-%d %H:%M')})
-    return res
-
-
-#### Running the set: tasks, a small scheduler, progress lines ####
+#### Running the set: train.py subprocesses in a thread pool ####
 
 
 class Task:
-    """One subprocess of the set: a training run or the masked evaluation of one."""
+    """One train.py subprocess of the set: a training run or the masked evaluation of one (depends: its
+    training task when that is in the same set)."""
 
     def __init__(self, kind, variant, seed, run_dir, depends=None):
         self.kind, self.variant, self.seed, self.run_dir, self.depends = kind, variant, seed, run_dir, depends
@@ -826,7 +665,7 @@ def plan_tasks(out_dir, seeds, stages, variants):
 
 
 def task_state(task):
-    """-> (action, argv-kind): train: skip/resume/start; mask: skip/run/wait/blocked (dependency running)."""
+    """train: skip / resume / start; mask: skip / run / wait, or blocked while its training task is unfinished."""
     if task.kind == 'train':
         return train_action(task.run_dir)
     if task.depends is not None and task.depends.result is None:
@@ -836,11 +675,9 @@ def task_state(task):
 
 def outcome(task):
     """The metrics part of a progress line."""
-    if task.kind == 'train':
-        s = read_json(os.path.join(task.run_dir, 'summary.json'))
-        return '' if s is None else f'NDS {s["nd_score"]:.4f}  mAP {s["mean_ap"]:.4f}'
-    m = read_json(os.path.join(task.run_dir, f'metrics_val{MASK_TAG}.json'))
-    return '' if m is None else f'NDS {m["nd_score"]:.4f}  mAP {m["mean_ap"]:.4f}  (one camera masked)'
+    m = read_json(os.path.join(task.run_dir, 'summary.json' if task.kind == 'train' else f'metrics_val{MASK_TAG}.json'))
+    return '' if m is None else f'NDS {m["nd_score"]:.4f}  mAP {m["mean_ap"]:.4f}' + \
+        ('' if task.kind == 'train' else '  (one camera masked)')
 
 
 def last_line(path):
@@ -852,66 +689,65 @@ def last_line(path):
         return 'no output'
 
 
-def run_tasks(tasks, preset, threads, overrides, jobs, log=print, poll=0.5):
-    """Run the tasks, at most `jobs` at a time, one progress line each. -> number of failed tasks."""
-    n, k, failed = len(tasks), 0, 0
-    pending, running = list(tasks), {}
+def run_tasks(tasks, preset, threads, overrides, jobs, log=print):
+    """Run the tasks, `jobs` train.py subprocesses at a time, one progress line each -> number of failed tasks.
 
-    def line(task, status, wall, extra=''):
-        nonlocal k
-        k += 1
-        log(f'[{k:>{len(str(n))}}/{n}] {task.name:<20} {status:<22} {wall:>8}  {extra}'.rstrip())
+    A thread pool of `jobs` threads, each waiting in subprocess.run; a masked evaluation first waits for its
+    training (submitted before it, so already running or done). On Ctrl-C the running train.py processes get
+    the same SIGINT (one process group) and stop at their last checkpoint; queued tasks are dropped."""
+    n, counter, lock, futures, interrupted = len(tasks), [0], threading.Lock(), {}, threading.Event()
 
+    def line(task, status, wall='', extra=''):
+        with lock:
+            if interrupted.is_set():  # the runs Ctrl-C stopped: no FAILED lines after the interrupt
+                return
+            counter[0] += 1
+            log(f'[{counter[0]:>{len(str(n))}}/{n}] {task.name:<20} {status:<22} {wall:>8}  {extra}'.rstrip())
+
+    def run_one(task, state, argv):
+        if task.kind == 'mask':
+            if task.depends is not None:
+                futures[task.depends].result()
+            state, argv = task_state(task), mask_argv(task.run_dir, threads)
+        if state == 'skip':
+            task.result = 'skipped'
+            s = read_json(os.path.join(task.run_dir, 'summary.json' if task.kind == 'train'
+                                       else f'summary_eval{MASK_TAG}.json')) or {}
+            line(task, 'skipped (done before)', f'{s["wall_seconds"]:.0f} s' if s.get('wall_seconds') else '',
+                 outcome(task))
+        elif state == 'wait':
+            task.result = 'not run'
+            line(task, 'not run (no training)', '', 'train it first')
+        else:
+            os.makedirs(task.run_dir, exist_ok=True)
+            out_path, t0 = os.path.join(task.run_dir, f'{task.kind}_stdout.txt'), time.time()
+            with open(out_path, 'a') as f:
+                f.write(f'$ {shlex.join(argv)}\n')
+                f.flush()
+                rc = subprocess.run(argv, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT).returncode
+            wall = f'{time.time() - t0:.0f} s'
+            if rc == 0:
+                task.result = 'done'
+                line(task, 'done' + (' (resumed)' if state == 'resume' else ''), wall, outcome(task))
+            else:
+                task.result = 'failed'
+                line(task, f'FAILED (exit {rc})', wall, f'{last_line(out_path)}  [{out_path}]')
+
+    pool = ThreadPoolExecutor(max_workers=jobs)
     try:
-        while pending or running:
-            for task in list(pending):
-                if len(running) >= jobs:
-                    break
-                state = task_state(task)
-                if state == 'blocked':
-                    continue
-                pending.remove(task)
-                if state == 'skip':
-                    task.result = 'skipped'
-                    s = read_json(os.path.join(task.run_dir, 'summary.json' if task.kind == 'train'
-                                               else f'summary_eval{MASK_TAG}.json')) or {}
-                    wall = f'{s["wall_seconds"]:.0f} s' if s.get('wall_seconds') else ''
-                    line(task, 'skipped (done before)', wall, outcome(task))
-                    continue
-                if state == 'wait':
-                    task.result = 'not run'
-                    line(task, 'not run (no training)', '', 'train it first')
-                    continue
-                os.makedirs(task.run_dir, exist_ok=True)
-                argv = (train_argv(preset, task.variant, task.seed, task.run_dir, threads, overrides,
-                                   state == 'resume') if task.kind == 'train' else mask_argv(task.run_dir, threads))
-                out_path = os.path.join(task.run_dir, f'{task.kind}_stdout.txt')
-                with open(out_path, 'a') as f:
-                    f.write(f'$ {shlex.join(argv)}\n')
-                    f.flush()
-                    proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
-                running[task] = (proc, time.time(), state, out_path)
-            for task, (proc, t0, state, out_path) in list(running.items()):
-                rc = proc.poll()
-                if rc is None:
-                    continue
-                del running[task]
-                wall = f'{time.time() - t0:.0f} s'
-                if rc == 0:
-                    task.result = 'done'
-                    line(task, 'done' + (' (resumed)' if state == 'resume' else ''), wall, outcome(task))
-                else:
-                    task.result, failed = 'failed', failed + 1
-                    line(task, f'FAILED (exit {rc})', wall, f'{last_line(out_path)}  [{out_path}]')
-            if running:
-                time.sleep(poll)
+        for task in tasks:  # a training's state and command are fixed here, in launch order
+            state = task_state(task) if task.kind == 'train' else None
+            argv = train_argv(preset, task.variant, task.seed, task.run_dir, threads, overrides, state == 'resume') \
+                if state in ('start', 'resume') else None
+            futures[task] = pool.submit(run_one, task, state, argv)
+        for f in futures.values():
+            f.result()
     except KeyboardInterrupt:
-        for proc, *_ in running.values():
-            proc.terminate()
-        for proc, *_ in running.values():
-            proc.wait()
+        interrupted.set()
+        pool.shutdown(wait=False, cancel_futures=True)
         raise
-    return failed
+    pool.shutdown()
+    return sum(t.result == 'failed' for t in tasks)
 
 
 #### Command line ####
@@ -943,7 +779,6 @@ def build_parser():
                    help='torch threads per train.py run and for the efficiency measurement (default: 1 with '
                         '--jobs 2, else train.py\'s default)')
     p.add_argument('--repeats', type=int, default=20, help='timing repeats per model for the efficiency table')
-    p.add_argument('--memory-probe', choices=('baseline', 'clip'), help=argparse.SUPPRESS)  # internal
     return p
 
 
@@ -1082,10 +917,6 @@ def main(argv=None):
 
 def run(argv):
     args, overrides = parse_args(argv)
-    if args.memory_probe:
-        torch.set_num_threads(args.threads or 1)
-        print(json.dumps(memory_probe(args.preset, args.memory_probe, args.seeds[0], overrides)))
-        return 0
     default_out = os.path.join('runs', 'experiments' if args.preset == 'tiny' else f'experiments-{args.preset}')
     args.out_shown = args.out or default_out           # as typed, for the report's commands
     args.out = os.path.abspath(args.out_shown)         # train.py runs with cwd = this directory
@@ -1128,8 +959,9 @@ def run(argv):
         eff_threads = threads or len(os.sched_getaffinity(0))
         t0 = time.time()
         try:
-            eff = measure_efficiency(args.preset, args.seeds[0], overrides, eff_threads, args.repeats,
-                                     log=lambda m: print(m, flush=True))
+            argvs = {v: variant_args(args.preset, v, args.seeds[0], overrides) for v in ('baseline', 'clip')}
+            eff = {**measure_efficiency(argvs, eff_threads, args.repeats, log=lambda m: print(m, flush=True)),
+                   'preset': args.preset, 'seed': args.seeds[0]}
         except (RuntimeError, train.UsageError) as e:
             print(f'efficiency FAILED: {e}', flush=True)
             failed += 1

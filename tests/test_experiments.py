@@ -1,6 +1,6 @@
 """experiments.py without training: statistics against hand values, the Table 2 order and counts, the report
-(tables, analysis markers), resumability decisions on fake run directories, the scheduler on stand-in
-subprocesses, and the command line's bad-input handling."""
+(tables, analysis markers), resumability decisions on fake run directories, the thread-pool run of the set on
+stand-in subprocesses, and the command line's bad-input handling."""
 import json
 import math
 import os
@@ -237,7 +237,7 @@ def test_scheduler_runs_skips_resumes_and_reports_failures(tmp_path, monkeypatch
     monkeypatch.setattr(ex, 'mask_argv', fake_mask)
     lines = []
     tasks = ex.plan_tasks(root, [0], ['train', 'mask'], list(ex.VARIANTS))
-    failed = ex.run_tasks(tasks, 'smoke', 1, [], jobs=2, log=lines.append, poll=0.01)
+    failed = ex.run_tasks(tasks, 'smoke', 1, [], jobs=2, log=lines.append)
     assert failed == 1 and calls == [('clip', 0, True), ('gtbev', 0, False)]  # baseline-s0 skipped
     by_name = {t.name: t.result for t in tasks}
     assert by_name == {'train baseline-s0': 'skipped', 'train clip-s0': 'done', 'train gtbev-s0': 'failed',
@@ -249,7 +249,7 @@ def test_scheduler_runs_skips_resumes_and_reports_failures(tmp_path, monkeypatch
     calls.clear()
     lines.clear()
     ex.run_tasks(ex.plan_tasks(root, [0], ['train', 'mask'], list(ex.VARIANTS)), 'smoke', 1, [], jobs=1,
-                 log=lines.append, poll=0.01)
+                 log=lines.append)
     assert calls == [('gtbev', 0, False)] and sum('skipped' in x for x in lines) == 4
 
 
