@@ -90,18 +90,6 @@ def step0_batch(cfg):
     return batch, torch.tensor(num_gt).clamp(min=1.0)
 
 
-def training_step(trainer, optimizer, cfg, batch, num_norm):
-    """One step of train.py's loop: history + forward + loss (Eq. 6) + backward + clipping + AdamW."""
-    import torch
-    import train
-    losses = trainer(batch, num_norm=num_norm)
-    loss = train.total_loss(losses, cfg)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(trainer.parameters(), cfg.grad_clip)
-    optimizer.step()
-
-
 def val_frames(cfg):
     """Val frames 0 and 1 of scene 0 as inference inputs (img, lidar2img, can_bus in delta form)."""
     import train
@@ -143,7 +131,7 @@ def memory_probe(variant, argv):
     torch.set_flush_denormal(True)  # as train.py runs
     trainer, optimizer = build_trainer(cfg)
     trainer.train()
-    batch, num_norm = step0_batch(cfg)
+    batch, _ = step0_batch(cfg)
     setup_peak = peak_rss_mb()  # None on Windows (no resource module): this probe needs Linux or macOS
     try:
         with open('/proc/self/clear_refs', 'w') as f:
@@ -152,7 +140,7 @@ def memory_probe(variant, argv):
     except OSError:
         before, reset = setup_peak, False
     for _ in range(PROBE_STEPS):
-        training_step(trainer, optimizer, cfg, batch, num_norm)
+        train.train_step(trainer, optimizer, None, batch, cfg)
     step_peak = _rss_mb('VmHWM') if reset else peak_rss_mb()
     return {'variant': variant, 'setup_peak_mb': setup_peak, 'rss_before_steps_mb': before,
             'step_peak_mb': step_peak, 'step_growth_mb': step_peak - before, 'peak_reset': reset}
@@ -194,11 +182,11 @@ def measure_efficiency(argvs, threads, repeats, warmup=2, log=print):
     for v, sec in alternating_medians(infer, repeats, warmup).items():
         res[v]['infer_ms'] = sec * 1e3
     # training: train.py's step-0 batch, the same for both
-    batch, num_norm = step0_batch(cfgs['clip'])
+    batch, _ = step0_batch(cfgs['clip'])
     steps = {}
     for v, (t, opt) in built.items():
         t.train()
-        steps[v] = (lambda t=t, opt=opt, cfg=cfgs[v]: training_step(t, opt, cfg, batch, num_norm))
+        steps[v] = (lambda t=t, opt=opt, cfg=cfgs[v]: train.train_step(t, opt, None, batch, cfg))
     log(f'efficiency: training steps, {repeats} repeats per model')
     for v, sec in alternating_medians(steps, repeats, warmup).items():
         res[v]['train_ms'] = sec * 1e3
@@ -537,7 +525,7 @@ def lm_gt_encoders():
     semantic-format GT sentences (minilm: the real packaged weights; clip: an RN101-sized text tower,
     width 512, 12 layers, random weights, OpenAI's BPE; gpt2: a GPT-2-small-sized random model fed the same
     BPE, so its cost is GPT-2's, its vocabulary CLIP's), the precompute over a 1-scene x 20-frame train split
-    (meta, no rendering), and the `tiny` train.py step (training_step on the rendered step-0 batch)
+    (meta, no rendering), and the `tiny` train.py step (train.train_step on the rendered step-0 batch)
     with the MLP vs the cached MiniLM encoder, alternated."""
     from dataclasses import replace
 
@@ -580,14 +568,14 @@ def lm_gt_encoders():
     steps = {}
     for name, c in (('mlp', tiny), ('minilm', replace(tiny, gt_encoder='minilm', gt_format='semantic'))):
         trainer, opt = build_trainer(c)
-        batch, num_norm = step0_batch(c)
+        batch, _ = step0_batch(c)
         if name == 'minilm':
             trainer.gt_bev.encoder.features(batch['gt_labels'][0], batch['gt_boxes'][0])  # the step's GT cached
-        steps[name] = (trainer, opt, c, batch, num_norm)
+        steps[name] = (trainer, opt, c, batch)
     times = {k: [] for k in steps}
     for _ in range(4):  # alternate the two, median of each
-        for k, (tr, op, c, bt, nn_) in steps.items():
-            times[k].append(median_time(lambda: training_step(tr, op, c, bt, nn_), repeats=1, warmup=0))
+        for k, (tr, op, c, bt) in steps.items():
+            times[k].append(median_time(lambda: train.train_step(tr, op, None, bt, c), repeats=1, warmup=0))
     med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
     print(f'  tiny train step: mlp {med["mlp"] * 1e3:.0f} ms, minilm (cached) {med["minilm"] * 1e3:.0f} ms, '
           f'ratio {med["minilm"] / med["mlp"]:.3f}')
@@ -601,18 +589,14 @@ def train_step(preset='tiny', frames=12, repeats=15):
     """train.py's real optimization step (train.train_step: history BEV, forward, matching, GT flow, losses,
     backward, clipping, AdamW) on frames rendered beforehand, as in the second epoch of `python train.py
     --tiny`, at train.py's thread count. Prints the median ms and the share of each part of one step."""
-    import collections
     import os
     import torch
-    import bevformer
     import train
     args, cfg, _ = train.parse_args([f'--{preset}'])
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
     torch.set_flush_denormal(True)
-    torch.manual_seed(0)
-    model = bevformer.BEVFormer(train.model_config(cfg))
-    trainer = train.CLIPBEVFormer(model, cfg)
-    optimizer = train.make_optimizer(trainer, cfg)
+    trainer, optimizer = build_trainer(cfg)
+    model = trainer.model
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: train.lr_factor(s, cfg))
     ds = train.synthetic_split(cfg, 'train')
     cache = train.FrameCache(ds, cfg.cache_mb)

@@ -375,7 +375,7 @@ def total_loss(losses, cfg):
 
 
 def train_step(ddp, optimizer, scheduler, batch, cfg, world=1):
-    """One optimization step on a batch (train.py's loop and bench.py train_step): the loss terms and their
+    """One optimization step on a batch (train.py's loop and bench.py's timings): the loss terms and their
     Eq. (6) sum, backward, gradient clipping, AdamW, the lr schedule -> (losses dict, total loss).
 
     ddp: the CLIPBEVFormer trainer, or its DistributedDataParallel wrapper. The loss is normalized by the
@@ -397,7 +397,8 @@ def train_step(ddp, optimizer, scheduler, batch, cfg, world=1):
     if not math.isfinite(gnorm.item()):
         raise NonFinite('non-finite gradient norm')
     optimizer.step()
-    scheduler.step()
+    if scheduler is not None:  # None: a fixed lr (bench.py's timings)
+        scheduler.step()
     return losses, loss
 
 
@@ -532,18 +533,18 @@ def mask_tag(mask_camera):
 
 
 @torch.no_grad()
-def evaluate_split(model, ds, device, mask_camera='none', seed=0, log=print):
-    """Run the val split in order, carrying the previous BEV through each scene (BF forward_test,
-    video_test_mode) -> (results dict in the official format, GT dict, metrics dict).
+def infer_video(model, ds, indices, device, mask_camera='none', seed=0):
+    """Test-time inference over samples `indices` of ds in the given order, the previous BEV carried through
+    each scene (BF forward_test, video_test_mode): yields (i, sample, det dict of tensors, bev (1, Q, C)).
 
-    mask_camera: 'none', 'random' (one camera per sample, drawn from (seed, index)) or a camera index 0-5:
-    that camera's image is blanked (zero after normalization, the mean colour), the paper's Table 3 protocol.
+    Start each scene at its first frame for the history to be the one evaluation sees (VideoInference resets
+    at a scene change). mask_camera: 'none', 'random' (one camera per sample, drawn from (seed, index)) or a
+    camera index 0-5: that camera's image is blanked (zero after normalization, the mean colour), the paper's
+    Table 3 protocol.
     """
-    model.eval()
     infer = bevformer.VideoInference(model)
     deltas = CanBusDeltas(wrap=not model.cfg.official_quirks)
-    results, t0 = {}, time.time()
-    for i in range(len(ds)):
+    for i in indices:
         s = ds[i]
         cb, _ = deltas(s)
         img = torch.as_tensor(s['img'])[None].to(device)                                        # (1, N, 3, H, W)
@@ -551,7 +552,16 @@ def evaluate_split(model, ds, device, mask_camera='none', seed=0, log=print):
             k = int(np.random.default_rng([seed, i]).integers(6)) if mask_camera == 'random' else int(mask_camera)
             img[:, k] = 0
         l2i = torch.as_tensor(s['lidar2img'], dtype=torch.float32)[None].to(device)
-        det = infer(img, l2i, cb.float()[None].to(device), [s['scene_token']])[0][0]
+        dets, bev = infer(img, l2i, cb.float()[None].to(device), [s['scene_token']])
+        yield i, s, dets[0], bev
+
+
+def evaluate_split(model, ds, device, mask_camera='none', seed=0, log=print):
+    """Run the val split in order through infer_video -> (results dict in the official format, GT dict,
+    metrics dict). mask_camera and seed as in infer_video."""
+    model.eval()
+    results, t0 = {}, time.time()
+    for i, s, det, _ in infer_video(model, ds, range(len(ds)), device, mask_camera, seed):
         results[s['sample_token']] = nuscenes_metrics.result_boxes(
             s['sample_token'], det['boxes'].double().cpu().numpy(), det['scores'].cpu().numpy(),
             det['labels'].cpu().numpy(), np.asarray(s['lidar2ego']), np.asarray(s['ego2global']))

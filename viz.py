@@ -629,8 +629,7 @@ def load_run(path, device='cpu'):
 @torch.no_grad()
 def infer_samples(model, ds, indices, device='cpu'):
     """Predictions and BEV of samples `indices` of ds, each as train.evaluate_split computes it: the frames of
-    its scene in order from the scene's first (sample i - frame_idx), the previous BEV carried
-    (bevformer.VideoInference, train.CanBusDeltas).
+    its scene in order from the scene's first (sample i - frame_idx) through train.infer_video.
 
     -> {i: (sample dict, det dict of numpy arrays (boxes (n, 9), scores, labels), bev map (C, H, W) cpu)}.
     """
@@ -639,16 +638,11 @@ def infer_samples(model, ds, indices, device='cpu'):
     for i in sorted(want):
         start = i - int(ds.meta(i)['frame_idx'])
         last[start] = max(last.get(start, i), i)
-    infer, deltas, out = bevformer.VideoInference(model), train.CanBusDeltas(wrap=not model.cfg.official_quirks), {}
+    out = {}
     for start in sorted(last):
-        for i in range(start, last[start] + 1):
-            s = ds[i]
-            cb, _ = deltas(s)
-            img = torch.as_tensor(s['img'])[None].to(device)
-            l2i = torch.as_tensor(s['lidar2img'], dtype=torch.float32)[None].to(device)
-            dets, bev = infer(img, l2i, cb.float()[None].to(device), [s['scene_token']])
+        for i, s, det, bev in train.infer_video(model, ds, range(start, last[start] + 1), device):
             if i in want:
-                out[i] = (s, {k: v.cpu().numpy() for k, v in dets[0].items()}, model.bev_map(bev)[0].cpu())
+                out[i] = (s, {k: v.cpu().numpy() for k, v in det.items()}, model.bev_map(bev)[0].cpu())
     return out
 
 
