@@ -215,24 +215,29 @@ IMG_STD = (58.395, 57.12, 57.375)
 PAD_U8 = np.array([round(m) for m in IMG_MEAN], np.uint8)  # uint8 padding colour: ≈ 0 after normalizing
 
 
-def normalize_images(img, valid_shape=None):
+def normalize_images(img, valid_shape=None, out=None):
     """uint8 RGB images (..., 3, H, W) -> float32 (x - mean)/std (BEVFormer-tiny, to_rgb already done).
 
     valid_shape (h, w): set the padding (rows >= h, columns >= w) to exactly 0, as BEVFormer pads after
     normalizing. Without it the uint8 padding colour PAD_U8 maps to within 0.01 of 0.
+    out: a float32 tensor of the same shape to write into (train.make_batch fills its batch in place).
     """
     x = torch.as_tensor(img)
     if x.dtype != torch.uint8:
         raise TypeError(f'img must be uint8, got {x.dtype}')
     if x.dim() < 3 or x.shape[-3] != 3:
         raise ValueError(f'img must have shape (..., 3, H, W), got {tuple(x.shape)}')
+    if out is None:
+        out = torch.empty(x.shape, dtype=torch.float32)
+    elif out.shape != x.shape or out.dtype != torch.float32:
+        raise ValueError(f'out must be float32 of shape {tuple(x.shape)}, got {out.dtype} {tuple(out.shape)}')
+    h, w = valid_shape if valid_shape is not None else x.shape[-2:]
+    out[..., h:, :] = 0
+    out[..., :h, w:] = 0
     mean = torch.tensor(IMG_MEAN, dtype=torch.float32).view(3, 1, 1)
     std = torch.tensor(IMG_STD, dtype=torch.float32).view(3, 1, 1)
-    out = (x.float() - mean) / std
-    if valid_shape is not None:
-        h, w = valid_shape
-        out[..., h:, :] = 0
-        out[..., :, w:] = 0
+    valid = out[..., :h, :w]
+    valid.copy_(x[..., :h, :w]).sub_(mean).div_(std)  # one pass per op, in place: the same values as (x - m) / s
     return out
 
 

@@ -266,11 +266,13 @@ def training_gt(sample, device):
 
 def make_batch(queues, device):
     """queues: B lists of T frames (time order) -> the batch dict of one training step."""
-    imgs, l2i, cbs, exists, gt_boxes, gt_labels = [], [], [], [], [], []
-    for frames in queues:
+    l2i, cbs, exists, gt_boxes, gt_labels = [], [], [], [], []
+    img = torch.empty((len(queues), len(queues[0])) + tuple(queues[0][0]['img'].shape), dtype=torch.float32)
+    for b, frames in enumerate(queues):
         deltas = CanBusDeltas()
         cb_ex = [deltas(f) for f in frames]
-        imgs.append(torch.stack([scenes.normalize_images(f['img'], f['valid_shape']) for f in frames]))
+        for t, f in enumerate(frames):
+            scenes.normalize_images(f['img'], f['valid_shape'], out=img[b, t])
         l2i.append(torch.stack([torch.as_tensor(f['lidar2img']) for f in frames]).float())
         cbs.append(torch.stack([c for c, _ in cb_ex]).float())
         exists.append(torch.tensor([e for _, e in cb_ex]))
@@ -278,7 +280,7 @@ def make_batch(queues, device):
         gt_boxes.append(b)
         gt_labels.append(lab)
     scene_text = [frames[-1].get('scene_description', '') for frames in queues]  # the LM 'scene' GT format
-    return {'img': torch.stack(imgs).to(device),              # (B, T, N, 3, H, W)
+    return {'img': img.to(device),                            # (B, T, N, 3, H, W)
             'lidar2img': torch.stack(l2i).to(device),         # (B, T, N, 4, 4)
             'can_bus': torch.stack(cbs).to(device),           # (B, T, 18)
             'exists': torch.stack(exists).to(device),         # (B, T)

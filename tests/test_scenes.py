@@ -459,6 +459,14 @@ def test_normalize_images():
     assert pad.abs().max() < 0.01
     with pytest.raises(TypeError, match='uint8'):
         scenes.normalize_images(torch.zeros(3, 2, 2))
+    # out=: written in place, the very values of the allocating form, stale contents overwritten everywhere
+    r = torch.randint(0, 256, (2, 3, 6, 7), dtype=torch.uint8)
+    out = torch.full((2, 3, 6, 7), float('nan'))
+    assert scenes.normalize_images(r, (5, 6), out=out) is out
+    ref = (r.float() - torch.tensor(scenes.IMG_MEAN).view(3, 1, 1)) / torch.tensor(scenes.IMG_STD).view(3, 1, 1)
+    assert torch.equal(out[..., :5, :6], ref[..., :5, :6]) and (out[..., 5:, :] == 0).all() and (out[..., 6:] == 0).all()
+    with pytest.raises(ValueError, match='out must be float32'):
+        scenes.normalize_images(r, out=torch.zeros(2, 3, 6, 6))
 
 
 def test_bad_arguments():
