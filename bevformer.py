@@ -84,6 +84,7 @@ class BEVFormerConfig:
     use_can_bus: bool = True
     use_shift: bool = True
     rotate_prev_bev: bool = True
+    prev_bev_interp: str = 'nearest'     # resampling of the rotated previous BEV: 'nearest' (BF) | 'bilinear' (DESIGN.md Z)
     # True: the temporal behaviours the official checkpoints were trained with, for evaluating them
     # (load_official), undoing DESIGN.md A, B, E: the previous BEV rotates about BF's rotate_center pixel
     # (100, 100), both TSA queue halves sample at ref + shift, Δyaw unwrapped (train.evaluate_split)
@@ -95,6 +96,12 @@ class BEVFormerConfig:
     # loss side (train.py / matcher.py); not a parameter of the model (the official head keeps it as a frozen
     # nn.Parameter, 10 more values in its state dict)
     code_weights: tuple = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+    # velocity (DESIGN.md Z; BF: scale 1, L1, no BEV read): the code holds (vx, vy) / velocity_scale; its loss is
+    # Huber of that δ in code units (0: L1, as BF); bev_velocity K > 0 adds Linear(mean of K×K bilinear BEV
+    # reads inside each query's predicted box) to the head's velocity, one Linear per decoder layer
+    velocity_scale: float = 1.0
+    velocity_huber: float = 0.0
+    bev_velocity: int = 0
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -131,6 +138,10 @@ class BEVFormerConfig:
                      'queue_length'):
             need(getattr(self, name) >= 1, name, 'must be >= 1')
         need(0.0 <= self.dropout < 1.0, 'dropout', 'must be in [0, 1)')
+        need(self.prev_bev_interp in ('nearest', 'bilinear'), 'prev_bev_interp', "must be 'nearest' or 'bilinear'")
+        need(self.velocity_scale > 0, 'velocity_scale', 'must be > 0')
+        need(self.velocity_huber >= 0, 'velocity_huber', 'must be >= 0 (0 = L1)')
+        need(self.bev_velocity >= 0, 'bev_velocity', 'must be >= 0 (0 = off)')
 
 
 PRESETS = {
@@ -139,9 +150,13 @@ PRESETS = {
     # 1600×900 × 0.3 = 480×270, padded to 288) through a stride-16 CNN (18×30 features). Sized and tuned for the
     # 10-minute CPU run (TUNING.md): 100 queries (≤ 40 objects per frame), no dropout (2400
     # steps do not overfit), one history frame (queue_length 2: one BEV pass less per step).
+    # Velocity (DESIGN.md Z): the code holds v / 5 m/s at loss weight 1 under Huber (δ = 1, i.e. 5 m/s), the head
+    # reads its velocity also from the BEV inside each predicted box (4 × 4 reads), and the previous BEV is
+    # rotated bilinearly, so that the one history frame's motion cues reach the output.
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
                             num_query=100, dropout=0.0, queue_length=2, img_size=(288, 480), backbone='tiny_cnn',
-                            frozen_stages=0, frozen_bn=False),
+                            frozen_stages=0, frozen_bn=False, code_weights=(1.0,) * 10, velocity_scale=5.0,
+                            velocity_huber=1.0, bev_velocity=4, prev_bev_interp='bilinear'),
     # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).
     'bevformer-tiny': BEVFormerConfig(),
     # BF bevformer_base.py without DCN (the official R101 has DCNv2 in stages 3-4 and caffe style; here plain
@@ -196,16 +211,45 @@ def _check_tensor(name, t, ndim, shape=None, kind=None):
 #### Box coder ####
 
 
-def encode_boxes(boxes):
-    """(..., 9) boxes -> (..., 10) code (BEVFormer normalize_bbox; centres stay in metres)."""
+def encode_boxes(boxes, velocity_scale=1.0):
+    """(..., 9) boxes -> (..., 10) code (BEVFormer normalize_bbox; centres stay in metres, velocity / scale)."""
     cx, cy, cz, w, l, h, yaw, vx, vy = boxes.unbind(-1)
+    if velocity_scale != 1.0:
+        vx, vy = vx / velocity_scale, vy / velocity_scale
     return torch.stack([cx, cy, w.log(), l.log(), cz, h.log(), yaw.sin(), yaw.cos(), vx, vy], -1)
 
 
-def decode_boxes(code):
-    """(..., 10) code -> (..., 9) boxes (BEVFormer denormalize_bbox: yaw = atan2(sin, cos))."""
+def decode_boxes(code, velocity_scale=1.0):
+    """(..., 10) code -> (..., 9) boxes (BEVFormer denormalize_bbox: yaw = atan2(sin, cos); velocity × scale)."""
     cx, cy, lw, ll, cz, lh, s, c, vx, vy = code.unbind(-1)
+    if velocity_scale != 1.0:
+        vx, vy = vx * velocity_scale, vy * velocity_scale
     return torch.stack([cx, cy, cz, lw.exp(), ll.exp(), lh.exp(), torch.atan2(s, c), vx, vy], -1)
+
+
+def footprint_points(boxes, grid=4):
+    """(..., ≥7) boxes -> (..., grid², 2) lidar (x, y) points spread uniformly inside each rotated footprint.
+
+    p = c + u·l·e_l + v·w·e_w, u, v ∈ {(k + ½)/grid − ½}, e_l = (cos yaw, sin yaw), e_w = (−sin yaw, cos yaw).
+    """
+    u = (torch.arange(grid, dtype=boxes.dtype, device=boxes.device) + 0.5) / grid - 0.5          # (grid,)
+    uu, vv = torch.meshgrid(u, u, indexing='ij')
+    uu, vv = uu.reshape(-1), vv.reshape(-1)                                                       # (S,)
+    cx, cy, w, l, yaw = (boxes[..., k:k + 1] for k in (0, 1, 3, 4, 6))
+    cos, sin = yaw.cos(), yaw.sin()
+    a, b = uu * l, vv * w                                                                        # (..., S)
+    return torch.stack([cx + a * cos - b * sin, cy + a * sin + b * cos], -1)                     # (..., S, 2)
+
+
+def pool_footprints(bev_map, boxes, pc_range, grid=4):
+    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, n, C): the mean of grid × grid bilinear reads inside each
+    rotated box footprint (grid_sample, align_corners=False, zero padding; off the map reads 0).
+    Row <-> lidar y, column <-> lidar x: the grid is (2·x_n − 1, 2·y_n − 1) of the normalized position."""
+    x0, y0, _, x1, y1, _ = pc_range
+    pts = footprint_points(boxes.to(bev_map.dtype), grid)                                         # (B, n, S, 2)
+    loc = torch.stack([(pts[..., 0] - x0) / (x1 - x0), (pts[..., 1] - y0) / (y1 - y0)], -1) * 2 - 1
+    read = F.grid_sample(bev_map, loc, mode='bilinear', padding_mode='zeros', align_corners=False)  # (B, C, n, S)
+    return read.mean(-1).transpose(1, 2)                                                         # (B, n, C)
 
 
 #### Multi-scale deformable attention (DESIGN.md O20) ####
@@ -335,14 +379,15 @@ def bev_shift(can_bus, bev_h, bev_w, pc_range):
     return torch.stack([shift_x, shift_y], -1)
 
 
-def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range, center=None):
+def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range, center=None, mode='nearest'):
     """Rotate each sample's previous BEV (B, Q, C) by Δyaw (B,) degrees -> (B, Q, C) (BF rotate_prev_bev).
 
     Official sign (DESIGN.md O8): rotated(x, y) = prev(x·cos Δ - y·sin Δ, x·sin Δ + y·cos Δ) about the centre,
     the right alignment for the row <-> y layout (ego turns left: static content turns clockwise).
     DESIGN.md A: about the true grid centre (lidar (0, 0) for a symmetric range), not BF's rotate_center
-    [100, 100]. Nearest interpolation, zero fill, as torchvision's rotate. The rotation is metric (cells of
-    unequal size along x and y are handled), which equals torchvision's pixel rotation for square cells.
+    [100, 100]. Nearest interpolation, zero fill, as torchvision's rotate (mode='bilinear': DESIGN.md Z). The
+    rotation is metric (cells of unequal size along x and y are handled), which equals torchvision's pixel
+    rotation for square cells.
     center (official_quirks): BF's rotate_center (x = column, y = row) in pixels from the grid's top-left
     corner, e.g. OFFICIAL_ROTATE_CENTER; then a pixel rotation about it: rotated(q) = prev(c + R·(q - c)).
     """
@@ -360,7 +405,7 @@ def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range, center=None):
                             1).to(bev.dtype)                                                  # (B, 2, 3)
     m = bev.view(B, bev_h, bev_w, C).permute(0, 3, 1, 2)                                      # (B, C, H, W)
     grid = F.affine_grid(theta, (B, C, bev_h, bev_w), align_corners=False)                    # (B, H, W, 2)
-    out = F.grid_sample(m, grid, mode='nearest', padding_mode='zeros', align_corners=False)
+    out = F.grid_sample(m, grid, mode=mode, padding_mode='zeros', align_corners=False)
     return out.permute(0, 2, 3, 1).reshape(B, Q, C)
 
 
@@ -677,20 +722,26 @@ class Decoder(nn.Module):
     (code 0:2) and z (code 4) in logit space; the next reference is sigmoid(.) detached (O15). The head's
     centre is that same refined reference before the detach, in metres: computed once here (BF evaluates
     the reg branch twice, in the decoder and in the head, with the same values and gradients).
+    vel_branches (cfg.bev_velocity = K > 0, DESIGN.md Z): the layer's velocity code gets + vel_branches[lid](the
+    BEV pooled by K × K reads inside the layer's predicted box, its geometry detached), a direct path from the
+    BEV's motion cues to the velocity output.
     """
 
     def __init__(self, cfg):
         super().__init__()
         self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
+        self.velocity_grid = cfg.bev_velocity
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
 
-    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None):
+    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, vel_branches=None):
         """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None ->
         dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10))."""
         pc = self.pc_range
         lo = ref.new_tensor([pc[0], pc[1], pc[2]])
         size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
         bev_shapes = [(self.bev_h, self.bev_w)]
+        if vel_branches is not None:
+            bev_map = bev.transpose(1, 2).unflatten(2, (self.bev_h, self.bev_w))                 # (B, C, H, W) view
         cls_all, code_all = [], []
         for lid, layer in enumerate(self.layers):
             query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask)   # (B, Nt, C)
@@ -698,7 +749,12 @@ class Decoder(nn.Module):
             new = torch.cat([t[..., 0:2], t[..., 4:5]], -1) + inverse_sigmoid(ref)               # (B, Nt, 3) logits
             new = new.sigmoid()
             xyz = new * size + lo                                                                # metres
-            code_all.append(torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1))
+            code = torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1)        # (B, Nt, 10)
+            if vel_branches is not None:
+                box = decode_boxes(code.detach())                                                # (B, Nt, 9)
+                v = vel_branches[lid](pool_footprints(bev_map, box, pc, self.velocity_grid))     # (B, Nt, 2)
+                code = torch.cat([code[..., :8], code[..., 8:] + v], -1)
+            code_all.append(code)
             cls_all.append(cls_branches[lid](query))
             ref = new.detach()
         return dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all))
@@ -721,7 +777,7 @@ def reg_branch(C, code_size):
 #### NMS-free decoding (DESIGN.md O19) ####
 
 
-def nms_free_decode(cls_logits, box_code, max_num, post_center_range, score_threshold=None):
+def nms_free_decode(cls_logits, box_code, max_num, post_center_range, score_threshold=None, velocity_scale=1.0):
     """BF NMSFreeCoder.decode_single: (Nq, K) logits, (Nq, 10) code -> dict(boxes (n, 9), scores, labels).
 
     Top-max_num over sigmoid scores of every (query, class) pair (a query may appear with several labels);
@@ -731,7 +787,7 @@ def nms_free_decode(cls_logits, box_code, max_num, post_center_range, score_thre
     K = cls_logits.shape[-1]
     scores, idx = cls_logits.sigmoid().flatten().topk(min(max_num, cls_logits.numel()))
     labels = idx % K
-    boxes = decode_boxes(box_code[torch.div(idx, K, rounding_mode='floor')])
+    boxes = decode_boxes(box_code[torch.div(idx, K, rounding_mode='floor')], velocity_scale)
     pcr = boxes.new_tensor(post_center_range)
     mask = (boxes[:, :3] >= pcr[:3]).all(1) & (boxes[:, :3] <= pcr[3:]).all(1)
     if score_threshold is not None:
@@ -901,7 +957,8 @@ def init_bevformer_(model):
     1. Xavier-uniform on every transformer parameter with dim > 1 (encoder, decoder, reference_points,
        can_bus_mlp, level/cams embeds); 2. each deformable module's own init (and SCA output_proj Xavier);
     3. normal_ on level_embeds and cams_embeds; 4. reference_points Xavier with bias 0;
-    head: branches keep torch's Linear default, the last cls bias = -log(0.99/0.01) ≈ -4.595 (prior 0.01).
+    head: branches keep torch's Linear default, the last cls bias = -log(0.99/0.01) ≈ -4.595 (prior 0.01);
+    the BEV velocity read (cfg.bev_velocity, DESIGN.md Z) starts at zero.
     bev_embedding / query_embedding stay N(0, 1); the positional tables U(0, 1) (set in their module)."""
     transformer = [model.encoder, model.decoder, model.reference_points, model.can_bus_mlp]
     with torch.no_grad():
@@ -923,6 +980,9 @@ def init_bevformer_(model):
         nn.init.zeros_(model.reference_points.bias)
         for branch in model.cls_branches:
             nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
+        for lin in model.vel_branches or ():  # DESIGN.md Z: the BEV velocity read starts at 0
+            nn.init.zeros_(lin.weight)
+            nn.init.zeros_(lin.bias)
 
 
 #### Detector (DESIGN.md O3, O6, O23) ####
@@ -964,6 +1024,9 @@ class BEVFormer(nn.Module):
         # one cls / reg branch per decoder layer (with_box_refine=True), BEVFormerHead._init_layers (DESIGN.md O16)
         self.cls_branches = nn.ModuleList(cls_branch(C, cfg.num_classes) for _ in range(cfg.num_decoder_layers))
         self.reg_branches = nn.ModuleList(reg_branch(C, 10) for _ in range(cfg.num_decoder_layers))
+        # DESIGN.md Z: the BEV velocity read, zero-initialized (at init the outputs are the head's own)
+        self.vel_branches = nn.ModuleList(nn.Linear(C, 2) for _ in range(cfg.num_decoder_layers)) \
+            if cfg.bev_velocity else None
         init_bevformer_(self)
         # convolutions run channels-last (NHWC), oneDNN's preferred layout on the CPU and cuDNN's on tensor cores:
         # the tiny backbone's forward + backward alone ran 1.8x faster, the whole training step 5-7 % (README,
@@ -1027,7 +1090,7 @@ class BEVFormer(nn.Module):
             prev_bev = prev_bev.to(dtype)
             if cfg.rotate_prev_bev:
                 prev_bev = rotate_bev(prev_bev, can_bus[:, 17], H, W, cfg.pc_range,
-                                      OFFICIAL_ROTATE_CENTER if cfg.official_quirks else None)
+                                      OFFICIAL_ROTATE_CENTER if cfg.official_quirks else None, cfg.prev_bev_interp)
             prev = torch.stack([prev_bev, bev_query], 1)  # (B, 2, Q, C): the current half is the encoder input (O12)
 
         # image features: + camera and level embeddings, levels concatenated (DESIGN.md O6)
@@ -1097,7 +1160,7 @@ class BEVFormer(nn.Module):
             return dict(cls_logits=bev.new_zeros(cfg.num_decoder_layers, B, 0, cfg.num_classes),
                         box_code=bev.new_zeros(cfg.num_decoder_layers, B, 0, 10))
         return self.decoder(query.to(dtype), query_pos.to(dtype), reference_points.to(dtype), bev, self.reg_branches,
-                            self.cls_branches, mask)
+                            self.cls_branches, mask, self.vel_branches)
 
     def forward(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None):
         """One frame: encode + decode -> dict(bev (B, Q, C), cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10))."""
@@ -1159,8 +1222,8 @@ class BEVFormer(nn.Module):
             raise ValueError(f'cls_logits must hold at least the {cfg.num_query} learned queries, '
                              f'got {cls_logits.shape[1]}')
         Nq = cfg.num_query
-        return [nms_free_decode(c[:Nq], b[:Nq], cfg.max_num, cfg.post_center_range, cfg.score_threshold)
-                for c, b in zip(cls_logits, box_code)]
+        return [nms_free_decode(c[:Nq], b[:Nq], cfg.max_num, cfg.post_center_range, cfg.score_threshold,
+                                cfg.velocity_scale) for c, b in zip(cls_logits, box_code)]
 
 
 class VideoInference:

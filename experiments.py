@@ -8,6 +8,7 @@ Protocol
        baseline  `--baseline`   plain BEVFormer (gt_bev_weight = gt_qi_weight = 0)
        clip      (default)      CLIP-BEVFormer, MLP GT encoder, GT-BEV + GT-QI, Eq. (6)
        gtbev     `--no-gt-qi`   GT-BEV only (paper Table 5, "BEV" guidance)
+     and the temporal ablation, clip-single `--queue_length=1` (CLIP-BEVFormer without its history frame).
      Same data (the scenes depend on data_seed only), same steps, same hyperparameters, and the seed gives
      the same BEVFormer initialization, data order and dropout stream to all three (train.py). No variant
      is tuned: every `--key=value` given here goes to every run unchanged.
@@ -20,20 +21,25 @@ Protocol
      alternate the two models; peak memory = resource.getrusage maxrss of one subprocess per variant that
      builds the same model and batch and runs 3 training steps (no tracemalloc). The measurement is
      bench.measure_efficiency, beside the benchmarks' other timing helpers.
-  4. The report (EXPERIMENTS.md): the setup, Tables 1, 2, 3, 5 and the efficiency table, each with the command
+  4. The time-reversal probe (`--only probe`, minutes): does the history reach the velocity output? A fresh
+     model trains on standing-ego frames seen with their past and with their future as history (GT +v / -v),
+     once with the set's config and once with BEVFormer's velocity head and loss (time_reversal_probe).
+  5. The report (EXPERIMENTS.md): the setup, Tables 1, 2, 3, 5, the temporal ablation, the probe and the
+     efficiency table, each with the command
      that reproduces it, and an Analysis section of computed facts (differences, paired per seed, against the
      seed spread). Text between `<!-- analysis:begin -->` and `<!-- analysis:end -->` is written by hand and
      kept when the file is regenerated.
 
 Resumable: a run with summary.json is skipped, a run with checkpoint.pt but no summary.json is resumed with
 `--resume`, any other run starts fresh; a masked evaluation with its metrics file is skipped; efficiency.json
-is kept unless `--only efficiency` asks for a new measurement. Rerun the same command after an interruption.
+and time_reversal.json are kept unless `--only efficiency` / `--only probe` asks anew. Rerun the same command after an interruption.
 OUT/plan.json records the resolved config of the set; another preset or other overrides with the same --out
 are refused, so tables never mix runs of different configs.
 
-    python experiments.py                                  # the tiny set: 9 trainings, 6 masked evaluations
+    python experiments.py                                  # the tiny set: 12 trainings, 6 masked evaluations
     python experiments.py --jobs 2                         # two trainings at a time, 1 thread each
     python experiments.py --only efficiency                # re-measure the efficiency table only
+    python experiments.py --only probe                     # the time-reversal probe only (minutes)
     python experiments.py --preset smoke --seeds 0 1       # seconds per run: the pipeline end to end
     python experiments.py --dry-run                        # what would run, nothing written
 
@@ -82,9 +88,15 @@ LM_VARIANTS = {
     'lm-gtbev': (['--gt_encoder=minilm', '--gt_format=semantic', '--no-gt-qi'], 'CLIP-BEVFormer, LM, GT-BEV only',
                  'LM (MiniLM)', 'BEV'),
 }
-ALL_VARIANTS = {**VARIANTS, **LM_VARIANTS}  # VARIANTS: the default set and the report's tables
+# The temporal ablation (BEVFormer's own paper has one): CLIP-BEVFormer without its history frame, vs 'clip'.
+TEMPORAL_VARIANTS = {
+    'clip-single': (['--queue_length=1'], 'CLIP-BEVFormer, no history (queue 1)', 'MLP', 'BEV & Dec'),
+}
+DEFAULT_VARIANTS = {**VARIANTS, **TEMPORAL_VARIANTS}  # the default set
+ALL_VARIANTS = {**DEFAULT_VARIANTS, **LM_VARIANTS}
 MASK_VARIANTS = ('baseline', 'clip')       # Table 3
-STAGES = ('train', 'mask', 'efficiency')
+STAGES = ('train', 'mask', 'efficiency', 'probe')
+PROBE_FILE = 'time_reversal.json'
 MASK_TAG = train.mask_tag('random')        # '_maskrandom'
 # Keys that the set itself sets per run: a pass-through override of them would break the comparison.
 RESERVED_KEYS = {'seed': '--seeds', 'gt_bev_weight': 'the variant', 'gt_qi_weight': 'the variant',
@@ -310,7 +322,7 @@ def collect(out_dir, seeds):
     have a summary.json; runs without one are left out."""
     runs = {}
     for seed in seeds:
-        for variant in VARIANTS:
+        for variant in DEFAULT_VARIANTS:
             d = os.path.join(out_dir, run_name(variant, seed))
             summary = read_json(os.path.join(d, 'summary.json'))
             if summary is None:
@@ -392,7 +404,7 @@ def render_report(ctx, analysis=None):
     """
     runs, setup, cmds = ctx['runs'], ctx['setup'], ctx['commands']
     counts, eff = ctx['counts'], ctx['efficiency']
-    lab = {v: VARIANTS[v][1] for v in VARIANTS}
+    lab = {v: DEFAULT_VARIANTS[v][1] for v in DEFAULT_VARIANTS}
     out = ['# Experiments: CLIP-BEVFormer vs BEVFormer on synthetic scenes', '',
            'The paper\'s Tables 1, 2, 3, 5 and its efficiency table, reproduced on the synthetic nuScenes-shaped '
            'scenes of `scenes.py` (not nuScenes: compare the variants with each other, not with the paper\'s '
@@ -418,7 +430,7 @@ def render_report(ctx, analysis=None):
         rows.append([lab[v], VARIANTS[v][2], len(vals[0])] + [fmt_mean_std(x.values()) for x in vals])
     out += [md_table(head, rows), '', 'Per seed:', '']
     rows = []
-    for (v, s), r in sorted(runs.items(), key=lambda kv: (kv[0][1], list(VARIANTS).index(kv[0][0]))):
+    for (v, s), r in sorted(runs.items(), key=lambda kv: (kv[0][1], list(DEFAULT_VARIANTS).index(kv[0][0]))):
         if v not in ('baseline', 'clip') or r['metrics'] is None:
             continue
         sm = r['summary']
@@ -471,6 +483,35 @@ def render_report(ctx, analysis=None):
             + [fmt_mean_std(by_seed(runs, v, k).values()) for k in ('NDS', 'mAP', 'LT mAP')]
             for v in ('baseline', 'gtbev', 'clip')]
     out += [md_table(['GT Enc', 'GT guidance', 'n', 'NDS ↑', 'mAP ↑', 'LT mAP ↑'], rows), '']
+
+    # ---- Temporal ablation and the time-reversal probe ----
+    out += ['## Temporal ablation: with and without the history frame', '', command_block(cmds['temporal']), '',
+            'CLIP-BEVFormer as trained by `python train.py --tiny` (one history frame, queue 2) and the same run '
+            'with `--queue_length=1` (no history: TSA attends the current BEV queries only, as at a scene\'s '
+            'first frame). Δ = with history − without, paired by seed.', '']
+    keys_t = ('NDS', 'mAP', 'mAVE', 'mATE')
+    rows = [[f'{lab[v]}', len(by_seed(runs, v, 'NDS'))] + [fmt_mean_std(by_seed(runs, v, k).values()) for k in keys_t]
+            for v in ('clip', 'clip-single')]
+    rows.append(['Δ (history − none)', paired_difference(by_seed(runs, 'clip', 'NDS'),
+                                                         by_seed(runs, 'clip-single', 'NDS'))['n']]
+                + [fmt_difference(paired_difference(by_seed(runs, 'clip', k), by_seed(runs, 'clip-single', k),
+                                                    HIGHER_IS_BETTER[k])) for k in keys_t])
+    out += [md_table(['Run', 'n'] + [f'{k} {"↑" if HIGHER_IS_BETTER[k] else "↓"}' for k in keys_t], rows), '']
+    out += ['### Time-reversal probe', '', command_block(cmds['probe']), '',
+            'A fresh model of the set\'s config trains on 6 standing-ego train frames, each seen twice: with its '
+            'past frame as history (GT velocity +v) and with its future frame as history (GT −v); only the '
+            'history tells the two apart. Then, for the queries matched to moving GT (>= 1 m/s): flip = '
+            'Σ ((v_past − v_future)/2 · û) / Σ |u| (1: the velocity follows the history, 0: it ignores it) and the '
+            'cosine of each output to its target. Beside it the same probe with BEVFormer\'s velocity head and '
+            'loss (scale 1, L1 at weight 0.2, no BEV read, nearest rotation).', '']
+    probe = ctx.get('probe')
+    if not probe:
+        out += ['Not measured yet.', '']
+    else:
+        out += [md_table(['Velocity head', 'Steps', 'Moving GT', 'Flip', 'cos (past)', 'cos (future)'],
+                         [[name, r['steps'], r['moving_gt'], f'{r["flip"]:.3f}', f'{r["cos_forward"]:.3f}',
+                           f'{r["cos_reversed"]:.3f}'] for name, r in (('the preset\'s (DESIGN.md Z)', probe['preset']),
+                                                                        ('BEVFormer\'s', probe['bevformer']))]), '']
 
     # ---- Efficiency ----
     out += ['## Efficiency: baseline vs CLIP-BEVFormer, measured in one run', '', command_block(cmds['efficiency']),
@@ -600,6 +641,104 @@ def write_report(path, ctx):
     write_atomic(path, render_report(ctx, kept))
 
 
+#### The time-reversal probe: does the history frame reach the velocity output? ####
+
+# BEVFormer's own head and loss for velocity (the probe's contrast to the preset's, DESIGN.md Z)
+BEVFORMER_VELOCITY = ['--velocity_scale=1.0', '--velocity_huber=0.0', '--bev_velocity=0',
+                      '--code_weights=' + ','.join(['1.0'] * 8 + ['0.2'] * 2), '--prev_bev_interp=nearest']
+MOVING = 1.0  # m/s: GT at least this fast counts as moving
+
+
+def probe_samples(ds, cfg, n):
+    """n train frames t (1 <= t <= F-2) of scenes whose ego stands still over t-1..t+1, most moving GT first:
+    there only the history tells a forward (t-1 -> t) from a reversed (t+1 -> t) world."""
+    F, picks = cfg.frames_per_scene, []
+    for scene in range(cfg.train_scenes):
+        for t in range(1, F - 1):
+            i = scene * F + t
+            a, b = np.asarray(ds.meta(i - 1)['can_bus'][:3]), np.asarray(ds.meta(i + 1)['can_bus'][:3])
+            if np.linalg.norm(b - a) > 0.1:
+                continue
+            boxes, _ = train.training_gt(ds.meta(i), 'cpu')
+            picks.append((-int((boxes[:, 7:9].norm(dim=1) >= MOVING).sum()), i))
+    if len(picks) < n:
+        raise train.UsageError(f'the time-reversal probe needs {n} standing-ego frames, the train split has '
+                               f'{len(picks)}')
+    chosen, per_scene = [], {}
+    for _, i in sorted(picks):  # at most 2 frames per scene, at least 2 frames apart
+        scene = i // F
+        if per_scene.get(scene, 0) < 2 and all(abs(i - j) > 2 for j in chosen):
+            chosen.append(i)
+            per_scene[scene] = per_scene.get(scene, 0) + 1
+        if len(chosen) == n:
+            break
+    return sorted(chosen)
+
+
+def time_reversal_probe(argv, steps=450, n_samples=6, log=print):
+    """Train a fresh model (train.py's config from argv) for `steps` steps on n_samples standing-ego frames, each
+    seen with its past (history t-1, GT velocity +v) and with its future as history (t+1, GT -v), then read
+    the velocity of the queries matched to moving GT under both histories -> dict: flip = Σ ((v_fwd - v_rev)/2
+    · û) / Σ |u| over moving GT u (1: the output follows the history fully, 0: it ignores it), cosines of
+    v_fwd to u and v_rev to -u, mean |u|, the samples. Only the history differs between the two inputs."""
+    import bench
+    _, cfg, _ = train.parse_args(list(argv))
+    cfg = train.replace(cfg, steps=steps, schedule_steps=steps)
+    torch = train.torch
+    torch.set_num_threads(cfg.threads or len(os.sched_getaffinity(0)))
+    ds = train.synthetic_split(cfg, 'train')
+    idx = probe_samples(ds, cfg, n_samples)
+    batches = []
+    for i in idx:
+        for hist, sign in ((i - 1, 1.0), (i + 1, -1.0)):
+            b = train.make_batch([[ds.sample(hist, normalize=False), ds.sample(i, normalize=False)]], 'cpu')
+            b['gt_boxes'][0][:, 7:9] *= sign
+            batches.append(b)
+    trainer, optimizer = bench.build_trainer(cfg)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: train.lr_factor(k, cfg))
+    trainer.train()
+    t0 = time.time()
+    for k in range(steps):
+        losses, loss = train.train_step(trainer, optimizer, scheduler, batches[k % len(batches)], cfg)
+        if (k + 1) % 50 == 0:
+            log(f'probe step {k + 1}/{steps} loss {loss.item():.3f} ({time.time() - t0:.0f} s)')
+    model, scale = trainer.model.eval(), trainer.model.cfg.velocity_scale
+    flip, speed, cos_f, cos_r = [], [], [], []
+    with torch.no_grad():
+        for j in range(0, len(batches), 2):
+            vel = []
+            for b in batches[j:j + 2]:
+                img, l2i, cb, ex = b['img'], b['lidar2img'], b['can_bus'], b['exists']
+                prev = model.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], ex[:, :-1])
+                out = model(img[:, -1], l2i[:, -1], cb[:, -1], prev, ex[:, -1])
+                codes = [train.bevformer.encode_boxes(g, scale) for g in b['gt_boxes']]
+                p, g = trainer.matcher.match_batch(out['cls_logits'][-1], out['box_code'][-1], b['gt_labels'],
+                                                   codes)[0]
+                v = torch.full((len(b['gt_labels'][0]), 2), float('nan'))
+                v[g] = out['box_code'][-1, 0, p, 8:10] * scale
+                vel.append(v)
+            u = batches[j]['gt_boxes'][0][:, 7:9]
+            sp = u.norm(dim=1)
+            keep = (sp >= MOVING) & torch.isfinite(vel[0]).all(1) & torch.isfinite(vel[1]).all(1)
+            uh = u[keep] / sp[keep, None]
+            flip += (((vel[0][keep] - vel[1][keep]) / 2) * uh).sum(1).tolist()
+            speed += sp[keep].tolist()
+            for v, sign, acc in ((vel[0][keep], 1.0, cos_f), (vel[1][keep], -1.0, cos_r)):
+                acc += ((v * uh).sum(1) * sign / v.norm(dim=1).clamp(min=1e-9)).tolist()
+    n = len(speed)
+    return {'argv': list(argv), 'steps': steps, 'samples': idx, 'moving_gt': n,
+            'mean_speed': sum(speed) / n if n else math.nan,
+            'flip': sum(flip) / sum(speed) if n else math.nan,
+            'cos_forward': sum(cos_f) / n if n else math.nan, 'cos_reversed': sum(cos_r) / n if n else math.nan,
+            'seconds': time.time() - t0}
+
+
+def format_probe(r):
+    return (f'flip {r["flip"]:.3f} of the target ({r["flip"] * r["mean_speed"]:.2f} of {r["mean_speed"]:.2f} m/s '
+            f'over {r["moving_gt"]} moving GT), cosine to the true velocity {r["cos_forward"]:.3f} (past as '
+            f'history) / {r["cos_reversed"]:.3f} (future as history)')
+
+
 #### The qualitative figure (the paper's "visualization results") ####
 
 FIGURE_SCORE_THRESHOLD = 0.3  # predictions drawn at or above it
@@ -654,7 +793,7 @@ def plan_tasks(out_dir, seeds, stages, variants):
     """The tasks in launch order: baseline and clip of each seed (Table 1 first), then GT-BEV only, then the
     masked evaluations."""
     order = [(v, s) for s in seeds for v in ('baseline', 'clip') if v in variants] + \
-            [(v, s) for s in seeds for v in ('gtbev',) if v in variants] + \
+            [(v, s) for s in seeds for v in ('gtbev', *TEMPORAL_VARIANTS) if v in variants] + \
             [(v, s) for s in seeds for v in LM_VARIANTS if v in variants]
     trains = {(v, s): Task('train', v, s, os.path.join(out_dir, run_name(v, s))) for v, s in order}
     tasks = list(trains.values()) if 'train' in stages else []
@@ -763,7 +902,8 @@ def build_parser():
     p.add_argument('--preset', choices=sorted(train.TRAIN_PRESETS), default='tiny', help='train.py preset (tiny)')
     p.add_argument('--seeds', type=train.nonneg_int, nargs='+', default=[0, 1, 2], help='run seeds (0 1 2)')
     p.add_argument('--only', nargs='+', metavar='NAME',
-                   help='stages (train, mask, efficiency) and/or variants (baseline, clip, gtbev; the LM GT '
+                   help='stages (train, mask, efficiency, probe) and/or variants (baseline, clip, gtbev, '
+                        'clip-single; the LM GT '
                         'encoder rows lm-digit, lm-semantic, lm-scene, lm-gtbev only when named) to run; '
                         'variants alone mean their train and mask stages; "--only efficiency" re-measures. '
                         'The report is always rewritten.')
@@ -811,7 +951,7 @@ def selection(only):
     """--only names -> (stages, variants)."""
     names = set(only or ())
     stages = [s for s in STAGES if s in names]
-    variants = [v for v in ALL_VARIANTS if v in names] or list(VARIANTS)
+    variants = [v for v in ALL_VARIANTS if v in names] or list(DEFAULT_VARIANTS)
     if not stages:
         stages = ['train', 'mask'] if names else list(STAGES)
     return stages, variants
@@ -853,8 +993,8 @@ def commands(args, overrides, default_out):
     def cmd(*only):
         return shlex.join(base + (['--only', *only] if only else []) + tail)
     return {'all': cmd(), 'table1': cmd('train', 'baseline', 'clip'), 'table2': cmd('train', 'baseline', 'clip'),
-            'table3': cmd('train', 'mask', 'baseline', 'clip'), 'table5': cmd('train'),
-            'efficiency': cmd('efficiency')}
+            'table3': cmd('train', 'mask', 'baseline', 'clip'), 'table5': cmd('train', 'baseline', 'gtbev', 'clip'),
+            'temporal': cmd('train', 'clip', 'clip-single'), 'efficiency': cmd('efficiency'), 'probe': cmd('probe')}
 
 
 def setup_lines(args, overrides, plan, runs):
@@ -896,12 +1036,13 @@ def report_context(args, overrides, plan, default_out):
     cfg = variant_config(args.preset, 'clip', args.seeds[0], overrides)
     runs = collect(args.out, args.seeds)
     val = train.synthetic_split(cfg, 'val')
-    missing = [run_name(v, s) for s in args.seeds for v in VARIANTS if (v, s) not in runs]
+    missing = [run_name(v, s) for s in args.seeds for v in DEFAULT_VARIANTS if (v, s) not in runs]
     missing += [f'{run_name(v, s)} masked' for s in args.seeds for v in MASK_VARIANTS
                 if (v, s) in runs and runs[(v, s)]['mask'] is None]
     return {'runs': runs, 'seeds': list(args.seeds), 'setup': setup_lines(args, overrides, plan, runs),
             'commands': commands(args, overrides, default_out), 'counts': val_counts(val),
-            'efficiency': read_json(os.path.join(args.out, 'efficiency.json')), 'missing': missing}
+            'efficiency': read_json(os.path.join(args.out, 'efficiency.json')), 'missing': missing,
+            'probe': read_json(os.path.join(args.out, PROBE_FILE))}
 
 
 def main(argv=None):
@@ -973,6 +1114,18 @@ def run(argv):
                   f'step peak RSS {c["memory"]["step_peak_mb"] / b["memory"]["step_peak_mb"]:.3f}; '
                   f'inference parameters '
                   f'{"equal" if eff["equal_inference_params"] else "DIFFERENT"}', flush=True)
+    probe_path = os.path.join(args.out, PROBE_FILE)
+    if 'probe' in stages and (not os.path.isfile(probe_path) or 'probe' in (args.only or ())):
+        t0 = time.time()
+        base = variant_args(args.preset, 'clip', args.seeds[0], overrides)
+        if args.threads:
+            base.append(f'--threads={args.threads}')
+        probe = {'preset': time_reversal_probe(base, log=lambda m: print(m, flush=True)),
+                 'bevformer': time_reversal_probe(base + BEVFORMER_VELOCITY, log=lambda m: print(m, flush=True))}
+        train.write_json(probe_path, probe)
+        for name, r in probe.items():
+            print(f'probe ({name} velocity head) {format_probe(r)}', flush=True)
+        print(f'probe                done {time.time() - t0:8.0f} s', flush=True)
     ctx = report_context(args, overrides, plan, default_out)
     try:
         ctx['figures'] = comparison_figures(args.out, os.path.dirname(os.path.abspath(report)), args.seeds[0])

@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from bevformer import _check_tensor
+from bevformer import _check_tensor, footprint_points, pool_footprints  # noqa: F401 (footprint_points: API)
 from utils import PC_RANGE
 
 
@@ -86,20 +86,6 @@ class GTEncoder(nn.Module):
 #### Crop and pool, Eq. (3) ####
 
 
-def footprint_points(boxes, grid=4):
-    """(N, ≥7) boxes -> (N, grid², 2) lidar (x, y) points spread uniformly inside each rotated footprint.
-
-    p = c + u·l·e_l + v·w·e_w, u, v ∈ {(k + ½)/grid − ½} (project decision 2).
-    """
-    u = (torch.arange(grid, dtype=boxes.dtype, device=boxes.device) + 0.5) / grid - 0.5          # (grid,)
-    uu, vv = torch.meshgrid(u, u, indexing='ij')
-    uu, vv = uu.reshape(1, -1), vv.reshape(1, -1)                                                 # (1, S)
-    cx, cy, w, l, yaw = boxes[:, 0:1], boxes[:, 1:2], boxes[:, 3:4], boxes[:, 4:5], boxes[:, 6:7]
-    cos, sin = yaw.cos(), yaw.sin()
-    a, b = uu * l, vv * w                                                                        # (N, S)
-    return torch.stack([cx + a * cos - b * sin, cy + a * sin + b * cos], -1)                     # (N, S, 2)
-
-
 def box_pool(bev, boxes, batch_index, pc_range=PC_RANGE, grid=4):
     """α = Pool(Crop(z_bev, p)), Eq. (3): bev (B, C, H, W), boxes (N, ≥7), batch_index (N,) -> α (N, C).
 
@@ -109,19 +95,12 @@ def box_pool(bev, boxes, batch_index, pc_range=PC_RANGE, grid=4):
     Inputs as GTBEV.loss checks them (batch_index in [0, B)).
     """
     (B, C), N = bev.shape[:2], boxes.shape[0]
-    x0, y0, _, x1, y1, _ = pc_range
-
-    pts = footprint_points(boxes.to(bev.dtype), grid)                                             # (N, S, 2)
-    norm = torch.stack([(pts[..., 0] - x0) / (x1 - x0), (pts[..., 1] - y0) / (y1 - y0)], -1)
-    loc = 2 * norm - 1                                                                            # (N, S, 2)
     alpha = bev.new_zeros(N, C)
     for b in range(B):  # B is small; each sample's boxes read only that sample's map
         sel = (batch_index == b).nonzero().squeeze(1)
         if sel.numel() == 0:
             continue
-        read = F.grid_sample(bev[b:b + 1], loc[sel][None], mode='bilinear', padding_mode='zeros',
-                             align_corners=False)                                                # (1, C, n, S)
-        alpha = alpha.index_copy(0, sel, read[0].mean(-1).t())                                   # (n, C)
+        alpha = alpha.index_copy(0, sel, pool_footprints(bev[b:b + 1], boxes[sel][None], pc_range, grid)[0])  # (n, C)
     return alpha
 
 

@@ -153,14 +153,17 @@ def sigmoid_focal_loss(logits, targets, alpha=0.25, gamma=2.0):
 
 
 def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_norm=None, query_valid=None,
-                    weight_cls=2.0, weight_bbox=0.25, alpha=0.25, gamma=2.0, code_weights=CODE_WEIGHTS):
+                    weight_cls=2.0, weight_bbox=0.25, alpha=0.25, gamma=2.0, code_weights=CODE_WEIGHTS,
+                    velocity_huber=0.0):
     """L_perc of Eq. (1) for one decoder layer, given the assignment -> {'loss_cls', 'loss_bbox'}.
 
     cls_logits (B, Q, K), box_preds (B, Q, 10); gt_labels / gt_boxes lists of B (G_b,) / (G_b, 10) code;
     indices list of B (pred_idx, gt_idx); query_valid (B, Q) bool or None (False rows contribute nothing).
     - loss_cls = weight_cls · Σ_{valid q, c} focal(q, c) / n: matched queries target their GT's one-hot
       class, every other valid query is background (all-zero target).
-    - loss_bbox = weight_bbox · Σ_{matched q} Σ_d code_weights[d]·|pred − target| / n.
+    - loss_bbox = weight_bbox · Σ_{matched q} Σ_d code_weights[d]·ρ_d(pred − target) / n, ρ_d(e) = |e|; with
+      velocity_huber δ > 0 the velocity entries (d = 8, 9) take Huber ρ(e) = e²/2 for |e| < δ, else δ(|e| − δ/2)
+      (DESIGN.md Z: under L1 the static majority pins the velocity at 0, its median).
       Matched rows only (official: background rows leave through the isfinite filter on log 0); like the
       official filter, a matched GT whose code is not finite (e.g. a zero size) is left out of the L1.
     - n = max(num_norm, 1), num_norm defaulting to the number of matched queries (official cls_avg_factor and
@@ -193,7 +196,12 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     # regression: matched rows with a finite target code
     keep = torch.isfinite(targets).all(-1)                                                       # (M,)
     w = torch.as_tensor(code_weights, dtype=box_preds.dtype, device=dev)
-    diff = (box_preds.reshape(B * Q, 10)[rows[keep]] - targets[keep]).abs() * w                 # (M', 10)
+    err = box_preds.reshape(B * Q, 10)[rows[keep]] - targets[keep]                              # (M', 10)
+    diff = err.abs()
+    if velocity_huber > 0:
+        diff = torch.cat([diff[:, :8], F.huber_loss(err[:, 8:], torch.zeros_like(err[:, 8:]), reduction='none',
+                                                    delta=velocity_huber)], 1)
+    diff = diff * w
     loss_bbox = weight_bbox * diff.sum() / n
     return {'loss_cls': loss_cls, 'loss_bbox': loss_bbox}
 

@@ -752,6 +752,57 @@ def _summary(label_aps, label_tp, eval_time, meta):
             'meta': None if meta is None else dict(meta)}
 
 
+#### A project diagnostic beside the devkit's metrics: do moving objects get their speed? ####
+
+
+def moving_speed(gt, results, name='car', moving=1.0, dist=2.0):
+    """How fast the detector thinks matched moving objects go (DESIGN.md Z; not a devkit metric).
+
+    gt: {token: {'boxes': [...]}} (or {token: [...]}), results: {token: [...]} (or {'results': ...}), both in the
+    official box dicts. Per sample, predictions of class `name` in descending score take the nearest unmatched
+    GT of that class within `dist` m (centre distance in x, y; the devkit's greedy rule at its 2 m TP
+    threshold). Over the matched GT with speed >= `moving` m/s -> dict(n, gt_speed, pred_speed: medians in m/s,
+    ratio: median |v_pred| / |v_gt|, aligned: share with a positive cosine between v_pred and v_gt); NaN if n = 0.
+    """
+    results = results.get('results', results) if isinstance(results, dict) else results
+    ratios, gts, preds, cosines = [], [], [], []
+    for token, entry in gt.items():
+        boxes = [b for b in (entry['boxes'] if isinstance(entry, dict) else entry) if b['detection_name'] == name]
+        if not boxes:
+            continue
+        g_xy = np.array([b['translation'][:2] for b in boxes], np.float64)
+        g_v = np.array([b['velocity'][:2] for b in boxes], np.float64)
+        taken = np.zeros(len(boxes), bool)
+        dets = sorted((d for d in results.get(token, []) if d['detection_name'] == name),
+                      key=lambda d: -d['detection_score'])
+        for d in dets:
+            gap = np.hypot(*(g_xy - np.asarray(d['translation'][:2])).T)
+            gap[taken] = np.inf
+            k = int(np.argmin(gap))
+            if gap[k] >= dist:
+                continue
+            taken[k] = True
+            speed = float(np.hypot(*g_v[k]))
+            if not speed >= moving:  # NaN velocity (annotated once) is not moving
+                continue
+            v = np.asarray(d['velocity'][:2], np.float64)
+            gts.append(speed)
+            preds.append(float(np.hypot(*v)))
+            ratios.append(preds[-1] / speed)
+            cosines.append(float(v @ g_v[k]) / (speed * max(preds[-1], 1e-12)))
+    out = dict(name=name, moving=moving, n=len(ratios))
+    if not ratios:
+        return dict(out, gt_speed=math.nan, pred_speed=math.nan, ratio=math.nan, aligned=math.nan)
+    return dict(out, gt_speed=float(np.median(gts)), pred_speed=float(np.median(preds)),
+                ratio=float(np.median(ratios)), aligned=float(np.mean(np.array(cosines) > 0)))
+
+
+def format_moving_speed(r):
+    return (f'moving {r["name"]} (matched, >= {r["moving"]:g} m/s): n {r["n"]}, median speed GT {r["gt_speed"]:.2f} '
+            f'm/s, predicted {r["pred_speed"]:.2f} m/s, median ratio {r["ratio"]:.3f}, direction right '
+            f'{r["aligned"]:.3f}')
+
+
 #### Output: summary table and metrics JSON ####
 
 

@@ -103,12 +103,14 @@ BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb', 'prefe
 
 # What the CPU preset changes from BEVFormer's recipe, and why (measured, see TUNING.md):
 # the backbone is trained from scratch (nothing is downloaded), so it gets the full lr instead of x0.1; one
-# sample per step for 2400 steps instead of 8 per step for 84k takes a 5x higher lr and a short warm-up.
+# sample per step for 2400 steps instead of 8 per step for 84k takes a 5x higher lr and a short warm-up; the history
+# frame is always the keyframe before (history='last'): with one history frame, BF's random pick mixes 0.5 s and
+# 1 s gaps, and the same displacement in the BEV would then mean two velocities (DESIGN.md Z).
 CPU_RECIPE = dict(lr=1e-3, backbone_lr_mult=1.0, warmup_steps=150)
 
 TRAIN_PRESETS = {
     # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 10 min on 2 cores.
-    'tiny': TrainConfig(**CPU_RECIPE),
+    'tiny': TrainConfig(history='last', **CPU_RECIPE),
     # Seconds, for tests: a narrow model on 160x96 images, a handful of frames.
     'smoke': TrainConfig(
         model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,
@@ -334,7 +336,7 @@ class CLIPBEVFormer(nn.Module):
         m = self.model
         img, l2i, cb, exists = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
         gt_boxes, gt_labels = batch['gt_boxes'], batch['gt_labels']
-        gt_codes = [bevformer.encode_boxes(b) for b in gt_boxes]
+        gt_codes = [bevformer.encode_boxes(b, m.cfg.velocity_scale) for b in gt_boxes]
         B = img.shape[0]
         # history frames without grad, in eval mode (BF obtain_history_bev), then the current frame
         prev_bev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1]) if img.shape[1] > 1 else None
@@ -353,7 +355,7 @@ class CLIPBEVFormer(nn.Module):
             raise NonFinite('non-finite model outputs (the matcher cannot assign them)')
 
         loss_kw = dict(weight_cls=self.cfg.cls_weight, weight_bbox=self.cfg.bbox_weight,
-                       code_weights=m.cfg.code_weights)
+                       code_weights=m.cfg.code_weights, velocity_huber=m.cfg.velocity_huber)
         losses = detection_losses(out['cls_logits'], out['box_code'], gt_labels, gt_codes, matcher=self.matcher,
                                   num_norm=num_norm, **loss_kw)                                 # L_base, Eq. (1)
         if self.cfg.gt_bev_weight > 0:                                                           # Eq. (3)-(4)
@@ -607,7 +609,9 @@ def run_eval(model, cfg, out_dir, device, mask_camera, log):
     write_json(os.path.join(out_dir, 'gt_val.json'), gt)
     write_json(os.path.join(out_dir, f'metrics_val{tag}.json'), metrics)
     log(nuscenes_metrics.format_summary(metrics))
-    return metrics
+    moving = nuscenes_metrics.moving_speed(gt, results)  # does the temporal half show? (DESIGN.md Z)
+    log(nuscenes_metrics.format_moving_speed(moving))
+    return metrics, moving
 
 
 #### Command line ####
@@ -844,9 +848,9 @@ def run(argv):
                              f'(missing {len(missing.missing_keys)}, unexpected {len(missing.unexpected_keys)} keys)')
         log(f'eval-only: {args.ckpt} (step {ckpt["step"]}, {variant_name(cfg)}), mask-camera {args.mask_camera}')
         if master:
-            metrics = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
+            metrics, moving = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
             write_json(os.path.join(out_dir, f'summary_eval{mask_tag(args.mask_camera)}.json'), summary_dict(
-                ckpt['step'], time.time() - t_start, None, inference_params, metrics, command))
+                ckpt['step'], time.time() - t_start, None, inference_params, metrics, moving, command))
         if world > 1:
             dist.barrier()
             dist.destroy_process_group()
@@ -960,9 +964,9 @@ def run(argv):
     train_seconds = time.time() - t_start
     if master:
         log(f'trained {step - start} steps in {time.time() - t_loop:.0f} s; evaluating the val split')
-        metrics = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
+        metrics, moving = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
         summary = summary_dict(step, time.time() - t_start, float(np.median(step_times)) if step_times else None,
-                               inference_params, metrics, command)
+                               inference_params, metrics, moving, command)
         summary['train_seconds'] = train_seconds
         write_json(os.path.join(out_dir, 'summary.json' if args.mask_camera == 'none'
                                 else f'summary{mask_tag(args.mask_camera)}.json'), summary)
@@ -980,12 +984,12 @@ def run(argv):
     return 0
 
 
-def summary_dict(steps, wall, median_step, inference_params, metrics, command):
+def summary_dict(steps, wall, median_step, inference_params, metrics, moving, command):
     return {'steps': steps, 'wall_seconds': wall, 'median_step_seconds': median_step,
             'peak_rss_mb': peak_rss_mb(),
             'inference_parameters': inference_params, 'nd_score': metrics['nd_score'],
             'mean_ap': metrics['mean_ap'], 'tp_errors': metrics['tp_errors'], 'label_aps': metrics['label_aps'],
-            'command': command}
+            'moving_car': moving, 'command': command}
 
 
 if __name__ == '__main__':

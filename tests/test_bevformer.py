@@ -276,11 +276,19 @@ def test_tsa_halves_sample_shifted_previous_and_unshifted_current():
                 assert out[b, q, c].item() == pytest.approx(query[b, q, c].item() + 0.5 * (pv + cv), abs=1e-12)
 
 
+# nearest-neighbour rotation (official) moves content by up to half a cell (1.02 m; 0.32 m seen on the cases
+# below), bilinear only by the bump's curvature between cells (≤ 0.02 m seen): each one's tolerance (m)
+ALIGN_TOL = {'nearest': 0.6, 'bilinear': 0.05}
+
+
+@pytest.mark.parametrize('interp', ['nearest', 'bilinear'])
 @pytest.mark.parametrize('dyaw_deg, d_ego, yaw0', [(25.0, (4.0, 1.5), 0.7), (-25.0, (-3.0, -2.0), -2.5),
-                                                   (0.0, (6.0, -3.0), 1.2), (40.0, (0.0, 0.0), 0.3)])
-def test_ego_alignment_lands_world_point(dyaw_deg, d_ego, yaw0):
-    """A bump at a world point in the previous BEV, rotated + shifted as the encoder does and read by TSA's
-    queue 0 (zero offsets), peaks where that point lies in the current lidar frame."""
+                                                   (0.0, (6.0, -3.0), 1.2), (40.0, (0.0, 0.0), 0.3),
+                                                   (7.0, (3.5, 0.2), 2.0)])
+def test_ego_alignment_lands_world_point(dyaw_deg, d_ego, yaw0, interp):
+    """A static object (a bump at a world point) in the previous BEV, rotated + shifted as the encoder does and
+    read by TSA's queue 0 (zero offsets), peaks where that point lies in the current lidar frame, within
+    ALIGN_TOL[interp] (DESIGN.md Z: prev_bev_interp)."""
     H = W = 50
     yaw1 = yaw0 + math.radians(dyaw_deg)
     t0 = np.array([100.0, 50.0, 0.0])
@@ -295,17 +303,19 @@ def test_ego_alignment_lands_world_point(dyaw_deg, d_ego, yaw0):
 
     ref = bf.reference_points_2d(H, W, 1, 'cpu', torch.float64)
     xy = ref[0, :, 0] * 102.4 - 51.2                                                          # (Q, 2) metres
-    bump = torch.exp(-((xy - torch.tensor(p_prev[:2])) ** 2).sum(-1) / (2 * 3.0 ** 2))      # (Q,)
-    prev_bev = bump[None, :, None].repeat(1, 1, 4)
-    rot = bf.rotate_bev(prev_bev, cb[:, 17], H, W, PC)
+    bump = lambda p: torch.exp(-((xy - torch.tensor(p[:2])) ** 2).sum(-1) / (2 * 3.0 ** 2))  # (Q,) on the grid
+    prev_bev = bump(p_prev)[None, :, None].repeat(1, 1, 4)
+    rot = bf.rotate_bev(prev_bev, cb[:, 17], H, W, PC, mode=interp)
     hyb = bf.hybrid_reference(ref, bf.bev_shift(cb, H, W, PC), torch.tensor([True]))
     zeros = torch.zeros(1, H * W, 4, dtype=torch.float64)
     with torch.no_grad():
         field = identity_tsa()(zeros, zeros, torch.stack([rot, zeros], 1), torch.tensor([True]), hyb, [(H, W)])[0, :, 0]
-    near = field > 0.5 * field.max()
-    peak = (xy[near] * field[near, None]).sum(0) / field[near].sum()
-    # nearest-neighbour rotation (official) moves content by up to half a cell: 0.6 m ≈ 0.3 cell of slack
-    assert np.allclose(peak.numpy(), p_cur[:2], atol=0.6), (peak, p_cur[:2], p_prev[:2])
+
+    def peak(f):  # centroid of the top half: biased toward cell centres, so compared with the same read of
+        near = f > 0.5 * f.max()  # the bump drawn right at its current position
+        return (xy[near] * f[near, None]).sum(0) / f[near].sum()
+    err = (peak(field) - peak(bump(p_cur))).abs().max().item()
+    assert err <= ALIGN_TOL[interp], (interp, err, peak(field), p_cur[:2], p_prev[:2])
     assert not np.allclose(p_prev[:2], p_cur[:2], atol=1.0)      # the motion is not trivial
 
 
@@ -547,6 +557,86 @@ def test_box_code_round_trip_and_head_centres(small_model):
     c = out['box_code']
     assert (c[..., 0].abs() < 51.2).all() and (c[..., 1].abs() < 51.2).all()
     assert ((c[..., 4] > -5) & (c[..., 4] < 3)).all()
+
+
+def test_velocity_scale_round_trips_through_code_decoding_loss_and_results():
+    """DESIGN.md Z: the code holds v / velocity_scale; decoding, the exported results and a zero loss at the
+    target all see metres per second again."""
+    from matcher import perception_loss
+    from nuscenes_metrics import result_boxes
+    g = torch.Generator().manual_seed(11)
+    boxes = torch.cat([torch.rand(6, 3, generator=g) * 60 - 30, torch.rand(6, 3, generator=g) * 4 + 0.5,
+                       torch.rand(6, 1, generator=g) * 6 - 3, torch.randn(6, 2, generator=g) * 8], 1).double()
+    code = bf.encode_boxes(boxes, 5.0)
+    assert torch.allclose(code[:, 8:], boxes[:, 7:9] / 5.0, atol=1e-15, rtol=0)
+    assert torch.allclose(code[:, :8], bf.encode_boxes(boxes)[:, :8], atol=0, rtol=0)
+    assert torch.allclose(bf.decode_boxes(code, 5.0), boxes, atol=1e-12)
+    # the model decodes with its config's scale: a velocity code of (0.4, -1.2) leaves as (2, -6) m/s
+    cfg = small_cfg(num_query=4, max_num=4, velocity_scale=5.0)
+    m = bf.BEVFormer(cfg).eval()
+    cls = torch.full((1, 4, 10), -9.0)
+    cls[0, 0, 0] = 9.0                                             # one confident car
+    box_code = torch.zeros(1, 4, 10)
+    box_code[0, :, 2:4], box_code[0, :, 7], box_code[0, :, 8:] = 0.5, 1.0, torch.tensor([0.4, -1.2])
+    det = m.get_bboxes(cls, box_code)[0]
+    assert det['boxes'][0, 7:9].tolist() == pytest.approx([2.0, -6.0], abs=1e-6)
+    res = result_boxes('tok', det['boxes'][:1].double().numpy(), [0.9], [0], np.eye(4), np.eye(4))
+    assert res[0]['velocity'] == pytest.approx([2.0, -6.0], abs=1e-6)
+    # the loss is zero at the scaled target, and Huber (δ) / L1 agree with their formulas on an error
+    pred = code.float()[None].clone().requires_grad_()
+    labels = [torch.zeros(6, dtype=torch.int64)]
+    idx = [(torch.arange(6), torch.arange(6))]
+    logits = torch.zeros(1, 6, 10)
+    kw = dict(weight_bbox=1.0, code_weights=(1.0,) * 10)
+    assert perception_loss(logits, pred, labels, [code.float()], idx, **kw)['loss_bbox'].item() == pytest.approx(0, abs=1e-6)
+    err = torch.tensor([0.3, -2.5])                               # |e| < δ and |e| > δ for δ = 1
+    shifted = code.float().clone()
+    shifted[0, 8:] += err
+    for huber, want in ((0.0, 0.3 + 2.5), (1.0, 0.5 * 0.3 ** 2 + (2.5 - 0.5))):
+        got = perception_loss(logits, shifted[None], labels, [code.float()], idx, velocity_huber=huber, **kw)
+        assert got['loss_bbox'].item() * 6 == pytest.approx(want, rel=1e-5)   # / n = 6 matched
+
+
+def test_bev_velocity_read_is_absent_when_off_and_reads_the_predicted_box_when_on(monkeypatch):
+    """DESIGN.md Z, cfg.bev_velocity: 0 builds nothing and runs nothing; K > 0 adds Linear(the BEV pooled by K×K
+    reads inside each layer's predicted box) to that layer's velocity code (nothing else changes), starts at 0
+    and gets gradients."""
+    from gt_bev import box_pool
+    torch.manual_seed(0)
+    on_cfg, off_cfg = small_cfg(bev_velocity=3), small_cfg(bev_velocity=0)
+    on, off = bf.BEVFormer(on_cfg).double().eval(), bf.BEVFormer(off_cfg).double().eval()
+    assert off.vel_branches is None and not any('vel_branches' in k for k in off.state_dict())
+    extra = {k for k in on.state_dict()} - {k for k in off.state_dict()}
+    assert extra == {f'vel_branches.{i}.{w}' for i in range(on_cfg.num_decoder_layers) for w in ('weight', 'bias')}
+    assert all((p == 0).all() for p in on.vel_branches.parameters())              # starts at the head's output
+    off.load_state_dict({k: v for k, v in on.state_dict().items() if k not in extra})
+    bev = torch.randn(2, 400, 32, dtype=torch.float64)
+    with torch.no_grad():
+        a, b = on.decode(bev), off.decode(bev)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with torch.no_grad():
+        for lin in on.vel_branches:
+            lin.weight.normal_(0, 0.5)
+            lin.bias.normal_(0, 0.1)
+        a = on.decode(bev)
+    assert torch.equal(a['cls_logits'], b['cls_logits']) and torch.equal(a['box_code'][..., :8], b['box_code'][..., :8])
+    bev_map = on.bev_map(bev)
+    for lid, lin in enumerate(on.vel_branches):  # the read, against gt_bev.box_pool on the decoded boxes
+        boxes = bf.decode_boxes(b['box_code'][lid])                                        # (B, Nq, 9)
+        for s in range(2):
+            pooled = box_pool(bev_map[s:s + 1], boxes[s], torch.zeros(len(boxes[s]), dtype=torch.int64),
+                              on_cfg.pc_range, grid=3)
+            want = b['box_code'][lid, s, :, 8:] + lin(pooled)
+            assert torch.allclose(a['box_code'][lid, s, :, 8:], want, atol=1e-12), lid
+    # gradients reach the read's weights and, through it, the BEV (the box geometry it reads at is detached)
+    bev.requires_grad_()
+    on.decode(bev)['box_code'][..., 8:].square().sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in on.vel_branches.parameters())
+    assert bev.grad.abs().sum() > 0
+    # off: the read never runs
+    monkeypatch.setattr(bf, 'pool_footprints', lambda *a, **k: pytest.fail('pool_footprints called with the read off'))
+    with torch.no_grad():
+        off.decode(bev.detach())
 
 
 def test_elongated_rotated_box_footprint_on_bev_map(small_model):

@@ -33,7 +33,7 @@ def fake_ctx(runs, seeds=(0, 1, 2)):
               for i, c in enumerate(nm.CLASS_NAMES)}
     return {'runs': runs, 'seeds': list(seeds), 'setup': {'Preset': '`smoke`', 'Training': '10 steps'},
             'commands': {k: f'python experiments.py #{k}' for k in
-                         ('all', 'table1', 'table2', 'table3', 'table5', 'efficiency')},
+                         ('all', 'table1', 'table2', 'table3', 'table5', 'temporal', 'probe', 'efficiency')},
             'counts': counts, 'efficiency': None, 'missing': []}
 
 
@@ -86,6 +86,26 @@ def test_long_tail_map_and_class_order():
     # long-tail first by ascending count (ties: CLASS_NAMES order, construction_vehicle before trailer)
     assert ex.class_order(counts) == ['bicycle', 'bus', 'motorcycle', 'construction_vehicle', 'trailer',
                                       'truck', 'traffic_cone', 'barrier', 'pedestrian', 'car']
+
+
+def test_report_temporal_ablation_and_probe_sections():
+    """The temporal ablation table (clip vs clip-single, paired per seed) and the probe table, hand values."""
+    runs = three_seed_runs()
+    for s, nds in enumerate((0.11, 0.20, 0.30)):  # clip 0.13/0.22/0.31: Δ NDS 0.02/0.02/0.01
+        runs[('clip-single', s)] = fake_run(fake_metrics(nds, nds / 2, tp=0.9))
+    ctx = fake_ctx(runs)
+    text = ex.render_report(ctx)
+    assert '## Temporal ablation' in text and 'Not measured yet.' in text.split('### Time-reversal probe')[1][:1200]
+    row = next(line for line in text.splitlines() if line.startswith('| Δ (history − none)'))
+    assert '+0.017 ± 0.006 (n=3, paired)' in row          # NDS: mean of 0.02, 0.02, 0.01; std 0.00577
+    assert '-0.400 ± 0.000 (n=3, paired)' in row          # mAVE 0.5 vs 0.9 (lower is better)
+    probe = {'steps': 450, 'moving_gt': 17, 'flip': 0.912, 'cos_forward': 0.99, 'cos_reversed': 0.98,
+             'mean_speed': 4.86}
+    ctx['probe'] = {'preset': probe, 'bevformer': {**probe, 'flip': 0.0, 'cos_forward': 0.1, 'cos_reversed': -0.1}}
+    text = ex.render_report(ctx)
+    assert "| the preset's (DESIGN.md Z) | 450 | 17 | 0.912 | 0.990 | 0.980 |" in text
+    assert "| BEVFormer's | 450 | 17 | 0.000 | 0.100 | -0.100 |" in text
+    assert 'flip 0.912 of the target (4.43 of 4.86 m/s over 17 moving GT)' in ex.format_probe(probe)
 
 
 #### Val split counts ####
@@ -198,6 +218,8 @@ def test_resume_decisions_from_the_directory_state(tmp_path):
     os.utime(os.path.join(masked, 'metrics_val_maskrandom.json'), (t - 60, t - 60))
     assert ex.mask_action(masked) == 'run'  # masked metrics of an earlier training: evaluate again
     os.utime(os.path.join(masked, 'metrics_val_maskrandom.json'), (t, t))
+    assert [t.name for t in ex.plan_tasks(root, [0, 1], ['train'], list(ex.DEFAULT_VARIANTS))][4:] == [
+        'train gtbev-s0', 'train clip-single-s0', 'train gtbev-s1', 'train clip-single-s1']  # after Table 1's
     tasks = ex.plan_tasks(root, [0, 1], ['train', 'mask'], list(ex.VARIANTS))
     assert [t.name for t in tasks] == [
         'train baseline-s0', 'train clip-s0', 'train baseline-s1', 'train clip-s1', 'train gtbev-s0',
@@ -210,9 +232,9 @@ def test_resume_decisions_from_the_directory_state(tmp_path):
     cmd = ex.train_argv('smoke', 'gtbev', 3, fresh, 1, ['--steps=5'], resume=True)
     assert cmd[2:] == ['--preset', 'smoke', '--no-gt-qi', '--seed', '3', '--out', fresh, '--steps=5',
                        '--threads=1', '--resume']
-    assert ex.selection(None) == (list(ex.STAGES), list(ex.VARIANTS))
+    assert ex.selection(None) == (list(ex.STAGES), list(ex.DEFAULT_VARIANTS))
     assert ex.selection(['clip']) == (['train', 'mask'], ['clip'])
-    assert ex.selection(['efficiency']) == (['efficiency'], list(ex.VARIANTS))
+    assert ex.selection(['efficiency']) == (['efficiency'], list(ex.DEFAULT_VARIANTS))
 
 
 def test_scheduler_runs_skips_resumes_and_reports_failures(tmp_path, monkeypatch):

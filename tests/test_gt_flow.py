@@ -384,8 +384,8 @@ def test_learned_queries_do_not_see_gt_queries(dtype):
         for a, b in ((learned[k], plain[k]), (gt[k], gt2[k])):
             if k == 'box_code':
                 a, b = centres_as_fractions(a, cfg.pc_range), centres_as_fractions(b, cfg.pc_range)
-            diff = (a - b).abs().max().item()
-            assert diff <= (1e-12 if dtype == torch.float64 else 1e-6), diff
+            diff = (a - b).abs().max().item()  # a few ulps of the largest value (logits reach ≈ 6)
+            assert diff <= (1e-12 if dtype == torch.float64 else 1e-6) * max(1.0, b.abs().max().item()), diff
     assert gt['cls_logits'].shape == (cfg.num_decoder_layers, 2, 5, 10) and valid.sum() == 7
 
 

@@ -287,10 +287,13 @@ def test_bad_checkpoint_one_clear_line(official, case):
 
 def test_another_preset_and_not_official_one_clear_line(official):
     path, ckpt, cfg, sd, model = official
-    small = bf.get_config('tiny', official_quirks=True)       # the CPU preset: another backbone and widths
+    small = bf.get_config('tiny', official_quirks=True, bev_velocity=0)  # the CPU preset: another backbone, widths
     with pytest.raises(ValueError, match=r"^fake.pth: unknown key '.*another preset") as e:
         bf.official_state_dict(ckpt, small, 'fake.pth', bf.BEVFormer(small))
     assert '\n' not in str(e.value)
+    vel = bf.get_config('bevformer-tiny', official_quirks=True, bev_velocity=4)  # a module BEVFormer does not have
+    with pytest.raises(ValueError, match=r"^fake.pth: this config's 'vel_branches.0.weight' has no counterpart"):
+        bf.official_state_dict(ckpt, vel, 'fake.pth', bf.BEVFormer(vel))
     with pytest.raises(ValueError, match='^fake.pth: not an official BEVFormer checkpoint'):
         bf.official_state_dict({'model': ckpt['state_dict']}, cfg, 'fake.pth', model)   # train.py's layout
 
