@@ -999,7 +999,7 @@ class BEVFormer(nn.Module):
         if not isinstance(cfg, BEVFormerConfig):
             raise TypeError(f'cfg must be a BEVFormerConfig, got {type(cfg).__name__}')
         self.cfg = cfg
-        C, nH, Q = cfg.embed_dims, cfg.num_heads, cfg.bev_h * cfg.bev_w
+        C, Q = cfg.embed_dims, cfg.bev_h * cfg.bev_w
         # image backbone + neck
         if cfg.backbone == 'tiny_cnn':
             self.img_backbone = TinyCNN(cfg.tiny_cnn_channels, cfg.tiny_cnn_depth)

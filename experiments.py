@@ -60,8 +60,8 @@ import numpy as np
 
 import nuscenes_metrics as nm
 import train
-# the efficiency measurement lives beside the other timings; build_trainer and step0_batch are also reached
-# through this module (tests/test_train.py)
+# the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
+# (tests/test_train.py)
 from bench import build_trainer, machine_info, measure_efficiency, step0_batch  # noqa: F401
 from utils import Parser, write_atomic
 
@@ -681,7 +681,6 @@ def time_reversal_probe(argv, steps=450, n_samples=6, log=print):
     the velocity of the queries matched to moving GT under both histories -> dict: flip = Σ ((v_fwd - v_rev)/2
     · û) / Σ |u| over moving GT u (1: the output follows the history fully, 0: it ignores it), cosines of
     v_fwd to u and v_rev to -u, mean |u|, the samples. Only the history differs between the two inputs."""
-    import bench
     _, cfg, _ = train.parse_args(list(argv))
     cfg = train.replace(cfg, steps=steps, schedule_steps=steps)
     torch = train.torch
@@ -694,7 +693,7 @@ def time_reversal_probe(argv, steps=450, n_samples=6, log=print):
             b = train.make_batch([[ds.sample(hist, normalize=False), ds.sample(i, normalize=False)]], 'cpu')
             b['gt_boxes'][0][:, 7:9] *= sign
             batches.append(b)
-    trainer, optimizer = bench.build_trainer(cfg)
+    trainer, optimizer = build_trainer(cfg)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: train.lr_factor(k, cfg))
     trainer.train()
     t0 = time.time()

@@ -11,7 +11,7 @@ which the tests keep as the reference for the no-leak property. Training only: t
 lives here, never in the inference model. Project decisions: DESIGN.md S, U, V.
 
 Shape legend: B batch, C width, N GT instances of the batch, G the largest per-sample count (padded slots
-beyond a sample's count), Nq learned queries, Nt = Nq + G decoder queries, L decoder layers, K classes.
+beyond a sample's count), Nq learned queries, Nt = Nq + G decoder queries, Ld decoder layers, K classes.
 """
 import torch
 import torch.nn as nn
@@ -93,7 +93,7 @@ def build_self_attn_mask(num_query, valid):
 def split_outputs(out, num_query):
     """Joint decoder/head outputs over [learned ‖ GT] -> (learned dict, GT dict), split along the query axis (dim 2).
 
-    out: dict of (L, B, Nt, ...) tensors, e.g. cls_logits (L, B, Nt, K) and box_code (L, B, Nt, 10).
+    out: dict of (Ld, B, Nt, ...) tensors, e.g. cls_logits (Ld, B, Nt, K) and box_code (Ld, B, Nt, 10).
     """
     learned, gt = {}, {}
     for k, v in out.items():
@@ -109,7 +109,7 @@ def split_outputs(out, num_query):
 def gt_qi_loss(gt_out, gt_labels, gt_boxes_code, valid, num_norm=None, prefix='gt_qi.', **loss_kwargs):
     """L_GT-QI of Eq. (5): L_perc on every decoder layer with the fixed assignment GT query i ↔ GT i.
 
-    gt_out: dict(cls_logits (L, B, G, K), box_code (L, B, G, 10)) from BEVFormer.decode_queries; gt_labels /
+    gt_out: dict(cls_logits (Ld, B, G, K), box_code (Ld, B, G, 10)) from BEVFormer.decode_queries; gt_labels /
     gt_boxes_code: lists of B (G_b,) / (G_b, 10) in the box code; valid (B, G) from GTQueries. No matching;
     padded slots weigh 0; normalized by the number of GT queries (num_norm, default max(#valid, 1)).
     Keys: 'gt_qi.loss_cls', 'gt_qi.loss_bbox', 'gt_qi.d0.loss_cls', ... (with the default prefix).

@@ -8,7 +8,8 @@ BEVFormerHead.loss_single / loss (sigmoid focal classification + weighted L1 on 
 layer, all layers weighted equally). GT-QI (gt_qi.py, Eq. 5) reuses the same loss with a fixed assignment,
 which is why the assignment is an argument of the loss and not computed inside it.
 
-Shape legend: L decoder layers, B batch, Q queries, K classes, G (G_b) GT boxes (of sample b).
+Shape legend (as in bevformer.py): Ld decoder layers, B batch, Nq queries (learned, or GT queries for GT-QI),
+K classes, G (G_b) GT boxes (of sample b).
 Box code (..., 10) = (cx, cy, log w, log l, cz, log h, sin yaw, cos yaw, vx, vy), centres in metres
 (bevformer.encode_boxes). Predictions and GT targets are both given in this code.
 """
@@ -25,7 +26,7 @@ CODE_WEIGHTS = (1.0,) * 8 + (0.2, 0.2)  # BEVFormer code_weights: velocity count
 
 
 def _check_inputs(cls_logits, box_preds, gt_labels, gt_boxes, batched):
-    """cls_logits (B, Q, K) / (Q, K) float, box_preds of the same (B, Q) / (Q,) with 10 code entries; GT of
+    """cls_logits (B, Nq, K) / (Nq, K) float, box_preds of the same (B, Nq) / (Nq,) with 10 code entries; GT of
     each sample: labels (G,) integer in [0, K), boxes (G, 10); batched: lists of B, else one sample's tensors."""
     lead = (None,) * (2 if batched else 1)
     _check_tensor('cls_logits', cls_logits, len(lead) + 1, lead + (None,), kind='float')
@@ -60,7 +61,7 @@ def _check_indices(indices, batch_size, num_query, gt_labels, query_valid):
             continue
         G = gt_labels[b].shape[0]
         if int(p.min()) < 0 or int(p.max()) >= num_query or int(g.min()) < 0 or int(g.max()) >= G:
-            raise ValueError(f'indices[{b}] out of range (Q = {num_query}, G = {G})')
+            raise ValueError(f'indices[{b}] out of range (Nq = {num_query}, G = {G})')
         if query_valid is not None and not bool(query_valid[b, p.to(query_valid.device)].all()):
             raise ValueError(f'indices[{b}] selects a query that query_valid marks invalid')
 
@@ -69,7 +70,7 @@ def _check_indices(indices, batch_size, num_query, gt_labels, query_valid):
 
 
 def focal_cost(cls_logits, gt_labels, alpha=0.25, gamma=2.0, eps=1e-12):
-    """(Q, K) logits, (G,) labels -> (Q, G) classification cost (mmdet FocalLossCost, before its weight).
+    """(Nq, K) logits, (G,) labels -> (Nq, G) classification cost (mmdet FocalLossCost, before its weight).
 
     p = σ(x); pos = −log(p + eps)·α·(1 − p)^γ; neg = −log(1 − p + eps)·(1 − α)·p^γ; cost = pos − neg at each
     GT's class.
@@ -85,7 +86,7 @@ class HungarianMatcher:
 
     cost = cost_class · FocalLossCost(cls_logits, gt_labels) + cost_bbox · L1(box_preds[:, :8], gt_boxes[:, :8])
     (velocity excluded from the cost; the IoU cost of the official config has weight 0 and is not built).
-    Returns (pred_idx, gt_idx), int64 tensors of length min(Q, G) on the logits' device: query pred_idx[k] is
+    Returns (pred_idx, gt_idx), int64 tensors of length min(Nq, G) on the logits' device: query pred_idx[k] is
     matched to GT gt_idx[k]; pred_idx is increasing. Every other query is background.
     """
 
@@ -94,14 +95,14 @@ class HungarianMatcher:
 
     @torch.no_grad()
     def cost(self, cls_logits, box_preds, gt_labels, gt_boxes):
-        """(Q, K), (Q, 10), (G,), (G, 10) -> (Q, G) matching cost."""
+        """(Nq, K), (Nq, 10), (G,), (G, 10) -> (Nq, G) matching cost."""
         c_cls = focal_cost(cls_logits, gt_labels, self.alpha, self.gamma)
         c_box = torch.cdist(box_preds[:, :8], gt_boxes[:, :8].to(box_preds.dtype), p=1)
         return self.cost_class * c_cls + self.cost_bbox * c_box
 
     @staticmethod
     def _assign(cost, device, what):
-        """(Q, G) cost on the CPU -> (pred_idx, gt_idx) by scipy's linear_sum_assignment."""
+        """(Nq, G) cost on the CPU -> (pred_idx, gt_idx) by scipy's linear_sum_assignment."""
         if cost.shape[1] == 0 or cost.shape[0] == 0:
             empty = torch.zeros(0, dtype=torch.int64, device=device)
             return empty, empty.clone()
@@ -120,20 +121,20 @@ class HungarianMatcher:
 
     @torch.no_grad()
     def match_batch(self, cls_logits, box_preds, gt_labels, gt_boxes):
-        """(B, Q, K), (B, Q, 10), lists of B (G_b,) / (G_b, 10) -> list of B (pred_idx, gt_idx).
+        """(B, Nq, K), (B, Nq, 10), lists of B (G_b,) / (G_b, 10) -> list of B (pred_idx, gt_idx).
 
         One cost over all queries × all GT of the batch, one copy to the CPU, then one assignment per sample
         on its diagonal block (DETR models/matcher.py); identical to calling the matcher per sample.
         """
         _check_inputs(cls_logits, box_preds, gt_labels, gt_boxes, batched=True)
-        B, Q, K = cls_logits.shape
+        B, Nq, K = cls_logits.shape
         sizes = [int(t.shape[0]) for t in gt_labels]
         if sum(sizes) == 0:
-            return [self._assign(torch.zeros(Q, 0), cls_logits.device, '') for _ in range(B)]
+            return [self._assign(torch.zeros(Nq, 0), cls_logits.device, '') for _ in range(B)]
         labels = torch.cat([t.to(cls_logits.device) for t in gt_labels])
         boxes = torch.cat([t.to(box_preds.device) for t in gt_boxes])
-        cost = self.cost(cls_logits.flatten(0, 1), box_preds.flatten(0, 1), labels, boxes)  # (B·Q, ΣG)
-        cost = cost.float().cpu().view(B, Q, -1).split(sizes, dim=-1)  # B chunks (B, Q, G_b); keep block b of chunk b
+        cost = self.cost(cls_logits.flatten(0, 1), box_preds.flatten(0, 1), labels, boxes)  # (B·Nq, ΣG)
+        cost = cost.float().cpu().view(B, Nq, -1).split(sizes, dim=-1)  # B chunks (B, Nq, G_b); keep block b of chunk b
         return [self._assign(c[b], cls_logits.device, f'sample {b}: cls_logits/box_preds')
                 for b, c in enumerate(cost)]
 
@@ -157,8 +158,8 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
                     velocity_huber=0.0):
     """L_perc of Eq. (1) for one decoder layer, given the assignment -> {'loss_cls', 'loss_bbox'}.
 
-    cls_logits (B, Q, K), box_preds (B, Q, 10); gt_labels / gt_boxes lists of B (G_b,) / (G_b, 10) code;
-    indices list of B (pred_idx, gt_idx); query_valid (B, Q) bool or None (False rows contribute nothing).
+    cls_logits (B, Nq, K), box_preds (B, Nq, 10); gt_labels / gt_boxes lists of B (G_b,) / (G_b, 10) code;
+    indices list of B (pred_idx, gt_idx); query_valid (B, Nq) bool or None (False rows contribute nothing).
     - loss_cls = weight_cls · Σ_{valid q, c} focal(q, c) / n: matched queries target their GT's one-hot
       class, every other valid query is background (all-zero target).
     - loss_bbox = weight_bbox · Σ_{matched q} Σ_d code_weights[d]·ρ_d(pred − target) / n, ρ_d(e) = |e|; with
@@ -171,14 +172,14 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     Deviation: no nan_to_num on the losses (official does it), so a diverging run is caught by train.py.
     """
     _check_inputs(cls_logits, box_preds, gt_labels, gt_boxes, batched=True)
-    B, Q, K = cls_logits.shape
+    B, Nq, K = cls_logits.shape
     if query_valid is not None:
-        _check_tensor('query_valid', query_valid, 2, (B, Q), kind='bool')
-    _check_indices(indices, B, Q, gt_labels, query_valid)
+        _check_tensor('query_valid', query_valid, 2, (B, Nq), kind='bool')
+    _check_indices(indices, B, Nq, gt_labels, query_valid)
     dev = cls_logits.device
 
-    # flat positions of the matched queries in (B·Q) and their targets
-    rows = torch.cat([p.to(dev) + b * Q for b, (p, _) in enumerate(indices)])                    # (M,)
+    # flat positions of the matched queries in (B·Nq) and their targets
+    rows = torch.cat([p.to(dev) + b * Nq for b, (p, _) in enumerate(indices)])                    # (M,)
     labels = torch.cat([gt_labels[b].to(dev)[g.to(dev)] for b, (_, g) in enumerate(indices)])   # (M,)
     targets = torch.cat([gt_boxes[b].to(box_preds)[g.to(dev)] for b, (_, g) in enumerate(indices)])  # (M, 10)
     num_matched = rows.numel()
@@ -186,17 +187,17 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     n = torch.clamp(torch.as_tensor(n, dtype=cls_logits.dtype, device=dev), min=1.0)
 
     # classification: one-hot at matched rows, zeros (background) elsewhere
-    onehot = torch.zeros(B * Q, K, dtype=cls_logits.dtype, device=dev)
+    onehot = torch.zeros(B * Nq, K, dtype=cls_logits.dtype, device=dev)
     onehot[rows, labels] = 1.0
-    focal = sigmoid_focal_loss(cls_logits.reshape(B * Q, K), onehot, alpha, gamma)              # (B·Q, K)
+    focal = sigmoid_focal_loss(cls_logits.reshape(B * Nq, K), onehot, alpha, gamma)              # (B·Nq, K)
     if query_valid is not None:
-        focal = torch.where(query_valid.reshape(B * Q, 1), focal, focal.new_zeros(()))
+        focal = torch.where(query_valid.reshape(B * Nq, 1), focal, focal.new_zeros(()))
     loss_cls = weight_cls * focal.sum() / n
 
     # regression: matched rows with a finite target code
     keep = torch.isfinite(targets).all(-1)                                                       # (M,)
     w = torch.as_tensor(code_weights, dtype=box_preds.dtype, device=dev)
-    err = box_preds.reshape(B * Q, 10)[rows[keep]] - targets[keep]                              # (M', 10)
+    err = box_preds.reshape(B * Nq, 10)[rows[keep]] - targets[keep]                              # (M', 10)
     diff = err.abs()
     if velocity_huber > 0:
         diff = torch.cat([diff[:, :8], F.huber_loss(err[:, 8:], torch.zeros_like(err[:, 8:]), reduction='none',
@@ -210,10 +211,10 @@ def detection_losses(all_cls, all_box, gt_labels, gt_boxes, matcher=None, indice
                      query_valid=None, prefix='', **loss_kwargs):
     """L_perc on every decoder layer, summed with equal weights by the caller (BEVFormerHead.loss).
 
-    all_cls (L, B, Q, K), all_box (L, B, Q, 10). Either `indices` (one fixed assignment for all layers, as
+    all_cls (Ld, B, Nq, K), all_box (Ld, B, Nq, 10). Either `indices` (one fixed assignment for all layers, as
     GT-QI uses) or a `matcher` (matched again on every layer, as BEVFormer does; default HungarianMatcher()).
     Keys: f'{prefix}loss_cls', f'{prefix}loss_bbox' for the last layer and f'{prefix}d{i}.loss_cls',
-    f'{prefix}d{i}.loss_bbox' for layers i = 0..L-2 (mmdet DETRHead naming). loss_kwargs go to perception_loss.
+    f'{prefix}d{i}.loss_bbox' for layers i = 0..Ld-2 (mmdet DETRHead naming). loss_kwargs go to perception_loss.
     """
     _check_tensor('all_cls', all_cls, 4)
     _check_tensor('all_box', all_box, 4, tuple(all_cls.shape[:-1]) + (10,))
@@ -221,13 +222,13 @@ def detection_losses(all_cls, all_box, gt_labels, gt_boxes, matcher=None, indice
         raise ValueError('give either matcher or indices, not both')
     if indices is None and matcher is None:
         matcher = HungarianMatcher()
-    L = all_cls.shape[0]
+    Ld = all_cls.shape[0]
     losses = {}
-    for i in range(L):
+    for i in range(Ld):
         idx = indices if indices is not None else matcher.match_batch(all_cls[i].detach(), all_box[i].detach(),
                                                                       gt_labels, gt_boxes)
         terms = perception_loss(all_cls[i], all_box[i], gt_labels, gt_boxes, idx, num_norm=num_norm,
                                 query_valid=query_valid, **loss_kwargs)
-        tag = prefix if i == L - 1 else f'{prefix}d{i}.'
+        tag = prefix if i == Ld - 1 else f'{prefix}d{i}.'
         losses.update({tag + k: v for k, v in terms.items()})
     return losses

@@ -464,7 +464,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
 
     def _ego_motion(self, s):
         """(speed, yaw rate, acceleration) at sample s from the scene's keyframe LIDAR_TOP ego poses."""
-        chain, k = s['chain'], s['frame_idx']
+        chain = s['chain']
         if 'motion' not in s:
             t, xy, yaw = [], [], []
             for rec in chain:
@@ -543,7 +543,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
         """Sample i as numpy arrays (float64 geometry and GT boxes; uint8 'img' when render), the keys and
         layout of SyntheticScenes.frame_data."""
         i = self._index(i)
-        s, tb = self.samples[i], self.tables
+        s = self.samples[i]
         rec = s['record']
         l2e, e2g, _, _ = self._sensor(s['lidar'])
         labels, attrs, ids, pts, rows = [], [], [], [], []

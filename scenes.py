@@ -82,7 +82,6 @@ import collections
 import dataclasses
 import json
 import math
-import os
 import struct
 import sys
 import zlib

@@ -9,7 +9,6 @@ import sys
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 import bevformer as bf
 from nuscenes_metrics import transform_matrix, yaw_to_quat
@@ -82,7 +81,7 @@ def bilinear_ref(img, x, y):
 def msda_loop(value, shapes, loc, aw):
     """Slow explicit reference of mmcv multi_scale_deformable_attn_pytorch."""
     bs, S, nH, Ch = value.shape
-    Q, L, P = loc.shape[1], loc.shape[3], loc.shape[4]
+    Q, P = loc.shape[1], loc.shape[4]
     starts = np.cumsum([0] + [h * w for h, w in shapes])
     out = torch.zeros(bs, Q, nH * Ch, dtype=value.dtype)
     for b in range(bs):
