@@ -35,6 +35,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn as nn
+import torch.nn.functional as F
 
 import bevformer
 import nuscenes_data
@@ -83,6 +84,9 @@ class TrainConfig:
     gt_bev_weight: float = 1.0
     gt_qi_weight: float = 1.0
     gt_pool_grid: int = 4               # K x K bilinear reads inside each rotated GT footprint (Eq. 3)
+    velocity_read_weight: float = 0.0   # DESIGN.md Z: the BEV velocity read (model bev_velocity > 0) applied to the
+                                        # BEV inside every GT box must give its velocity (a detection loss: baseline
+                                        # and CLIP-BEVFormer alike)
     history: str = 'random'             # training queue: 'random' (BF: queue_length - 1 of the last queue_length
                                         # frames) or 'last' (the frames right before, as at inference)
     gt_encoder: str = 'mlp'             # GTEnc (Eq. 2): 'mlp', or a frozen LM + trained projection (gt_bev.py):
@@ -110,7 +114,7 @@ CPU_RECIPE = dict(lr=1e-3, backbone_lr_mult=1.0, warmup_steps=150)
 
 TRAIN_PRESETS = {
     # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 10 min on 2 cores.
-    'tiny': TrainConfig(history='last', **CPU_RECIPE),
+    'tiny': TrainConfig(history='last', velocity_read_weight=0.25, **CPU_RECIPE),
     # Seconds, for tests: a narrow model on 160x96 images, a handful of frames.
     'smoke': TrainConfig(
         model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,
@@ -328,6 +332,8 @@ class CLIPBEVFormer(nn.Module):
         if self.gt_bev is not None and cfg.gt_bev_weight == 0:
             self.gt_bev.logit_scale.requires_grad_(False)  # GT-QI only: λ unused
         self.gt_qi = GTQueries(mcfg.embed_dims, mcfg.pc_range) if cfg.gt_qi_weight > 0 else None
+        if cfg.velocity_read_weight > 0 and not mcfg.bev_velocity:
+            raise ValueError('velocity_read_weight > 0 needs the model\'s BEV velocity read (bev_velocity > 0)')
 
     def gt_modules(self):
         return {name: m for name, m in (('gt_bev', self.gt_bev), ('gt_qi', self.gt_qi)) if m is not None}
@@ -362,13 +368,31 @@ class CLIPBEVFormer(nn.Module):
             losses['loss_gt_bev'] = self.gt_bev.loss(m.bev_map(bev), boxes_cat, batch_index, beta)
         if self.gt_qi is not None:
             losses.update(gt_qi_loss(gt_out, gt_labels, gt_codes, gtq['valid'], num_norm=num_norm, **loss_kw))
+        if self.cfg.velocity_read_weight > 0:
+            losses['loss_vel_read'] = self.velocity_read_loss(bev, gt_boxes, gt_codes, num_norm)
         return losses
+
+    def velocity_read_loss(self, bev, gt_boxes, gt_codes, num_norm=None):
+        """DESIGN.md Z: the last decoder layer's BEV velocity read on the BEV pooled inside each GT box (the same
+        K×K reads the head makes inside its predicted boxes) against the GT velocity code: Σ_GT Σ_{x,y} ρ / n
+        with ρ the velocity loss of the box code (Huber δ = velocity_huber, or L1), n as in L_perc."""
+        m = self.model
+        bev_map = m.bev_map(bev)
+        pooled = torch.cat([bevformer.pool_footprints(bev_map[b:b + 1], boxes[None], m.cfg.pc_range,
+                                                      m.cfg.bev_velocity)[0] for b, boxes in enumerate(gt_boxes)])
+        err = m.vel_branches[-1](pooled) - torch.cat(gt_codes)[:, 8:10].to(pooled)              # (ΣG, 2)
+        rho = err.abs() if m.cfg.velocity_huber == 0 else F.huber_loss(
+            err, torch.zeros_like(err), reduction='none', delta=m.cfg.velocity_huber)
+        n = torch.clamp(torch.as_tensor(float(len(err)) if num_norm is None else num_norm, dtype=err.dtype), min=1.0)
+        return rho.sum() / n
 
 
 def loss_weight(key, cfg):
     """Eq. (6): L = L_base + w_bev·L_GT-BEV + w_qi·L_GT-QI (every decoder layer of L_base / L_GT-QI weighs 1)."""
     if key == 'loss_gt_bev':
         return cfg.gt_bev_weight
+    if key == 'loss_vel_read':
+        return cfg.velocity_read_weight
     if key.startswith('gt_qi.'):
         return cfg.gt_qi_weight
     return 1.0
@@ -726,6 +750,9 @@ def parse_args(argv):
                          f"got {cfg.gt_format!r}")
     if cfg.gt_encoder_path and cfg.gt_encoder == 'mlp':
         raise UsageError('--gt_encoder_path is for a language-model --gt_encoder (minilm, clip, gpt2)')
+    if cfg.velocity_read_weight < 0 or (cfg.velocity_read_weight > 0 and not model_config(cfg).bev_velocity):
+        raise UsageError(f'--velocity_read_weight={cfg.velocity_read_weight:g} must be >= 0, and > 0 only with '
+                         f'the model\'s BEV velocity read (bev_velocity > 0)')
     return args, cfg, explicit
 
 

@@ -334,3 +334,22 @@ def test_dry_run_shows_the_plan_and_writes_nothing(tmp_path, call_main):
     assert gtbev.split()[2] == 'start' and '--no-gt-qi' in gtbev and '--threads=1' in gtbev
     assert lines['mask baseline-s0'].split()[2] == 'run' and 'mask gtbev-s0' not in lines
     assert sorted(os.walk(out)) == before  # no plan.json, no report
+
+
+def test_time_reversal_probe_end_to_end_on_smoke_frames():
+    """The probe picks standing-ego frames (at most 2 per scene, 2 frames apart), trains on both histories and
+    reads finite flip / cosines over the moving GT (a smoke model: the values themselves mean nothing)."""
+    import train
+    argv = ['--smoke', '--train_scenes=40', '--frames_per_scene=3']
+    _, cfg, _ = train.parse_args(argv)
+    ds = train.synthetic_split(cfg, 'train')
+    picks = ex.probe_samples(ds, cfg, 3)
+    for i in picks:
+        assert 1 <= i % 3 <= 1 and np.linalg.norm(np.subtract(ds.meta(i + 1)['can_bus'][:3],
+                                                               ds.meta(i - 1)['can_bus'][:3])) <= 0.1
+    assert len({i // 3 for i in picks}) >= 2 and all(b - a > 2 for a, b in zip(picks, picks[1:]))
+    r = ex.time_reversal_probe(argv, steps=2, n_samples=1)
+    assert len(r['samples']) == 1 and r['samples'][0] in picks and r['steps'] == 2 and r['moving_gt'] > 0
+    assert math.isfinite(r['flip']) and -1 <= r['cos_forward'] <= 1 and -1 <= r['cos_reversed'] <= 1
+    with pytest.raises(train.UsageError, match='standing-ego frames'):
+        ex.probe_samples(ds, cfg, 1000)

@@ -145,6 +145,7 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(smoke, tmp_path):
     (['--smoke', '--device', 'tpu'], '--device'),
     (['--tiny', '--smoke'], 'preset'),
     (['--eval-only'], '--ckpt'),
+    (['--smoke', '--velocity_read_weight=0.5', '--bev_velocity=0'], 'bev_velocity'),
 ])
 def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, call_main):
     rc, _, err = call_main(train.main, *args, '--out', str(tmp_path / 'x'))
@@ -252,3 +253,36 @@ def test_config_code_weights_reach_the_loss():
         assert vel > 0, key
         torch.testing.assert_close(losses[0.2][key], losses[0.0][key] + 0.2 * vel, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(losses[0.2]['loss_cls'], losses[1.0]['loss_cls'])
+
+
+def test_velocity_read_loss_against_an_explicit_pool_and_huber():
+    """DESIGN.md Z: loss_vel_read = Σ over GT of Huber(vel_branches[-1](box_pool(BEV, GT box)) − v/scale) / n, weighed
+    by velocity_read_weight in Eq. (6)'s sum; it trains the read and the BEV, and the baseline gets it too."""
+    import experiments
+    from gt_bev import box_pool
+    for variant in ('clip', 'baseline'):
+        cfg = experiments.variant_config('smoke', variant, 0, ['--velocity_read_weight=0.5'])
+        trainer, _ = experiments.build_trainer(cfg)
+        m = trainer.model
+        with torch.no_grad():
+            for lin in m.vel_branches:
+                lin.weight.normal_(0, 0.3)
+        batch, num_norm = experiments.step0_batch(cfg)
+        losses = trainer(batch, num_norm=num_norm)
+        assert 'loss_vel_read' in losses and train.loss_weight('loss_vel_read', cfg) == 0.5
+        # the reference: the same BEV, gt_bev.box_pool (tested against a loop), the Huber written out
+        img, l2i, cb, ex = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
+        with torch.no_grad():
+            prev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], ex[:, :-1])
+            bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev, ex[:, -1])
+            boxes = batch['gt_boxes'][0]
+            pooled = box_pool(m.bev_map(bev), boxes, torch.zeros(len(boxes), dtype=torch.int64), m.cfg.pc_range,
+                              m.cfg.bev_velocity)
+            e = (m.vel_branches[-1](pooled) - boxes[:, 7:9] / m.cfg.velocity_scale).abs()
+            d = m.cfg.velocity_huber
+            want = torch.where(e < d, 0.5 * e ** 2, d * (e - 0.5 * d)).sum() / num_norm
+        torch.testing.assert_close(losses['loss_vel_read'].detach(), want, rtol=1e-5, atol=1e-7)
+        losses['loss_vel_read'].backward()
+        assert m.vel_branches[-1].weight.grad.abs().sum() > 0
+        assert m.encoder.layers[0].ffn.layers[0].weight.grad.abs().sum() > 0   # it reaches the BEV encoder
+        assert m.vel_branches[0].weight.grad is None                      # only the last layer's read
