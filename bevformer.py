@@ -150,13 +150,10 @@ PRESETS = {
     # 1600×900 × 0.3 = 480×270, padded to 288) through a stride-16 CNN (18×30 features). Sized and tuned for the
     # 10-minute CPU run (TUNING.md): 100 queries (≤ 40 objects per frame), no dropout (2400
     # steps do not overfit), one history frame (queue_length 2: one BEV pass less per step).
-    # Velocity (DESIGN.md Z): the code holds v / 5 m/s at loss weight 1 under Huber (δ = 1, i.e. 5 m/s), the head
-    # reads its velocity also from the BEV inside each predicted box (4 × 4 reads), and the previous BEV is
-    # rotated bilinearly, so that the one history frame's motion cues reach the output.
+    # Velocity keeps BEVFormer's head and loss: the levers of DESIGN.md Z (VELOCITY_LEVERS) cost NDS in two runs.
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
                             num_query=100, dropout=0.0, queue_length=2, img_size=(288, 480), backbone='tiny_cnn',
-                            frozen_stages=0, frozen_bn=False, code_weights=(1.0,) * 10, velocity_scale=5.0,
-                            velocity_huber=1.0, bev_velocity=4, prev_bev_interp='bilinear'),
+                            frozen_stages=0, frozen_bn=False),
     # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).
     'bevformer-tiny': BEVFormerConfig(),
     # BF bevformer_base.py without DCN (the official R101 has DCNv2 in stages 3-4 and caffe style; here plain
@@ -164,6 +161,12 @@ PRESETS = {
     'bevformer-base': BEVFormerConfig(bev_h=200, bev_w=200, num_encoder_layers=6, backbone='resnet101',
                                       out_indices=(1, 2, 3), num_fpn_levels=4, img_size=(928, 1600), queue_length=4),
 }
+
+
+# DESIGN.md Z: the velocity levers measured on the tiny run (run Z2 of TUNING.md), as BEVFormerConfig overrides;
+# train.py adds velocity_read_weight=0.25 and history='last' (train.VELOCITY_LEVERS)
+VELOCITY_LEVERS = dict(code_weights=(1.0,) * 10, velocity_scale=5.0, velocity_huber=1.0, bev_velocity=4,
+                       prev_bev_interp='bilinear')
 
 
 def get_config(name, **overrides):

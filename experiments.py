@@ -23,7 +23,7 @@ Protocol
      bench.measure_efficiency, beside the benchmarks' other timing helpers.
   4. The time-reversal probe (`--only probe`, minutes): does the history reach the velocity output? A fresh
      model trains on standing-ego frames seen with their past and with their future as history (GT +v / -v),
-     once with the set's config and once with BEVFormer's velocity head and loss (time_reversal_probe).
+     once with the set's config and once with the velocity levers of DESIGN.md Z (time_reversal_probe).
   5. The report (EXPERIMENTS.md): the setup, Tables 1, 2, 3, 5, the temporal ablation, the probe and the
      efficiency table, each with the command
      that reproduces it, and an Analysis section of computed facts (differences, paired per seed, against the
@@ -502,16 +502,16 @@ def render_report(ctx, analysis=None):
             'past frame as history (GT velocity +v) and with its future frame as history (GT −v); only the '
             'history tells the two apart. Then, for the queries matched to moving GT (>= 1 m/s): flip = '
             'Σ ((v_past − v_future)/2 · û) / Σ |u| (1: the velocity follows the history, 0: it ignores it) and the '
-            'cosine of each output to its target. Beside it the same probe with BEVFormer\'s velocity head and '
-            'loss (scale 1, L1 at weight 0.2, no BEV read, nearest rotation).', '']
+            'cosine of each output to its target. Beside it the same probe with the velocity levers of DESIGN.md Z '
+            '(v / 5 at weight 1, Huber, the BEV velocity read and its GT loss, bilinear rotation).', '']
     probe = ctx.get('probe')
     if not probe:
         out += ['Not measured yet.', '']
     else:
-        out += [md_table(['Velocity head', 'Steps', 'Moving GT', 'Flip', 'cos (past)', 'cos (future)'],
+        out += [md_table(['Velocity head and loss', 'Steps', 'Moving GT', 'Flip', 'cos (past)', 'cos (future)'],
                          [[name, r['steps'], r['moving_gt'], f'{r["flip"]:.3f}', f'{r["cos_forward"]:.3f}',
-                           f'{r["cos_reversed"]:.3f}'] for name, r in (('the preset\'s (DESIGN.md Z)', probe['preset']),
-                                                                        ('BEVFormer\'s', probe['bevformer']))]), '']
+                           f'{r["cos_reversed"]:.3f}'] for name, r in (('the preset\'s (BEVFormer\'s)', probe['preset']),
+                                                                        ('the levers of DESIGN.md Z', probe['levers']))]), '']
 
     # ---- Efficiency ----
     out += ['## Efficiency: baseline vs CLIP-BEVFormer, measured in one run', '', command_block(cmds['efficiency']),
@@ -643,9 +643,6 @@ def write_report(path, ctx):
 
 #### The time-reversal probe: does the history frame reach the velocity output? ####
 
-# BEVFormer's own head and loss for velocity (the probe's contrast to the preset's, DESIGN.md Z)
-BEVFORMER_VELOCITY = ['--velocity_scale=1.0', '--velocity_huber=0.0', '--bev_velocity=0',
-                      '--code_weights=' + ','.join(['1.0'] * 8 + ['0.2'] * 2), '--prev_bev_interp=nearest']
 MOVING = 1.0  # m/s: GT at least this fast counts as moving
 
 
@@ -1087,6 +1084,9 @@ def run(argv):
             print(f'{t.name:<20} {state:<24} {shown}'.rstrip())
         if 'efficiency' in stages:
             print(f'efficiency           {"measure" if measure else "skip (efficiency.json exists)"}')
+        if 'probe' in stages:
+            again = not os.path.isfile(os.path.join(args.out, PROBE_FILE)) or 'probe' in (args.only or ())
+            print(f'probe                {"measure (two trainings in this process)" if again else "skip (" + PROBE_FILE + " exists)"}')
         print(f'report               {report} (dry run: nothing written)')
         return 0
 
@@ -1120,10 +1120,10 @@ def run(argv):
         if args.threads:
             base.append(f'--threads={args.threads}')
         probe = {'preset': time_reversal_probe(base, log=lambda m: print(m, flush=True)),
-                 'bevformer': time_reversal_probe(base + BEVFORMER_VELOCITY, log=lambda m: print(m, flush=True))}
+                 'levers': time_reversal_probe(base + train.VELOCITY_LEVERS, log=lambda m: print(m, flush=True))}
         train.write_json(probe_path, probe)
         for name, r in probe.items():
-            print(f'probe ({name} velocity head) {format_probe(r)}', flush=True)
+            print(f'probe ({name}) {format_probe(r)}', flush=True)
         print(f'probe                done {time.time() - t0:8.0f} s', flush=True)
     ctx = report_context(args, overrides, plan, default_out)
     try:

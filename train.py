@@ -107,14 +107,17 @@ BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb', 'prefe
 
 # What the CPU preset changes from BEVFormer's recipe, and why (measured, see TUNING.md):
 # the backbone is trained from scratch (nothing is downloaded), so it gets the full lr instead of x0.1; one
-# sample per step for 2400 steps instead of 8 per step for 84k takes a 5x higher lr and a short warm-up; the history
-# frame is always the keyframe before (history='last'): with one history frame, BF's random pick mixes 0.5 s and
-# 1 s gaps, and the same displacement in the BEV would then mean two velocities (DESIGN.md Z).
+# sample per step for 2400 steps instead of 8 per step for 84k takes a 5x higher lr and a short warm-up.
 CPU_RECIPE = dict(lr=1e-3, backbone_lr_mult=1.0, warmup_steps=150)
+
+# DESIGN.md Z: the velocity levers as train.py flags (the model's and the training's), for --key=value use
+VELOCITY_LEVERS = [f'--{k}=' + (','.join(map(str, v)) if isinstance(v, tuple) else str(v))
+                   for k, v in bevformer.VELOCITY_LEVERS.items()] + [
+    '--velocity_read_weight=0.25', '--history=last']
 
 TRAIN_PRESETS = {
     # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 10 min on 2 cores.
-    'tiny': TrainConfig(history='last', velocity_read_weight=0.25, **CPU_RECIPE),
+    'tiny': TrainConfig(**CPU_RECIPE),
     # Seconds, for tests: a narrow model on 160x96 images, a handful of frames.
     'smoke': TrainConfig(
         model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,

@@ -101,10 +101,10 @@ def test_report_temporal_ablation_and_probe_sections():
     assert '-0.400 ± 0.000 (n=3, paired)' in row          # mAVE 0.5 vs 0.9 (lower is better)
     probe = {'steps': 450, 'moving_gt': 17, 'flip': 0.912, 'cos_forward': 0.99, 'cos_reversed': 0.98,
              'mean_speed': 4.86}
-    ctx['probe'] = {'preset': probe, 'bevformer': {**probe, 'flip': 0.0, 'cos_forward': 0.1, 'cos_reversed': -0.1}}
+    ctx['probe'] = {'levers': probe, 'preset': {**probe, 'flip': 0.0, 'cos_forward': 0.1, 'cos_reversed': -0.1}}
     text = ex.render_report(ctx)
-    assert "| the preset's (DESIGN.md Z) | 450 | 17 | 0.912 | 0.990 | 0.980 |" in text
-    assert "| BEVFormer's | 450 | 17 | 0.000 | 0.100 | -0.100 |" in text
+    assert "| the levers of DESIGN.md Z | 450 | 17 | 0.912 | 0.990 | 0.980 |" in text
+    assert "| the preset's (BEVFormer's) | 450 | 17 | 0.000 | 0.100 | -0.100 |" in text
     assert 'flip 0.912 of the target (4.43 of 4.86 m/s over 17 moving GT)' in ex.format_probe(probe)
 
 
