@@ -653,7 +653,7 @@ def probe_samples(ds, cfg, n):
     for scene in range(cfg.train_scenes):
         for t in range(1, F - 1):
             i = scene * F + t
-            a, b = np.asarray(ds.meta(i - 1)['can_bus'][:3]), np.asarray(ds.meta(i + 1)['can_bus'][:3])
+            a, b = (np.array(ds.meta(j)['can_bus'][:3].tolist()) for j in (i - 1, i + 1))  # global ego positions
             if np.linalg.norm(b - a) > 0.1:
                 continue
             boxes, _ = train.training_gt(ds.meta(i), 'cpu')

@@ -345,8 +345,8 @@ def test_time_reversal_probe_end_to_end_on_smoke_frames():
     ds = train.synthetic_split(cfg, 'train')
     picks = ex.probe_samples(ds, cfg, 3)
     for i in picks:
-        assert 1 <= i % 3 <= 1 and np.linalg.norm(np.subtract(ds.meta(i + 1)['can_bus'][:3],
-                                                               ds.meta(i - 1)['can_bus'][:3])) <= 0.1
+        ego = [np.array(ds.meta(j)['can_bus'][:3].tolist()) for j in (i - 1, i + 1)]
+        assert i % 3 == 1 and np.linalg.norm(ego[1] - ego[0]) <= 0.1
     assert len({i // 3 for i in picks}) >= 2 and all(b - a > 2 for a, b in zip(picks, picks[1:]))
     r = ex.time_reversal_probe(argv, steps=2, n_samples=1)
     assert len(r['samples']) == 1 and r['samples'][0] in picks and r['steps'] == 2 and r['moving_gt'] > 0

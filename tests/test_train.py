@@ -261,7 +261,7 @@ def test_velocity_read_loss_against_an_explicit_pool_and_huber():
     import experiments
     from gt_bev import box_pool
     for variant in ('clip', 'baseline'):
-        cfg = experiments.variant_config('smoke', variant, 0, ['--velocity_read_weight=0.5'])
+        cfg = experiments.variant_config('smoke', variant, 0, train.VELOCITY_LEVERS)  # the read loss at 0.25
         trainer, _ = experiments.build_trainer(cfg)
         m = trainer.model
         with torch.no_grad():
@@ -269,7 +269,7 @@ def test_velocity_read_loss_against_an_explicit_pool_and_huber():
                 lin.weight.normal_(0, 0.3)
         batch, num_norm = experiments.step0_batch(cfg)
         losses = trainer(batch, num_norm=num_norm)
-        assert 'loss_vel_read' in losses and train.loss_weight('loss_vel_read', cfg) == 0.5
+        assert 'loss_vel_read' in losses and train.loss_weight('loss_vel_read', cfg) == 0.25
         # the reference: the same BEV, gt_bev.box_pool (tested against a loop), the Huber written out
         img, l2i, cb, ex = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
         with torch.no_grad():
