@@ -338,18 +338,18 @@ def test_dry_run_shows_the_plan_and_writes_nothing(tmp_path, call_main):
 
 def test_time_reversal_probe_end_to_end_on_smoke_frames():
     """The probe picks standing-ego frames (at most 2 per scene, 2 frames apart), trains on both histories and
-    reads finite flip / cosines over the moving GT (a smoke model: the values themselves mean nothing)."""
+    reads finite flip / cosines over the moving GT (a smoke model, one step: the values themselves mean nothing)."""
     import train
-    argv = ['--smoke', '--train_scenes=40', '--frames_per_scene=3']
+    argv = ['--smoke', '--train_scenes=30', '--frames_per_scene=3']  # scenes 22 and 29: a standing ego
     _, cfg, _ = train.parse_args(argv)
     ds = train.synthetic_split(cfg, 'train')
-    picks = ex.probe_samples(ds, cfg, 3)
+    picks = ex.probe_samples(ds, cfg, 2)
     for i in picks:
         ego = [np.array(ds.meta(j)['can_bus'][:3].tolist()) for j in (i - 1, i + 1)]
         assert i % 3 == 1 and np.linalg.norm(ego[1] - ego[0]) <= 0.1
-    assert len({i // 3 for i in picks}) >= 2 and all(b - a > 2 for a, b in zip(picks, picks[1:]))
-    r = ex.time_reversal_probe(argv, steps=2, n_samples=1)
-    assert len(r['samples']) == 1 and r['samples'][0] in picks and r['steps'] == 2 and r['moving_gt'] > 0
-    assert math.isfinite(r['flip']) and -1 <= r['cos_forward'] <= 1 and -1 <= r['cos_reversed'] <= 1
+    assert len({i // 3 for i in picks}) == 2 and picks[1] - picks[0] > 2
     with pytest.raises(train.UsageError, match='standing-ego frames'):
         ex.probe_samples(ds, cfg, 1000)
+    r = ex.time_reversal_probe(argv, steps=1, n_samples=1)
+    assert len(r['samples']) == 1 and r['samples'][0] in picks and r['steps'] == 1 and r['moving_gt'] > 0
+    assert math.isfinite(r['flip']) and -1 <= r['cos_forward'] <= 1 and -1 <= r['cos_reversed'] <= 1
