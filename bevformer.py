@@ -217,17 +217,20 @@ def _check_tensor(name, t, ndim, shape=None, kind=None):
 def encode_boxes(boxes, velocity_scale=1.0):
     """(..., 9) boxes -> (..., 10) code (BEVFormer normalize_bbox; centres stay in metres, velocity / scale)."""
     cx, cy, cz, w, l, h, yaw, vx, vy = boxes.unbind(-1)
-    if velocity_scale != 1.0:
-        vx, vy = vx / velocity_scale, vy / velocity_scale
+    vx, vy = vx / velocity_scale, vy / velocity_scale  # exact at scale 1
     return torch.stack([cx, cy, w.log(), l.log(), cz, h.log(), yaw.sin(), yaw.cos(), vx, vy], -1)
 
 
 def decode_boxes(code, velocity_scale=1.0):
     """(..., 10) code -> (..., 9) boxes (BEVFormer denormalize_bbox: yaw = atan2(sin, cos); velocity × scale)."""
     cx, cy, lw, ll, cz, lh, s, c, vx, vy = code.unbind(-1)
-    if velocity_scale != 1.0:
-        vx, vy = vx * velocity_scale, vy * velocity_scale
+    vx, vy = vx * velocity_scale, vy * velocity_scale  # exact at scale 1
     return torch.stack([cx, cy, cz, lw.exp(), ll.exp(), lh.exp(), torch.atan2(s, c), vx, vy], -1)
+
+
+def bev_as_map(bev, bev_h, bev_w):
+    """(B, Q, C) -> (B, C, H, W) view: row i <-> lidar y, column j <-> lidar x (q = i·W + j)."""
+    return bev.view(bev.shape[0], bev_h, bev_w, -1).permute(0, 3, 1, 2)
 
 
 def footprint_points(boxes, grid=4):
@@ -744,7 +747,7 @@ class Decoder(nn.Module):
         size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
         bev_shapes = [(self.bev_h, self.bev_w)]
         if vel_branches is not None:
-            bev_map = bev.transpose(1, 2).unflatten(2, (self.bev_h, self.bev_w))                 # (B, C, H, W) view
+            bev_map = bev_as_map(bev, self.bev_h, self.bev_w)                                    # (B, C, H, W)
         cls_all, code_all = [], []
         for lid, layer in enumerate(self.layers):
             query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask)   # (B, Nt, C)
@@ -1115,7 +1118,7 @@ class BEVFormer(nn.Module):
     def bev_map(self, bev):
         """(B, Q, C) -> (B, C, H, W): row i <-> lidar y, column j <-> lidar x (q = i·W + j)."""
         _check_tensor('bev', bev, 3, (None, self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims))
-        return bev.view(bev.shape[0], self.cfg.bev_h, self.cfg.bev_w, -1).permute(0, 3, 1, 2)
+        return bev_as_map(bev, self.cfg.bev_h, self.cfg.bev_w)
 
     # ---- decoder + head, Eq. (1) q'_dec = Dec(z_bev, q_dec); Head ----
 

@@ -643,9 +643,6 @@ def write_report(path, ctx):
 
 #### The time-reversal probe: does the history frame reach the velocity output? ####
 
-MOVING = 1.0  # m/s: GT at least this fast counts as moving
-
-
 def probe_samples(ds, cfg, n):
     """n train frames t (1 <= t <= F-2) of scenes whose ego stands still over t-1..t+1, most moving GT first:
     there only the history tells a forward (t-1 -> t) from a reversed (t+1 -> t) world."""
@@ -657,7 +654,7 @@ def probe_samples(ds, cfg, n):
             if np.linalg.norm(b - a) > 0.1:
                 continue
             boxes, _ = train.training_gt(ds.meta(i), 'cpu')
-            picks.append((-int((boxes[:, 7:9].norm(dim=1) >= MOVING).sum()), i))
+            picks.append((-int((boxes[:, 7:9].norm(dim=1) >= nm.MOVING_SPEED).sum()), i))
     if len(picks) < n:
         raise train.UsageError(f'the time-reversal probe needs {n} standing-ego frames, the train split has '
                                f'{len(picks)}')
@@ -715,7 +712,7 @@ def time_reversal_probe(argv, steps=450, n_samples=6, log=print):
                 vel.append(v)
             u = batches[j]['gt_boxes'][0][:, 7:9]
             sp = u.norm(dim=1)
-            keep = (sp >= MOVING) & torch.isfinite(vel[0]).all(1) & torch.isfinite(vel[1]).all(1)
+            keep = (sp >= nm.MOVING_SPEED) & torch.isfinite(vel[0]).all(1) & torch.isfinite(vel[1]).all(1)
             uh = u[keep] / sp[keep, None]
             flip += (((vel[0][keep] - vel[1][keep]) / 2) * uh).sum(1).tolist()
             speed += sp[keep].tolist()

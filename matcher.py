@@ -142,6 +142,14 @@ class HungarianMatcher:
 #### Perception loss (BEVFormerHead.loss_single) ####
 
 
+def velocity_rho(err, velocity_huber=0.0):
+    """Element-wise loss of velocity-code errors: |e| (BF's L1), or Huber of δ = velocity_huber > 0
+    (e²/2 for |e| < δ, else δ(|e| − δ/2); DESIGN.md Z)."""
+    if velocity_huber > 0:
+        return F.huber_loss(err, torch.zeros_like(err), reduction='none', delta=velocity_huber)
+    return err.abs()
+
+
 def sigmoid_focal_loss(logits, targets, alpha=0.25, gamma=2.0):
     """Element-wise sigmoid focal loss (mmdet py_sigmoid_focal_loss, reduction='none').
 
@@ -198,11 +206,7 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     keep = torch.isfinite(targets).all(-1)                                                       # (M,)
     w = torch.as_tensor(code_weights, dtype=box_preds.dtype, device=dev)
     err = box_preds.reshape(B * Nq, 10)[rows[keep]] - targets[keep]                              # (M', 10)
-    diff = err.abs()
-    if velocity_huber > 0:
-        diff = torch.cat([diff[:, :8], F.huber_loss(err[:, 8:], torch.zeros_like(err[:, 8:]), reduction='none',
-                                                    delta=velocity_huber)], 1)
-    diff = diff * w
+    diff = torch.cat([err[:, :8].abs(), velocity_rho(err[:, 8:], velocity_huber)], 1) * w
     loss_bbox = weight_bbox * diff.sum() / n
     return {'loss_cls': loss_cls, 'loss_bbox': loss_bbox}
 

@@ -844,10 +844,7 @@ def main(argv=None):
     try:
         ds = NuScenesDataset(a.dataroot, a.version, a.split, scale=a.scale)
         if a.example:
-            d = ds.sample(a.index, normalize=False)
-            torch.set_printoptions(precision=3, sci_mode=False)
-            for k, v in d.items():
-                print(f'{k}: {tuple(v.shape) if k == "img" else v}')
+            scenes.print_sample(ds.sample(a.index, normalize=False))
         else:
             print(json.dumps(summary(ds), indent=1))
     except (ValueError, TypeError, IndexError) as e:

@@ -755,7 +755,10 @@ def _summary(label_aps, label_tp, eval_time, meta):
 #### A project diagnostic beside the devkit's metrics: do moving objects get their speed? ####
 
 
-def moving_speed(gt, results, name='car', moving=1.0, dist=2.0):
+MOVING_SPEED = 1.0  # m/s: a GT at least this fast counts as moving (moving_speed, experiments.py's probe)
+
+
+def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
     """How fast the detector thinks matched moving objects go (DESIGN.md Z; not a devkit metric).
 
     gt: {token: {'boxes': [...]}} (or {token: [...]}), results: {token: [...]} (or {'results': ...}), both in the

@@ -1027,6 +1027,13 @@ def preview(img_u8, valid_shape):
     return np.concatenate([np.concatenate([x[i] for i in row], 1) for row in order], 0)
 
 
+def print_sample(d):
+    """A sample dict on stdout, one key a line (the image as its shape): the CLIs' --example."""
+    torch.set_printoptions(precision=3, sci_mode=False)
+    for k, v in d.items():
+        print(f'{k}: {tuple(v.shape) if k == "img" else v}')
+
+
 def main(argv=None):
     p = Parser(prog='scenes.py', description='Synthetic nuScenes-shaped scenes: statistics, previews, GT JSON.')
     p.add_argument('--split', default='train', help='train or val')
@@ -1062,10 +1069,7 @@ def main(argv=None):
         if a.stats:
             print(json.dumps(dataset_stats(ds, a.stats), indent=1))
         if a.example:
-            d = ds.sample(a.index, normalize=False)
-            torch.set_printoptions(precision=3, sci_mode=False)
-            for k, v in d.items():
-                print(f'{k}: {tuple(v.shape) if k == "img" else v}')
+            print_sample(ds.sample(a.index, normalize=False))
         if a.png:
             write_atomic(a.png, png_bytes(preview(ds.sample(a.index, normalize=False)['img'].numpy(), ds.valid_shape)))
         if a.gt_json:

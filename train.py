@@ -35,7 +35,6 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn as nn
-import torch.nn.functional as F
 
 import bevformer
 import nuscenes_data
@@ -43,7 +42,7 @@ import nuscenes_metrics
 import scenes
 from gt_bev import FORMATS, GTBEV, LM_BACKENDS, LMGTEncoder, build_gt_encoder
 from gt_qi import GTQueries, build_gt_self_attn_mask, gt_qi_loss
-from matcher import HungarianMatcher, detection_losses
+from matcher import HungarianMatcher, detection_losses, velocity_rho
 from utils import Parser, peak_rss_mb, write_atomic
 
 #### Config ####
@@ -384,8 +383,7 @@ class CLIPBEVFormer(nn.Module):
         pooled = torch.cat([bevformer.pool_footprints(bev_map[b:b + 1], boxes[None], m.cfg.pc_range,
                                                       m.cfg.bev_velocity)[0] for b, boxes in enumerate(gt_boxes)])
         err = m.vel_branches[-1](pooled) - torch.cat(gt_codes)[:, 8:10].to(pooled)              # (ΣG, 2)
-        rho = err.abs() if m.cfg.velocity_huber == 0 else F.huber_loss(
-            err, torch.zeros_like(err), reduction='none', delta=m.cfg.velocity_huber)
+        rho = velocity_rho(err, m.cfg.velocity_huber)
         n = torch.clamp(torch.as_tensor(float(len(err)) if num_norm is None else num_norm, dtype=err.dtype), min=1.0)
         return rho.sum() / n
 
