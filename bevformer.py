@@ -98,10 +98,13 @@ class BEVFormerConfig:
     code_weights: tuple = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
     # velocity (DESIGN.md Z; BF: scale 1, L1, no BEV read): the code holds (vx, vy) / velocity_scale; its loss is
     # Huber of that δ in code units (0: L1, as BF); bev_velocity K > 0 adds Linear(mean of K×K bilinear BEV
-    # reads inside each query's predicted box) to the head's velocity, one Linear per decoder layer
+    # reads inside each query's predicted box) to the head's velocity, one Linear per decoder layer; bev_motion
+    # M > 0 (metres) adds the motion read: the K×K reads kept apart, of the current BEV and of the ego-aligned
+    # previous BEV over the box grown by M on every side -> (along, across) the box's heading (velocity_read)
     velocity_scale: float = 1.0
     velocity_huber: float = 0.0
     bev_velocity: int = 0
+    bev_motion: float = 0.0
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -142,6 +145,8 @@ class BEVFormerConfig:
         need(self.velocity_scale > 0, 'velocity_scale', 'must be > 0')
         need(self.velocity_huber >= 0, 'velocity_huber', 'must be >= 0 (0 = L1)')
         need(self.bev_velocity >= 0, 'bev_velocity', 'must be >= 0 (0 = off)')
+        need(self.bev_motion >= 0, 'bev_motion', 'must be >= 0 (0 = off)')
+        need(self.bev_motion == 0 or self.bev_velocity > 0, 'bev_motion', 'needs bev_velocity > 0 (its K × K grid)')
 
 
 PRESETS = {
@@ -166,7 +171,7 @@ PRESETS = {
 # DESIGN.md Z: the velocity levers measured on the tiny run (run Z2 of TUNING.md), as BEVFormerConfig overrides;
 # train.py adds velocity_read_weight=0.25 and history='last' (train.VELOCITY_LEVERS)
 VELOCITY_LEVERS = dict(code_weights=(1.0,) * 10, velocity_scale=5.0, velocity_huber=1.0, bev_velocity=4,
-                       prev_bev_interp='bilinear')
+                       bev_motion=3.0, prev_bev_interp='bilinear')
 
 
 def get_config(name, **overrides):
@@ -247,15 +252,43 @@ def footprint_points(boxes, grid=4):
     return torch.stack([cx + a * cos - b * sin, cy + a * sin + b * cos], -1)                     # (..., S, 2)
 
 
-def pool_footprints(bev_map, boxes, pc_range, grid=4):
-    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, n, C): the mean of grid × grid bilinear reads inside each
-    rotated box footprint (grid_sample, align_corners=False, zero padding; off the map reads 0).
-    Row <-> lidar y, column <-> lidar x: the grid is (2·x_n − 1, 2·y_n − 1) of the normalized position."""
+def read_footprints(bev_map, boxes, pc_range, grid=4, shift=None):
+    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, C, n, grid²): bilinear reads at footprint_points (grid_sample,
+    align_corners=False, zero padding; off the map reads 0), each at its normalized position + shift (B, 2)
+    when given (the previous BEV's ego-motion shift, as TSA samples it). Row <-> lidar y, column <-> lidar x:
+    the grid is (2·x_n − 1, 2·y_n − 1) of the normalized position."""
     x0, y0, _, x1, y1, _ = pc_range
     pts = footprint_points(boxes.to(bev_map.dtype), grid)                                         # (B, n, S, 2)
-    loc = torch.stack([(pts[..., 0] - x0) / (x1 - x0), (pts[..., 1] - y0) / (y1 - y0)], -1) * 2 - 1
-    read = F.grid_sample(bev_map, loc, mode='bilinear', padding_mode='zeros', align_corners=False)  # (B, C, n, S)
-    return read.mean(-1).transpose(1, 2)                                                         # (B, n, C)
+    loc = torch.stack([(pts[..., 0] - x0) / (x1 - x0), (pts[..., 1] - y0) / (y1 - y0)], -1)
+    if shift is not None:
+        loc = loc + shift[:, None, None, :].to(loc)
+    return F.grid_sample(bev_map, loc * 2 - 1, mode='bilinear', padding_mode='zeros', align_corners=False)
+
+
+def pool_footprints(bev_map, boxes, pc_range, grid=4):
+    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, n, C): the mean of the grid × grid reads inside each
+    rotated box footprint (read_footprints)."""
+    return read_footprints(bev_map, boxes, pc_range, grid).mean(-1).transpose(1, 2)               # (B, n, C)
+
+
+def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None, motion=None, margin=0.0):
+    """DESIGN.md Z: the velocity code (B, n, 2) read from the BEV for boxes (B, n, ≥7) (geometry not a gradient
+    path: pass them detached), added to the head's.
+
+    vel_branch(mean of grid² reads inside the box); with motion = (prev_map (B, C, H, W) the ego-aligned previous
+    BEV, shift (B, 2)) also motion_branch([current ‖ previous] reads kept apart over the box grown by `margin` m
+    on each side) = (a, b) along / across the heading, rotated into the lidar frame: a·e_l + b·e_w. Where the
+    object was in the previous BEV, relative to where it is now, is its displacement in 1 frame."""
+    v = vel_branch(pool_footprints(bev_map, boxes, pc_range, grid))                             # (B, n, 2)
+    if motion is None:
+        return v
+    prev_map, shift = motion
+    grown = torch.cat([boxes[..., :3], boxes[..., 3:5] + 2 * margin, boxes[..., 5:]], -1)
+    reads = torch.cat([read_footprints(bev_map, grown, pc_range, grid),
+                       read_footprints(prev_map, grown, pc_range, grid, shift)], 1)               # (B, 2C, n, S)
+    a, b = motion_branch(reads.transpose(1, 2).flatten(2)).unbind(-1)                           # (B, n) each
+    cos, sin = boxes[..., 6].cos(), boxes[..., 6].sin()
+    return v + torch.stack([a * cos - b * sin, a * sin + b * cos], -1)
 
 
 #### Multi-scale deformable attention (DESIGN.md O20) ####
@@ -730,18 +763,19 @@ class Decoder(nn.Module):
     the reg branch twice, in the decoder and in the head, with the same values and gradients).
     vel_branches (cfg.bev_velocity = K > 0, DESIGN.md Z): the layer's velocity code gets + vel_branches[lid](the
     BEV pooled by K × K reads inside the layer's predicted box, its geometry detached), a direct path from the
-    BEV's motion cues to the velocity output.
+    BEV's motion cues to the velocity output; with motion_branches (cfg.bev_motion) also from the previous BEV.
     """
 
     def __init__(self, cfg):
         super().__init__()
         self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
-        self.velocity_grid = cfg.bev_velocity
+        self.velocity_grid, self.motion_margin = cfg.bev_velocity, cfg.bev_motion
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
 
-    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, vel_branches=None):
-        """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None ->
-        dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10))."""
+    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, vel_branches=None,
+                motion_branches=None, motion=None):
+        """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None;
+        motion (BEVFormer.motion_context) or None -> dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10))."""
         pc = self.pc_range
         lo = ref.new_tensor([pc[0], pc[1], pc[2]])
         size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
@@ -757,8 +791,8 @@ class Decoder(nn.Module):
             xyz = new * size + lo                                                                # metres
             code = torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1)        # (B, Nt, 10)
             if vel_branches is not None:
-                box = decode_boxes(code.detach())                                                # (B, Nt, 9)
-                v = vel_branches[lid](pool_footprints(bev_map, box, pc, self.velocity_grid))     # (B, Nt, 2)
+                v = velocity_read(decode_boxes(code.detach()), bev_map, vel_branches[lid], pc, self.velocity_grid,
+                                  None if motion is None else motion_branches[lid], motion, self.motion_margin)
                 code = torch.cat([code[..., :8], code[..., 8:] + v], -1)
             code_all.append(code)
             cls_all.append(cls_branches[lid](query))
@@ -964,7 +998,7 @@ def init_bevformer_(model):
        can_bus_mlp, level/cams embeds); 2. each deformable module's own init (and SCA output_proj Xavier);
     3. normal_ on level_embeds and cams_embeds; 4. reference_points Xavier with bias 0;
     head: branches keep torch's Linear default, the last cls bias = -log(0.99/0.01) ≈ -4.595 (prior 0.01);
-    the BEV velocity read (cfg.bev_velocity, DESIGN.md Z) starts at zero.
+    the BEV velocity and motion reads (cfg.bev_velocity, bev_motion, DESIGN.md Z) start at zero.
     bev_embedding / query_embedding stay N(0, 1); the positional tables U(0, 1) (set in their module)."""
     transformer = [model.encoder, model.decoder, model.reference_points, model.can_bus_mlp]
     with torch.no_grad():
@@ -986,7 +1020,7 @@ def init_bevformer_(model):
         nn.init.zeros_(model.reference_points.bias)
         for branch in model.cls_branches:
             nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
-        for lin in model.vel_branches or ():  # DESIGN.md Z: the BEV velocity read starts at 0
+        for lin in [*(model.vel_branches or ()), *(model.motion_branches or ())]:  # DESIGN.md Z: the reads start at 0
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 
@@ -1033,6 +1067,8 @@ class BEVFormer(nn.Module):
         # DESIGN.md Z: the BEV velocity read, zero-initialized (at init the outputs are the head's own)
         self.vel_branches = nn.ModuleList(nn.Linear(C, 2) for _ in range(cfg.num_decoder_layers)) \
             if cfg.bev_velocity else None
+        self.motion_branches = nn.ModuleList(nn.Linear(2 * C * cfg.bev_velocity ** 2, 2)
+                                             for _ in range(cfg.num_decoder_layers)) if cfg.bev_motion else None
         init_bevformer_(self)
         # convolutions run channels-last (NHWC), oneDNN's preferred layout on the CPU and cuDNN's on tensor cores:
         # the tiny backbone's forward + backward alone ran 1.8x faster, the whole training step 5-7 % (README,
@@ -1093,10 +1129,7 @@ class BEVFormer(nn.Module):
         shift = bev_shift(can_bus, cfg.bev_h, cfg.bev_w, cfg.pc_range).to(dtype) * cfg.use_shift  # (B, 2)
         prev = None
         if prev_bev is not None:
-            prev_bev = prev_bev.to(dtype)
-            if cfg.rotate_prev_bev:
-                prev_bev = rotate_bev(prev_bev, can_bus[:, 17], H, W, cfg.pc_range,
-                                      OFFICIAL_ROTATE_CENTER if cfg.official_quirks else None, cfg.prev_bev_interp)
+            prev_bev = self.rotate_prev(prev_bev.to(dtype), can_bus)
             prev = torch.stack([prev_bev, bev_query], 1)  # (B, 2, Q, C): the current half is the encoder input (O12)
 
         # image features: + camera and level embeddings, levels concatenated (DESIGN.md O6)
@@ -1115,6 +1148,31 @@ class BEVFormer(nn.Module):
         return self.encoder(bev_query, bev_pos=bev_pos, prev=prev, exists=exists, ref_2d=ref_2d, shift=shift,
                             cams=cams)
 
+    def rotate_prev(self, prev_bev, can_bus):
+        """The previous BEV (B, Q, C) rotated by the ego's Δyaw (can_bus[:, 17]) when cfg.rotate_prev_bev (BF)."""
+        cfg = self.cfg
+        if not cfg.rotate_prev_bev:
+            return prev_bev
+        return rotate_bev(prev_bev, can_bus[:, 17], cfg.bev_h, cfg.bev_w, cfg.pc_range,
+                          OFFICIAL_ROTATE_CENTER if cfg.official_quirks else None, cfg.prev_bev_interp)
+
+    def motion_context(self, bev, can_bus, prev_bev=None, prev_exists=None):
+        """The motion read's input (cfg.bev_motion > 0, DESIGN.md Z), else None: (prev_map (B, C, H, W), shift
+        (B, 2)) = the previous BEV aligned as TSA sees it (rotated; read at + shift). A sample without history
+        gets its own current BEV and no shift (no displacement seen). Never a gradient path (as the history)."""
+        if not self.cfg.bev_motion:
+            return None
+        can_bus = can_bus.to(bev.device)
+        cur = bev.detach()
+        shift = bev_shift(can_bus, self.cfg.bev_h, self.cfg.bev_w, self.cfg.pc_range).to(bev.dtype) * self.cfg.use_shift
+        if prev_bev is None:
+            return self.bev_map(cur), torch.zeros_like(shift)
+        prev = self.rotate_prev(prev_bev.to(bev.dtype), can_bus).detach()
+        if prev_exists is not None:
+            keep = prev_exists.to(bev.device)
+            prev, shift = torch.where(keep[:, None, None], prev, cur), shift * keep[:, None].to(shift)
+        return self.bev_map(prev), shift
+
     def bev_map(self, bev):
         """(B, Q, C) -> (B, C, H, W): row i <-> lidar y, column j <-> lidar x (q = i·W + j)."""
         _check_tensor('bev', bev, 3, (None, self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims))
@@ -1130,7 +1188,7 @@ class BEVFormer(nn.Module):
         query_pos, query = query_pos[None].expand(batch_size, Nq, C), query[None].expand(batch_size, Nq, C)
         return query, query_pos, self.reference_points(query_pos).sigmoid()                    # ref (B, Nq, 3)
 
-    def decode(self, bev):
+    def decode(self, bev, motion=None):
         """Decoder + head over the BEV (B, Q, C) -> dict(cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10)).
 
         Exactly official BEVFormer: the Nq learned queries through the decoder with iterative refinement.
@@ -1138,9 +1196,9 @@ class BEVFormer(nn.Module):
         cx, cy, cz = sigmoid(t + inverse_sigmoid(ref)) in metres (DESIGN.md O16).
         """
         _check_tensor('bev', bev, 3, (None, self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims))
-        return self.decode_queries(bev, *self.learned_queries(bev.shape[0]))
+        return self.decode_queries(bev, *self.learned_queries(bev.shape[0]), motion=motion)
 
-    def decode_queries(self, bev, query, query_pos, reference_points, self_attn_mask=None):
+    def decode_queries(self, bev, query, query_pos, reference_points, self_attn_mask=None, motion=None):
         """A given query set through the same decoder layers, refinement and head as decode(bev).
 
         bev (B, Q, C); query, query_pos (B, G, C); reference_points (B, G, 3) in (0, 1); self_attn_mask
@@ -1166,12 +1224,12 @@ class BEVFormer(nn.Module):
             return dict(cls_logits=bev.new_zeros(cfg.num_decoder_layers, B, 0, cfg.num_classes),
                         box_code=bev.new_zeros(cfg.num_decoder_layers, B, 0, 10))
         return self.decoder(query.to(dtype), query_pos.to(dtype), reference_points.to(dtype), bev, self.reg_branches,
-                            self.cls_branches, mask, self.vel_branches)
+                            self.cls_branches, mask, self.vel_branches, self.motion_branches, motion)
 
     def forward(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None):
         """One frame: encode + decode -> dict(bev (B, Q, C), cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10))."""
         bev = self.encode(img, lidar2img, can_bus, prev_bev, prev_exists)
-        return dict(bev=bev, **self.decode(bev))
+        return dict(bev=bev, **self.decode(bev, self.motion_context(bev, can_bus, prev_bev, prev_exists)))
 
     # ---- history (BF obtain_history_bev) ----
 

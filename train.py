@@ -348,16 +348,18 @@ class CLIPBEVFormer(nn.Module):
         B = img.shape[0]
         # history frames without grad, in eval mode (BF obtain_history_bev), then the current frame
         prev_bev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1]) if img.shape[1] > 1 else None
-        bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, exists[:, -1] if prev_bev is not None else None)
+        prev_exists = exists[:, -1] if prev_bev is not None else None
+        bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, prev_exists)
+        motion = m.motion_context(bev, cb[:, -1], prev_bev, prev_exists)                        # DESIGN.md Z
 
         if self.gt_bev is not None:
             beta, batch_index, boxes_cat, _ = self.gt_bev.encode(gt_labels, gt_boxes, batch.get('gt_scenes'))  # Eq. (2)
-        out = m.decode(bev)                                                                      # learned queries
+        out = m.decode(bev, motion)                                                              # learned queries
         outs = [out]
         if self.gt_qi is not None:  # Eq. (5): the GT queries through the same layers, a pass of their own
             gtq = self.gt_qi(beta, batch_index, boxes_cat, B)
             gt_out = m.decode_queries(bev, gtq['query'], gtq['query_pos'], gtq['reference_points'],
-                                      build_gt_self_attn_mask(gtq['valid']))  # GT -> valid GT of its own sample
+                                      build_gt_self_attn_mask(gtq['valid']), motion)  # GT -> valid GT, own sample
             outs.append(gt_out)
         if not all(torch.isfinite(o['cls_logits']).all() and torch.isfinite(o['box_code']).all() for o in outs):
             raise NonFinite('non-finite model outputs (the matcher cannot assign them)')
@@ -371,18 +373,22 @@ class CLIPBEVFormer(nn.Module):
         if self.gt_qi is not None:
             losses.update(gt_qi_loss(gt_out, gt_labels, gt_codes, gtq['valid'], num_norm=num_norm, **loss_kw))
         if self.cfg.velocity_read_weight > 0:
-            losses['loss_vel_read'] = self.velocity_read_loss(bev, gt_boxes, gt_codes, num_norm)
+            losses['loss_vel_read'] = self.velocity_read_loss(bev, gt_boxes, gt_codes, num_norm, motion)
         return losses
 
-    def velocity_read_loss(self, bev, gt_boxes, gt_codes, num_norm=None):
-        """DESIGN.md Z: the last decoder layer's BEV velocity read on the BEV pooled inside each GT box (the same
-        K×K reads the head makes inside its predicted boxes) against the GT velocity code: Σ_GT Σ_{x,y} ρ / n
-        with ρ the velocity loss of the box code (Huber δ = velocity_huber, or L1), n as in L_perc."""
+    def velocity_read_loss(self, bev, gt_boxes, gt_codes, num_norm=None, motion=None):
+        """DESIGN.md Z: the last decoder layer's BEV velocity read (bevformer.velocity_read, the same reads the
+        head makes inside its predicted boxes; with the motion read when `motion` is given) inside each GT box
+        against the GT velocity code: Σ_GT Σ_{x,y} ρ / n with ρ the velocity loss of the box code (Huber δ =
+        velocity_huber, or L1), n as in L_perc."""
         m = self.model
-        bev_map = m.bev_map(bev)
-        pooled = torch.cat([bevformer.pool_footprints(bev_map[b:b + 1], boxes[None], m.cfg.pc_range,
-                                                      m.cfg.bev_velocity)[0] for b, boxes in enumerate(gt_boxes)])
-        err = m.vel_branches[-1](pooled) - torch.cat(gt_codes)[:, 8:10].to(pooled)              # (ΣG, 2)
+        bev_map, cfg = m.bev_map(bev), m.cfg
+        mb = None if motion is None else m.motion_branches[-1]
+        read = torch.cat([bevformer.velocity_read(
+            boxes[None].to(bev), bev_map[b:b + 1], m.vel_branches[-1], cfg.pc_range, cfg.bev_velocity, mb,
+            None if motion is None else (motion[0][b:b + 1], motion[1][b:b + 1]), cfg.bev_motion)[0]
+            for b, boxes in enumerate(gt_boxes)])                                                # (ΣG, 2)
+        err = read - torch.cat(gt_codes)[:, 8:10].to(read)                                       # (ΣG, 2)
         rho = velocity_rho(err, m.cfg.velocity_huber)
         n = torch.clamp(torch.as_tensor(float(len(err)) if num_norm is None else num_norm, dtype=err.dtype), min=1.0)
         return rho.sum() / n

@@ -638,6 +638,68 @@ def test_bev_velocity_read_is_absent_when_off_and_reads_the_predicted_box_when_o
         off.decode(bev.detach())
 
 
+def test_bev_motion_read_against_explicit_reads_rotation_and_context():
+    """DESIGN.md Z, cfg.bev_motion M: per layer, Linear([current ‖ previous] reads at the K×K points of the predicted
+    box grown by M on each side, previous read at + shift) = (a, b) along / across the heading, rotated to the lidar
+    frame, added to the velocity code; zero-initialized; gets gradients, the previous BEV none. motion_context:
+    the previous BEV as TSA aligns it, the current BEV and no shift for a sample without history."""
+    torch.manual_seed(0)
+    K, M = 2, 1.5
+    on, off = (bf.BEVFormer(small_cfg(bev_velocity=K, bev_motion=mm)).double().eval() for mm in (M, 0.0))
+    extra = set(on.state_dict()) - set(off.state_dict())
+    assert extra == {f'motion_branches.{i}.{w}' for i in range(2) for w in ('weight', 'bias')}
+    assert all((p == 0).all() for p in on.motion_branches.parameters())
+    off.load_state_dict({k: v for k, v in on.state_dict().items() if k not in extra})
+    bev, prev = torch.randn(2, 400, 32, dtype=torch.float64), torch.randn(2, 400, 32, dtype=torch.float64)
+    cb = torch.zeros(2, 18, dtype=torch.float64)
+    cb[:, 0:2] = torch.tensor([[0.8, 2.0], [-1.0, 0.5]])                 # ego moved: a shift
+    cb[:, 16], cb[:, 17] = 0.3, torch.tensor([4.0, -7.0])                 # and turned: a rotation
+    motion = on.motion_context(bev, cb, prev, torch.tensor([True, False]))
+    shift = bf.bev_shift(cb, 20, 20, on.cfg.pc_range)
+    rot = bf.rotate_bev(prev, cb[:, 17], 20, 20, on.cfg.pc_range, mode=on.cfg.prev_bev_interp)
+    assert torch.equal(motion[0][0], on.bev_map(rot)[0]) and torch.equal(motion[1][0], shift[0])
+    assert torch.equal(motion[0][1], on.bev_map(bev)[1]) and (motion[1][1] == 0).all()   # no history
+    none = on.motion_context(bev, cb)
+    assert torch.equal(none[0], on.bev_map(bev)) and (none[1] == 0).all()
+    assert off.motion_context(bev, cb, prev) is None
+    with torch.no_grad():
+        assert all(torch.equal(a, b) for a, b in zip(on.decode(bev, motion).values(), off.decode(bev).values()))
+        for lin in on.motion_branches:
+            lin.weight.normal_(0, 0.2)
+            lin.bias.normal_(0, 0.1)
+        got, base = on.decode(bev, motion), off.decode(bev)
+    assert torch.equal(got['box_code'][..., :8], base['box_code'][..., :8])
+    cur_map, prev_map = on.bev_map(bev), motion[0]
+    u = [(k + 0.5) / K - 0.5 for k in range(K)]
+    for lid, lin in enumerate(on.motion_branches):
+        for s in range(2):
+            for q in (0, 7, 29):
+                cx, cy, _, w, l, _, yaw, _, _ = bf.decode_boxes(base['box_code'][lid, s, q]).tolist()
+                feats = []
+                for which, sh in ((cur_map[s], (0.0, 0.0)), (prev_map[s], motion[1][s].tolist())):
+                    for c in range(32):
+                        for a in u:
+                            for b in u:  # footprint_points order: length index outer, width inner
+                                x = cx + a * (l + 2 * M) * math.cos(yaw) - b * (w + 2 * M) * math.sin(yaw)
+                                y = cy + a * (l + 2 * M) * math.sin(yaw) + b * (w + 2 * M) * math.cos(yaw)
+                                feats.append(bilinear_ref(which[c], (x + 51.2) / 102.4 + sh[0],
+                                                          (y + 51.2) / 102.4 + sh[1]))
+                along, across = lin(torch.tensor(feats, dtype=torch.float64)).tolist()
+                want = torch.tensor([along * math.cos(yaw) - across * math.sin(yaw),
+                                     along * math.sin(yaw) + across * math.cos(yaw)], dtype=torch.float64)
+                torch.testing.assert_close(got['box_code'][lid, s, q, 8:] - base['box_code'][lid, s, q, 8:], want,
+                                           rtol=1e-9, atol=1e-10)
+    bev.requires_grad_()
+    prev.requires_grad_()
+    on.decode(bev, on.motion_context(bev, cb, prev, torch.tensor([True, True])))['box_code'][..., 8:].sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in on.motion_branches.parameters())
+    assert prev.grad is None                                              # the history is never a gradient path
+    with pytest.raises(ValueError, match='bev_motion'):
+        small_cfg(bev_motion=2.0)                                         # needs the K × K grid of bev_velocity
+    with pytest.raises(ValueError, match='bev_motion'):
+        small_cfg(bev_velocity=2, bev_motion=-1.0)
+
+
 def test_elongated_rotated_box_footprint_on_bev_map(small_model):
     """Devkit convention on the BEV layout: l along (cos yaw, sin yaw), rows <-> y, columns <-> x."""
     cfg = bf.get_config('tiny')

@@ -256,8 +256,9 @@ def test_config_code_weights_reach_the_loss():
 
 
 def test_velocity_read_loss_against_an_explicit_pool_and_huber():
-    """DESIGN.md Z: loss_vel_read = Σ over GT of Huber(vel_branches[-1](box_pool(BEV, GT box)) − v/scale) / n, weighed
-    by velocity_read_weight in Eq. (6)'s sum; it trains the read and the BEV, and the baseline gets it too."""
+    """DESIGN.md Z: loss_vel_read = Σ over GT of Huber(vel_branches[-1](box_pool(BEV, GT box)) + the last layer's motion
+    read of that box − v/scale) / n, weighed by velocity_read_weight in Eq. (6)'s sum; it trains the reads and the
+    BEV, and the baseline gets it too."""
     import experiments
     from gt_bev import box_pool
     for variant in ('clip', 'baseline'):
@@ -265,7 +266,7 @@ def test_velocity_read_loss_against_an_explicit_pool_and_huber():
         trainer, _ = experiments.build_trainer(cfg)
         m = trainer.model
         with torch.no_grad():
-            for lin in m.vel_branches:
+            for lin in [*m.vel_branches, *m.motion_branches]:
                 lin.weight.normal_(0, 0.3)
         batch, num_norm = experiments.step0_batch(cfg)
         losses = trainer(batch, num_norm=num_norm)
@@ -278,11 +279,18 @@ def test_velocity_read_loss_against_an_explicit_pool_and_huber():
             boxes = batch['gt_boxes'][0]
             pooled = box_pool(m.bev_map(bev), boxes, torch.zeros(len(boxes), dtype=torch.int64), m.cfg.pc_range,
                               m.cfg.bev_velocity)
-            e = (m.vel_branches[-1](pooled) - boxes[:, 7:9] / m.cfg.velocity_scale).abs()
+            motion = m.motion_context(bev, cb[:, -1], prev, ex[:, -1])
+            zero = torch.nn.Linear(m.cfg.embed_dims, 2).requires_grad_(False)
+            torch.nn.init.zeros_(zero.weight), torch.nn.init.zeros_(zero.bias)
+            moved = bevformer.velocity_read(boxes[None], m.bev_map(bev), zero, m.cfg.pc_range, m.cfg.bev_velocity,
+                                            m.motion_branches[-1], motion, m.cfg.bev_motion)[0]  # tested on its own
+            e = (m.vel_branches[-1](pooled) + moved - boxes[:, 7:9] / m.cfg.velocity_scale).abs()
             d = m.cfg.velocity_huber
             want = torch.where(e < d, 0.5 * e ** 2, d * (e - 0.5 * d)).sum() / num_norm
         torch.testing.assert_close(losses['loss_vel_read'].detach(), want, rtol=1e-5, atol=1e-7)
         losses['loss_vel_read'].backward()
         assert m.vel_branches[-1].weight.grad.abs().sum() > 0
         assert m.encoder.layers[0].ffn.layers[0].weight.grad.abs().sum() > 0   # it reaches the BEV encoder
-        assert m.vel_branches[0].weight.grad is None                      # only the last layer's read
+        assert m.motion_branches[-1].weight.grad.abs().sum() > 0
+        assert m.vel_branches[0].weight.grad is None                      # only the last layer's reads
+        assert m.motion_branches[0].weight.grad is None
