@@ -503,7 +503,7 @@ def render_report(ctx, analysis=None):
             'history tells the two apart. Then, for the queries matched to moving GT (>= 1 m/s): flip = '
             'Σ ((v_past − v_future)/2 · û) / Σ |u| (1: the velocity follows the history, 0: it ignores it) and the '
             'cosine of each output to its target. Beside it the same probe with the velocity levers of DESIGN.md Z '
-            '(v / 5 at weight 1, Huber, the BEV velocity read and its GT loss, bilinear rotation).', '']
+            '(v / 5 at weight 1, Huber, the BEV velocity and motion reads and their GT loss, bilinear rotation).', '']
     probe = ctx.get('probe')
     if not probe:
         out += ['Not measured yet.', '']
