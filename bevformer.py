@@ -155,7 +155,8 @@ PRESETS = {
     # 1600×900 × 0.3 = 480×270, padded to 288) through a stride-16 CNN (18×30 features). Sized and tuned for the
     # 10-minute CPU run (TUNING.md): 100 queries (≤ 40 objects per frame), no dropout (2400
     # steps do not overfit), one history frame (queue_length 2: one BEV pass less per step).
-    # Velocity keeps BEVFormer's head and loss: the levers of DESIGN.md Z (VELOCITY_LEVERS) cost NDS in two runs.
+    # Velocity keeps BEVFormer's head and loss: the levers of DESIGN.md Z (VELOCITY_LEVERS) cost NDS; the motion
+    # read with the velocity read alone (bev_velocity=4, bev_motion=3) is the measured candidate (DESIGN.md Z).
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
                             num_query=100, dropout=0.0, queue_length=2, img_size=(288, 480), backbone='tiny_cnn',
                             frozen_stages=0, frozen_bn=False),
