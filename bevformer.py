@@ -1127,7 +1127,7 @@ class BEVFormer(nn.Module):
         bev_pos = self.positional_encoding(B).to(dtype)                                          # (B, Q, C)
         if cfg.use_can_bus:
             bev_query = bev_query + self.can_bus_mlp(can_bus.to(dtype))[:, None, :]
-        shift = bev_shift(can_bus, cfg.bev_h, cfg.bev_w, cfg.pc_range).to(dtype) * cfg.use_shift  # (B, 2)
+        shift = self.ego_shift(can_bus).to(dtype)                                                # (B, 2)
         prev = None
         if prev_bev is not None:
             prev_bev = self.rotate_prev(prev_bev.to(dtype), can_bus)
@@ -1149,6 +1149,11 @@ class BEVFormer(nn.Module):
         return self.encoder(bev_query, bev_pos=bev_pos, prev=prev, exists=exists, ref_2d=ref_2d, shift=shift,
                             cams=cams)
 
+    def ego_shift(self, can_bus):
+        """(B, 18) -> (B, 2): where TSA reads the previous BEV, + shift of each reference (0 without use_shift)."""
+        cfg = self.cfg
+        return bev_shift(can_bus, cfg.bev_h, cfg.bev_w, cfg.pc_range) * cfg.use_shift
+
     def rotate_prev(self, prev_bev, can_bus):
         """The previous BEV (B, Q, C) rotated by the ego's Δyaw (can_bus[:, 17]) when cfg.rotate_prev_bev (BF)."""
         cfg = self.cfg
@@ -1165,7 +1170,7 @@ class BEVFormer(nn.Module):
             return None
         can_bus = can_bus.to(bev.device)
         cur = bev.detach()
-        shift = bev_shift(can_bus, self.cfg.bev_h, self.cfg.bev_w, self.cfg.pc_range).to(bev.dtype) * self.cfg.use_shift
+        shift = self.ego_shift(can_bus).to(bev.dtype)                                            # as encode's
         if prev_bev is None:
             return self.bev_map(cur), torch.zeros_like(shift)
         prev = self.rotate_prev(prev_bev.to(bev.dtype), can_bus).detach()
