@@ -116,7 +116,8 @@ VELOCITY_LEVERS = [f'--{k}=' + (','.join(map(str, v)) if isinstance(v, tuple) el
 
 TRAIN_PRESETS = {
     # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 10 min on 2 cores.
-    'tiny': TrainConfig(**CPU_RECIPE),
+    # history='last': the history frame is always the previous keyframe, as at inference (DESIGN.md Z).
+    'tiny': TrainConfig(**CPU_RECIPE, history='last'),
     # Seconds, for tests: a narrow model on 160x96 images, a handful of frames.
     'smoke': TrainConfig(
         model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,
