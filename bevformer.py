@@ -100,11 +100,15 @@ class BEVFormerConfig:
     # Huber of that δ in code units (0: L1, as BF); bev_velocity K > 0 adds Linear(mean of K×K bilinear BEV
     # reads inside each query's predicted box) to the head's velocity, one Linear per decoder layer; bev_motion
     # M > 0 (metres) adds the motion read: the K×K reads kept apart, of the current BEV and of the ego-aligned
-    # previous BEV over the box grown by M on every side -> (along, across) the box's heading (velocity_read)
+    # previous BEV over the box grown by M on every side -> (along, across) the box's heading (velocity_read);
+    # bev_motion_cost G > 0 makes the motion read a cost volume instead: the box's K×K reads of the current BEV
+    # matched (cosine) against the previous BEV at G×G shifts of the box over ±M along / across its heading,
+    # -> MLP -> (along, across) (motion_cost)
     velocity_scale: float = 1.0
     velocity_huber: float = 0.0
     bev_velocity: int = 0
     bev_motion: float = 0.0
+    bev_motion_cost: int = 0
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -147,6 +151,9 @@ class BEVFormerConfig:
         need(self.bev_velocity >= 0, 'bev_velocity', 'must be >= 0 (0 = off)')
         need(self.bev_motion >= 0, 'bev_motion', 'must be >= 0 (0 = off)')
         need(self.bev_motion == 0 or self.bev_velocity > 0, 'bev_motion', 'needs bev_velocity > 0 (its K × K grid)')
+        need(self.bev_motion_cost == 0 or (self.bev_motion_cost >= 3 and self.bev_motion_cost % 2 == 1),
+             'bev_motion_cost', 'must be 0 (off) or odd and >= 3 (the shift grid holds 0)')
+        need(self.bev_motion_cost == 0 or self.bev_motion > 0, 'bev_motion_cost', 'needs bev_motion > 0 (its ± range)')
 
 
 PRESETS = {
@@ -273,22 +280,46 @@ def pool_footprints(bev_map, boxes, pc_range, grid=4):
     return read_footprints(bev_map, boxes, pc_range, grid).mean(-1).transpose(1, 2)               # (B, n, C)
 
 
-def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None, motion=None, margin=0.0):
+def motion_cost(boxes, bev_map, prev_map, shift, pc_range, grid, reach, shifts):
+    """DESIGN.md Z, the cost volume: boxes (B, n, ≥7), the current and the ego-aligned previous BEV (B, C, H, W),
+    shift (B, 2) -> (B, n, G²) with G = shifts: entry (i, j) = the mean over the grid² reads of the box of
+    cos(current read, previous read at the same point moved by (o_i·e_l + o_j·e_w)), o = linspace(−reach, reach,
+    G) metres along / across the heading (i major). Where it peaks, the object stood one frame ago."""
+    B, n = boxes.shape[:2]
+    o = torch.linspace(-reach, reach, shifts, dtype=bev_map.dtype, device=bev_map.device)        # (G,)
+    oa, ob = (t.reshape(-1) for t in torch.meshgrid(o, o, indexing='ij'))                      # (G²,)
+    cos, sin = boxes[..., 6:7].cos(), boxes[..., 6:7].sin()                                     # (B, n, 1)
+    moved = boxes[..., None, :7].expand(B, n, oa.numel(), 7).clone()                           # (B, n, G², 7)
+    moved[..., 0] += oa * cos - ob * sin
+    moved[..., 1] += oa * sin + ob * cos
+    cur = F.normalize(read_footprints(bev_map, boxes, pc_range, grid), dim=1)                  # (B, C, n, S)
+    prev = F.normalize(read_footprints(prev_map, moved.flatten(1, 2), pc_range, grid, shift), dim=1)
+    prev = prev.view(B, -1, n, oa.numel(), grid * grid)                                        # (B, C, n, G², S)
+    return torch.einsum('bcns,bcngs->bng', cur, prev) / (grid * grid)
+
+
+def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None, motion=None, margin=0.0,
+                  cost_shifts=0):
     """DESIGN.md Z: the velocity code (B, n, 2) read from the BEV for boxes (B, n, ≥7) (geometry not a gradient
     path: pass them detached), added to the head's.
 
     vel_branch(mean of grid² reads inside the box); with motion = (prev_map (B, C, H, W) the ego-aligned previous
-    BEV, shift (B, 2)) also motion_branch([current ‖ previous] reads kept apart over the box grown by `margin` m
-    on each side) = (a, b) along / across the heading, rotated into the lidar frame: a·e_l + b·e_w. Where the
-    object was in the previous BEV, relative to where it is now, is its displacement in 1 frame."""
+    BEV, shift (B, 2)) also motion_branch(x) = (a, b) along / across the heading, rotated into the lidar frame:
+    a·e_l + b·e_w. Where the object was in the previous BEV, relative to where it is now, is its displacement in
+    1 frame. x: the [current ‖ previous] reads kept apart over the box grown by `margin` m on each side, or with
+    cost_shifts = G > 0 the cost volume of motion_cost over ±margin m (B, n, G²)."""
     v = vel_branch(pool_footprints(bev_map, boxes, pc_range, grid))                             # (B, n, 2)
     if motion is None:
         return v
     prev_map, shift = motion
-    grown = torch.cat([boxes[..., :3], boxes[..., 3:5] + 2 * margin, boxes[..., 5:]], -1)
-    reads = torch.cat([read_footprints(bev_map, grown, pc_range, grid),
-                       read_footprints(prev_map, grown, pc_range, grid, shift)], 1)               # (B, 2C, n, S)
-    a, b = motion_branch(reads.transpose(1, 2).flatten(2)).unbind(-1)                           # (B, n) each
+    if cost_shifts:
+        x = motion_cost(boxes, bev_map, prev_map, shift, pc_range, grid, margin, cost_shifts)  # (B, n, G²)
+    else:
+        grown = torch.cat([boxes[..., :3], boxes[..., 3:5] + 2 * margin, boxes[..., 5:]], -1)
+        x = torch.cat([read_footprints(bev_map, grown, pc_range, grid),
+                       read_footprints(prev_map, grown, pc_range, grid, shift)], 1)             # (B, 2C, n, S)
+        x = x.transpose(1, 2).flatten(2)                                                         # (B, n, 2C·S)
+    a, b = motion_branch(x).unbind(-1)                                                           # (B, n) each
     cos, sin = boxes[..., 6].cos(), boxes[..., 6].sin()
     return v + torch.stack([a * cos - b * sin, a * sin + b * cos], -1)
 
@@ -771,7 +802,7 @@ class Decoder(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
-        self.velocity_grid, self.motion_margin = cfg.bev_velocity, cfg.bev_motion
+        self.velocity_grid, self.motion_margin, self.motion_cost = cfg.bev_velocity, cfg.bev_motion, cfg.bev_motion_cost
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
 
     def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, vel_branches=None,
@@ -794,7 +825,8 @@ class Decoder(nn.Module):
             code = torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1)        # (B, Nt, 10)
             if vel_branches is not None:
                 v = velocity_read(decode_boxes(code.detach()), bev_map, vel_branches[lid], pc, self.velocity_grid,
-                                  None if motion is None else motion_branches[lid], motion, self.motion_margin)
+                                  None if motion is None else motion_branches[lid], motion, self.motion_margin,
+                                  self.motion_cost)
                 code = torch.cat([code[..., :8], code[..., 8:] + v], -1)
             code_all.append(code)
             cls_all.append(cls_branches[lid](query))
@@ -809,6 +841,16 @@ def cls_branch(C, num_classes):
     """[Linear(C, C), LayerNorm, ReLU] × 2 -> Linear(C, K) (BEVFormerHead, Sequential indices 0-6)."""
     return nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C), nn.ReLU(inplace=True), nn.Linear(C, C), nn.LayerNorm(C),
                          nn.ReLU(inplace=True), nn.Linear(C, num_classes))
+
+
+def motion_branch(cfg):
+    """DESIGN.md Z, the motion read's map to (along, across): Linear(2·K²·C, 2) of the kept-apart reads, or for
+    the cost volume (bev_motion_cost = G) [LayerNorm(G²), Linear(G², C), ReLU, Linear(C, 2)]: where a cost
+    volume peaks is not a linear function of it."""
+    C, K, G = cfg.embed_dims, cfg.bev_velocity, cfg.bev_motion_cost
+    if not G:
+        return nn.Linear(2 * C * K * K, 2)
+    return nn.Sequential(nn.LayerNorm(G * G), nn.Linear(G * G, C), nn.ReLU(), nn.Linear(C, 2))
 
 
 def reg_branch(C, code_size):
@@ -1023,6 +1065,7 @@ def init_bevformer_(model):
         for branch in model.cls_branches:
             nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
         for lin in [*(model.vel_branches or ()), *(model.motion_branches or ())]:  # DESIGN.md Z: the reads start at 0
+            lin = lin[-1] if isinstance(lin, nn.Sequential) else lin
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 
@@ -1069,8 +1112,8 @@ class BEVFormer(nn.Module):
         # DESIGN.md Z: the BEV velocity read, zero-initialized (at init the outputs are the head's own)
         self.vel_branches = nn.ModuleList(nn.Linear(C, 2) for _ in range(cfg.num_decoder_layers)) \
             if cfg.bev_velocity else None
-        self.motion_branches = nn.ModuleList(nn.Linear(2 * C * cfg.bev_velocity ** 2, 2)
-                                             for _ in range(cfg.num_decoder_layers)) if cfg.bev_motion else None
+        self.motion_branches = nn.ModuleList(motion_branch(cfg) for _ in range(cfg.num_decoder_layers)) \
+            if cfg.bev_motion else None
         init_bevformer_(self)
         # convolutions run channels-last (NHWC), oneDNN's preferred layout on the CPU and cuDNN's on tensor cores:
         # the tiny backbone's forward + backward alone ran 1.8x faster, the whole training step 5-7 % (README,

@@ -387,7 +387,8 @@ class CLIPBEVFormer(nn.Module):
         mb = None if motion is None else m.motion_branches[-1]
         read = torch.cat([bevformer.velocity_read(
             boxes[None].to(bev), bev_map[b:b + 1], m.vel_branches[-1], cfg.pc_range, cfg.bev_velocity, mb,
-            None if motion is None else (motion[0][b:b + 1], motion[1][b:b + 1]), cfg.bev_motion)[0]
+            None if motion is None else (motion[0][b:b + 1], motion[1][b:b + 1]), cfg.bev_motion,
+            cfg.bev_motion_cost)[0]
             for b, boxes in enumerate(gt_boxes)])                                                # (ΣG, 2)
         err = read - torch.cat(gt_codes)[:, 8:10].to(read)                                       # (ΣG, 2)
         rho = velocity_rho(err, m.cfg.velocity_huber)
@@ -536,7 +537,18 @@ def config_from_checkpoint(ckpt, path):
     for f in fields(TrainConfig):  # JSON-like round trip: tuples inside model_overrides stay tuples
         if f.name == 'model_overrides':
             d[f.name] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.get(f.name, {}).items()}
-    return TrainConfig(**d)
+    cfg = TrainConfig(**d)
+    if cfg.model not in bevformer.PRESETS:
+        raise UsageError(f'checkpoint {path} is of model preset {cfg.model!r}, which this tree does not have')
+    # The model as it was trained, whatever its preset says today (presets change): every field of the saved
+    # model config that differs from the preset becomes an override (img_size follows image_scale).
+    base, pinned = bevformer.PRESETS[cfg.model], {}
+    for key, value in (ckpt['config'].get('model') or {}).items():
+        value = tuple(value) if isinstance(value, list) else value
+        if key in MODEL_FIELDS and key != 'img_size' and key not in cfg.model_overrides \
+                and value != getattr(base, key):
+            pinned[key] = value
+    return replace(cfg, model_overrides={**pinned, **cfg.model_overrides})
 
 
 def rng_state(device):

@@ -703,6 +703,70 @@ def test_bev_motion_read_against_explicit_reads_rotation_and_context():
         small_cfg(bev_velocity=2, bev_motion=-1.0)
 
 
+def test_bev_motion_cost_volume_against_explicit_matching_and_a_known_displacement():
+    """DESIGN.md Z, cfg.bev_motion_cost G: the motion read as a cost volume, entry (i, j) = mean over the K×K
+    footprint reads of cos(current read, previous read at the point moved by o_i along + o_j across the heading,
+    + shift), o = linspace(−M, M, G); its argmax is where the object stood; an MLP to (along, across), its last
+    Linear zero-initialized (at init the model without it); gradients reach the MLP and never the history."""
+    torch.manual_seed(0)
+    K, M, G = 2, 2.0, 3
+    cur, prev = torch.randn(2, 6, 20, 20, dtype=torch.float64), torch.randn(2, 6, 20, 20, dtype=torch.float64)
+    boxes = torch.tensor([[[3.0, -7.0, 0.0, 2.0, 4.5, 1.5, 0.6], [-20.0, 12.0, 0.0, 3.0, 9.0, 3.0, -2.2]],
+                          [[0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0], [40.0, 45.0, 0.0, 2.5, 5.0, 2.0, 2.9]]],
+                         dtype=torch.float64)                              # the last one reads partly off the map
+    shift = torch.tensor([[0.01, -0.02], [0.0, 0.03]], dtype=torch.float64)
+    got = bf.motion_cost(boxes, cur, prev, shift, bf.PC_RANGE, K, M, G)
+    assert got.shape == (2, 2, G * G)
+    u, o = [(k + 0.5) / K - 0.5 for k in range(K)], [-M, 0.0, M]
+    for s in range(2):
+        for n in range(2):
+            cx, cy, _, w, l, _, yaw = boxes[s, n].tolist()
+            ca, sa = math.cos(yaw), math.sin(yaw)
+            for i, da in enumerate(o):
+                for j, db in enumerate(o):
+                    total = 0.0
+                    for a in u:
+                        for b in u:
+                            x, y = cx + a * l * ca - b * w * sa, cy + a * l * sa + b * w * ca
+                            f = torch.tensor([bilinear_ref(cur[s, c], (x + 51.2) / 102.4, (y + 51.2) / 102.4)
+                                              for c in range(6)], dtype=torch.float64)
+                            xm, ym = x + da * ca - db * sa, y + da * sa + db * ca
+                            g = torch.tensor([bilinear_ref(prev[s, c], (xm + 51.2) / 102.4 + shift[s, 0].item(),
+                                                           (ym + 51.2) / 102.4 + shift[s, 1].item()) for c in range(6)],
+                                             dtype=torch.float64)
+                            total += float(f @ g / (f.norm().clamp(min=1e-12) * g.norm().clamp(min=1e-12)))
+                    assert abs(got[s, n, i * G + j].item() - total / K ** 2) < 1e-12
+    # a known displacement: the previous BEV is the current one moved one cell (5.12 m) towards -x; a box heading
+    # +x (yaw 0) then finds its past one cell back along its heading (i = 0), no shift across (j = 1), cos 1
+    cell = 102.4 / 20
+    moved = torch.roll(cur, shifts=-1, dims=3)
+    box = torch.tensor([[[cell / 2, cell / 2, 0.0, 4.0, 4.0, 1.0, 0.0]]], dtype=torch.float64).expand(2, 1, 7)
+    c = bf.motion_cost(box, cur, moved, torch.zeros(2, 2, dtype=torch.float64), bf.PC_RANGE, K, cell, G)
+    assert (c.argmax(-1) == 0 * G + 1).all() and torch.allclose(c[..., 1], torch.ones(2, 1, dtype=torch.float64))
+    # in the model: the MLP's last Linear starts at 0, then gets gradients; the previous BEV none
+    on, off = (bf.BEVFormer(small_cfg(bev_velocity=K, **kw)).double().eval()
+               for kw in (dict(bev_motion=M, bev_motion_cost=G), {}))
+    assert isinstance(on.motion_branches[0], torch.nn.Sequential) and on.motion_branches[0][0].normalized_shape == (G * G,)
+    assert all((p == 0).all() for p in on.motion_branches[0][-1].parameters())
+    bev, prev_bev = torch.randn(2, 400, 32, dtype=torch.float64), torch.randn(2, 400, 32, dtype=torch.float64)
+    cb = torch.zeros(2, 18, dtype=torch.float64)
+    motion = on.motion_context(bev, cb, prev_bev, torch.tensor([True, True]))
+    with torch.no_grad():
+        off.load_state_dict({k: v for k, v in on.state_dict().items() if not k.startswith('motion_branches')})
+        assert all(torch.equal(a, b) for a, b in zip(on.decode(bev, motion).values(), off.decode(bev).values()))
+        for branch in on.motion_branches:
+            branch[-1].weight.normal_(0, 0.2)
+    bev.requires_grad_()
+    prev_bev.requires_grad_()
+    on.decode(bev, on.motion_context(bev, cb, prev_bev, torch.tensor([True, True])))['box_code'][..., 8:].sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in on.motion_branches.parameters())
+    assert prev_bev.grad is None and bev.grad.abs().sum() > 0
+    for bad in (dict(bev_velocity=2, bev_motion=2.0, bev_motion_cost=4), dict(bev_velocity=2, bev_motion_cost=3),
+                dict(bev_velocity=2, bev_motion=2.0, bev_motion_cost=1)):
+        with pytest.raises(ValueError, match='bev_motion_cost'):
+            small_cfg(**bad)
+
+
 def test_elongated_rotated_box_footprint_on_bev_map(small_model):
     """Devkit convention on the BEV layout: l along (cos yaw, sin yaw), rows <-> y, columns <-> x."""
     cfg = bf.get_config('tiny')

@@ -195,6 +195,31 @@ def test_bad_checkpoints_exit_2_and_touch_nothing(smoke, tmp_path, call_main):
     assert (other / 'checkpoint.pt').read_bytes() == before
 
 
+def test_a_checkpoint_rebuilds_its_own_model_after_the_preset_changes(smoke, tmp_path, monkeypatch, call_main):
+    """Presets change (the tiny one took the velocity reads): a checkpoint keeps the model it was trained with,
+    its saved model config pinned as overrides where the preset now differs (resume and --eval-only alike)."""
+    clip, _ = smoke
+    ckpt = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))
+    trained = ckpt['config']['model']
+    assert trained['bev_velocity'] == 4 and trained['bev_motion'] == 3.0
+    changed = bevformer.replace(bevformer.PRESETS['tiny'], bev_velocity=0, bev_motion=0.0, num_heads=1)
+    monkeypatch.setitem(bevformer.PRESETS, 'tiny', changed)
+    cfg = train.config_from_checkpoint(ckpt, 'x')
+    assert {k: cfg.model_overrides[k] for k in ('bev_velocity', 'bev_motion', 'num_heads')} == \
+        {'bev_velocity': 4, 'bev_motion': 3.0, 'num_heads': trained['num_heads']}
+    mcfg = train.model_config(cfg)
+    assert {k: v for k, v in vars(mcfg).items() if k != 'img_size'} == \
+        {k: tuple(v) if isinstance(v, list) else v for k, v in trained.items() if k != 'img_size'}
+    out = tmp_path / 'again'
+    rc, _, err = call_main(train.main, '--eval-only', '--ckpt', os.path.join(clip, 'checkpoint.pt'), '--out', str(out))
+    assert rc == 0, err
+    a, b = (json.load(open(p)) for p in (out / 'metrics_val.json', os.path.join(clip, 'metrics_val.json')))
+    assert a['nd_score'] == b['nd_score'] and a['mean_ap'] == b['mean_ap']
+    ckpt['config']['train']['model'] = 'gone'
+    with pytest.raises(train.UsageError, match="model preset 'gone'"):
+        train.config_from_checkpoint(ckpt, 'x')
+
+
 def test_can_bus_deltas_follow_union2one():
     def frame(scene, xyz, yaw_deg):
         cb = torch.zeros(18, dtype=torch.float64)
@@ -258,16 +283,17 @@ def test_config_code_weights_reach_the_loss():
 def test_velocity_read_loss_against_an_explicit_pool_and_huber():
     """DESIGN.md Z: loss_vel_read = Σ over GT of Huber(vel_branches[-1](box_pool(BEV, GT box)) + the last layer's motion
     read of that box − v/scale) / n, weighed by velocity_read_weight in Eq. (6)'s sum; it trains the reads and the
-    BEV, and the baseline gets it too."""
+    BEV, and the baseline gets it too; with the cost-volume motion read (bev_motion_cost) as well."""
     import experiments
     from gt_bev import box_pool
-    for variant in ('clip', 'baseline'):
-        cfg = experiments.variant_config('smoke', variant, 0, train.VELOCITY_LEVERS)  # the read loss at 0.25
+    last = lambda branch: branch[-1] if isinstance(branch, torch.nn.Sequential) else branch
+    for variant, extra in (('clip', []), ('baseline', []), ('clip', ['--bev_motion_cost=3'])):
+        cfg = experiments.variant_config('smoke', variant, 0, train.VELOCITY_LEVERS + extra)  # read loss at 0.25
         trainer, _ = experiments.build_trainer(cfg)
         m = trainer.model
         with torch.no_grad():
             for lin in [*m.vel_branches, *m.motion_branches]:
-                lin.weight.normal_(0, 0.3)
+                last(lin).weight.normal_(0, 0.3)
         batch, num_norm = experiments.step0_batch(cfg)
         losses = trainer(batch, num_norm=num_norm)
         assert 'loss_vel_read' in losses and train.loss_weight('loss_vel_read', cfg) == 0.25
@@ -283,7 +309,8 @@ def test_velocity_read_loss_against_an_explicit_pool_and_huber():
             zero = torch.nn.Linear(m.cfg.embed_dims, 2).requires_grad_(False)
             torch.nn.init.zeros_(zero.weight), torch.nn.init.zeros_(zero.bias)
             moved = bevformer.velocity_read(boxes[None], m.bev_map(bev), zero, m.cfg.pc_range, m.cfg.bev_velocity,
-                                            m.motion_branches[-1], motion, m.cfg.bev_motion)[0]  # tested on its own
+                                            m.motion_branches[-1], motion, m.cfg.bev_motion,
+                                            m.cfg.bev_motion_cost)[0]                        # tested on its own
             e = (m.vel_branches[-1](pooled) + moved - boxes[:, 7:9] / m.cfg.velocity_scale).abs()
             d = m.cfg.velocity_huber
             want = torch.where(e < d, 0.5 * e ** 2, d * (e - 0.5 * d)).sum() / num_norm
@@ -291,6 +318,6 @@ def test_velocity_read_loss_against_an_explicit_pool_and_huber():
         losses['loss_vel_read'].backward()
         assert m.vel_branches[-1].weight.grad.abs().sum() > 0
         assert m.encoder.layers[0].ffn.layers[0].weight.grad.abs().sum() > 0   # it reaches the BEV encoder
-        assert m.motion_branches[-1].weight.grad.abs().sum() > 0
+        assert last(m.motion_branches[-1]).weight.grad.abs().sum() > 0
         assert m.vel_branches[0].weight.grad is None                      # only the last layer's reads
-        assert m.motion_branches[0].weight.grad is None
+        assert last(m.motion_branches[0]).weight.grad is None
