@@ -33,6 +33,9 @@ Protocol
 Resumable: a run with summary.json is skipped, a run with checkpoint.pt but no summary.json is resumed with
 `--resume`, any other run starts fresh; a masked evaluation with its metrics file is skipped; efficiency.json
 and time_reversal.json are kept unless `--only efficiency` / `--only probe` asks anew. Rerun the same command after an interruption.
+The set's small result files (plan.json, efficiency.json, time_reversal.json and each run's summary.json,
+metrics_val*.json, losses.jsonl; no checkpoints) are committed in runs/experiments, so the report regenerates
+without training and an unfinished set resumes where it stopped: delete runs/experiments to train it anew.
 OUT/plan.json records the resolved config of the set; another preset or other overrides with the same --out
 are refused, so tables never mix runs of different configs.
 
@@ -122,12 +125,14 @@ def train_action(run_dir):
 
 
 def mask_action(run_dir):
-    """'wait' (the training is not complete), 'skip' (masked metrics at least as new as its summary.json) or
+    """'wait' (the training is not complete), 'skip' (masked metrics at least as new as its summary.json, or any
+    with no checkpoint to evaluate: the committed results of a set, whose file times are those of the clone) or
     'run' (none, or older ones: they belong to an earlier training of this directory)."""
     summary, masked = os.path.join(run_dir, 'summary.json'), os.path.join(run_dir, f'metrics_val{MASK_TAG}.json')
     if not os.path.isfile(summary):
         return 'wait'
-    if os.path.isfile(masked) and os.path.getmtime(masked) >= os.path.getmtime(summary):
+    if os.path.isfile(masked) and (os.path.getmtime(masked) >= os.path.getmtime(summary)
+                                   or not os.path.isfile(os.path.join(run_dir, 'checkpoint.pt'))):
         return 'skip'
     return 'run'
 
@@ -740,21 +745,34 @@ FIGURE_SCORE_THRESHOLD = 0.3  # predictions drawn at or above it
 
 def comparison_figures(out_dir, report_dir, seed, log=print):
     """GT vs baseline vs CLIP-BEVFormer on the same val samples, cameras and BEV (viz.py), from the seed-`seed`
-    runs of the set -> the report's markdown lines ([] while either run has no checkpoint). PNGs go to
-    REPORT_DIR/figures/compare_s<seed>_sample<i>.png. The samples are viz.fixed_val_samples: a rule fixed
-    before any result is seen, not a choice by how the detections look."""
+    runs of the set -> the report's markdown lines. PNGs go to REPORT_DIR/figures/compare_s<seed>_sample<i>.png.
+    Without both checkpoints (the committed results of the set carry none) the PNGs already there are kept and
+    shown; with neither, []. The samples are viz.fixed_val_samples: a rule fixed before any result is seen, not
+    a choice by how the detections look."""
     paths = {v: os.path.join(out_dir, run_name(v, seed), 'checkpoint.pt') for v in ('baseline', 'clip')}
+    fig_dir = os.path.join(report_dir, 'figures')
     if not all(os.path.isfile(p) for p in paths.values()):
-        return []
+        prefix = f'compare_s{seed}_sample'
+        kept = sorted(f for f in (os.listdir(fig_dir) if os.path.isdir(fig_dir) else ())
+                      if f.startswith(prefix) and f.endswith('.png') and f[len(prefix):-4].isdigit())
+        if kept:
+            log(f'figures              {len(kept)} comparison figure(s) kept in {fig_dir} (no checkpoints to redraw)')
+        return figure_lines([int(f[len(prefix):-4]) for f in kept], [os.path.join(fig_dir, f) for f in kept],
+                            report_dir, seed) if kept else []
     import viz  # matplotlib is imported only here
     runs = [viz.load_run(paths[v]) for v in ('baseline', 'clip')]
     for r, v in zip(runs, ('baseline', 'clip')):
         r.name = VARIANTS[v][1]
     val = train.synthetic_split(runs[1].cfg, 'val')
     samples = viz.fixed_val_samples(val)
-    pngs = viz.comparison_pngs(runs, val, samples, os.path.join(report_dir, 'figures'),
-                               f'compare_s{seed}_sample{{:04d}}.png', FIGURE_SCORE_THRESHOLD)
-    log(f'figures              {len(pngs)} comparison figure(s) -> {os.path.join(report_dir, "figures")}')
+    pngs = viz.comparison_pngs(runs, val, samples, fig_dir, f'compare_s{seed}_sample{{:04d}}.png',
+                               FIGURE_SCORE_THRESHOLD)
+    log(f'figures              {len(pngs)} comparison figure(s) -> {fig_dir}')
+    return figure_lines(samples, pngs, report_dir, seed)
+
+
+def figure_lines(samples, pngs, report_dir, seed):
+    """The report's markdown for the comparison figures of `samples` drawn to `pngs`."""
     lines = ['## Figure: ground truth vs BEVFormer vs CLIP-BEVFormer', '']
     lines += [f'![val sample {i}: ground truth, {VARIANTS["baseline"][1]}, {VARIANTS["clip"][1]}]'
               f'({os.path.relpath(p, report_dir)})' for i, p in zip(samples, pngs)]

@@ -217,6 +217,8 @@ def test_resume_decisions_from_the_directory_state(tmp_path):
     t = os.path.getmtime(os.path.join(masked, 'summary.json'))
     os.utime(os.path.join(masked, 'metrics_val_maskrandom.json'), (t - 60, t - 60))
     assert ex.mask_action(masked) == 'run'  # masked metrics of an earlier training: evaluate again
+    os.remove(os.path.join(masked, 'checkpoint.pt'))
+    assert ex.mask_action(masked) == 'skip'  # no checkpoint (committed results, clone times): nothing to redo
     os.utime(os.path.join(masked, 'metrics_val_maskrandom.json'), (t, t))
     assert [t.name for t in ex.plan_tasks(root, [0, 1], ['train'], list(ex.DEFAULT_VARIANTS))][4:] == [
         'train gtbev-s0', 'train clip-single-s0', 'train gtbev-s1', 'train clip-single-s1']  # after Table 1's

@@ -380,12 +380,14 @@ def test_learned_queries_do_not_see_gt_queries(dtype):
         # the joint pass: its learned rows equal a decode without GT queries, its GT rows the GT queries' own
         # pass, up to rounding: GEMMs over Nt = Nq + G rows round differently from Nq rows (last bits). Centres
         # are compared in the decoder's reference units (fractions of the BEV range): 1e-6 m is below float32's
-        # resolution at tens of metres (1 ulp at 40 m = 3.8e-6 m).
+        # resolution at tens of metres (1 ulp at 40 m = 3.8e-6 m). float32 allows ~40 ulps of 1 (seen: 10 ulps at
+        # one thread, where the GEMMs block otherwise); a leak of the GT queries would move them by far more, and
+        # float64 checks the same to 1e-12.
         for a, b in ((learned[k], plain[k]), (gt[k], gt2[k])):
             if k == 'box_code':
                 a, b = centres_as_fractions(a, cfg.pc_range), centres_as_fractions(b, cfg.pc_range)
-            diff = (a - b).abs().max().item()  # a few ulps of the largest value (logits reach ≈ 6)
-            assert diff <= (1e-12 if dtype == torch.float64 else 1e-6) * max(1.0, b.abs().max().item()), diff
+            diff = (a - b).abs().max().item()  # ulps of the largest value (logits reach ≈ 6)
+            assert diff <= (1e-12 if dtype == torch.float64 else 5e-6) * max(1.0, b.abs().max().item()), diff
     assert gt['cls_logits'].shape == (cfg.num_decoder_layers, 2, 5, 10) and valid.sum() == 7
 
 

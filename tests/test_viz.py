@@ -322,5 +322,8 @@ def test_experiments_comparison_figure(smoke, tmp_path):
     assert pngs == ['compare_s0_sample0001.png'] and f'](figures/{pngs[0]})' in text
     assert 'frames_per_scene // 2' in text or 'middle keyframe' in text
     assert Image.open(report_dir / 'figures' / pngs[0]).format == 'PNG'
-    assert ex.comparison_figures(str(tmp_path / 'empty'), str(report_dir), 0) == []  # runs missing: no section
+    # checkpoints gone (the committed results of a set): the PNGs there are kept, the same section
+    (report_dir / 'figures' / 'compare_s1_sample0002.png').write_bytes(b'')  # another seed's: not shown
+    assert ex.comparison_figures(str(tmp_path / 'empty'), str(report_dir), 0) == lines
+    assert ex.comparison_figures(str(tmp_path / 'empty'), str(tmp_path / 'nothing'), 0) == []  # neither: none
     json.dumps(lines)
