@@ -750,23 +750,23 @@ def comparison_figures(out_dir, report_dir, seed, log=print):
     shown; with neither, []. The samples are viz.fixed_val_samples: a rule fixed before any result is seen, not
     a choice by how the detections look."""
     paths = {v: os.path.join(out_dir, run_name(v, seed), 'checkpoint.pt') for v in ('baseline', 'clip')}
-    fig_dir = os.path.join(report_dir, 'figures')
+    fig_dir, prefix = os.path.join(report_dir, 'figures'), f'compare_s{seed}_sample'
     if not all(os.path.isfile(p) for p in paths.values()):
-        prefix = f'compare_s{seed}_sample'
-        kept = sorted(f for f in (os.listdir(fig_dir) if os.path.isdir(fig_dir) else ())
+        kept = sorted((int(f[len(prefix):-4]), os.path.join(fig_dir, f))
+                      for f in (os.listdir(fig_dir) if os.path.isdir(fig_dir) else ())
                       if f.startswith(prefix) and f.endswith('.png') and f[len(prefix):-4].isdigit())
-        if kept:
-            log(f'figures              {len(kept)} comparison figure(s) kept in {fig_dir} (no checkpoints to redraw)')
-        return figure_lines([int(f[len(prefix):-4]) for f in kept], [os.path.join(fig_dir, f) for f in kept],
-                            report_dir, seed) if kept else []
+        if not kept:
+            return []
+        log(f'figures              {len(kept)} comparison figure(s) kept in {fig_dir} (no checkpoints to redraw)')
+        samples, pngs = zip(*kept)
+        return figure_lines(samples, pngs, report_dir, seed)
     import viz  # matplotlib is imported only here
     runs = [viz.load_run(paths[v]) for v in ('baseline', 'clip')]
     for r, v in zip(runs, ('baseline', 'clip')):
         r.name = VARIANTS[v][1]
     val = train.synthetic_split(runs[1].cfg, 'val')
     samples = viz.fixed_val_samples(val)
-    pngs = viz.comparison_pngs(runs, val, samples, fig_dir, f'compare_s{seed}_sample{{:04d}}.png',
-                               FIGURE_SCORE_THRESHOLD)
+    pngs = viz.comparison_pngs(runs, val, samples, fig_dir, prefix + '{:04d}.png', FIGURE_SCORE_THRESHOLD)
     log(f'figures              {len(pngs)} comparison figure(s) -> {fig_dir}')
     return figure_lines(samples, pngs, report_dir, seed)
 
