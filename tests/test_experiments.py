@@ -33,7 +33,8 @@ def fake_ctx(runs, seeds=(0, 1, 2)):
               for i, c in enumerate(nm.CLASS_NAMES)}
     return {'runs': runs, 'seeds': list(seeds), 'setup': {'Preset': '`smoke`', 'Training': '10 steps'},
             'commands': {k: f'python experiments.py #{k}' for k in
-                         ('all', 'table1', 'table2', 'table3', 'table5', 'temporal', 'probe', 'efficiency')},
+                         ('all', 'lm', 'table1', 'table2', 'table3', 'table4', 'table5', 'temporal', 'probe',
+                          'efficiency')},
             'counts': counts, 'efficiency': None, 'missing': []}
 
 
@@ -160,16 +161,50 @@ def test_report_tables_hold_the_hand_computed_values():
     rows = [r.split(' | ')[0].lstrip('| ') for r in t2.splitlines() if r.startswith('| ') and 'Class' not in r]
     assert rows[:5] == [c + ' *' for c in ex.class_order({c: i + 1 for i, c in enumerate(nm.CLASS_NAMES)})[:5]]
     assert '| bus * | 4 | 7.3 % | 12 | 8 | 0.200 ± 0.100 | 0.220 ± 0.090 | +0.020 ± 0.010 (n=3, paired) |' in t2
-    t3 = text[text.index('## Table 3'):text.index('## Table 5')]
+    t3 = text[text.index('## Table 3'):text.index('## Table 4')]
     assert '| BEVFormer (baseline) | drop | 3 | -0.050 ± 0.000 |' in t3
     assert '| CLIP-BEVFormer | drop | 3 | -0.020 ± 0.000 |' in t3
+    t4 = text[text.index('## Table 4'):text.index('## Table 5')]  # no LM run yet: the MLP rows and what is left
+    assert '| MLP | digit | 3 | 0.220 ± 0.090 | 0.110 ± 0.045 | 0.044 ± 0.018 | – | – |' in t4
+    assert '| LM (MiniLM) | semantic | 0 | – | – | – | – | – |' in t4 and 'Not run yet: lm-digit-s0,' in t4
     t5 = text[text.index('## Table 5'):text.index('## Efficiency')]
-    assert '| MLP | BEV | 3 | 0.210 ± 0.100 |' in t5
+    assert '| MLP | BEV | 3 | 0.210 ± 0.100 |' in t5 and 'LM (MiniLM)' not in t5
     facts = text[text.index('### Computed facts'):]
     assert '- NDS = +0.020 ± 0.010 (n=3, paired): beyond the seed spread; better in 3/3 seeds;' in facts
     assert 'NDS drop when masked, CLIP drop − baseline drop (> 0: CLIP loses less) = +0.030 ± 0.000' in facts
     assert 'L_base 3.000' in facts  # loss_cls + d0.loss_cls of the last quarter
     assert ex.ANALYSIS_BEGIN + ex.NO_INTERPRETATION + ex.ANALYSIS_END in text
+
+
+def test_report_lm_rows_of_tables_1_4_5_hold_the_hand_computed_values():
+    """Once LM runs exist: Table 4's rows paired against MLP digit, the LM row of Table 1, the LM rows of Table 5
+    in the paper's order, and their facts; a variant with one seed only shows without a spread."""
+    runs = three_seed_runs()  # clip NDS 0.13 / 0.22 / 0.31, gtbev 0.11 / 0.21 / 0.31
+    for s, (d, m, g) in enumerate(((0.12, 0.15, 0.115), (0.21, 0.22, 0.215), (0.30, 0.32, 0.315))):
+        runs[('lm-digit', s)] = fake_run(fake_metrics(d, d / 2))
+        runs[('lm-semantic', s)] = fake_run(fake_metrics(m, m / 2))
+        runs[('lm-gtbev', s)] = fake_run(fake_metrics(g, g / 2))
+    runs[('lm-scene', 0)] = fake_run(fake_metrics(0.14, 0.07))
+    text = ex.render_report(fake_ctx(runs))
+    t1 = text[text.index('## Table 1'):text.index('## Table 2')]
+    assert '| CLIP-BEVFormer, LM | LM (MiniLM) | 3 | 0.230 ± 0.085 | 0.115 ± 0.043 |' in t1  # std of .15 .22 .32
+    assert sum(line.startswith('| 1 | ') for line in t1.splitlines()) == 3  # per seed: baseline, MLP, LM
+    t4 = text[text.index('## Table 4'):text.index('## Table 5')]
+    assert ('| LM (MiniLM) | digit | 3 | 0.210 ± 0.090 | 0.105 ± 0.045 | 0.000 ± 0.000 | -0.010 ± 0.000 (n=3, '
+            'paired) | -0.005 ± 0.000 (n=3, paired) |') in t4
+    assert '| LM (MiniLM) | semantic | 3 | 0.230 ± 0.085 | 0.115 ± 0.043 | 0.000 ± 0.000 | +0.010 ± 0.010 (n=3' in t4
+    assert '| LM (MiniLM) | scene | 1 | 0.140 | 0.070 | 0.000 | +0.010 (n=1' in t4
+    assert 'Not run yet: lm-scene-s1, lm-scene-s2.' in t4
+    t5 = text[text.index('## Table 5'):text.index('## Temporal ablation')]
+    guidance = [line.split(' | ')[:2] for line in t5.splitlines() if line.startswith('| ') and 'GT Enc' not in line]
+    assert guidance == [['| -', '-'], ['| MLP', 'BEV'], ['| LM (MiniLM)', 'BEV'], ['| MLP', 'BEV & Dec'],
+                        ['| LM (MiniLM)', 'BEV & Dec']]
+    assert '| LM (MiniLM) | BEV | 3 | 0.215 ± 0.100 |' in t5
+    facts = text[text.index('### Computed facts'):]
+    assert '- LM semantic − MLP digit, NDS = +0.010 ± 0.010 (n=3, paired)' in facts  # Δ 0.02, 0, 0.01
+    assert '- LM scene − MLP digit, NDS = +0.010 (n=1, paired): one seed: no spread to compare with;' in facts
+    assert '- LM semantic − LM digit, NDS = +0.020 ± 0.010 (n=3, paired): beyond the seed spread; better in 3/3' in facts
+    assert '- LM, GT-BEV + GT-QI − LM, GT-BEV only, NDS = +0.015 ± 0.017 (n=3, paired)' in facts  # .035 .005 .005
 
 
 def test_hand_written_analysis_survives_regeneration(tmp_path):
