@@ -345,6 +345,11 @@ def by_seed(runs, variant, key, which='metrics'):
             if v == variant and r.get(which) is not None}
 
 
+def evaluated(runs):
+    """The variants with at least one evaluated run: the report shows an LM row only then."""
+    return {v for (v, _), r in runs.items() if r.get('metrics') is not None}
+
+
 def loss_groups(entry):
     """One losses.jsonl entry -> (L_base, L_GT-BEV, L_GT-QI), unweighted sums over decoder layers (None if off)."""
     base = sum(v for k, v in entry.items() if k not in ('step', 'loss', 'loss_gt_bev') and not k.startswith('gt_qi.'))
@@ -410,7 +415,7 @@ def render_report(ctx, analysis=None):
     runs, setup, cmds = ctx['runs'], ctx['setup'], ctx['commands']
     counts, eff = ctx['counts'], ctx['efficiency']
     lab = {v: ALL_VARIANTS[v][1] for v in ALL_VARIANTS}
-    has = {v: bool(by_seed(runs, v, 'NDS')) for v in ALL_VARIANTS}  # which variants have evaluated runs
+    shown = evaluated(runs)
     out = ['# Experiments: CLIP-BEVFormer vs BEVFormer on synthetic scenes', '',
            'The paper\'s Tables 1 to 5 and its efficiency table, reproduced on the synthetic nuScenes-shaped '
            'scenes of `scenes.py` (not nuScenes: compare the variants with each other, not with the paper\'s '
@@ -430,7 +435,7 @@ def render_report(ctx, analysis=None):
     out.append('')
 
     # ---- Table 1 ----
-    table1 = ('baseline', 'clip') + (('lm-semantic',) if has['lm-semantic'] else ())  # + the LM row once run
+    table1 = ('baseline', 'clip') + (('lm-semantic',) if 'lm-semantic' in shown else ())  # + the LM row once run
     out += ['## Table 1: BEVFormer vs CLIP-BEVFormer (MLP GT encoder' + (', and the LM row' if len(table1) > 2
                                                                           else '') + ')', '',
             command_block(cmds['table1']), '']
@@ -511,8 +516,7 @@ def render_report(ctx, analysis=None):
 
     # ---- Table 5 ----
     out += ['## Table 5: ablation, GT-BEV only vs GT-BEV + GT-QI', '', command_block(cmds['table5']), '']
-    table5 = [v for v in ('baseline', 'gtbev', 'lm-gtbev', 'clip', 'lm-semantic')
-              if v in ('baseline', 'gtbev', 'clip') or has[v]]
+    table5 = [v for v in ('baseline', 'gtbev', 'lm-gtbev', 'clip', 'lm-semantic') if v not in LM_VARIANTS or v in shown]
     rows = [[ALL_VARIANTS[v][2], ALL_VARIANTS[v][3], len(by_seed(runs, v, 'NDS'))]
             + [fmt_mean_std(by_seed(runs, v, k).values()) for k in ('NDS', 'mAP', 'LT mAP')]
             for v in table5]
@@ -632,13 +636,13 @@ def analysis_facts(ctx):
             drops[v] = {s: m[s] - f[s] for s in set(m) & set(f)}
         lines.append(fact(f'{k} drop when masked, CLIP drop − baseline drop (> 0: CLIP loses less)',
                           paired_difference(drops['clip'], drops['baseline'])))
-    has = {v: bool(by_seed(runs, v, 'NDS')) for v in ALL_VARIANTS}
+    shown = evaluated(runs)
     table4 = [(a, b, what) for a, b, what in (
         ('lm-digit', 'clip', 'LM digit − MLP digit'), ('lm-semantic', 'clip', 'LM semantic − MLP digit'),
         ('lm-scene', 'clip', 'LM scene − MLP digit'), ('lm-semantic', 'lm-digit', 'LM semantic − LM digit'),
         ('lm-scene', 'lm-semantic', 'LM scene − LM semantic'), ('lm-digit', 'baseline', 'LM digit − baseline'),
         ('lm-semantic', 'baseline', 'LM semantic − baseline'), ('lm-scene', 'baseline', 'LM scene − baseline'))
-        if has[a] and has[b]]
+        if {a, b} <= shown]
     if table4:
         lines += ['', 'Table 4 (GT encoder and input format):']
         for a, b, what in table4:
@@ -650,7 +654,7 @@ def analysis_facts(ctx):
                        ('clip', 'baseline', 'GT-BEV + GT-QI − baseline'),
                        ('lm-gtbev', 'baseline', 'LM, GT-BEV only − baseline'),
                        ('lm-semantic', 'lm-gtbev', 'LM, GT-BEV + GT-QI − LM, GT-BEV only')):
-        if a.startswith('lm-') and not (has[a] and has[b]):
+        if a in LM_VARIANTS and not {a, b} <= shown:
             continue
         for k in ('NDS', 'mAP'):
             lines.append(fact(f'{what}, {k}', paired_difference(by_seed(runs, a, k), by_seed(runs, b, k))))
@@ -1052,7 +1056,8 @@ def commands(args, overrides, default_out):
     return {'all': cmd(), 'table1': cmd('train', 'baseline', 'clip'), 'table2': cmd('train', 'baseline', 'clip'),
             'table3': cmd('train', 'mask', 'baseline', 'clip'), 'table5': cmd('train', 'baseline', 'gtbev', 'clip'),
             'temporal': cmd('train', 'clip', 'clip-single'), 'efficiency': cmd('efficiency'), 'probe': cmd('probe'),
-            'table4': cmd('train', 'baseline', 'clip', 'lm-digit', 'lm-semantic', 'lm-scene'), 'lm': cmd('train', *LM_VARIANTS)}
+            'table4': cmd('train', 'baseline', 'clip', 'lm-digit', 'lm-semantic', 'lm-scene'),
+            'lm': cmd('train', *LM_VARIANTS)}
 
 
 def setup_lines(args, overrides, plan, runs):

@@ -192,7 +192,8 @@ def test_report_lm_rows_of_tables_1_4_5_hold_the_hand_computed_values():
     t4 = text[text.index('## Table 4'):text.index('## Table 5')]
     assert ('| LM (MiniLM) | digit | 3 | 0.210 ± 0.090 | 0.105 ± 0.045 | 0.000 ± 0.000 | -0.010 ± 0.000 (n=3, '
             'paired) | -0.005 ± 0.000 (n=3, paired) |') in t4
-    assert '| LM (MiniLM) | semantic | 3 | 0.230 ± 0.085 | 0.115 ± 0.043 | 0.000 ± 0.000 | +0.010 ± 0.010 (n=3' in t4
+    assert ('| LM (MiniLM) | semantic | 3 | 0.230 ± 0.085 | 0.115 ± 0.043 | 0.000 ± 0.000 | +0.010 ± 0.010 (n=3'
+            in t4)
     assert '| LM (MiniLM) | scene | 1 | 0.140 | 0.070 | 0.000 | +0.010 (n=1' in t4
     assert 'Not run yet: lm-scene-s1, lm-scene-s2.' in t4
     t5 = text[text.index('## Table 5'):text.index('## Temporal ablation')]
@@ -203,7 +204,8 @@ def test_report_lm_rows_of_tables_1_4_5_hold_the_hand_computed_values():
     facts = text[text.index('### Computed facts'):]
     assert '- LM semantic − MLP digit, NDS = +0.010 ± 0.010 (n=3, paired)' in facts  # Δ 0.02, 0, 0.01
     assert '- LM scene − MLP digit, NDS = +0.010 (n=1, paired): one seed: no spread to compare with;' in facts
-    assert '- LM semantic − LM digit, NDS = +0.020 ± 0.010 (n=3, paired): beyond the seed spread; better in 3/3' in facts
+    assert ('- LM semantic − LM digit, NDS = +0.020 ± 0.010 (n=3, paired): beyond the seed spread; better in 3/3'
+            in facts)
     assert '- LM, GT-BEV + GT-QI − LM, GT-BEV only, NDS = +0.015 ± 0.017 (n=3, paired)' in facts  # .035 .005 .005
 
 
