@@ -103,12 +103,15 @@ class BEVFormerConfig:
     # previous BEV over the box grown by M on every side -> (along, across) the box's heading (velocity_read);
     # bev_motion_cost G > 0 makes the motion read a cost volume instead: the box's K×K reads of the current BEV
     # matched (cosine) against the previous BEV at G×G shifts of the box over ±M along / across its heading,
-    # -> MLP -> (along, across) (motion_cost)
+    # -> MLP -> (along, across) (motion_cost); velocity_gate τ > 0 (m/s, needs bev_motion) makes the motion read
+    # also answer a moving logit g, and the velocity sigmoid(g)·(head + reads): g is trained to say |v_GT| >= τ
+    # (loss_moving), so static objects get 0 without pulling the speed of moving ones towards it
     velocity_scale: float = 1.0
     velocity_huber: float = 0.0
     bev_velocity: int = 0
     bev_motion: float = 0.0
     bev_motion_cost: int = 0
+    velocity_gate: float = 0.0
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -154,6 +157,8 @@ class BEVFormerConfig:
         need(self.bev_motion_cost == 0 or (self.bev_motion_cost >= 3 and self.bev_motion_cost % 2 == 1),
              'bev_motion_cost', 'must be 0 (off) or odd and >= 3 (the shift grid holds 0)')
         need(self.bev_motion_cost == 0 or self.bev_motion > 0, 'bev_motion_cost', 'needs bev_motion > 0 (its ± range)')
+        need(self.velocity_gate >= 0, 'velocity_gate', 'must be >= 0 (0 = off)')
+        need(self.velocity_gate == 0 or self.bev_motion > 0, 'velocity_gate', 'needs bev_motion > 0 (its input)')
 
 
 PRESETS = {
@@ -301,16 +306,17 @@ def motion_cost(boxes, bev_map, prev_map, shift, pc_range, grid, reach, shifts):
 def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None, motion=None, margin=0.0,
                   cost_shifts=0):
     """DESIGN.md Z: the velocity code (B, n, 2) read from the BEV for boxes (B, n, ≥7) (geometry not a gradient
-    path: pass them detached), added to the head's.
+    path: pass them detached), added to the head's, and the moving logit (B, n) or None -> (v, logit).
 
     vel_branch(mean of grid² reads inside the box); with motion = (prev_map (B, C, H, W) the ego-aligned previous
     BEV, shift (B, 2)) also motion_branch(x) = (a, b) along / across the heading, rotated into the lidar frame:
     a·e_l + b·e_w. Where the object was in the previous BEV, relative to where it is now, is its displacement in
     1 frame. x: the [current ‖ previous] reads kept apart over the box grown by `margin` m on each side, or with
-    cost_shifts = G > 0 the cost volume of motion_cost over ±margin m (B, n, G²)."""
+    cost_shifts = G > 0 the cost volume of motion_cost over ±margin m (B, n, G²). A motion branch with a third
+    output (cfg.velocity_gate) gives the moving logit g; the caller gates with it (the read is returned ungated)."""
     v = vel_branch(pool_footprints(bev_map, boxes, pc_range, grid))                             # (B, n, 2)
     if motion is None:
-        return v
+        return v, None
     prev_map, shift = motion
     if cost_shifts:
         x = motion_cost(boxes, bev_map, prev_map, shift, pc_range, grid, margin, cost_shifts)  # (B, n, G²)
@@ -319,9 +325,10 @@ def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None
         x = torch.cat([read_footprints(bev_map, grown, pc_range, grid),
                        read_footprints(prev_map, grown, pc_range, grid, shift)], 1)             # (B, 2C, n, S)
         x = x.transpose(1, 2).flatten(2)                                                         # (B, n, 2C·S)
-    a, b = motion_branch(x).unbind(-1)                                                           # (B, n) each
+    out = motion_branch(x)                                                                       # (B, n, 2 or 3)
+    a, b = out[..., 0], out[..., 1]
     cos, sin = boxes[..., 6].cos(), boxes[..., 6].sin()
-    return v + torch.stack([a * cos - b * sin, a * sin + b * cos], -1)
+    return v + torch.stack([a * cos - b * sin, a * sin + b * cos], -1), (out[..., 2] if out.shape[-1] == 3 else None)
 
 
 #### Multi-scale deformable attention (DESIGN.md O20) ####
@@ -808,14 +815,15 @@ class Decoder(nn.Module):
     def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, vel_branches=None,
                 motion_branches=None, motion=None):
         """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None;
-        motion (BEVFormer.motion_context) or None -> dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10))."""
+        motion (BEVFormer.motion_context) or None -> dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10)), with a
+        gated motion read (cfg.velocity_gate) and motion also moving_logits (Ld, B, Nt)."""
         pc = self.pc_range
         lo = ref.new_tensor([pc[0], pc[1], pc[2]])
         size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
         bev_shapes = [(self.bev_h, self.bev_w)]
         if vel_branches is not None:
             bev_map = bev_as_map(bev, self.bev_h, self.bev_w)                                    # (B, C, H, W)
-        cls_all, code_all = [], []
+        cls_all, code_all, moving_all = [], [], []
         for lid, layer in enumerate(self.layers):
             query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask)   # (B, Nt, C)
             t = reg_branches[lid](query)                                                         # (B, Nt, 10)
@@ -824,14 +832,21 @@ class Decoder(nn.Module):
             xyz = new * size + lo                                                                # metres
             code = torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1)        # (B, Nt, 10)
             if vel_branches is not None:
-                v = velocity_read(decode_boxes(code.detach()), bev_map, vel_branches[lid], pc, self.velocity_grid,
-                                  None if motion is None else motion_branches[lid], motion, self.motion_margin,
-                                  self.motion_cost)
-                code = torch.cat([code[..., :8], code[..., 8:] + v], -1)
+                v, g = velocity_read(decode_boxes(code.detach()), bev_map, vel_branches[lid], pc, self.velocity_grid,
+                                     None if motion is None else motion_branches[lid], motion, self.motion_margin,
+                                     self.motion_cost)
+                v = code[..., 8:] + v
+                if g is not None:  # cfg.velocity_gate: moving or not, then how fast
+                    v = g.sigmoid().unsqueeze(-1) * v
+                    moving_all.append(g)
+                code = torch.cat([code[..., :8], v], -1)
             code_all.append(code)
             cls_all.append(cls_branches[lid](query))
             ref = new.detach()
-        return dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all))
+        out = dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all))
+        if moving_all:
+            out['moving_logits'] = torch.stack(moving_all)                                       # (Ld, B, Nt)
+        return out
 
 
 #### Head (DESIGN.md O16) ####
@@ -846,11 +861,12 @@ def cls_branch(C, num_classes):
 def motion_branch(cfg):
     """DESIGN.md Z, the motion read's map to (along, across): Linear(2·K²·C, 2) of the kept-apart reads, or for
     the cost volume (bev_motion_cost = G) [LayerNorm(G²), Linear(G², C), ReLU, Linear(C, 2)]: where a cost
-    volume peaks is not a linear function of it."""
+    volume peaks is not a linear function of it. With cfg.velocity_gate a third output: the moving logit."""
     C, K, G = cfg.embed_dims, cfg.bev_velocity, cfg.bev_motion_cost
+    out = 3 if cfg.velocity_gate else 2
     if not G:
-        return nn.Linear(2 * C * K * K, 2)
-    return nn.Sequential(nn.LayerNorm(G * G), nn.Linear(G * G, C), nn.ReLU(), nn.Linear(C, 2))
+        return nn.Linear(2 * C * K * K, out)
+    return nn.Sequential(nn.LayerNorm(G * G), nn.Linear(G * G, C), nn.ReLU(), nn.Linear(C, out))
 
 
 def reg_branch(C, code_size):
@@ -1253,7 +1269,7 @@ class BEVFormer(nn.Module):
 
         bev (B, Q, C); query, query_pos (B, G, C); reference_points (B, G, 3) in (0, 1); self_attn_mask
         (B, G, G) bool, True = blocked (repeated per head inside), or None -> dict(cls_logits (Ld, B, G, K),
-        box_code (Ld, B, G, 10)). GT-QI (CLIP-BEVFormer Eq. (5)) decodes its GT queries here, a pass of their
+        box_code (Ld, B, G, 10), with cfg.velocity_gate and motion also moving_logits (Ld, B, G)). GT-QI (CLIP-BEVFormer Eq. (5)) decodes its GT queries here, a pass of their
         own beside decode(bev) (train.CLIPBEVFormer.forward): the paper's "parallel manner" without leakage, as
         every decoder op other than self-attention acts per query. A row blocked everywhere would give NaN:
         let padded rows attend themselves (gt_qi.build_gt_self_attn_mask). An all-False mask is no mask.
@@ -1271,8 +1287,11 @@ class BEVFormer(nn.Module):
             _check_tensor('self_attn_mask', mask, 3, (B, G, G), kind='bool')
             mask = mask if bool(mask.any()) else None  # the very ops of official BEVFormer
         if G == 0:  # nothing to decode (a batch without GT)
-            return dict(cls_logits=bev.new_zeros(cfg.num_decoder_layers, B, 0, cfg.num_classes),
-                        box_code=bev.new_zeros(cfg.num_decoder_layers, B, 0, 10))
+            out = dict(cls_logits=bev.new_zeros(cfg.num_decoder_layers, B, 0, cfg.num_classes),
+                       box_code=bev.new_zeros(cfg.num_decoder_layers, B, 0, 10))
+            if cfg.velocity_gate and motion is not None:
+                out['moving_logits'] = bev.new_zeros(cfg.num_decoder_layers, B, 0)
+            return out
         return self.decoder(query.to(dtype), query_pos.to(dtype), reference_points.to(dtype), bev, self.reg_branches,
                             self.cls_branches, mask, self.vel_branches, self.motion_branches, motion)
 

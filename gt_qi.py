@@ -109,7 +109,8 @@ def split_outputs(out, num_query):
 def gt_qi_loss(gt_out, gt_labels, gt_boxes_code, valid, num_norm=None, prefix='gt_qi.', **loss_kwargs):
     """L_GT-QI of Eq. (5): L_perc on every decoder layer with the fixed assignment GT query i ↔ GT i.
 
-    gt_out: dict(cls_logits (Ld, B, G, K), box_code (Ld, B, G, 10)) from BEVFormer.decode_queries; gt_labels /
+    gt_out: dict(cls_logits (Ld, B, G, K), box_code (Ld, B, G, 10), moving_logits (Ld, B, G) with the velocity
+    gate) from BEVFormer.decode_queries; gt_labels /
     gt_boxes_code: lists of B (G_b,) / (G_b, 10) in the box code; valid (B, G) from GTQueries. No matching;
     padded slots weigh 0; normalized by the number of GT queries (num_norm, default max(#valid, 1)).
     Keys: 'gt_qi.loss_cls', 'gt_qi.loss_bbox', 'gt_qi.d0.loss_cls', ... (with the default prefix).
@@ -131,4 +132,5 @@ def gt_qi_loss(gt_out, gt_labels, gt_boxes_code, valid, num_norm=None, prefix='g
     if num_norm is None:
         num_norm = max(float(valid.sum()), 1.0)
     return detection_losses(gt_out['cls_logits'], gt_out['box_code'], gt_labels, gt_boxes_code, indices=indices,
-                            num_norm=num_norm, query_valid=valid, prefix=prefix, **loss_kwargs)
+                            num_norm=num_norm, query_valid=valid, prefix=prefix,
+                            all_moving=gt_out.get('moving_logits'), **loss_kwargs)

@@ -161,10 +161,17 @@ def sigmoid_focal_loss(logits, targets, alpha=0.25, gamma=2.0):
     return F.binary_cross_entropy_with_logits(logits, targets, reduction='none') * weight
 
 
+def moving_bce(logits, target_velocity, threshold):
+    """DESIGN.md Z, the velocity gate's loss, element-wise: BCE(logit, |target velocity| >= threshold), both in
+    the same units (code units: m/s / velocity_scale). logits (M,), target_velocity (M, 2) -> (M,)."""
+    moving = (target_velocity.norm(dim=-1) >= threshold).to(logits)
+    return F.binary_cross_entropy_with_logits(logits, moving, reduction='none')
+
+
 def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_norm=None, query_valid=None,
                     weight_cls=2.0, weight_bbox=0.25, alpha=0.25, gamma=2.0, code_weights=CODE_WEIGHTS,
-                    velocity_huber=0.0):
-    """L_perc of Eq. (1) for one decoder layer, given the assignment -> {'loss_cls', 'loss_bbox'}.
+                    velocity_huber=0.0, moving_logits=None, moving_threshold=None):
+    """L_perc of Eq. (1) for one decoder layer, given the assignment -> {'loss_cls', 'loss_bbox'} (+ 'loss_moving').
 
     cls_logits (B, Nq, K), box_preds (B, Nq, 10); gt_labels / gt_boxes lists of B (G_b,) / (G_b, 10) code;
     indices list of B (pred_idx, gt_idx); query_valid (B, Nq) bool or None (False rows contribute nothing).
@@ -175,6 +182,8 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
       (DESIGN.md Z: under L1 the static majority pins the velocity at 0, its median).
       Matched rows only (official: background rows leave through the isfinite filter on log 0); like the
       official filter, a matched GT whose code is not finite (e.g. a zero size) is left out of the L1.
+    - loss_moving, with moving_logits (B, Nq) (the velocity gate, DESIGN.md Z): Σ_{matched q} moving_bce(logit,
+      target velocity code, moving_threshold in code units) / n, over the same rows as loss_bbox; weight 1.
     - n = max(num_norm, 1), num_norm defaulting to the number of matched queries (official cls_avg_factor and
       num_total_pos, which train.py replaces by the DDP-averaged count).
     Deviation: no nan_to_num on the losses (official does it), so a diverging run is caught by train.py.
@@ -184,6 +193,10 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     if query_valid is not None:
         _check_tensor('query_valid', query_valid, 2, (B, Nq), kind='bool')
     _check_indices(indices, B, Nq, gt_labels, query_valid)
+    if moving_logits is not None:
+        _check_tensor('moving_logits', moving_logits, 2, (B, Nq), kind='float')
+        if not isinstance(moving_threshold, (int, float)) or isinstance(moving_threshold, bool) or moving_threshold <= 0:
+            raise ValueError(f'moving_threshold must be a number > 0 with moving_logits, got {moving_threshold!r}')
     dev = cls_logits.device
 
     # flat positions of the matched queries in (B·Nq) and their targets
@@ -208,17 +221,22 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     err = box_preds.reshape(B * Nq, 10)[rows[keep]] - targets[keep]                              # (M', 10)
     diff = torch.cat([err[:, :8].abs(), velocity_rho(err[:, 8:], velocity_huber)], 1) * w
     loss_bbox = weight_bbox * diff.sum() / n
-    return {'loss_cls': loss_cls, 'loss_bbox': loss_bbox}
+    out = {'loss_cls': loss_cls, 'loss_bbox': loss_bbox}
+    if moving_logits is not None:
+        logit = moving_logits.reshape(B * Nq)[rows[keep]]
+        out['loss_moving'] = moving_bce(logit, targets[keep][:, 8:10], moving_threshold).sum() / n
+    return out
 
 
 def detection_losses(all_cls, all_box, gt_labels, gt_boxes, matcher=None, indices=None, num_norm=None,
-                     query_valid=None, prefix='', **loss_kwargs):
+                     query_valid=None, prefix='', all_moving=None, **loss_kwargs):
     """L_perc on every decoder layer, summed with equal weights by the caller (BEVFormerHead.loss).
 
     all_cls (Ld, B, Nq, K), all_box (Ld, B, Nq, 10). Either `indices` (one fixed assignment for all layers, as
     GT-QI uses) or a `matcher` (matched again on every layer, as BEVFormer does; default HungarianMatcher()).
     Keys: f'{prefix}loss_cls', f'{prefix}loss_bbox' for the last layer and f'{prefix}d{i}.loss_cls',
-    f'{prefix}d{i}.loss_bbox' for layers i = 0..Ld-2 (mmdet DETRHead naming). loss_kwargs go to perception_loss.
+    f'{prefix}d{i}.loss_bbox' for layers i = 0..Ld-2 (mmdet DETRHead naming), and '...loss_moving' with all_moving
+    (Ld, B, Nq) the gate's logits (give moving_threshold then). loss_kwargs go to perception_loss.
     """
     _check_tensor('all_cls', all_cls, 4)
     _check_tensor('all_box', all_box, 4, tuple(all_cls.shape[:-1]) + (10,))
@@ -232,7 +250,8 @@ def detection_losses(all_cls, all_box, gt_labels, gt_boxes, matcher=None, indice
         idx = indices if indices is not None else matcher.match_batch(all_cls[i].detach(), all_box[i].detach(),
                                                                       gt_labels, gt_boxes)
         terms = perception_loss(all_cls[i], all_box[i], gt_labels, gt_boxes, idx, num_norm=num_norm,
-                                query_valid=query_valid, **loss_kwargs)
+                                query_valid=query_valid, moving_logits=None if all_moving is None else all_moving[i],
+                                **loss_kwargs)
         tag = prefix if i == Ld - 1 else f'{prefix}d{i}.'
         losses.update({tag + k: v for k, v in terms.items()})
     return losses

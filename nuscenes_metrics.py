@@ -203,7 +203,7 @@ def default_attribute(name, velocity):
 
     Speed = |(vx, vy)| > 0.2 m/s (strict) means moving.
     """
-    moving = math.hypot(float(velocity[0]), float(velocity[1])) > 0.2
+    moving = math.hypot(float(velocity[0]), float(velocity[1])) > STATIC_SPEED
     if name in ('car', 'truck', 'trailer', 'construction_vehicle'):
         return 'vehicle.moving' if moving else 'vehicle.parked'
     if name == 'bus':
@@ -756,6 +756,7 @@ def _summary(label_aps, label_tp, eval_time, meta):
 
 
 MOVING_SPEED = 1.0  # m/s: a GT at least this fast counts as moving (moving_speed, experiments.py's probe)
+STATIC_SPEED = 0.2  # m/s: a GT at most this fast counts as static (moving_speed; default_attribute's bound)
 
 
 def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
@@ -765,10 +766,12 @@ def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
     official box dicts. Per sample, predictions of class `name` in descending score take the nearest unmatched
     GT of that class within `dist` m (centre distance in x, y; the devkit's greedy rule at its 2 m TP
     threshold). Over the matched GT with speed >= `moving` m/s -> dict(n, gt_speed, pred_speed: medians in m/s,
-    ratio: median |v_pred| / |v_gt|, aligned: share with a positive cosine between v_pred and v_gt); NaN if n = 0.
+    ratio: median |v_pred| / |v_gt|, aligned: share with a positive cosine between v_pred and v_gt); NaN if n = 0;
+    over the matched GT with speed <= STATIC_SPEED: static_n, static_speed (the median predicted speed), and
+    static_moving (the share predicted faster than STATIC_SPEED, i.e. given a moving attribute).
     """
     results = results.get('results', results) if isinstance(results, dict) else results
-    ratios, gts, preds, cosines = [], [], [], []
+    ratios, gts, preds, cosines, still = [], [], [], [], []
     for token, entry in gt.items():
         boxes = [b for b in (entry['boxes'] if isinstance(entry, dict) else entry) if b['detection_name'] == name]
         if not boxes:
@@ -786,14 +789,18 @@ def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
                 continue
             taken[k] = True
             speed = float(np.hypot(*g_v[k]))
-            if not speed >= moving:  # NaN velocity (annotated once) is not moving
-                continue
             v = np.asarray(d['velocity'][:2], np.float64)
+            if speed <= STATIC_SPEED:
+                still.append(float(np.hypot(*v)))
+            if not speed >= moving:  # NaN velocity (annotated once) is neither
+                continue
             gts.append(speed)
             preds.append(float(np.hypot(*v)))
             ratios.append(preds[-1] / speed)
             cosines.append(float(v @ g_v[k]) / (speed * max(preds[-1], 1e-12)))
-    out = dict(name=name, moving=moving, n=len(ratios))
+    out = dict(name=name, moving=moving, n=len(ratios), static_n=len(still),
+               static_speed=float(np.median(still)) if still else math.nan,
+               static_moving=float(np.mean(np.array(still) > STATIC_SPEED)) if still else math.nan)
     if not ratios:
         return dict(out, gt_speed=math.nan, pred_speed=math.nan, ratio=math.nan, aligned=math.nan)
     return dict(out, gt_speed=float(np.median(gts)), pred_speed=float(np.median(preds)),
@@ -803,7 +810,8 @@ def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
 def format_moving_speed(r):
     return (f'moving {r["name"]} (matched, >= {r["moving"]:g} m/s): n {r["n"]}, median speed GT {r["gt_speed"]:.2f} '
             f'm/s, predicted {r["pred_speed"]:.2f} m/s, median ratio {r["ratio"]:.3f}, direction right '
-            f'{r["aligned"]:.3f}')
+            f'{r["aligned"]:.3f}; static (<= {STATIC_SPEED:g} m/s): n {r["static_n"]}, predicted {r["static_speed"]:.2f} '
+            f'm/s, {r["static_moving"]:.3f} of them moving')
 
 
 #### Output: summary table and metrics JSON ####

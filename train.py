@@ -42,7 +42,7 @@ import nuscenes_metrics
 import scenes
 from gt_bev import FORMATS, GTBEV, LM_BACKENDS, LMGTEncoder, build_gt_encoder
 from gt_qi import GTQueries, build_gt_self_attn_mask, gt_qi_loss
-from matcher import HungarianMatcher, detection_losses, velocity_rho
+from matcher import HungarianMatcher, detection_losses, moving_bce, velocity_rho
 from utils import Parser, peak_rss_mb, write_atomic
 
 #### Config ####
@@ -367,40 +367,49 @@ class CLIPBEVFormer(nn.Module):
 
         loss_kw = dict(weight_cls=self.cfg.cls_weight, weight_bbox=self.cfg.bbox_weight,
                        code_weights=m.cfg.code_weights, velocity_huber=m.cfg.velocity_huber)
+        if m.cfg.velocity_gate:  # DESIGN.md Z: the gate's target, |v| >= τ, in code units
+            loss_kw['moving_threshold'] = m.cfg.velocity_gate / m.cfg.velocity_scale
         losses = detection_losses(out['cls_logits'], out['box_code'], gt_labels, gt_codes, matcher=self.matcher,
-                                  num_norm=num_norm, **loss_kw)                                 # L_base, Eq. (1)
+                                  num_norm=num_norm, all_moving=out.get('moving_logits'), **loss_kw)  # L_base, Eq. (1)
         if self.cfg.gt_bev_weight > 0:                                                           # Eq. (3)-(4)
             losses['loss_gt_bev'] = self.gt_bev.loss(m.bev_map(bev), boxes_cat, batch_index, beta)
         if self.gt_qi is not None:
             losses.update(gt_qi_loss(gt_out, gt_labels, gt_codes, gtq['valid'], num_norm=num_norm, **loss_kw))
         if self.cfg.velocity_read_weight > 0:
-            losses['loss_vel_read'] = self.velocity_read_loss(bev, gt_boxes, gt_codes, num_norm, motion)
+            losses.update(self.velocity_read_loss(bev, gt_boxes, gt_codes, num_norm, motion))
         return losses
 
     def velocity_read_loss(self, bev, gt_boxes, gt_codes, num_norm=None, motion=None):
         """DESIGN.md Z: the last decoder layer's BEV velocity read (bevformer.velocity_read, the same reads the
         head makes inside its predicted boxes; with the motion read when `motion` is given) inside each GT box
-        against the GT velocity code: Σ_GT Σ_{x,y} ρ / n with ρ the velocity loss of the box code (Huber δ =
-        velocity_huber, or L1), n as in L_perc."""
+        against the GT velocity code -> {'loss_vel_read': Σ_GT Σ_{x,y} ρ / n} with ρ the velocity loss of the box
+        code (Huber δ = velocity_huber, or L1), n as in L_perc; with the velocity gate the read is gated as in the
+        head and 'loss_moving_read' = Σ_GT moving_bce / n trains the gate at the GT boxes too."""
         m = self.model
         bev_map, cfg = m.bev_map(bev), m.cfg
         mb = None if motion is None else m.motion_branches[-1]
-        read = torch.cat([bevformer.velocity_read(
+        reads = [bevformer.velocity_read(
             boxes[None].to(bev), bev_map[b:b + 1], m.vel_branches[-1], cfg.pc_range, cfg.bev_velocity, mb,
             None if motion is None else (motion[0][b:b + 1], motion[1][b:b + 1]), cfg.bev_motion,
-            cfg.bev_motion_cost)[0]
-            for b, boxes in enumerate(gt_boxes)])                                                # (ΣG, 2)
-        err = read - torch.cat(gt_codes)[:, 8:10].to(read)                                       # (ΣG, 2)
-        rho = velocity_rho(err, m.cfg.velocity_huber)
-        n = torch.clamp(torch.as_tensor(float(len(err)) if num_norm is None else num_norm, dtype=err.dtype), min=1.0)
-        return rho.sum() / n
+            cfg.bev_motion_cost) for b, boxes in enumerate(gt_boxes)]
+        read = torch.cat([v[0] for v, _ in reads])                                              # (ΣG, 2)
+        target = torch.cat(gt_codes)[:, 8:10].to(read)                                           # (ΣG, 2)
+        n = torch.clamp(torch.as_tensor(float(len(read)) if num_norm is None else num_norm, dtype=read.dtype), min=1.0)
+        gated = reads[0][1] is not None if reads else False
+        if gated:
+            logit = torch.cat([g[0] for _, g in reads])                                          # (ΣG,)
+            read = logit.sigmoid().unsqueeze(-1) * read
+        out = {'loss_vel_read': velocity_rho(read - target, m.cfg.velocity_huber).sum() / n}
+        if gated:
+            out['loss_moving_read'] = moving_bce(logit, target, cfg.velocity_gate / cfg.velocity_scale).sum() / n
+        return out
 
 
 def loss_weight(key, cfg):
     """Eq. (6): L = L_base + w_bev·L_GT-BEV + w_qi·L_GT-QI (every decoder layer of L_base / L_GT-QI weighs 1)."""
     if key == 'loss_gt_bev':
         return cfg.gt_bev_weight
-    if key == 'loss_vel_read':
+    if key in ('loss_vel_read', 'loss_moving_read'):
         return cfg.velocity_read_weight
     if key.startswith('gt_qi.'):
         return cfg.gt_qi_weight

@@ -767,6 +767,59 @@ def test_bev_motion_cost_volume_against_explicit_matching_and_a_known_displaceme
             small_cfg(**bad)
 
 
+def test_velocity_gate_scales_the_whole_velocity_by_its_logit():
+    """DESIGN.md Z, cfg.velocity_gate τ: the motion branch's third output g gates the layer's velocity (head + reads):
+    sigmoid(g)·v, returned as moving_logits (Ld, B, Nq); everything else as without the gate; g = ±40 gives the
+    ungated velocity / 0; the gate gets gradients; bad τ raises."""
+    torch.manual_seed(0)
+    K, M, G = 2, 2.0, 3
+    on, off = (bf.BEVFormer(small_cfg(bev_velocity=K, bev_motion=M, bev_motion_cost=G, velocity_gate=t)).double().eval()
+               for t in (1.0, 0.0))
+    assert on.motion_branches[0][-1].out_features == 3 and off.motion_branches[0][-1].out_features == 2
+    with torch.no_grad():
+        for branch in off.motion_branches:
+            branch[-1].weight.normal_(0, 0.3)
+            branch[-1].bias.normal_(0, 0.3)
+        state = dict(off.state_dict())
+        for i, branch in enumerate(on.motion_branches):  # the same (a, b) rows, the gate row on top
+            for w in ('weight', 'bias'):
+                key = f'motion_branches.{i}.{len(branch) - 1}.{w}'
+                state[key] = torch.cat([state[key], getattr(branch[-1], w)[2:]])
+        on.load_state_dict(state)
+    bev, prev = torch.randn(2, 400, 32, dtype=torch.float64), torch.randn(2, 400, 32, dtype=torch.float64)
+    cb = torch.zeros(2, 18, dtype=torch.float64)
+    cb[:, 0:2] = 0.7
+    motion = on.motion_context(bev, cb, prev, torch.tensor([True, True]))
+    with torch.no_grad():
+        base = off.decode(bev, motion)
+        assert 'moving_logits' not in base
+        for bias, scale in ((40.0, 1.0), (-40.0, 0.0), (0.0, 0.5)):
+            for branch in on.motion_branches:
+                branch[-1].weight[2].zero_()
+                branch[-1].bias[2] = bias
+            got = on.decode(bev, motion)
+            assert got['moving_logits'].shape == (2, 2, 30) and (got['moving_logits'] == bias).all()
+            assert torch.equal(got['cls_logits'], base['cls_logits'])
+            assert torch.equal(got['box_code'][..., :8], base['box_code'][..., :8])
+            torch.testing.assert_close(got['box_code'][..., 8:], scale * base['box_code'][..., 8:], rtol=1e-12,
+                                       atol=1e-15)
+        for branch in on.motion_branches:
+            branch[-1].weight[2].normal_(0, 0.5)
+        got = on.decode(bev, motion)
+    torch.testing.assert_close(got['box_code'][..., 8:], got['moving_logits'].sigmoid()[..., None]
+                               * base['box_code'][..., 8:], rtol=1e-12, atol=1e-15)
+    assert got['moving_logits'].std() > 0
+    empty = on.decode_queries(bev, bev.new_zeros(2, 0, 32), bev.new_zeros(2, 0, 32), bev.new_zeros(2, 0, 3),
+                              motion=motion)
+    assert empty['moving_logits'].shape == (2, 2, 0)
+    bev.requires_grad_()
+    on.decode(bev, motion)['box_code'][..., 8:].sum().backward()
+    assert on.motion_branches[0][-1].weight.grad[2].abs().sum() > 0
+    for bad in (dict(velocity_gate=-1.0, bev_velocity=2, bev_motion=2.0), dict(velocity_gate=1.0, bev_velocity=2)):
+        with pytest.raises(ValueError, match='velocity_gate'):
+            small_cfg(**bad)
+
+
 def test_elongated_rotated_box_footprint_on_bev_map(small_model):
     """Devkit convention on the BEV layout: l along (cos yaw, sin yaw), rows <-> y, columns <-> x."""
     cfg = bf.get_config('tiny')

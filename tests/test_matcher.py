@@ -147,6 +147,33 @@ def test_loss_equals_hand_computation():
     assert float(out0['loss_bbox']) == pytest.approx(0.25 * l1, rel=1e-12)
 
 
+def test_moving_loss_of_the_velocity_gate_equals_hand_computation():
+    """DESIGN.md Z, the velocity gate: loss_moving = Σ_matched BCE(logit, |target v| >= τ) / n over the rows of the
+    L1 (a non-finite target row is left out), in the layers' naming; absent without moving_logits."""
+    cls = torch.zeros(1, 4, 2, dtype=torch.float64)
+    box = torch.zeros(1, 4, 10, dtype=torch.float64)
+    labels = [torch.tensor([0, 1, 0])]
+    gt = torch.zeros(3, 10, dtype=torch.float64)
+    gt[0, 8:10] = torch.tensor([0.3, 0.4])          # |v| = 0.5 >= τ: moving
+    gt[1, 8:10] = torch.tensor([0.1, 0.0])          # static
+    gt[2, 8:10] = torch.tensor([3.0, 0.0])
+    gt[2, 2] = float('-inf')                        # a zero-size GT: out of the L1 and of this loss
+    idx = [(torch.tensor([3, 1, 0]), torch.tensor([0, 1, 2]))]
+    logits = torch.tensor([[0.7, -1.2, 5.0, 0.4]], dtype=torch.float64)
+    out = perception_loss(cls, box, labels, [gt], idx, moving_logits=logits, moving_threshold=0.5)
+    want = (-math.log(sig(0.4)) - math.log(1 - sig(-1.2))) / 3
+    assert float(out['loss_moving']) == pytest.approx(want, rel=1e-12)
+    assert 'loss_moving' not in perception_loss(cls, box, labels, [gt], idx)
+    all_moving = logits.expand(2, 1, 4)
+    terms = detection_losses(cls.expand(2, 1, 4, 2), box.expand(2, 1, 4, 10), labels, [gt], indices=idx,
+                             all_moving=all_moving, moving_threshold=0.5)
+    assert float(terms['d0.loss_moving']) == float(terms['loss_moving']) == pytest.approx(want, rel=1e-12)
+    with pytest.raises(ValueError, match='moving_threshold'):
+        perception_loss(cls, box, labels, [gt], idx, moving_logits=logits)
+    with pytest.raises(ValueError, match='moving_logits'):
+        perception_loss(cls, box, labels, [gt], idx, moving_logits=logits[0], moving_threshold=0.5)
+
+
 def test_no_gt_is_all_background_and_finite():
     cls = torch.randn(2, 5, 10, requires_grad=True)
     box = torch.randn(2, 5, 10, requires_grad=True)

@@ -815,17 +815,22 @@ def test_moving_speed_diagnostic_hand_computed():
              'detection_name': name}
         return b if score is None else {**b, 'detection_score': score}
     gt = {'s0': {'boxes': [box(0, 0, (10, 0)), box(10, 0, (0, 5)), box(20, 0, (0.2, 0)),
-                           box(30, 0, (3, 0), 'pedestrian'), box(40, 0, (float('nan'), float('nan')))]},
+                           box(30, 0, (3, 0), 'pedestrian'), box(40, 0, (float('nan'), float('nan'))),
+                           box(50, 0, (0, 0))]},
           's1': {'boxes': []}}
     res = {'results': {'s0': [box(0.5, 0, (5, 0), score=0.9), box(10.3, 0.2, (0, -5), score=0.8),
                               box(20, 0, (1, 1), score=0.7),              # a static GT: not counted
                               box(0.2, 0, (9, 0), score=0.5),             # its GT is taken, nothing within 2 m
                               box(30, 0, (3, 0), 'pedestrian', 0.9),      # another class
-                              box(41.9, 0, (1, 0), score=0.4)],           # NaN velocity GT: not moving
+                              box(41.9, 0, (1, 0), score=0.4),            # NaN velocity GT: not moving
+                              box(50.5, 0, (0.1, 0), score=0.3)],         # a static GT, predicted static
                        's1': [box(0, 0, (1, 0), score=0.9)]}}
     r = nm.moving_speed(gt, res)
     assert r['n'] == 2 and r['gt_speed'] == 7.5 and r['pred_speed'] == 5.0
     assert r['ratio'] == pytest.approx(0.75) and r['aligned'] == 0.5
+    # static (<= 0.2 m/s, the attribute's bound; NaN is not static): the GT at x = 20 (pred 1.41 m/s) and x = 50
+    assert r['static_n'] == 2 and r['static_speed'] == pytest.approx((2 ** 0.5 + 0.1) / 2)
+    assert r['static_moving'] == 0.5
     assert nm.moving_speed(gt, res, name='pedestrian')['ratio'] == pytest.approx(1.0)
     assert nm.moving_speed({'s1': {'boxes': []}}, res)['n'] == 0
     assert 'n 2' in nm.format_moving_speed(r)

@@ -310,7 +310,7 @@ def test_velocity_read_loss_against_an_explicit_pool_and_huber():
             torch.nn.init.zeros_(zero.weight), torch.nn.init.zeros_(zero.bias)
             moved = bevformer.velocity_read(boxes[None], m.bev_map(bev), zero, m.cfg.pc_range, m.cfg.bev_velocity,
                                             m.motion_branches[-1], motion, m.cfg.bev_motion,
-                                            m.cfg.bev_motion_cost)[0]                        # tested on its own
+                                            m.cfg.bev_motion_cost)[0][0]                     # tested on its own
             e = (m.vel_branches[-1](pooled) + moved - boxes[:, 7:9] / m.cfg.velocity_scale).abs()
             d = m.cfg.velocity_huber
             want = torch.where(e < d, 0.5 * e ** 2, d * (e - 0.5 * d)).sum() / num_norm
@@ -321,3 +321,47 @@ def test_velocity_read_loss_against_an_explicit_pool_and_huber():
         assert last(m.motion_branches[-1]).weight.grad.abs().sum() > 0
         assert m.vel_branches[0].weight.grad is None                      # only the last layer's reads
         assert last(m.motion_branches[0]).weight.grad is None
+
+
+def test_velocity_gate_terms_weights_and_gradients():
+    """DESIGN.md Z, velocity_gate τ: the learned queries, the GT queries (GT-QI) and the read at GT boxes each get a
+    moving-BCE term (loss_moving per layer, gt_qi.loss_moving, loss_moving_read), weighed 1, the GT-QI weight and
+    velocity_read_weight in Eq. (6); the read loss compares the gated read; gradients reach the gate's output row."""
+    import experiments
+    from matcher import moving_bce, velocity_rho
+    cfg = experiments.variant_config('smoke', 'clip', 0, train.VELOCITY_LEVERS + ['--bev_motion_cost=3',
+                                                                                  '--velocity_gate=1.0'])
+    trainer, _ = experiments.build_trainer(cfg)
+    m = trainer.model
+    with torch.no_grad():
+        for branch in m.motion_branches:
+            branch[-1].weight.normal_(0, 0.3)
+            branch[-1].bias.normal_(0, 0.3)
+    batch, num_norm = experiments.step0_batch(cfg)
+    losses = trainer(batch, num_norm=num_norm)
+    L = m.cfg.num_decoder_layers
+    want = {'loss_moving', 'loss_moving_read', 'gt_qi.loss_moving'} | {f'd{i}.loss_moving' for i in range(L - 1)} \
+        | {f'gt_qi.d{i}.loss_moving' for i in range(L - 1)}
+    assert want <= set(losses)
+    assert train.loss_weight('loss_moving', cfg) == 1.0 and train.loss_weight('d0.loss_moving', cfg) == 1.0
+    assert train.loss_weight('loss_moving_read', cfg) == cfg.velocity_read_weight
+    assert train.loss_weight('gt_qi.loss_moving', cfg) == cfg.gt_qi_weight
+    # the read at the GT boxes, gated, against the GT: recomputed from velocity_read's two outputs
+    img, l2i, cb, ex = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
+    with torch.no_grad():
+        prev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], ex[:, :-1])
+        bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev, ex[:, -1])
+        motion = m.motion_context(bev, cb[:, -1], prev, ex[:, -1])
+        boxes = batch['gt_boxes'][0]
+        v, g = bevformer.velocity_read(boxes[None], m.bev_map(bev), m.vel_branches[-1], m.cfg.pc_range,
+                                       m.cfg.bev_velocity, m.motion_branches[-1], motion, m.cfg.bev_motion,
+                                       m.cfg.bev_motion_cost)
+        target = boxes[:, 7:9] / m.cfg.velocity_scale
+        read = velocity_rho(g[0].sigmoid()[:, None] * v[0] - target, m.cfg.velocity_huber).sum() / num_norm
+        bce = moving_bce(g[0], target, 1.0 / m.cfg.velocity_scale).sum() / num_norm
+    assert len(boxes) > 0
+    torch.testing.assert_close(losses['loss_vel_read'].detach(), read, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(losses['loss_moving_read'].detach(), bce, rtol=1e-5, atol=1e-7)
+    (losses['loss_moving'] + losses['gt_qi.loss_moving']).backward()
+    gate_row = m.motion_branches[-1][-1].weight.grad[2]
+    assert gate_row.abs().sum() > 0 and (m.motion_branches[-1][-1].weight.grad[:2] == 0).all()
