@@ -104,8 +104,9 @@ class BEVFormerConfig:
     # bev_motion_cost G > 0 makes the motion read a cost volume instead: the box's K×K reads of the current BEV
     # matched (cosine) against the previous BEV at G×G shifts of the box over ±M along / across its heading,
     # -> MLP -> (along, across) (motion_cost); velocity_gate τ > 0 (m/s, needs bev_motion) makes the motion read
-    # also answer a moving logit g, and the velocity sigmoid(g)·(head + reads): g is trained to say |v_GT| >= τ
-    # (loss_moving), so static objects get 0 without pulling the speed of moving ones towards it
+    # also answer a moving logit g, trained to say |v_GT| >= τ (loss_moving), while the velocity loss sees moving
+    # GT only; at inference (eval mode) the velocity is (head + reads) where g > 0, else 0: moving or not, then
+    # how fast, so the static majority neither pulls moving objects' speed towards 0 nor gets speed itself
     velocity_scale: float = 1.0
     velocity_huber: float = 0.0
     bev_velocity: int = 0
@@ -816,7 +817,8 @@ class Decoder(nn.Module):
                 motion_branches=None, motion=None):
         """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None;
         motion (BEVFormer.motion_context) or None -> dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10)), with a
-        gated motion read (cfg.velocity_gate) and motion also moving_logits (Ld, B, Nt)."""
+        gated motion read (cfg.velocity_gate) and motion also moving_logits (Ld, B, Nt) g; in eval mode the velocity
+        code is then 0 where g <= 0."""
         pc = self.pc_range
         lo = ref.new_tensor([pc[0], pc[1], pc[2]])
         size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
@@ -836,9 +838,10 @@ class Decoder(nn.Module):
                                      None if motion is None else motion_branches[lid], motion, self.motion_margin,
                                      self.motion_cost)
                 v = code[..., 8:] + v
-                if g is not None:  # cfg.velocity_gate: moving or not, then how fast
-                    v = g.sigmoid().unsqueeze(-1) * v
+                if g is not None:  # cfg.velocity_gate: moving or not (g), then how fast (v)
                     moving_all.append(g)
+                    if not self.training:  # the loss sees v and g apart; a prediction is v or 0
+                        v = torch.where(g.unsqueeze(-1) > 0, v, v.new_zeros(()))
                 code = torch.cat([code[..., :8], v], -1)
             code_all.append(code)
             cls_all.append(cls_branches[lid](query))

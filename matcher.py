@@ -182,8 +182,10 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
       (DESIGN.md Z: under L1 the static majority pins the velocity at 0, its median).
       Matched rows only (official: background rows leave through the isfinite filter on log 0); like the
       official filter, a matched GT whose code is not finite (e.g. a zero size) is left out of the L1.
-    - loss_moving, with moving_logits (B, Nq) (the velocity gate, DESIGN.md Z): Σ_{matched q} moving_bce(logit,
-      target velocity code, moving_threshold in code units) / n, over the same rows as loss_bbox; weight 1.
+    - with moving_logits (B, Nq) (the velocity gate, DESIGN.md Z): loss_moving = Σ_{matched q} moving_bce(logit,
+      target velocity code, moving_threshold in code units) / n over the rows of loss_bbox, weight 1; and the
+      velocity entries of loss_bbox count only on rows whose target moves (|v| >= moving_threshold): how fast is
+      asked of moving objects, whether they move of all.
     - n = max(num_norm, 1), num_norm defaulting to the number of matched queries (official cls_avg_factor and
       num_total_pos, which train.py replaces by the DDP-averaged count).
     Deviation: no nan_to_num on the losses (official does it), so a diverging run is caught by train.py.
@@ -219,12 +221,16 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     keep = torch.isfinite(targets).all(-1)                                                       # (M,)
     w = torch.as_tensor(code_weights, dtype=box_preds.dtype, device=dev)
     err = box_preds.reshape(B * Nq, 10)[rows[keep]] - targets[keep]                              # (M', 10)
-    diff = torch.cat([err[:, :8].abs(), velocity_rho(err[:, 8:], velocity_huber)], 1) * w
+    rho_v = velocity_rho(err[:, 8:], velocity_huber)                                            # (M', 2)
+    if moving_logits is not None:
+        target_v = targets[keep][:, 8:10]
+        rho_v = rho_v * (target_v.norm(dim=-1, keepdim=True) >= moving_threshold).to(rho_v)
+    diff = torch.cat([err[:, :8].abs(), rho_v], 1) * w
     loss_bbox = weight_bbox * diff.sum() / n
     out = {'loss_cls': loss_cls, 'loss_bbox': loss_bbox}
     if moving_logits is not None:
         logit = moving_logits.reshape(B * Nq)[rows[keep]]
-        out['loss_moving'] = moving_bce(logit, targets[keep][:, 8:10], moving_threshold).sum() / n
+        out['loss_moving'] = moving_bce(logit, target_v, moving_threshold).sum() / n
     return out
 
 

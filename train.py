@@ -383,8 +383,8 @@ class CLIPBEVFormer(nn.Module):
         """DESIGN.md Z: the last decoder layer's BEV velocity read (bevformer.velocity_read, the same reads the
         head makes inside its predicted boxes; with the motion read when `motion` is given) inside each GT box
         against the GT velocity code -> {'loss_vel_read': Σ_GT Σ_{x,y} ρ / n} with ρ the velocity loss of the box
-        code (Huber δ = velocity_huber, or L1), n as in L_perc; with the velocity gate the read is gated as in the
-        head and 'loss_moving_read' = Σ_GT moving_bce / n trains the gate at the GT boxes too."""
+        code (Huber δ = velocity_huber, or L1), n as in L_perc; with the velocity gate, as in L_perc, the
+        velocity counts on moving GT only and 'loss_moving_read' = Σ_GT moving_bce / n trains the gate there."""
         m = self.model
         bev_map, cfg = m.bev_map(bev), m.cfg
         mb = None if motion is None else m.motion_branches[-1]
@@ -395,14 +395,13 @@ class CLIPBEVFormer(nn.Module):
         read = torch.cat([v[0] for v, _ in reads])                                              # (ΣG, 2)
         target = torch.cat(gt_codes)[:, 8:10].to(read)                                           # (ΣG, 2)
         n = torch.clamp(torch.as_tensor(float(len(read)) if num_norm is None else num_norm, dtype=read.dtype), min=1.0)
-        gated = reads[0][1] is not None if reads else False
-        if gated:
-            logit = torch.cat([g[0] for _, g in reads])                                          # (ΣG,)
-            read = logit.sigmoid().unsqueeze(-1) * read
-        out = {'loss_vel_read': velocity_rho(read - target, m.cfg.velocity_huber).sum() / n}
-        if gated:
-            out['loss_moving_read'] = moving_bce(logit, target, cfg.velocity_gate / cfg.velocity_scale).sum() / n
-        return out
+        rho = velocity_rho(read - target, m.cfg.velocity_huber)                                 # (ΣG, 2)
+        if not cfg.velocity_gate or motion is None:
+            return {'loss_vel_read': rho.sum() / n}
+        tau = cfg.velocity_gate / cfg.velocity_scale
+        logit = torch.cat([g[0] for _, g in reads])                                              # (ΣG,)
+        moving = (target.norm(dim=-1, keepdim=True) >= tau).to(rho)
+        return {'loss_vel_read': (rho * moving).sum() / n, 'loss_moving_read': moving_bce(logit, target, tau).sum() / n}
 
 
 def loss_weight(key, cfg):

@@ -767,10 +767,10 @@ def test_bev_motion_cost_volume_against_explicit_matching_and_a_known_displaceme
             small_cfg(**bad)
 
 
-def test_velocity_gate_scales_the_whole_velocity_by_its_logit():
-    """DESIGN.md Z, cfg.velocity_gate τ: the motion branch's third output g gates the layer's velocity (head + reads):
-    sigmoid(g)·v, returned as moving_logits (Ld, B, Nq); everything else as without the gate; g = ±40 gives the
-    ungated velocity / 0; the gate gets gradients; bad τ raises."""
+def test_velocity_gate_zeroes_the_velocity_where_its_logit_says_static():
+    """DESIGN.md Z, cfg.velocity_gate τ: the motion branch's third output g (moving_logits (Ld, B, Nq)) gates the
+    layer's whole velocity (head + reads) in eval mode: v where g > 0, else 0; in training mode the velocity is
+    the ungated one (the loss sees v and g apart); everything else as without the gate; bad τ raises."""
     torch.manual_seed(0)
     K, M, G = 2, 2.0, 3
     on, off = (bf.BEVFormer(small_cfg(bev_velocity=K, bev_motion=M, bev_motion_cost=G, velocity_gate=t)).double().eval()
@@ -793,7 +793,7 @@ def test_velocity_gate_scales_the_whole_velocity_by_its_logit():
     with torch.no_grad():
         base = off.decode(bev, motion)
         assert 'moving_logits' not in base
-        for bias, scale in ((40.0, 1.0), (-40.0, 0.0), (0.0, 0.5)):
+        for bias, scale in ((40.0, 1.0), (-40.0, 0.0), (0.0, 0.0)):
             for branch in on.motion_branches:
                 branch[-1].weight[2].zero_()
                 branch[-1].bias[2] = bias
@@ -801,20 +801,21 @@ def test_velocity_gate_scales_the_whole_velocity_by_its_logit():
             assert got['moving_logits'].shape == (2, 2, 30) and (got['moving_logits'] == bias).all()
             assert torch.equal(got['cls_logits'], base['cls_logits'])
             assert torch.equal(got['box_code'][..., :8], base['box_code'][..., :8])
-            torch.testing.assert_close(got['box_code'][..., 8:], scale * base['box_code'][..., 8:], rtol=1e-12,
-                                       atol=1e-15)
+            assert torch.equal(got['box_code'][..., 8:], scale * base['box_code'][..., 8:])
         for branch in on.motion_branches:
             branch[-1].weight[2].normal_(0, 0.5)
         got = on.decode(bev, motion)
-    torch.testing.assert_close(got['box_code'][..., 8:], got['moving_logits'].sigmoid()[..., None]
-                               * base['box_code'][..., 8:], rtol=1e-12, atol=1e-15)
-    assert got['moving_logits'].std() > 0
+        g = got['moving_logits']
+        assert 0 < (g > 0).double().mean() < 1
+        assert torch.equal(got['box_code'][..., 8:], torch.where(g[..., None] > 0, base['box_code'][..., 8:], 0.0))
+        on.train(), off.train()
+        assert torch.equal(on.decode(bev, motion)['box_code'], off.decode(bev, motion)['box_code'])
     empty = on.decode_queries(bev, bev.new_zeros(2, 0, 32), bev.new_zeros(2, 0, 32), bev.new_zeros(2, 0, 3),
                               motion=motion)
     assert empty['moving_logits'].shape == (2, 2, 0)
     bev.requires_grad_()
-    on.decode(bev, motion)['box_code'][..., 8:].sum().backward()
-    assert on.motion_branches[0][-1].weight.grad[2].abs().sum() > 0
+    on.decode(bev, motion)['moving_logits'].sum().backward()
+    assert on.motion_branches[0][-1].weight.grad[2].abs().sum() > 0 and bev.grad.abs().sum() > 0
     for bad in (dict(velocity_gate=-1.0, bev_velocity=2, bev_motion=2.0), dict(velocity_gate=1.0, bev_velocity=2)):
         with pytest.raises(ValueError, match='velocity_gate'):
             small_cfg(**bad)

@@ -149,7 +149,8 @@ def test_loss_equals_hand_computation():
 
 def test_moving_loss_of_the_velocity_gate_equals_hand_computation():
     """DESIGN.md Z, the velocity gate: loss_moving = Σ_matched BCE(logit, |target v| >= τ) / n over the rows of the
-    L1 (a non-finite target row is left out), in the layers' naming; absent without moving_logits."""
+    L1 (a non-finite target row is left out), in the layers' naming; absent without moving_logits; with it the
+    velocity entries of the L1 count on moving targets only."""
     cls = torch.zeros(1, 4, 2, dtype=torch.float64)
     box = torch.zeros(1, 4, 10, dtype=torch.float64)
     labels = [torch.tensor([0, 1, 0])]
@@ -163,7 +164,10 @@ def test_moving_loss_of_the_velocity_gate_equals_hand_computation():
     out = perception_loss(cls, box, labels, [gt], idx, moving_logits=logits, moving_threshold=0.5)
     want = (-math.log(sig(0.4)) - math.log(1 - sig(-1.2))) / 3
     assert float(out['loss_moving']) == pytest.approx(want, rel=1e-12)
-    assert 'loss_moving' not in perception_loss(cls, box, labels, [gt], idx)
+    plain = perception_loss(cls, box, labels, [gt], idx)
+    assert 'loss_moving' not in plain
+    # rows 0 (moving, |v| = 0.5) and 1 (static, 0.1) in the L1: the gate drops row 1's velocity, 0.2 · 0.1
+    assert float(plain['loss_bbox'] - out['loss_bbox']) == pytest.approx(0.25 * 0.2 * 0.1 / 3, rel=1e-6)
     all_moving = logits.expand(2, 1, 4)
     terms = detection_losses(cls.expand(2, 1, 4, 2), box.expand(2, 1, 4, 10), labels, [gt], indices=idx,
                              all_moving=all_moving, moving_threshold=0.5)

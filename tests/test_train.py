@@ -326,7 +326,7 @@ def test_velocity_read_loss_against_an_explicit_pool_and_huber():
 def test_velocity_gate_terms_weights_and_gradients():
     """DESIGN.md Z, velocity_gate τ: the learned queries, the GT queries (GT-QI) and the read at GT boxes each get a
     moving-BCE term (loss_moving per layer, gt_qi.loss_moving, loss_moving_read), weighed 1, the GT-QI weight and
-    velocity_read_weight in Eq. (6); the read loss compares the gated read; gradients reach the gate's output row."""
+    velocity_read_weight in Eq. (6); the read loss counts moving GT only; gradients reach the gate's output row."""
     import experiments
     from matcher import moving_bce, velocity_rho
     cfg = experiments.variant_config('smoke', 'clip', 0, train.VELOCITY_LEVERS + ['--bev_motion_cost=3',
@@ -357,9 +357,10 @@ def test_velocity_gate_terms_weights_and_gradients():
                                        m.cfg.bev_velocity, m.motion_branches[-1], motion, m.cfg.bev_motion,
                                        m.cfg.bev_motion_cost)
         target = boxes[:, 7:9] / m.cfg.velocity_scale
-        read = velocity_rho(g[0].sigmoid()[:, None] * v[0] - target, m.cfg.velocity_huber).sum() / num_norm
+        moving = (boxes[:, 7:9].norm(dim=1) >= 1.0)[:, None]
+        read = (velocity_rho(v[0] - target, m.cfg.velocity_huber) * moving).sum() / num_norm
         bce = moving_bce(g[0], target, 1.0 / m.cfg.velocity_scale).sum() / num_norm
-    assert len(boxes) > 0
+    assert 0 < int(moving.sum()) < len(boxes)
     torch.testing.assert_close(losses['loss_vel_read'].detach(), read, rtol=1e-5, atol=1e-7)
     torch.testing.assert_close(losses['loss_moving_read'].detach(), bce, rtol=1e-5, atol=1e-7)
     (losses['loss_moving'] + losses['gt_qi.loss_moving']).backward()
