@@ -113,6 +113,7 @@ class BEVFormerConfig:
     bev_motion: float = 0.0
     bev_motion_cost: int = 0
     velocity_gate: float = 0.0
+    velocity_gate_detach: bool = False  # the gate reads the motion features detached: its loss leaves the BEV alone
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -305,7 +306,7 @@ def motion_cost(boxes, bev_map, prev_map, shift, pc_range, grid, reach, shifts):
 
 
 def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None, motion=None, margin=0.0,
-                  cost_shifts=0):
+                  cost_shifts=0, gate_detach=False):
     """DESIGN.md Z: the velocity code (B, n, 2) read from the BEV for boxes (B, n, ≥7) (geometry not a gradient
     path: pass them detached), added to the head's, and the moving logit (B, n) or None -> (v, logit).
 
@@ -314,7 +315,8 @@ def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None
     a·e_l + b·e_w. Where the object was in the previous BEV, relative to where it is now, is its displacement in
     1 frame. x: the [current ‖ previous] reads kept apart over the box grown by `margin` m on each side, or with
     cost_shifts = G > 0 the cost volume of motion_cost over ±margin m (B, n, G²). A motion branch with a third
-    output (cfg.velocity_gate) gives the moving logit g; the caller gates with it (the read is returned ungated)."""
+    output (cfg.velocity_gate) gives the moving logit g; the caller gates with it (the read is returned ungated);
+    gate_detach: g from the branch on x detached (the gate's loss reaches the branch, not the BEV)."""
     v = vel_branch(pool_footprints(bev_map, boxes, pc_range, grid))                             # (B, n, 2)
     if motion is None:
         return v, None
@@ -328,8 +330,9 @@ def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None
         x = x.transpose(1, 2).flatten(2)                                                         # (B, n, 2C·S)
     out = motion_branch(x)                                                                       # (B, n, 2 or 3)
     a, b = out[..., 0], out[..., 1]
+    g = None if out.shape[-1] == 2 else motion_branch(x.detach())[..., 2] if gate_detach else out[..., 2]
     cos, sin = boxes[..., 6].cos(), boxes[..., 6].sin()
-    return v + torch.stack([a * cos - b * sin, a * sin + b * cos], -1), (out[..., 2] if out.shape[-1] == 3 else None)
+    return v + torch.stack([a * cos - b * sin, a * sin + b * cos], -1), g
 
 
 #### Multi-scale deformable attention (DESIGN.md O20) ####
@@ -811,6 +814,7 @@ class Decoder(nn.Module):
         super().__init__()
         self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
         self.velocity_grid, self.motion_margin, self.motion_cost = cfg.bev_velocity, cfg.bev_motion, cfg.bev_motion_cost
+        self.gate_detach = cfg.velocity_gate_detach
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
 
     def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, vel_branches=None,
@@ -836,7 +840,7 @@ class Decoder(nn.Module):
             if vel_branches is not None:
                 v, g = velocity_read(decode_boxes(code.detach()), bev_map, vel_branches[lid], pc, self.velocity_grid,
                                      None if motion is None else motion_branches[lid], motion, self.motion_margin,
-                                     self.motion_cost)
+                                     self.motion_cost, self.gate_detach)
                 v = code[..., 8:] + v
                 if g is not None:  # cfg.velocity_gate: moving or not (g), then how fast (v)
                     moving_all.append(g)

@@ -391,7 +391,7 @@ class CLIPBEVFormer(nn.Module):
         reads = [bevformer.velocity_read(
             boxes[None].to(bev), bev_map[b:b + 1], m.vel_branches[-1], cfg.pc_range, cfg.bev_velocity, mb,
             None if motion is None else (motion[0][b:b + 1], motion[1][b:b + 1]), cfg.bev_motion,
-            cfg.bev_motion_cost) for b, boxes in enumerate(gt_boxes)]
+            cfg.bev_motion_cost, cfg.velocity_gate_detach) for b, boxes in enumerate(gt_boxes)]
         read = torch.cat([v[0] for v, _ in reads])                                              # (ΣG, 2)
         target = torch.cat(gt_codes)[:, 8:10].to(read)                                           # (ΣG, 2)
         n = torch.clamp(torch.as_tensor(float(len(read)) if num_norm is None else num_norm, dtype=read.dtype), min=1.0)

@@ -977,3 +977,25 @@ def test_command_line():
     bad = subprocess.run([sys.executable, 'bevformer.py', '--preset', 'nope'], capture_output=True, text=True,
                          timeout=120)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and 'nope' in bad.stderr
+
+
+def test_velocity_gate_detach_keeps_the_gate_loss_out_of_the_bev():
+    """cfg.velocity_gate_detach: the same logits, but their gradient reaches the motion branch and not the BEV."""
+    torch.manual_seed(0)
+    m = bf.BEVFormer(small_cfg(bev_velocity=2, bev_motion=2.0, velocity_gate=1.0, velocity_gate_detach=True)).double()
+    with torch.no_grad():
+        for branch in m.motion_branches:
+            branch.weight.normal_(0, 0.3)
+    bev, prev = torch.randn(2, 400, 32, dtype=torch.float64), torch.randn(2, 400, 32, dtype=torch.float64)
+    cb = torch.zeros(2, 18, dtype=torch.float64)
+    attached = bf.BEVFormer(small_cfg(bev_velocity=2, bev_motion=2.0, velocity_gate=1.0)).double()
+    attached.load_state_dict(m.state_dict())
+    for model, reaches in ((m, False), (attached, True)):
+        b = bev.clone().requires_grad_()
+        out = model.decode(b, model.motion_context(b, cb, prev, torch.tensor([True, True])))
+        out['moving_logits'].sum().backward()
+        assert model.motion_branches[0].weight.grad[2].abs().sum() > 0
+        assert (b.grad is not None and b.grad.abs().sum() > 0) == reaches
+    with torch.no_grad():
+        assert torch.equal(m.decode(bev, m.motion_context(bev, cb, prev))['moving_logits'],
+                           attached.decode(bev, attached.motion_context(bev, cb, prev))['moving_logits'])
