@@ -366,3 +366,14 @@ def test_velocity_gate_terms_weights_and_gradients():
     (losses['loss_moving'] + losses['gt_qi.loss_moving']).backward()
     gate_row = m.motion_branches[-1][-1].weight.grad[2]
     assert gate_row.abs().sum() > 0 and (m.motion_branches[-1][-1].weight.grad[:2] == 0).all()
+
+
+def test_tiny_velocity_preset_is_tiny_with_the_levers_and_the_gate():
+    """--preset tiny-velocity is exactly `--tiny` + train.VELOCITY_LEVERS + the detached velocity gate (TUNING.md Y5's
+    command), so the measured runs and the preset cannot drift apart."""
+    _, by_preset, _ = train.parse_args(['--preset', 'tiny-velocity'])
+    _, by_flags, _ = train.parse_args(['--tiny', *train.VELOCITY_LEVERS, '--velocity_gate=1.0',
+                                       '--velocity_gate_detach=True'])
+    assert by_preset == by_flags
+    mcfg = train.model_config(by_preset)
+    assert mcfg.velocity_gate == 1.0 and mcfg.velocity_gate_detach and mcfg.velocity_scale == 5.0
