@@ -330,7 +330,9 @@ def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None
         x = x.transpose(1, 2).flatten(2)                                                         # (B, n, 2C·S)
     out = motion_branch(x)                                                                       # (B, n, 2 or 3)
     a, b = out[..., 0], out[..., 1]
-    g = None if out.shape[-1] == 2 else motion_branch(x.detach())[..., 2] if gate_detach else out[..., 2]
+    g = None
+    if out.shape[-1] == 3:  # cfg.velocity_gate: the moving logit
+        g = motion_branch(x.detach())[..., 2] if gate_detach else out[..., 2]
     cos, sin = boxes[..., 6].cos(), boxes[..., 6].sin()
     return v + torch.stack([a * cos - b * sin, a * sin + b * cos], -1), g
 
@@ -1276,10 +1278,11 @@ class BEVFormer(nn.Module):
 
         bev (B, Q, C); query, query_pos (B, G, C); reference_points (B, G, 3) in (0, 1); self_attn_mask
         (B, G, G) bool, True = blocked (repeated per head inside), or None -> dict(cls_logits (Ld, B, G, K),
-        box_code (Ld, B, G, 10), with cfg.velocity_gate and motion also moving_logits (Ld, B, G)). GT-QI (CLIP-BEVFormer Eq. (5)) decodes its GT queries here, a pass of their
-        own beside decode(bev) (train.CLIPBEVFormer.forward): the paper's "parallel manner" without leakage, as
-        every decoder op other than self-attention acts per query. A row blocked everywhere would give NaN:
-        let padded rows attend themselves (gt_qi.build_gt_self_attn_mask). An all-False mask is no mask.
+        box_code (Ld, B, G, 10), with cfg.velocity_gate and motion also moving_logits (Ld, B, G)). GT-QI
+        (CLIP-BEVFormer Eq. (5)) decodes its GT queries here, a pass of their own beside decode(bev)
+        (train.CLIPBEVFormer.forward): the paper's "parallel manner" without leakage, as every decoder op
+        other than self-attention acts per query. A row blocked everywhere would give NaN: let padded rows
+        attend themselves (gt_qi.build_gt_self_attn_mask). An all-False mask is no mask.
         """
         cfg = self.cfg
         C, dtype = cfg.embed_dims, self.query_embedding.weight.dtype

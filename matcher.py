@@ -197,7 +197,8 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     _check_indices(indices, B, Nq, gt_labels, query_valid)
     if moving_logits is not None:
         _check_tensor('moving_logits', moving_logits, 2, (B, Nq), kind='float')
-        if not isinstance(moving_threshold, (int, float)) or isinstance(moving_threshold, bool) or moving_threshold <= 0:
+        if isinstance(moving_threshold, bool) or not isinstance(moving_threshold, (int, float)) \
+                or moving_threshold <= 0:
             raise ValueError(f'moving_threshold must be a number > 0 with moving_logits, got {moving_threshold!r}')
     dev = cls_logits.device
 
