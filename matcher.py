@@ -161,11 +161,16 @@ def sigmoid_focal_loss(logits, targets, alpha=0.25, gamma=2.0):
     return F.binary_cross_entropy_with_logits(logits, targets, reduction='none') * weight
 
 
+def is_moving(target_velocity, threshold):
+    """DESIGN.md Z, the velocity gate's target: (M, 2) velocities -> (M,) bool, |v| >= threshold, both in the
+    same units (code units: m/s / velocity_scale)."""
+    return target_velocity.norm(dim=-1) >= threshold
+
+
 def moving_bce(logits, target_velocity, threshold):
-    """DESIGN.md Z, the velocity gate's loss, element-wise: BCE(logit, |target velocity| >= threshold), both in
-    the same units (code units: m/s / velocity_scale). logits (M,), target_velocity (M, 2) -> (M,)."""
-    moving = (target_velocity.norm(dim=-1) >= threshold).to(logits)
-    return F.binary_cross_entropy_with_logits(logits, moving, reduction='none')
+    """The velocity gate's loss, element-wise: BCE(logit, is_moving(target velocity)). logits (M,) -> (M,)."""
+    return F.binary_cross_entropy_with_logits(logits, is_moving(target_velocity, threshold).to(logits),
+                                              reduction='none')
 
 
 def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_norm=None, query_valid=None,
@@ -225,7 +230,7 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     rho_v = velocity_rho(err[:, 8:], velocity_huber)                                            # (M', 2)
     if moving_logits is not None:
         target_v = targets[keep][:, 8:10]
-        rho_v = rho_v * (target_v.norm(dim=-1, keepdim=True) >= moving_threshold).to(rho_v)
+        rho_v = rho_v * is_moving(target_v, moving_threshold)[:, None].to(rho_v)
     diff = torch.cat([err[:, :8].abs(), rho_v], 1) * w
     loss_bbox = weight_bbox * diff.sum() / n
     out = {'loss_cls': loss_cls, 'loss_bbox': loss_bbox}

@@ -42,7 +42,7 @@ import nuscenes_metrics
 import scenes
 from gt_bev import FORMATS, GTBEV, LM_BACKENDS, LMGTEncoder, build_gt_encoder
 from gt_qi import GTQueries, build_gt_self_attn_mask, gt_qi_loss
-from matcher import HungarianMatcher, detection_losses, moving_bce, velocity_rho
+from matcher import HungarianMatcher, detection_losses, is_moving, moving_bce, velocity_rho
 from utils import Parser, peak_rss_mb, write_atomic
 
 #### Config ####
@@ -343,6 +343,8 @@ class CLIPBEVFormer(nn.Module):
         self.gt_qi = GTQueries(mcfg.embed_dims, mcfg.pc_range) if cfg.gt_qi_weight > 0 else None
         if cfg.velocity_read_weight > 0 and not mcfg.bev_velocity:
             raise ValueError('velocity_read_weight > 0 needs the model\'s BEV velocity read (bev_velocity > 0)')
+        # DESIGN.md Z: the velocity gate's target |v| >= τ, in code units (None: no gate)
+        self.moving_threshold = mcfg.velocity_gate / mcfg.velocity_scale if mcfg.velocity_gate else None
 
     def gt_modules(self):
         return {name: m for name, m in (('gt_bev', self.gt_bev), ('gt_qi', self.gt_qi)) if m is not None}
@@ -373,8 +375,8 @@ class CLIPBEVFormer(nn.Module):
 
         loss_kw = dict(weight_cls=self.cfg.cls_weight, weight_bbox=self.cfg.bbox_weight,
                        code_weights=m.cfg.code_weights, velocity_huber=m.cfg.velocity_huber)
-        if m.cfg.velocity_gate:  # DESIGN.md Z: the gate's target, |v| >= τ, in code units
-            loss_kw['moving_threshold'] = m.cfg.velocity_gate / m.cfg.velocity_scale
+        if self.moving_threshold is not None:
+            loss_kw['moving_threshold'] = self.moving_threshold
         losses = detection_losses(out['cls_logits'], out['box_code'], gt_labels, gt_codes, matcher=self.matcher,
                                   num_norm=num_norm, all_moving=out.get('moving_logits'), **loss_kw)  # L_base, Eq. (1)
         if self.cfg.gt_bev_weight > 0:                                                           # Eq. (3)-(4)
@@ -402,11 +404,11 @@ class CLIPBEVFormer(nn.Module):
         target = torch.cat(gt_codes)[:, 8:10].to(read)                                           # (ΣG, 2)
         n = torch.clamp(torch.as_tensor(float(len(read)) if num_norm is None else num_norm, dtype=read.dtype), min=1.0)
         rho = velocity_rho(read - target, m.cfg.velocity_huber)                                 # (ΣG, 2)
-        if not cfg.velocity_gate or motion is None:
+        tau = self.moving_threshold
+        if tau is None or motion is None:
             return {'loss_vel_read': rho.sum() / n}
-        tau = cfg.velocity_gate / cfg.velocity_scale
         logit = torch.cat([g[0] for _, g in reads])                                              # (ΣG,)
-        moving = (target.norm(dim=-1, keepdim=True) >= tau).to(rho)
+        moving = is_moving(target, tau)[:, None].to(rho)
         return {'loss_vel_read': (rho * moving).sum() / n, 'loss_moving_read': moving_bce(logit, target, tau).sum() / n}
 
 
