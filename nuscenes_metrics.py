@@ -768,7 +768,9 @@ def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
     threshold). Over the matched GT with speed >= `moving` m/s -> dict(n, gt_speed, pred_speed: medians in m/s,
     ratio: median |v_pred| / |v_gt|, aligned: share with a positive cosine between v_pred and v_gt); NaN if n = 0;
     over the matched GT with speed <= STATIC_SPEED: static_n, static_speed (the median predicted speed), and
-    static_moving (the share predicted faster than STATIC_SPEED, i.e. given a moving attribute).
+    static_moving (the share predicted faster than STATIC_SPEED, i.e. given a moving attribute); and of the
+    moving ones, stopped (the share predicted at most STATIC_SPEED: a velocity gate's misses) and passed_ratio
+    (the median ratio over the others).
     """
     results = results.get('results', results) if isinstance(results, dict) else results
     ratios, gts, preds, cosines, still = [], [], [], [], []
@@ -802,15 +804,18 @@ def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
                static_speed=float(np.median(still)) if still else math.nan,
                static_moving=float(np.mean(np.array(still) > STATIC_SPEED)) if still else math.nan)
     if not ratios:
-        return dict(out, gt_speed=math.nan, pred_speed=math.nan, ratio=math.nan, aligned=math.nan)
+        return dict(out, gt_speed=math.nan, pred_speed=math.nan, ratio=math.nan, aligned=math.nan, stopped=math.nan,
+                    passed_ratio=math.nan)
+    passed = [r for r, p in zip(ratios, preds) if p > STATIC_SPEED]
     return dict(out, gt_speed=float(np.median(gts)), pred_speed=float(np.median(preds)),
-                ratio=float(np.median(ratios)), aligned=float(np.mean(np.array(cosines) > 0)))
+                ratio=float(np.median(ratios)), aligned=float(np.mean(np.array(cosines) > 0)),
+                stopped=1.0 - len(passed) / len(ratios), passed_ratio=float(np.median(passed)) if passed else math.nan)
 
 
 def format_moving_speed(r):
     return (f'moving {r["name"]} (matched, >= {r["moving"]:g} m/s): n {r["n"]}, median speed GT {r["gt_speed"]:.2f} '
             f'm/s, predicted {r["pred_speed"]:.2f} m/s, median ratio {r["ratio"]:.3f}, direction right '
-            f'{r["aligned"]:.3f}; static (<= {STATIC_SPEED:g} m/s): n {r["static_n"]}, predicted {r["static_speed"]:.2f} '
+            f'{r["aligned"]:.3f}, {r["stopped"]:.3f} predicted static, the rest at {r["passed_ratio"]:.3f}; static (<= {STATIC_SPEED:g} m/s): n {r["static_n"]}, predicted {r["static_speed"]:.2f} '
             f'm/s, {r["static_moving"]:.3f} of them moving')
 
 

@@ -831,6 +831,10 @@ def test_moving_speed_diagnostic_hand_computed():
     # static (<= 0.2 m/s, the attribute's bound; NaN is not static): the GT at x = 20 (pred 1.41 m/s) and x = 50
     assert r['static_n'] == 2 and r['static_speed'] == pytest.approx((2 ** 0.5 + 0.1) / 2)
     assert r['static_moving'] == 0.5
+    assert r['stopped'] == 0.0 and r['passed_ratio'] == pytest.approx(0.75)    # both moving ones predicted moving
+    halted = nm.moving_speed({'s': {'boxes': [box(0, 0, (4, 0)), box(9, 0, (0, 8))]}},
+                             {'s': [box(0, 0, (0.1, 0), score=0.9), box(9, 0, (0, 2), score=0.8)]})
+    assert halted['stopped'] == 0.5 and halted['passed_ratio'] == pytest.approx(0.25)
     assert nm.moving_speed(gt, res, name='pedestrian')['ratio'] == pytest.approx(1.0)
     assert nm.moving_speed({'s1': {'boxes': []}}, res)['n'] == 0
     assert 'n 2' in nm.format_moving_speed(r)
