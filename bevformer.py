@@ -172,9 +172,12 @@ PRESETS = {
     # Velocity: BEVFormer's head and loss plus the BEV velocity read (4×4 reads in the predicted box) and the
     # motion read (the same reads of the current and the ego-aligned previous BEV over the box grown by 3 m):
     # NDS +0.022, mAP +0.018 over BEVFormer's head on two seeds (DESIGN.md Z); the other levers cost NDS.
+    # The velocity gate (moving or not, then how fast) on detached motion features: static cars at 0 m/s,
+    # NDS +0.008, mAVE -0.16 paired over three seeds (TUNING.md Y8).
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
                             num_query=100, dropout=0.0, queue_length=2, img_size=(288, 480), backbone='tiny_cnn',
-                            frozen_stages=0, frozen_bn=False, bev_velocity=4, bev_motion=3.0),
+                            frozen_stages=0, frozen_bn=False, bev_velocity=4, bev_motion=3.0,
+                            velocity_gate=1.0, velocity_gate_detach=True),
     # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).
     'bevformer-tiny': BEVFormerConfig(),
     # BF bevformer_base.py without DCN (the official R101 has DCNv2 in stages 3-4 and caffe style; here plain

@@ -53,11 +53,11 @@ def rig_lidar2img(scale=1.0):
 
 
 def small_cfg(**kw):
-    """The 'tiny' preset, narrow and with BEVFormer's own velocity head (the BEV velocity and motion reads of the
-    preset have their own tests, which switch them on)."""
+    """The 'tiny' preset, narrow and with BEVFormer's own velocity head (the BEV velocity and motion reads and the
+    velocity gate of the preset have their own tests, which switch them on)."""
     base = dict(embed_dims=32, num_heads=4, ffn_dims=64, num_encoder_layers=2, num_decoder_layers=2, num_query=30,
                 bev_h=20, bev_w=20, img_size=(64, 96), tiny_cnn_channels=(8, 16, 16, 32), bev_velocity=0,
-                bev_motion=0.0)
+                bev_motion=0.0, velocity_gate=0.0, velocity_gate_detach=False)
     base.update(kw)
     return bf.get_config('tiny', **base)
 

@@ -287,7 +287,8 @@ def test_bad_checkpoint_one_clear_line(official, case):
 
 def test_another_preset_and_not_official_one_clear_line(official):
     path, ckpt, cfg, sd, model = official
-    small = bf.get_config('tiny', official_quirks=True, bev_velocity=0, bev_motion=0.0)  # the CPU preset: another backbone, widths
+    # the CPU preset: another backbone, widths
+    small = bf.get_config('tiny', official_quirks=True, bev_velocity=0, bev_motion=0.0, velocity_gate=0.0)
     with pytest.raises(ValueError, match=r"^fake.pth: unknown key '.*another preset") as e:
         bf.official_state_dict(ckpt, small, 'fake.pth', bf.BEVFormer(small))
     assert '\n' not in str(e.value)

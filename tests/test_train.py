@@ -196,17 +196,20 @@ def test_bad_checkpoints_exit_2_and_touch_nothing(smoke, tmp_path, call_main):
 
 
 def test_a_checkpoint_rebuilds_its_own_model_after_the_preset_changes(smoke, tmp_path, monkeypatch, call_main):
-    """Presets change (the tiny one took the velocity reads): a checkpoint keeps the model it was trained with,
+    """Presets change (the tiny one took the velocity reads, then the gate): a checkpoint keeps the model it was trained with,
     its saved model config pinned as overrides where the preset now differs (resume and --eval-only alike)."""
     clip, _ = smoke
     ckpt = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))
     trained = ckpt['config']['model']
-    assert trained['bev_velocity'] == 4 and trained['bev_motion'] == 3.0
-    changed = bevformer.replace(bevformer.PRESETS['tiny'], bev_velocity=0, bev_motion=0.0, num_heads=1)
+    assert trained['bev_velocity'] == 4 and trained['bev_motion'] == 3.0 and trained['velocity_gate'] == 1.0
+    changed = bevformer.replace(bevformer.PRESETS['tiny'], bev_velocity=0, bev_motion=0.0, velocity_gate=0.0,
+                                velocity_gate_detach=False, num_heads=1)
     monkeypatch.setitem(bevformer.PRESETS, 'tiny', changed)
     cfg = train.config_from_checkpoint(ckpt, 'x')
-    assert {k: cfg.model_overrides[k] for k in ('bev_velocity', 'bev_motion', 'num_heads')} == \
-        {'bev_velocity': 4, 'bev_motion': 3.0, 'num_heads': trained['num_heads']}
+    keys = ('bev_velocity', 'bev_motion', 'velocity_gate', 'velocity_gate_detach', 'num_heads')
+    assert {k: cfg.model_overrides[k] for k in keys} == \
+        {'bev_velocity': 4, 'bev_motion': 3.0, 'velocity_gate': 1.0, 'velocity_gate_detach': True,
+         'num_heads': trained['num_heads']}
     mcfg = train.model_config(cfg)
     assert {k: v for k, v in vars(mcfg).items() if k != 'img_size'} == \
         {k: tuple(v) if isinstance(v, list) else v for k, v in trained.items() if k != 'img_size'}
@@ -288,7 +291,8 @@ def test_velocity_read_loss_against_an_explicit_pool_and_huber():
     from gt_bev import box_pool
     last = lambda branch: branch[-1] if isinstance(branch, torch.nn.Sequential) else branch
     for variant, extra in (('clip', []), ('baseline', []), ('clip', ['--bev_motion_cost=3'])):
-        cfg = experiments.variant_config('smoke', variant, 0, train.VELOCITY_LEVERS + extra)  # read loss at 0.25
+        # read loss at 0.25; ungated (the gated read loss has its own test)
+        cfg = experiments.variant_config('smoke', variant, 0, train.VELOCITY_LEVERS + extra + ['--velocity_gate=0.0'])
         trainer, _ = experiments.build_trainer(cfg)
         m = trainer.model
         with torch.no_grad():
@@ -369,11 +373,17 @@ def test_velocity_gate_terms_weights_and_gradients():
 
 
 def test_tiny_velocity_preset_is_tiny_with_the_levers_and_the_gate():
-    """--preset tiny-velocity is exactly `--tiny` + train.VELOCITY_LEVERS + the detached velocity gate (TUNING.md Y5's
-    command), so the measured runs and the preset cannot drift apart."""
+    """--preset tiny-velocity is exactly `--tiny` + train.VELOCITY_LEVERS (TUNING.md Y5's command), and tiny's model
+    is exactly TUNING.md Y8's `--tiny --velocity_gate=1.0 --velocity_gate_detach=True` on the preset before the
+    gate, so the measured runs and the presets cannot drift apart."""
     _, by_preset, _ = train.parse_args(['--preset', 'tiny-velocity'])
-    _, by_flags, _ = train.parse_args(['--tiny', *train.VELOCITY_LEVERS, '--velocity_gate=1.0',
-                                       '--velocity_gate_detach=True'])
+    _, by_flags, _ = train.parse_args(['--tiny', *train.VELOCITY_LEVERS])
     assert by_preset == by_flags
     mcfg = train.model_config(by_preset)
     assert mcfg.velocity_gate == 1.0 and mcfg.velocity_gate_detach and mcfg.velocity_scale == 5.0
+    _, tiny, _ = train.parse_args(['--tiny'])
+    _, y8, _ = train.parse_args(['--tiny', '--velocity_gate=1.0', '--velocity_gate_detach=True'])
+    assert train.model_config(tiny) == train.model_config(y8)
+    assert train.model_config(tiny) == bevformer.get_config('tiny')
+    before = bevformer.get_config('tiny', velocity_gate=0.0, velocity_gate_detach=False)
+    assert (before.bev_velocity, before.bev_motion, before.velocity_scale) == (4, 3.0, 1.0)
