@@ -1031,6 +1031,11 @@ def check_plan(out_dir, preset, overrides, seed, write):
     fp = fingerprint(preset, overrides, seed)
     old = read_json(path)
     if old is not None:
+        # a TrainConfig field newer than the plan matches it at its default (new fields keep the old behaviour)
+        default = json.loads(json.dumps(asdict(train.TrainConfig())))
+        old_cfg = old.get('config', {})
+        old['config'] = {**{k: v for k, v in fp['config'].items() if k not in old_cfg and v == default.get(k)},
+                         **old_cfg}
         if {k: old.get(k) for k in fp} != fp:
             diff = sorted(k for k in set(fp['config']) | set(old.get('config', {}))
                           if fp['config'].get(k) != old.get('config', {}).get(k))
