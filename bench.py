@@ -646,40 +646,6 @@ def train_step(preset='tiny', frames=12, repeats=15):
         print(f'{indent}{label:44s} {sec / repeats * 1e3:8.1f} ms {100 * sec / total:5.1f} %')
 
 
-@bench
-def train_step_amp(preset='tiny', frames=12, repeats=15):
-    """train.py's step in fp32 against `--amp=bf16` (the network under bf16 autocast), from the same weights and
-    cached frames, the two alternating (alternating_medians) at train.py's thread count: median ms and ratio.
-    Only where this CPU computes bf16 natively (train.bf16_native): elsewhere autocast emulates it, slower."""
-    import os
-    import torch
-    import train
-    if not train.bf16_native(torch.device('cpu')):
-        print('  skipped: this CPU has no native bf16 (AVX-512 BF16 or AMX)')
-        return
-    trainers = {}
-    for amp in ('none', 'bf16'):
-        _, cfg, _ = train.parse_args([f'--{preset}', f'--amp={amp}'])
-        torch.manual_seed(0)
-        trainer, optimizer = build_trainer(cfg)
-        trainer.train()
-        trainers[amp] = (trainer, optimizer, cfg)
-    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
-    torch.set_flush_denormal(True)
-    ds = train.synthetic_split(cfg, 'train')
-    cache = train.FrameCache(ds, cfg.cache_mb)
-    queues = [[cache[j] for j in train.training_queue(i, 1, cfg, trainer.model.cfg.queue_length)]
-              for i in range(frames)]
-    k = {amp: iter(range(1 << 30)) for amp in trainers}
-
-    def step(amp):
-        trainer, optimizer, c = trainers[amp]
-        train.train_step(trainer, optimizer, None, train.make_batch([queues[next(k[amp]) % frames]], 'cpu'), c)
-    med = alternating_medians({amp: (lambda a=amp: step(a)) for amp in trainers}, repeats, warmup=1)
-    print(f'  {preset}: torch threads {torch.get_num_threads()}, median step fp32 {med["none"] * 1e3:.1f} ms, '
-          f'bf16 autocast {med["bf16"] * 1e3:.1f} ms, fp32 / bf16 {med["none"] / med["bf16"]:.2f}x')
-
-
 def main(argv):
     names = argv or list(BENCHES)
     unknown = [n for n in names if n not in BENCHES]

@@ -86,8 +86,6 @@ class TrainConfig:
     velocity_read_weight: float = 0.0   # DESIGN.md Z: the BEV velocity read (model bev_velocity > 0) applied to the
                                         # BEV inside every GT box must give its velocity (a detection loss: baseline
                                         # and CLIP-BEVFormer alike)
-    amp: str = 'none'                   # 'bf16': the network's forward under bf16 autocast (weights, matching and
-                                        # losses stay fp32), only where the device computes bf16 natively (bf16_native)
     history: str = 'random'             # training queue: 'random' (BF: queue_length - 1 of the last queue_length
                                         # frames) or 'last' (the frames right before, as at inference)
     gt_encoder: str = 'mlp'             # GTEnc (Eq. 2): 'mlp', or a frozen LM + trained projection (gt_bev.py):
@@ -355,25 +353,21 @@ class CLIPBEVFormer(nn.Module):
         gt_boxes, gt_labels = batch['gt_boxes'], batch['gt_labels']
         gt_codes = [bevformer.encode_boxes(b, m.cfg.velocity_scale) for b in gt_boxes]
         B = img.shape[0]
-        beta = gtq = gt_out = None
-        # cfg.amp: the network under bf16 autocast, its outputs back in fp32 for the matcher and the losses
-        with torch.autocast(img.device.type, dtype=torch.bfloat16, enabled=self.cfg.amp == 'bf16'):
-            # history frames without grad, in eval mode (BF obtain_history_bev), then the current frame
-            prev_bev = (m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1]) if img.shape[1] > 1
-                        else None)
-            prev_exists = exists[:, -1] if prev_bev is not None else None
-            bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, prev_exists)
-            motion = m.motion_context(bev, cb[:, -1], prev_bev, prev_exists)                    # DESIGN.md Z
-            if self.gt_bev is not None:
-                beta, batch_index, boxes_cat, _ = self.gt_bev.encode(gt_labels, gt_boxes,
-                                                                     batch.get('gt_scenes'))     # Eq. (2)
-            out = m.decode(bev, motion)                                                          # learned queries
-            if self.gt_qi is not None:  # Eq. (5): the GT queries through the same layers, a pass of their own
-                gtq = self.gt_qi(beta, batch_index, boxes_cat, B)
-                gt_out = m.decode_queries(bev, gtq['query'], gtq['query_pos'], gtq['reference_points'],
-                                          build_gt_self_attn_mask(gtq['valid']), motion)  # GT -> valid GT, own sample
-        bev, motion, out, gt_out, beta = as_fp32((bev, motion, out, gt_out, beta))
-        outs = [out] if gt_out is None else [out, gt_out]
+        # history frames without grad, in eval mode (BF obtain_history_bev), then the current frame
+        prev_bev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1]) if img.shape[1] > 1 else None
+        prev_exists = exists[:, -1] if prev_bev is not None else None
+        bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, prev_exists)
+        motion = m.motion_context(bev, cb[:, -1], prev_bev, prev_exists)                        # DESIGN.md Z
+
+        if self.gt_bev is not None:
+            beta, batch_index, boxes_cat, _ = self.gt_bev.encode(gt_labels, gt_boxes, batch.get('gt_scenes'))  # Eq. (2)
+        out = m.decode(bev, motion)                                                              # learned queries
+        outs = [out]
+        if self.gt_qi is not None:  # Eq. (5): the GT queries through the same layers, a pass of their own
+            gtq = self.gt_qi(beta, batch_index, boxes_cat, B)
+            gt_out = m.decode_queries(bev, gtq['query'], gtq['query_pos'], gtq['reference_points'],
+                                      build_gt_self_attn_mask(gtq['valid']), motion)  # GT -> valid GT, own sample
+            outs.append(gt_out)
         if not all(torch.isfinite(o['cls_logits']).all() and torch.isfinite(o['box_code']).all() for o in outs):
             raise NonFinite('non-finite model outputs (the matcher cannot assign them)')
 
@@ -783,8 +777,6 @@ def parse_args(argv):
         raise UsageError(f'--off_street must be in [0, 1], got {cfg.off_street}')
     if cfg.history not in ('random', 'last'):
         raise UsageError(f"--history must be 'random' or 'last', got {cfg.history!r}")
-    if cfg.amp not in ('none', 'bf16'):
-        raise UsageError(f"--amp must be 'none' or 'bf16', got {cfg.amp!r}")
     if cfg.gt_encoder not in ('mlp',) + LM_BACKENDS:
         raise UsageError(f"--gt_encoder must be one of mlp, {', '.join(LM_BACKENDS)}, got {cfg.gt_encoder!r}")
     if cfg.gt_format not in FORMATS or (cfg.gt_encoder == 'mlp' and cfg.gt_format != 'digit'):
@@ -802,25 +794,6 @@ def variant_name(cfg):
     bev, qi = cfg.gt_bev_weight > 0, cfg.gt_qi_weight > 0
     name = {(True, True): 'clip', (False, False): 'baseline', (True, False): 'gtbev', (False, True): 'gtqi'}[(bev, qi)]
     return name if name == 'baseline' or cfg.gt_encoder == 'mlp' else f'{name}-{cfg.gt_encoder}-{cfg.gt_format}'
-
-
-def bf16_native(device):
-    """Whether `device` computes bf16 natively: a CUDA GPU that supports it, or a CPU with AVX-512 BF16 or AMX
-    (what oneDNN's bf16 convolutions and matrix products need; elsewhere they are emulated, slower than fp32)."""
-    if device.type == 'cuda':
-        return torch.cuda.is_bf16_supported()
-    return device.type == 'cpu' and torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
-
-
-def as_fp32(x):
-    """Tensors in x (a tensor, or nested dicts / tuples / lists of them) of a low floating precision -> fp32."""
-    if isinstance(x, torch.Tensor):
-        return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
-    if isinstance(x, dict):
-        return {k: as_fp32(v) for k, v in x.items()}
-    if isinstance(x, (tuple, list)):
-        return type(x)(as_fp32(v) for v in x)
-    return x
 
 
 def setup_distributed(device_name):
@@ -907,9 +880,6 @@ def run(argv):
     ckpt_path = os.path.join(out_dir, 'checkpoint.pt')
 
     rank, world, local, device = setup_distributed(args.device)
-    if cfg.amp == 'bf16' and not bf16_native(device):
-        raise UsageError(f'--amp=bf16: this {device.type.upper()} has no native bf16 (it would be emulated, slower '
-                         'than fp32); leave --amp at none')
     local_world = int(os.environ.get('LOCAL_WORLD_SIZE', str(world)))
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // local_world))
     torch.set_flush_denormal(True)  # CPU: denormal optimizer moments otherwise slow AdamW's sqrt by ~100x

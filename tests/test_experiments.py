@@ -324,11 +324,11 @@ def test_plan_refuses_another_config_in_the_same_out(tmp_path):
         ex.check_plan(out, 'tiny', [], 0, write=True)
     # a plan written before a TrainConfig field existed: that field matches at its default only
     plan = json.load(open(os.path.join(out, 'plan.json')))
-    del plan['config']['amp']
+    del plan['config']['prefetch']
     ex.train.write_json(os.path.join(out, 'plan.json'), plan)
-    assert 'amp' not in ex.check_plan(out, 'smoke', ['--steps=3'], 0, write=True)['overrides']
-    with pytest.raises(ex.train.UsageError, match='amp'):
-        ex.check_plan(out, 'smoke', ['--steps=3', '--amp=bf16'], 0, write=True)
+    assert ex.check_plan(out, 'smoke', ['--steps=3'], 0, write=True)['preset'] == 'smoke'
+    with pytest.raises(ex.train.UsageError, match='prefetch'):
+        ex.check_plan(out, 'smoke', ['--steps=3', '--prefetch=True'], 0, write=True)
 
 
 #### Command line ####

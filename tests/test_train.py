@@ -142,7 +142,6 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(smoke, tmp_path):
     (['--smoke', '--embed_dims=1.5'], '--embed_dims'),
     (['--smoke', '--off_street=1.5'], '--off_street'),
     (['--smoke', '--history=first'], '--history'),
-    (['--smoke', '--amp=fp16'], '--amp'),
     (['--smoke', '--device', 'tpu'], '--device'),
     (['--tiny', '--smoke'], 'preset'),
     (['--eval-only'], '--ckpt'),
@@ -154,39 +153,6 @@ def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, call_main):
     lines = err.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and 'Traceback' not in err, err
     assert not os.path.exists(tmp_path / 'x')
-
-
-def test_amp_bf16_is_refused_where_bf16_is_not_native(tmp_path, call_main, monkeypatch):
-    monkeypatch.setattr(train, 'bf16_native', lambda device: False)
-    rc, _, err = call_main(train.main, '--smoke', '--amp=bf16', '--out', str(tmp_path / 'x'))
-    assert rc == 2 and len(err.strip().splitlines()) == 1 and 'no native bf16' in err, err
-
-
-def test_amp_bf16_runs_the_network_in_bf16_and_the_losses_in_fp32():
-    """cfg.amp = 'bf16' (bench.py train_step_amp): the network's matrix products and convolutions run in bf16
-    (autocast), its outputs come back as fp32 for the matcher and the losses, the weights and their gradients
-    stay fp32, every term is there and near its fp32 value (the same weights and batch), and every parameter
-    that gets a gradient in fp32 gets one in bf16."""
-    import experiments
-    seen, grads, losses = {}, {}, {}
-    for amp in ('none', 'bf16'):
-        cfg = experiments.variant_config('smoke', 'clip', 0, [f'--amp={amp}', *train.VELOCITY_LEVERS])
-        trainer, _ = experiments.build_trainer(cfg)
-        def record(mod, inp, out, amp=amp):  # a Linear's output dtype (returns None: the output is unchanged)
-            seen.setdefault(amp, out.dtype)
-        hook = trainer.model.reg_branches[0][0].register_forward_hook(record)
-        batch, num_norm = experiments.step0_batch(cfg)
-        losses[amp] = trainer(batch, num_norm=num_norm)
-        hook.remove()
-        train.total_loss(losses[amp], cfg).backward()
-        grads[amp] = {n for n, p in trainer.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
-        assert all(p.dtype == torch.float32 and (p.grad is None or p.grad.dtype == torch.float32)
-                   for p in trainer.parameters())
-    assert seen == {'none': torch.float32, 'bf16': torch.bfloat16}
-    assert losses['bf16'].keys() == losses['none'].keys() and grads['bf16'] == grads['none']
-    for k, v in losses['bf16'].items():
-        assert v.dtype == torch.float32 and torch.isfinite(v), k
-        torch.testing.assert_close(v, losses['none'][k], rtol=0.03, atol=1e-3, msg=k)
 
 
 def test_bad_flag_on_the_real_command_line(tmp_path):
