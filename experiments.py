@@ -542,15 +542,16 @@ def render_report(ctx, analysis=None):
             'Σ ((v_past − v_future)/2 · û) / Σ |u| (1: the velocity follows the history, 0: it ignores it) and the '
             'cosine of each output to its target. Beside it the same probe with the velocity levers of DESIGN.md Z '
             '(v / 5 at weight 1, Huber, the reads\' GT loss, bilinear rotation); the preset already has the BEV '
-            'velocity and motion reads.', '']
+            'velocity and motion reads and the velocity gate.', '']
     probe = ctx.get('probe')
     if not probe:
         out += ['Not measured yet.', '']
     else:
         out += [md_table(['Velocity head and loss', 'Steps', 'Moving GT', 'Flip', 'cos (past)', 'cos (future)'],
                          [[name, r['steps'], r['moving_gt'], f'{r["flip"]:.3f}', f'{r["cos_forward"]:.3f}',
-                           f'{r["cos_reversed"]:.3f}'] for name, r in (('the preset\'s (BEVFormer\'s + the two reads)', probe['preset']),
-                                                                        ('the levers of DESIGN.md Z', probe['levers']))]), '']
+                           f'{r["cos_reversed"]:.3f}']
+                          for name, r in (('the preset\'s (BEVFormer\'s + the reads + the gate)', probe['preset']),
+                                          ('the levers of DESIGN.md Z', probe['levers']))]), '']
 
     # ---- Efficiency ----
     out += ['## Efficiency: baseline vs CLIP-BEVFormer, measured in one run', '', command_block(cmds['efficiency']),
