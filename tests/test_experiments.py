@@ -105,7 +105,7 @@ def test_report_temporal_ablation_and_probe_sections():
     ctx['probe'] = {'levers': probe, 'preset': {**probe, 'flip': 0.0, 'cos_forward': 0.1, 'cos_reversed': -0.1}}
     text = ex.render_report(ctx)
     assert "| the levers of DESIGN.md Z | 450 | 17 | 0.912 | 0.990 | 0.980 |" in text
-    assert "| the preset's (BEVFormer's + the two reads) | 450 | 17 | 0.000 | 0.100 | -0.100 |" in text
+    assert "| the preset's (BEVFormer's + the reads + the gate) | 450 | 17 | 0.000 | 0.100 | -0.100 |" in text
     assert 'flip 0.912 of the target (4.43 of 4.86 m/s over 17 moving GT)' in ex.format_probe(probe)
 
 
