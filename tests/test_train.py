@@ -196,8 +196,9 @@ def test_bad_checkpoints_exit_2_and_touch_nothing(smoke, tmp_path, call_main):
 
 
 def test_a_checkpoint_rebuilds_its_own_model_after_the_preset_changes(smoke, tmp_path, monkeypatch, call_main):
-    """Presets change (the tiny one took the velocity reads, then the gate): a checkpoint keeps the model it was trained with,
-    its saved model config pinned as overrides where the preset now differs (resume and --eval-only alike)."""
+    """Presets change (the tiny one took the velocity reads, then the gate): a checkpoint keeps the model it was
+    trained with, its saved model config pinned as overrides where the preset now differs (resume and --eval-only
+    alike)."""
     clip, _ = smoke
     ckpt = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))
     trained = ckpt['config']['model']
