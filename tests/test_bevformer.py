@@ -999,3 +999,52 @@ def test_velocity_gate_detach_keeps_the_gate_loss_out_of_the_bev():
     with torch.no_grad():
         assert torch.equal(m.decode(bev, m.motion_context(bev, cb, prev))['moving_logits'],
                            attached.decode(bev, attached.motion_context(bev, cb, prev))['moving_logits'])
+
+
+def test_velocity_gate_query_adds_a_linear_read_of_each_layers_query_to_the_moving_logit():
+    """cfg.velocity_gate_query: moving_logits[lid] = the motion read's logit + gate_branches[lid](the query of layer
+    lid), zero at init (then equal to the gate without it); eval mode gates the velocity with the sum; with
+    velocity_gate_detach neither term sends the gate's gradient into the BEV (the query reads it), without it both
+    do; it needs the gate."""
+    torch.manual_seed(0)
+    kw = dict(bev_velocity=2, bev_motion=2.0, velocity_gate=1.0)
+    on, off = (bf.BEVFormer(small_cfg(**kw, velocity_gate_query=q)).double().eval() for q in (True, False))
+    extra = set(on.state_dict()) - set(off.state_dict())
+    assert extra == {f'gate_branches.{i}.{w}' for i in range(2) for w in ('weight', 'bias')}
+    with torch.no_grad():
+        for branch in off.motion_branches:
+            branch.weight.normal_(0, 0.3)
+    on.load_state_dict(off.state_dict(), strict=False)
+    bev, prev = torch.randn(2, 400, 32, dtype=torch.float64), torch.randn(2, 400, 32, dtype=torch.float64)
+    cb = torch.zeros(2, 18, dtype=torch.float64)
+    motion = on.motion_context(bev, cb, prev, torch.tensor([True, True]))
+    with torch.no_grad():
+        base = off.decode(bev, motion)
+        assert torch.equal(on.decode(bev, motion)['moving_logits'], base['moving_logits'])
+        for lin in on.gate_branches:
+            lin.weight.normal_(0, 0.5)
+            lin.bias.normal_(0, 0.5)
+        queries = []
+        hooks = [layer.register_forward_hook(lambda mod, inp, out: queries.append(out)) for layer in on.decoder.layers]
+        got = on.decode(bev, motion)
+        for h in hooks:
+            h.remove()
+    for lid, lin in enumerate(on.gate_branches):
+        want = base['moving_logits'][lid] + (queries[lid] * lin.weight[0]).sum(-1) + lin.bias[0]   # (B, Nq)
+        torch.testing.assert_close(got['moving_logits'][lid], want, rtol=0, atol=1e-12)
+    g = got['moving_logits']
+    assert 0 < (g > 0).double().mean() < 1 and not torch.equal(g > 0, base['moving_logits'] > 0)
+    assert torch.equal(got['cls_logits'], base['cls_logits']) and torch.equal(got['box_code'][..., :8],
+                                                                              base['box_code'][..., :8])
+    on.train()
+    ungated = on.decode(bev, motion)['box_code'][..., 8:]
+    assert torch.equal(got['box_code'][..., 8:], torch.where(g[..., None] > 0, ungated, 0.0))
+    for detach, reaches in ((True, False), (False, True)):
+        m = bf.BEVFormer(small_cfg(**kw, velocity_gate_query=True, velocity_gate_detach=detach)).double()
+        m.load_state_dict(on.state_dict())
+        b = bev.clone().requires_grad_()
+        m.decode(b, m.motion_context(b, cb, prev, torch.tensor([True, True])))['moving_logits'].sum().backward()
+        assert all(lin.weight.grad.abs().sum() > 0 for lin in m.gate_branches)
+        assert (b.grad is not None and b.grad.abs().sum() > 0) == reaches
+    with pytest.raises(ValueError, match='velocity_gate_query'):
+        small_cfg(bev_velocity=2, bev_motion=2.0, velocity_gate_query=True)
