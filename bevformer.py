@@ -114,8 +114,6 @@ class BEVFormerConfig:
     bev_motion_cost: int = 0
     velocity_gate: float = 0.0
     velocity_gate_detach: bool = False  # the gate reads the motion features detached: its loss leaves the BEV alone
-    velocity_gate_query: bool = False   # the moving logit also reads the decoder query (where the object stands:
-                                        # lane or parking strip), + Linear(C, 1) per layer; detached likewise
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -163,7 +161,6 @@ class BEVFormerConfig:
         need(self.bev_motion_cost == 0 or self.bev_motion > 0, 'bev_motion_cost', 'needs bev_motion > 0 (its ± range)')
         need(self.velocity_gate >= 0, 'velocity_gate', 'must be >= 0 (0 = off)')
         need(self.velocity_gate == 0 or self.bev_motion > 0, 'velocity_gate', 'needs bev_motion > 0 (its input)')
-        need(not self.velocity_gate_query or self.velocity_gate > 0, 'velocity_gate_query', 'needs velocity_gate > 0')
 
 
 PRESETS = {
@@ -816,8 +813,6 @@ class Decoder(nn.Module):
     vel_branches (cfg.bev_velocity = K > 0, DESIGN.md Z): the layer's velocity code gets + vel_branches[lid](the
     BEV pooled by K × K reads inside the layer's predicted box, its geometry detached), a direct path from the
     BEV's motion cues to the velocity output; with motion_branches (cfg.bev_motion) also from the previous BEV.
-    gate_branches (cfg.velocity_gate_query): the moving logit gets + gate_branches[lid](the layer's query), what
-    the query knows of where the object stands, beside the motion read's evidence.
     """
 
     def __init__(self, cfg):
@@ -828,7 +823,7 @@ class Decoder(nn.Module):
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
 
     def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, vel_branches=None,
-                motion_branches=None, motion=None, gate_branches=None):
+                motion_branches=None, motion=None):
         """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None;
         motion (BEVFormer.motion_context) or None -> dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10)), with a
         gated motion read (cfg.velocity_gate) and motion also moving_logits (Ld, B, Nt) g; in eval mode the velocity
@@ -853,8 +848,6 @@ class Decoder(nn.Module):
                                      self.motion_cost, self.gate_detach)
                 v = code[..., 8:] + v
                 if g is not None:  # cfg.velocity_gate: moving or not (g), then how fast (v)
-                    if gate_branches is not None:
-                        g = g + gate_branches[lid](query.detach() if self.gate_detach else query)[..., 0]
                     moving_all.append(g)
                     if not self.training:  # the loss sees v and g apart; a prediction is v or 0
                         v = torch.where(g.unsqueeze(-1) > 0, v, v.new_zeros(()))
@@ -1099,8 +1092,7 @@ def init_bevformer_(model):
         nn.init.zeros_(model.reference_points.bias)
         for branch in model.cls_branches:
             nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
-        reads = [*(model.vel_branches or ()), *(model.motion_branches or ()), *(model.gate_branches or ())]
-        for lin in reads:  # DESIGN.md Z: the reads (and the gate's query term) start at 0
+        for lin in [*(model.vel_branches or ()), *(model.motion_branches or ())]:  # DESIGN.md Z: the reads start at 0
             lin = lin[-1] if isinstance(lin, nn.Sequential) else lin
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
@@ -1150,8 +1142,6 @@ class BEVFormer(nn.Module):
             if cfg.bev_velocity else None
         self.motion_branches = nn.ModuleList(motion_branch(cfg) for _ in range(cfg.num_decoder_layers)) \
             if cfg.bev_motion else None
-        self.gate_branches = nn.ModuleList(nn.Linear(C, 1) for _ in range(cfg.num_decoder_layers)) \
-            if cfg.velocity_gate_query else None
         init_bevformer_(self)
         # convolutions run channels-last (NHWC), oneDNN's preferred layout on the CPU and cuDNN's on tensor cores:
         # the tiny backbone's forward + backward alone ran 1.8x faster, the whole training step 5-7 % (README,
@@ -1316,8 +1306,7 @@ class BEVFormer(nn.Module):
                 out['moving_logits'] = bev.new_zeros(cfg.num_decoder_layers, B, 0)
             return out
         return self.decoder(query.to(dtype), query_pos.to(dtype), reference_points.to(dtype), bev, self.reg_branches,
-                            self.cls_branches, mask, self.vel_branches, self.motion_branches, motion,
-                            self.gate_branches)
+                            self.cls_branches, mask, self.vel_branches, self.motion_branches, motion)
 
     def forward(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None):
         """One frame: encode + decode -> dict(bev (B, Q, C), cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10))."""

@@ -390,8 +390,7 @@ class CLIPBEVFormer(nn.Module):
         head makes inside its predicted boxes; with the motion read when `motion` is given) inside each GT box
         against the GT velocity code -> {'loss_vel_read': Σ_GT Σ_{x,y} ρ / n} with ρ the velocity loss of the box
         code (Huber δ = velocity_huber, or L1), n as in L_perc; with the velocity gate, as in L_perc, the
-        velocity counts on moving GT only and 'loss_moving_read' = Σ_GT moving_bce / n trains the gate there (its
-        motion read: a GT box has no query for cfg.velocity_gate_query's term)."""
+        velocity counts on moving GT only and 'loss_moving_read' = Σ_GT moving_bce / n trains the gate there."""
         m = self.model
         bev_map, cfg = m.bev_map(bev), m.cfg
         mb = None if motion is None else m.motion_branches[-1]
