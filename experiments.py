@@ -1035,11 +1035,10 @@ def check_plan(out_dir, preset, overrides, seed, write):
         # a TrainConfig field newer than the plan matches it at its default (new fields keep the old behaviour)
         default = json.loads(json.dumps(asdict(train.TrainConfig())))
         old_cfg = old.get('config', {})
-        old['config'] = {**{k: v for k, v in fp['config'].items() if k not in old_cfg and v == default.get(k)},
-                         **old_cfg}
+        old['config'] = old_cfg = {**{k: v for k, v in fp['config'].items() if k not in old_cfg
+                                      and v == default.get(k)}, **old_cfg}
         if {k: old.get(k) for k in fp} != fp:
-            diff = sorted(k for k in set(fp['config']) | set(old.get('config', {}))
-                          if fp['config'].get(k) != old.get('config', {}).get(k))
+            diff = sorted(k for k in set(fp['config']) | set(old_cfg) if fp['config'].get(k) != old_cfg.get(k))
             what = 'preset' if old.get('preset') != preset else ', '.join(diff)
             raise train.UsageError(f'{out_dir} holds runs of another config (differs in: {what}); '
                                    f'use another --out')
