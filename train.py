@@ -87,7 +87,9 @@ class TrainConfig:
                                         # BEV inside every GT box must give its velocity (a detection loss: baseline
                                         # and CLIP-BEVFormer alike)
     history: str = 'random'             # training queue: 'random' (BF: queue_length - 1 of the last queue_length
-                                        # frames) or 'last' (the frames right before, as at inference)
+                                        # frames), 'last' (the frames right before, as at inference) or 'stream'
+                                        # ('last', each scene's frames in time order, the previous frame's BEV
+                                        # reused from when it was trained: StreamHistory)
     gt_encoder: str = 'mlp'             # GTEnc (Eq. 2): 'mlp', or a frozen LM + trained projection (gt_bev.py):
                                         # 'minilm', 'clip', 'gpt2' (pip install -r requirements-lm.txt)
     gt_format: str = 'digit'            # GT input format (paper Table 4): 'digit', 'semantic', 'scene' (LM only)
@@ -233,11 +235,12 @@ class CanBusDeltas:
 def queue_indices(i, queue_length, rng, history='random'):
     """The frames of sample i's training queue, clamped >= 0. history 'random' (BF prepare_train_data):
     queue_length - 1 random frames of the queue_length previous ones, sorted, then i; 'last': i - queue_length
-    + 1, ..., i (the gap to the last history frame is then always one keyframe, as at inference)."""
-    if history == 'last':
+    + 1, ..., i (the gap to the last history frame is then always one keyframe, as at inference); 'stream' as
+    'last' (its frames feed the can_bus deltas, and the history pass where StreamHistory holds no BEV)."""
+    if history in ('last', 'stream'):
         return [max(0, c) for c in range(i - queue_length + 1, i + 1)]
     if history != 'random':
-        raise ValueError(f"history must be 'random' or 'last', got {history!r}")
+        raise ValueError(f"history must be 'random', 'last' or 'stream', got {history!r}")
     cand = list(range(i - queue_length, i))
     rng.shuffle(cand)
     return [max(0, c) for c in sorted(cand[1:])] + [i]
@@ -301,9 +304,21 @@ def make_batch(queues, device):
             'gt_scenes': scene_text}                          # B strings
 
 
-def step_items(step, rank, world, cfg, n):
+def step_items(step, rank, world, cfg, n, runs=None):
     """Dataset indices of this process at a step: an epoch-wise permutation seeded by (seed, epoch), cut into
-    global batches of world x batch_size and dealt to the ranks (a stateless distributed sampler)."""
+    global batches of world x batch_size and dealt to the ranks (a stateless distributed sampler); with
+    history='stream' the order of stream_order over the scene runs [(first index, frames)] of the split."""
+    if cfg.history == 'stream':
+        if runs is None:
+            raise ValueError("step_items: history='stream' needs the split's scene runs (runs=ds.scene_runs())")
+        per_rank = [sum(n for s, (_, n) in enumerate(runs) if s % world == r) for r in range(world)]
+        steps_per_epoch = min(per_rank) // cfg.batch_size  # the same every epoch: a scene stays on its rank
+        if steps_per_epoch == 0:
+            raise UsageError(f'the train split has {len(runs)} scenes, too few for a batch of {cfg.batch_size} '
+                             f'on each of {world} process(es)')
+        epoch, k = divmod(step, steps_per_epoch)
+        order = stream_order(cfg.seed, epoch, rank, world, runs)
+        return epoch, order[k * cfg.batch_size:(k + 1) * cfg.batch_size]
     per_step = world * cfg.batch_size
     steps_per_epoch = n // per_step
     if steps_per_epoch == 0:
@@ -312,6 +327,66 @@ def step_items(step, rank, world, cfg, n):
     perm = np.random.default_rng([cfg.seed, epoch]).permutation(n)
     start = k * per_step + rank * cfg.batch_size
     return epoch, perm[start:start + cfg.batch_size].tolist()
+
+
+def stream_order(seed, epoch, rank, world, runs):
+    """history='stream': this process's samples of an epoch, in rounds. Scene s (of runs, [(first index,
+    frames)]) is trained by rank s mod world, so its frames stay on one process; each epoch permutes the
+    rank's scenes and starts each at a random frame, seeded by (seed, epoch); a scene walks on one frame per
+    round, wrapping to its frame 0, and a round visits each of the rank's scenes once, in the permuted order.
+    A frame's previous one is then trained one round (≈ scenes / world steps) earlier in the same epoch,
+    except at a scene's first visit of the epoch."""
+    rng = np.random.default_rng([seed, epoch])
+    perm = rng.permutation(len(runs))
+    starts = rng.integers(0, [n for _, n in runs])                  # per scene, in the split's order
+    mine = [int(s) for s in perm if s % world == rank]
+    order = []
+    for k in range(max((runs[s][1] for s in mine), default=0)):
+        order += [int(runs[s][0] + (starts[s] + k) % runs[s][1]) for s in mine if k < runs[s][1]]
+    return order
+
+
+class StreamHistory:
+    """history='stream': the history BEV of a training sample is the BEV this process computed for the previous
+    frame when that frame was trained, earlier in the epoch (stream_order), detached. That BEV had its own
+    history, as at inference, where the previous BEV is the model's own output for the frame before; the
+    'last' history is instead a fresh no-grad pass of the previous frame without history (BF
+    obtain_history_bev), one backbone + encoder pass more per step. The price: the reused BEV comes from
+    weights one round of steps older, and from train mode (BN batch statistics).
+
+    One BEV per scene is held, for the epoch it was computed in. lookup -> (B, Q, C) or None: None when a
+    sample with history has no held BEV (the scene's first visit of an epoch), then the history pass runs
+    as for 'last'; a sample without history (scene start) gets zeros, which the model ignores (prev_exists).
+    """
+
+    def __init__(self):
+        self.epoch, self.bevs = None, {}              # dataset index -> (1, Q, C) BEV of this epoch
+        self.passes = self.lookups = 0                # how many lookups fell back to the history pass
+
+    def lookup(self, epoch, items, exists, shape, device):
+        """items: the batch's dataset indices, exists (B,) bool: which have history; shape (Q, C)."""
+        if epoch != self.epoch:
+            self.epoch, self.bevs = epoch, {}
+        exists = exists.tolist()
+        held = [self.bevs.get(i - 1) if e else None for i, e in zip(items, exists)]
+        self.lookups += 1
+        if any(e and h is None for h, e in zip(held, exists)):
+            self.passes += 1
+            return None
+        return torch.cat([torch.zeros((1,) + tuple(shape), device=device) if h is None else h for h in held])
+
+    def store(self, items, bev):
+        for b, i in enumerate(items):
+            self.bevs.pop(i - 1, None)                # consumed: the scene's next frame reads i's BEV
+            self.bevs[int(i)] = bev[b:b + 1].detach().clone()
+
+    def state_dict(self):
+        return {'epoch': -1 if self.epoch is None else self.epoch, 'index': list(self.bevs),
+                'bev': [b.cpu() for b in self.bevs.values()]}
+
+    def load_state_dict(self, state, device):
+        self.epoch = None if state['epoch'] < 0 else int(state['epoch'])
+        self.bevs = {int(i): b.to(device) for i, b in zip(state['index'], state['bev'])}
 
 
 #### The training model: BEVFormer + the GT flow ####
@@ -353,10 +428,14 @@ class CLIPBEVFormer(nn.Module):
         gt_boxes, gt_labels = batch['gt_boxes'], batch['gt_labels']
         gt_codes = [bevformer.encode_boxes(b, m.cfg.velocity_scale) for b in gt_boxes]
         B = img.shape[0]
-        # history frames without grad, in eval mode (BF obtain_history_bev), then the current frame
-        prev_bev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1]) if img.shape[1] > 1 else None
+        # history frames without grad, in eval mode (BF obtain_history_bev), unless the batch brings the previous
+        # frames' BEV (history='stream', StreamHistory), then the current frame
+        prev_bev = batch.get('prev_bev')
+        if prev_bev is None and img.shape[1] > 1:
+            prev_bev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1])
         prev_exists = exists[:, -1] if prev_bev is not None else None
         bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, prev_exists)
+        self.last_bev = bev.detach()                                                            # StreamHistory
         motion = m.motion_context(bev, cb[:, -1], prev_bev, prev_exists)                        # DESIGN.md Z
 
         if self.gt_bev is not None:
@@ -493,8 +572,9 @@ def make_optimizer(trainer, cfg):
 #### Checkpoints ####
 
 
-def save_checkpoint(path, trainer, optimizer, scheduler, step, cfg, preset, rng_states):
-    """Atomic: write a temp file beside it, then rename. `model` = the inference BEVFormer's state_dict only."""
+def save_checkpoint(path, trainer, optimizer, scheduler, step, cfg, preset, rng_states, stream_states=None):
+    """Atomic: write a temp file beside it, then rename. `model` = the inference BEVFormer's state_dict only;
+    stream_states: each process's StreamHistory (history='stream'), so a resume continues bit-identically."""
     state = {
         'model': trainer.model.state_dict(),
         'gt_modules': {k: m.state_dict() for k, m in trainer.gt_modules().items()},
@@ -504,6 +584,8 @@ def save_checkpoint(path, trainer, optimizer, scheduler, step, cfg, preset, rng_
         'config': {'preset': preset, 'train': asdict(cfg), 'model': asdict(trainer.model.cfg)},
         'rng': rng_states,
     }
+    if stream_states is not None:
+        state['stream'] = stream_states
     tmp = f'{path}.tmp.{os.getpid()}'
     torch.save(state, tmp)
     os.replace(tmp, path)
@@ -775,8 +857,8 @@ def parse_args(argv):
             raise UsageError(f'--{name} must be >= 0, got {getattr(cfg, name)}')
     if not 0 <= cfg.off_street <= 1:
         raise UsageError(f'--off_street must be in [0, 1], got {cfg.off_street}')
-    if cfg.history not in ('random', 'last'):
-        raise UsageError(f"--history must be 'random' or 'last', got {cfg.history!r}")
+    if cfg.history not in ('random', 'last', 'stream'):
+        raise UsageError(f"--history must be 'random', 'last' or 'stream', got {cfg.history!r}")
     if cfg.gt_encoder not in ('mlp',) + LM_BACKENDS:
         raise UsageError(f"--gt_encoder must be one of mlp, {', '.join(LM_BACKENDS)}, got {cfg.gt_encoder!r}")
     if cfg.gt_format not in FORMATS or (cfg.gt_encoder == 'mlp' and cfg.gt_format != 'digit'):
@@ -977,9 +1059,14 @@ def run(argv):
             log(f'removed {tmp}: a checkpoint write cut off by a kill')
 
     # ---- training loop ----
-    def load_step(s):  # the queues (B lists of T frames, time order) of this process's samples at step s
-        epoch, items = step_items(s, rank, world, cfg, len(train_ds))
-        return [[frames[j] for j in training_queue(i, epoch, cfg, T)] for i in items]
+    runs = train_ds.scene_runs() if cfg.history == 'stream' else None
+    stream = StreamHistory() if cfg.history == 'stream' else None
+    if stream is not None and ckpt is not None and len(ckpt.get('stream', [])) == world:
+        stream.load_state_dict(ckpt['stream'][rank], device)
+
+    def load_step(s):  # this process's samples at step s: epoch, dataset indices, queues (B lists of T frames)
+        epoch, items = step_items(s, rank, world, cfg, len(train_ds), runs)
+        return epoch, items, [[frames[j] for j in training_queue(i, epoch, cfg, T)] for i in items]
 
     # --prefetch=True: one thread loads step s + 1 while step s runs (JPEG decoding and resizing release the GIL)
     loader = concurrent.futures.ThreadPoolExecutor(1) if cfg.prefetch else None
@@ -989,14 +1076,20 @@ def run(argv):
     while step < cfg.steps:
         sigkill_hook(rank, step)
         t0 = time.time()
-        queues = load_step(step) if loader is None else pending.result()
+        epoch, items, queues = load_step(step) if loader is None else pending.result()
         if loader is not None and step + 1 < cfg.steps:
             pending = loader.submit(load_step, step + 1)
+        batch = make_batch(queues, device)
+        if stream is not None:
+            batch['prev_bev'] = stream.lookup(epoch, items, batch['exists'][:, -1],
+                                              (mcfg.bev_h * mcfg.bev_w, mcfg.embed_dims), device)
         try:
-            losses, loss = train_step(ddp, optimizer, scheduler, make_batch(queues, device), cfg, world)
+            losses, loss = train_step(ddp, optimizer, scheduler, batch, cfg, world)
         except NonFinite as e:
             log(f'error: {e} at step {step}; stopping without writing a checkpoint (the last good one is kept)')
             return 1
+        if stream is not None:
+            stream.store(items, trainer.last_bev)
         step += 1
         step_times.append(time.time() - t0)
 
@@ -1012,14 +1105,19 @@ def run(argv):
                 with open(os.path.join(out_dir, 'losses.jsonl'), 'a') as f:
                     f.write(json.dumps({'step': step, 'loss': loss.item(), **{k: v.item() for k, v in losses.items()}}) + '\n')
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
-            states = [rng_state(device)]
+            mine = (rng_state(device), None if stream is None else stream.state_dict())  # this process's state
+            states = [mine]
             if world > 1:
                 states = [None] * world
-                dist.all_gather_object(states, rng_state(device))
+                dist.all_gather_object(states, mine)
             if master:
-                save_checkpoint(ckpt_path, trainer, optimizer, scheduler, step, cfg, name, states)
+                save_checkpoint(ckpt_path, trainer, optimizer, scheduler, step, cfg, name, [r for r, _ in states],
+                                None if stream is None else [h for _, h in states])
     if loader is not None:
         loader.shutdown()
+    if stream is not None and stream.lookups:
+        log(f'history stream: {stream.lookups - stream.passes} of {stream.lookups} steps of this process read a held '
+            f'BEV, {stream.passes} ran the history pass')
 
     # ---- evaluation (rank 0) and summary ----
     train_seconds = time.time() - t_start

@@ -59,6 +59,10 @@ def test_export_reads_back_as_the_synthetic_samples(export_root):
         ds = nd.NuScenesDataset(export_root, 'v1.0-mini', split, scale=SCALE)
         sy = scenes.SyntheticScenes(synth, n, FRAMES, 0, scale=SCALE)
         assert len(ds) == len(sy) and ds.can_bus_source == ['can_bus'] * n
+        # the scenes' runs of consecutive samples (history='stream'), from the scene tokens
+        runs = [(i, sum(1 for j in range(len(ds)) if ds.meta(j)['scene_token'] == ds.meta(i)['scene_token']))
+                for i in range(len(ds)) if ds.meta(i)['prev_token'] == '']
+        assert ds.scene_runs() == sy.scene_runs() == runs == [(k * FRAMES, FRAMES) for k in range(n)]
         tokens = [ds.meta(i)['sample_token'] for i in range(len(ds))]
         for i in range(len(ds)):
             a, b = ds[i], sy.sample(i, normalize=False)

@@ -77,12 +77,15 @@ def test_baseline_and_clip_checkpoints_share_the_inference_model(smoke):
         open(os.path.join(smoke[0], 'summary.json')))['inference_parameters']
 
 
-def test_resume_is_bit_identical(tmp_path):
+@pytest.mark.parametrize('history', [[], ['--history=stream']], ids=['preset', 'stream'])
+def test_resume_is_bit_identical(tmp_path, history):
     once, twice = str(tmp_path / 'once'), str(tmp_path / 'twice')
-    ok(run('--smoke', '--steps', '4', '--out', once, '--no-viz'))  # --no-viz: no figures (seconds) to wait for
-    ok(run('--smoke', '--steps', '2', '--out', twice, '--no-viz'))
+    ok(run('--smoke', *history, '--steps', '4', '--out', once, '--no-viz'))  # --no-viz: no figures to wait for
+    ok(run('--smoke', *history, '--steps', '2', '--out', twice, '--no-viz'))
     assert load(os.path.join(twice, 'checkpoint.pt'))['step'] == 2
-    ok(run('--smoke', '--resume', '--steps', '4', '--out', twice, '--no-viz'))
+    if history:  # the BEVs held for the next frames travel in the checkpoint
+        assert len(load(os.path.join(twice, 'checkpoint.pt'))['stream'][0]['bev']) == 2
+    ok(run('--smoke', *history, '--resume', '--steps', '4', '--out', twice, '--no-viz'))
     assert not os.path.exists(os.path.join(once, 'viz')) and not os.path.exists(os.path.join(twice, 'viz'))
     a, b = load(os.path.join(once, 'checkpoint.pt')), load(os.path.join(twice, 'checkpoint.pt'))
     assert a['step'] == b['step'] == 4
@@ -388,3 +391,79 @@ def test_tiny_velocity_preset_is_tiny_with_the_levers_and_the_gate():
     assert train.model_config(tiny) == bevformer.get_config('tiny')
     before = bevformer.get_config('tiny', velocity_gate=0.0, velocity_gate_detach=False)
     assert (before.bev_velocity, before.bev_motion, before.velocity_scale) == (4, 3.0, 1.0)
+
+
+def test_stream_order_walks_each_scene_on_one_rank():
+    import numpy as np
+    runs = [(0, 5), (5, 3), (8, 4), (12, 1), (13, 6)]                   # unequal scenes, as nuScenes has
+    scene_of = {i: s for s, (a, n) in enumerate(runs) for i in range(a, a + n)}
+    for world in (1, 2):
+        orders = []
+        for rank in range(world):
+            order = train.stream_order(0, 3, rank, world, runs)
+            mine = [s for s in range(len(runs)) if s % world == rank]
+            # every frame of the rank's scenes once per epoch, nothing of the other ranks'
+            assert sorted(order) == [i for s in mine for i in range(runs[s][0], sum(runs[s]))]
+            # a scene walks on one frame per visit (wrapping to its frame 0), one visit per round
+            for s in mine:
+                a, n = runs[s]
+                frames = [i - a for i in order if scene_of[i] == s]
+                assert frames == [(frames[0] + k) % n for k in range(n)]
+            # so each frame's previous one was trained before it in the epoch, but at a scene's first visit
+            seen, misses = set(), 0
+            for i in order:
+                s = scene_of[i]
+                if i > runs[s][0] and i - 1 not in seen:
+                    misses += 1
+                seen.add(i)
+            assert misses <= len(mine)
+            orders.append(order)
+        assert train.stream_order(0, 3, 0, world, runs) == orders[0]               # seeded
+    assert train.stream_order(0, 4, 0, 1, runs) != train.stream_order(0, 3, 0, 1, runs)   # a new order per epoch
+    # step_items deals the order in batches; every rank has the same number of steps per epoch
+    cfg = train.TrainConfig(history='stream', batch_size=2)
+    got = [train.step_items(k, 0, 1, cfg, 19, runs) for k in range(10)]
+    assert all(e == 0 for e, _ in got[:9]) and got[9][0] == 1
+    assert sum((items for _, items in got[:9]), []) == train.stream_order(0, 0, 0, 1, runs)[:18]
+    with pytest.raises(ValueError, match='runs'):
+        train.step_items(0, 0, 1, cfg, 19)
+    np.testing.assert_equal(len(train.stream_order(0, 0, 1, 2, runs)), 3 + 1)       # scenes 1 and 3
+
+
+def test_stream_history_feeds_the_bev_back():
+    import experiments
+    cfg = experiments.variant_config('smoke', 'clip', 0, ['--history=stream'])
+    trainer, _ = experiments.build_trainer(cfg)
+    m = trainer.model
+    batch, num_norm = experiments.step0_batch(cfg)
+    img, l2i, cb, ex = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
+    assert bool(ex[0, -1])                                                 # the first sample has history
+    # a batch that brings the previous BEV skips the history pass: the same losses when it is that pass's
+    # (taken first: a forward in train mode moves the BN running statistics the eval-mode history pass reads)
+    prev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], ex[:, :-1])
+    torch.manual_seed(5)
+    fresh = trainer(batch, num_norm=num_norm)
+    bev = trainer.last_bev
+    torch.manual_seed(5)
+    given = trainer({**batch, 'prev_bev': prev}, num_norm=num_norm)
+    assert fresh.keys() == given.keys() and all(torch.equal(fresh[k], given[k]) for k in fresh)
+    torch.testing.assert_close(bev, m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev, ex[:, -1]).detach())
+    # StreamHistory: a BEV held for the epoch it was computed in, read by the scene's next frame
+    Q, C = m.cfg.bev_h * m.cfg.bev_w, m.cfg.embed_dims
+    h = train.StreamHistory()
+    yes, no = torch.tensor([True]), torch.tensor([False])
+    assert h.lookup(0, [7], yes, (Q, C), 'cpu') is None                   # nothing held: the history pass runs
+    h.store([7], bev)
+    assert torch.equal(h.lookup(0, [8], yes, (Q, C), 'cpu'), bev)
+    assert h.lookup(0, [9], yes, (Q, C), 'cpu') is None                   # not the previous frame
+    z = h.lookup(0, [3], no, (Q, C), 'cpu')                               # a scene start: zeros, unread
+    assert z.shape == (1, Q, C) and not z.any()
+    torch.testing.assert_close(
+        m.encode(img[:, -1], l2i[:, -1], cb[:, -1], z, no), m.encode(img[:, -1], l2i[:, -1], cb[:, -1]))
+    assert h.lookup(0, [8, 3], torch.tensor([True, False]), (Q, C), 'cpu').shape == (2, Q, C)
+    h.store([8], 2 * bev)                                                  # 7 consumed, 8 held
+    assert list(h.bevs) == [8]
+    back = train.StreamHistory()
+    back.load_state_dict(h.state_dict(), 'cpu')
+    assert back.epoch == 0 and torch.equal(back.lookup(0, [9], yes, (Q, C), 'cpu'), 2 * bev)
+    assert back.lookup(1, [9], yes, (Q, C), 'cpu') is None and not back.bevs   # a new epoch starts empty
