@@ -311,7 +311,7 @@ def step_items(step, rank, world, cfg, n, runs=None):
     if cfg.history == 'stream':
         if runs is None:
             raise ValueError("step_items: history='stream' needs the split's scene runs (runs=ds.scene_runs())")
-        per_rank = [sum(n for s, (_, n) in enumerate(runs) if s % world == r) for r in range(world)]
+        per_rank = [sum(length for s, (_, length) in enumerate(runs) if s % world == r) for r in range(world)]
         steps_per_epoch = min(per_rank) // cfg.batch_size  # the same every epoch: a scene stays on its rank
         if steps_per_epoch == 0:
             raise UsageError(f'the train split has {len(runs)} scenes, too few for a batch of {cfg.batch_size} '
@@ -359,12 +359,13 @@ class StreamHistory:
     as for 'last'; a sample without history (scene start) gets zeros, which the model ignores (prev_exists).
     """
 
-    def __init__(self):
+    def __init__(self, shape, device):
+        self.shape, self.device = tuple(shape), device  # (Q, C) of a BEV, where it lives
         self.epoch, self.bevs = None, {}              # dataset index -> (1, Q, C) BEV of this epoch
-        self.passes = self.lookups = 0                # how many lookups fell back to the history pass
+        self.passes = self.lookups = 0                # lookups in all, and those that fell back to the pass
 
-    def lookup(self, epoch, items, exists, shape, device):
-        """items: the batch's dataset indices, exists (B,) bool: which have history; shape (Q, C)."""
+    def lookup(self, epoch, items, exists):
+        """items: the batch's dataset indices, exists (B,) bool: which have history."""
         if epoch != self.epoch:
             self.epoch, self.bevs = epoch, {}
         exists = exists.tolist()
@@ -373,7 +374,7 @@ class StreamHistory:
         if any(e and h is None for h, e in zip(held, exists)):
             self.passes += 1
             return None
-        return torch.cat([torch.zeros((1,) + tuple(shape), device=device) if h is None else h for h in held])
+        return torch.cat([torch.zeros((1,) + self.shape, device=self.device) if h is None else h for h in held])
 
     def store(self, items, bev):
         for b, i in enumerate(items):
@@ -384,9 +385,9 @@ class StreamHistory:
         return {'epoch': -1 if self.epoch is None else self.epoch, 'index': list(self.bevs),
                 'bev': [b.cpu() for b in self.bevs.values()]}
 
-    def load_state_dict(self, state, device):
+    def load_state_dict(self, state):
         self.epoch = None if state['epoch'] < 0 else int(state['epoch'])
-        self.bevs = {int(i): b.to(device) for i, b in zip(state['index'], state['bev'])}
+        self.bevs = {int(i): b.to(self.device) for i, b in zip(state['index'], state['bev'])}
 
 
 #### The training model: BEVFormer + the GT flow ####
@@ -1060,9 +1061,9 @@ def run(argv):
 
     # ---- training loop ----
     runs = train_ds.scene_runs() if cfg.history == 'stream' else None
-    stream = StreamHistory() if cfg.history == 'stream' else None
+    stream = StreamHistory((mcfg.bev_h * mcfg.bev_w, mcfg.embed_dims), device) if cfg.history == 'stream' else None
     if stream is not None and ckpt is not None and len(ckpt.get('stream', [])) == world:
-        stream.load_state_dict(ckpt['stream'][rank], device)
+        stream.load_state_dict(ckpt['stream'][rank])
 
     def load_step(s):  # this process's samples at step s: epoch, dataset indices, queues (B lists of T frames)
         epoch, items = step_items(s, rank, world, cfg, len(train_ds), runs)
@@ -1081,8 +1082,7 @@ def run(argv):
             pending = loader.submit(load_step, step + 1)
         batch = make_batch(queues, device)
         if stream is not None:
-            batch['prev_bev'] = stream.lookup(epoch, items, batch['exists'][:, -1],
-                                              (mcfg.bev_h * mcfg.bev_w, mcfg.embed_dims), device)
+            batch['prev_bev'] = stream.lookup(epoch, items, batch['exists'][:, -1])
         try:
             losses, loss = train_step(ddp, optimizer, scheduler, batch, cfg, world)
         except NonFinite as e:

@@ -450,20 +450,20 @@ def test_stream_history_feeds_the_bev_back():
     torch.testing.assert_close(bev, m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev, ex[:, -1]).detach())
     # StreamHistory: a BEV held for the epoch it was computed in, read by the scene's next frame
     Q, C = m.cfg.bev_h * m.cfg.bev_w, m.cfg.embed_dims
-    h = train.StreamHistory()
+    h = train.StreamHistory((Q, C), 'cpu')
     yes, no = torch.tensor([True]), torch.tensor([False])
-    assert h.lookup(0, [7], yes, (Q, C), 'cpu') is None                   # nothing held: the history pass runs
+    assert h.lookup(0, [7], yes) is None                   # nothing held: the history pass runs
     h.store([7], bev)
-    assert torch.equal(h.lookup(0, [8], yes, (Q, C), 'cpu'), bev)
-    assert h.lookup(0, [9], yes, (Q, C), 'cpu') is None                   # not the previous frame
-    z = h.lookup(0, [3], no, (Q, C), 'cpu')                               # a scene start: zeros, unread
+    assert torch.equal(h.lookup(0, [8], yes), bev)
+    assert h.lookup(0, [9], yes) is None                   # not the previous frame
+    z = h.lookup(0, [3], no)                               # a scene start: zeros, unread
     assert z.shape == (1, Q, C) and not z.any()
     torch.testing.assert_close(
         m.encode(img[:, -1], l2i[:, -1], cb[:, -1], z, no), m.encode(img[:, -1], l2i[:, -1], cb[:, -1]))
-    assert h.lookup(0, [8, 3], torch.tensor([True, False]), (Q, C), 'cpu').shape == (2, Q, C)
+    assert h.lookup(0, [8, 3], torch.tensor([True, False])).shape == (2, Q, C)
     h.store([8], 2 * bev)                                                  # 7 consumed, 8 held
     assert list(h.bevs) == [8]
-    back = train.StreamHistory()
-    back.load_state_dict(h.state_dict(), 'cpu')
-    assert back.epoch == 0 and torch.equal(back.lookup(0, [9], yes, (Q, C), 'cpu'), 2 * bev)
-    assert back.lookup(1, [9], yes, (Q, C), 'cpu') is None and not back.bevs   # a new epoch starts empty
+    back = train.StreamHistory((Q, C), 'cpu')
+    back.load_state_dict(h.state_dict())
+    assert back.epoch == 0 and torch.equal(back.lookup(0, [9], yes), 2 * bev)
+    assert back.lookup(1, [9], yes) is None and not back.bevs   # a new epoch starts empty
