@@ -812,6 +812,25 @@ def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
                 stopped=1.0 - len(passed) / len(ratios), passed_ratio=float(np.median(passed)) if passed else math.nan)
 
 
+def velocity_by_class(metrics, gt, results):
+    """Where mAVE comes from (DESIGN.md Z; not a devkit metric): {class: dict(ave=the devkit's AVE of the class,
+    **moving_speed(gt, results, class))} for the classes that have a velocity error (all but barrier and
+    traffic_cone)."""
+    return {c: dict(ave=metrics['label_tp_errors'][c]['vel_err'], **moving_speed(gt, results, c))
+            for c in CLASS_NAMES if 'vel_err' not in NAN_ERRORS.get(c, ())}
+
+
+def format_velocity_by_class(rows):
+    """velocity_by_class as a table: AVE, then the matched moving GT (n, median GT speed, median ratio, share
+    predicted static) and the matched static GT (n, share predicted moving)."""
+    lines = [f'{"velocity by class":21s} {"AVE":>5s} | {"moving n":>8s} {"GT m/s":>6s} {"ratio":>5s} {"static":>6s} '
+             f'| {"static n":>8s} {"moving":>6s}']
+    for c, r in rows.items():
+        lines.append(f'{c:21s} {r["ave"]:5.2f} | {r["n"]:8d} {r["gt_speed"]:6.2f} {r["ratio"]:5.2f} {r["stopped"]:6.2f} '
+                     f'| {r["static_n"]:8d} {r["static_moving"]:6.2f}')
+    return '\n'.join(lines)
+
+
 def format_moving_speed(r):
     return (f'moving {r["name"]} (matched, >= {r["moving"]:g} m/s): n {r["n"]}, median speed GT {r["gt_speed"]:.2f} '
             f'm/s, predicted {r["pred_speed"]:.2f} m/s, median ratio {r["ratio"]:.3f}, direction right '

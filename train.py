@@ -752,6 +752,7 @@ def run_eval(model, cfg, out_dir, device, mask_camera, log):
     log(nuscenes_metrics.format_summary(metrics))
     moving = nuscenes_metrics.moving_speed(gt, results)  # does the temporal half show? (DESIGN.md Z)
     log(nuscenes_metrics.format_moving_speed(moving))
+    log(nuscenes_metrics.format_velocity_by_class(nuscenes_metrics.velocity_by_class(metrics, gt, results)))
     return metrics, moving
 
 

@@ -838,3 +838,21 @@ def test_moving_speed_diagnostic_hand_computed():
     assert nm.moving_speed(gt, res, name='pedestrian')['ratio'] == pytest.approx(1.0)
     assert nm.moving_speed({'s1': {'boxes': []}}, res)['n'] == 0
     assert 'n 2' in nm.format_moving_speed(r)
+
+
+def test_velocity_by_class_splits_mave():
+    """train.py's 'velocity by class' table: each class's AVE is the devkit's, their mean is mAVE, and the moving
+    columns are moving_speed of that class (a moving car predicted right, a moving truck predicted static)."""
+    gt, res = case({'a': [box(0, 0, vel=(6.0, 0.0)), box(20, 0, name='truck', size=(2.0, 6.0, 3.0), vel=(0.0, 4.0)),
+                          box(40, 0, name='barrier')]},
+                   {'a': [pred('a', 0, 0, 0.9, vel=(6.0, 0.0)), pred('a', 20, 0, 0.8, name='truck', size=(2.0, 6.0, 3.0)),
+                          pred('a', 40, 0, 0.7, name='barrier')]})
+    m = nm.evaluate(gt, res)
+    rows = nm.velocity_by_class(m, gt, res)
+    assert list(rows) == [c for c in nm.CLASS_NAMES if c not in ('barrier', 'traffic_cone')]
+    assert rows['car']['ave'] == pytest.approx(0.0, abs=1e-12) and rows['truck']['ave'] == pytest.approx(4.0)
+    assert np.mean([r['ave'] for r in rows.values()]) == pytest.approx(m['tp_errors']['vel_err'], abs=1e-12)
+    assert rows['car']['n'] == 1 and rows['car']['ratio'] == pytest.approx(1.0) and rows['car']['stopped'] == 0.0
+    assert rows['truck']['n'] == 1 and rows['truck']['stopped'] == 1.0 and rows['bus']['n'] == 0
+    table = nm.format_velocity_by_class(rows).splitlines()
+    assert len(table) == 1 + len(rows) and table[2].startswith('truck') and ' 4.00 ' in table[2]
