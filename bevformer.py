@@ -114,8 +114,6 @@ class BEVFormerConfig:
     bev_motion_cost: int = 0
     velocity_gate: float = 0.0
     velocity_gate_detach: bool = False  # the gate reads the motion features detached: its loss leaves the BEV alone
-    velocity_gate_hidden: int = 0       # H > 0: the moving logit from its own MLP (H hidden ReLU units) of the
-                                        # motion features, not from the motion read's third linear output
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -163,9 +161,6 @@ class BEVFormerConfig:
         need(self.bev_motion_cost == 0 or self.bev_motion > 0, 'bev_motion_cost', 'needs bev_motion > 0 (its ± range)')
         need(self.velocity_gate >= 0, 'velocity_gate', 'must be >= 0 (0 = off)')
         need(self.velocity_gate == 0 or self.bev_motion > 0, 'velocity_gate', 'needs bev_motion > 0 (its input)')
-        need(self.velocity_gate_hidden >= 0, 'velocity_gate_hidden', 'must be >= 0 (0 = the linear gate)')
-        need(self.velocity_gate_hidden == 0 or self.velocity_gate > 0, 'velocity_gate_hidden',
-             'needs velocity_gate > 0 (it is the gate)')
 
 
 PRESETS = {
@@ -875,29 +870,15 @@ def cls_branch(C, num_classes):
                          nn.ReLU(inplace=True), nn.Linear(C, num_classes))
 
 
-class GatedMotionRead(nn.Module):
-    """The motion read (along, across) and, apart, the moving logit from an MLP [Linear(D, H), ReLU, Linear(H, 1)]
-    of the same motion features (cfg.velocity_gate_hidden = H): (..., D) -> (..., 3)."""
-
-    def __init__(self, read, in_dims, hidden):
-        super().__init__()
-        self.read = read
-        self.gate = nn.Sequential(nn.Linear(in_dims, hidden), nn.ReLU(), nn.Linear(hidden, 1))
-
-    def forward(self, x):
-        return torch.cat([self.read(x), self.gate(x)], -1)
-
-
 def motion_branch(cfg):
     """DESIGN.md Z, the motion read's map to (along, across): Linear(2·K²·C, 2) of the kept-apart reads, or for
     the cost volume (bev_motion_cost = G) [LayerNorm(G²), Linear(G², C), ReLU, Linear(C, 2)]: where a cost
-    volume peaks is not a linear function of it. With cfg.velocity_gate a third output: the moving logit, from
-    the same map or, with velocity_gate_hidden H > 0, from its own MLP (GatedMotionRead)."""
-    C, K, G, H = cfg.embed_dims, cfg.bev_velocity, cfg.bev_motion_cost, cfg.velocity_gate_hidden
-    out = 3 if cfg.velocity_gate and not H else 2
-    read = nn.Linear(2 * C * K * K, out) if not G else \
-        nn.Sequential(nn.LayerNorm(G * G), nn.Linear(G * G, C), nn.ReLU(), nn.Linear(C, out))
-    return GatedMotionRead(read, G * G if G else 2 * C * K * K, H) if H else read
+    volume peaks is not a linear function of it. With cfg.velocity_gate a third output: the moving logit."""
+    C, K, G = cfg.embed_dims, cfg.bev_velocity, cfg.bev_motion_cost
+    out = 3 if cfg.velocity_gate else 2
+    if not G:
+        return nn.Linear(2 * C * K * K, out)
+    return nn.Sequential(nn.LayerNorm(G * G), nn.Linear(G * G, C), nn.ReLU(), nn.Linear(C, out))
 
 
 def reg_branch(C, code_size):
@@ -1111,9 +1092,7 @@ def init_bevformer_(model):
         nn.init.zeros_(model.reference_points.bias)
         for branch in model.cls_branches:
             nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
-        branches = [b for m in (model.motion_branches or ()) for b in ((m.read, m.gate) if isinstance(
-            m, GatedMotionRead) else (m,))]
-        for lin in [*(model.vel_branches or ()), *branches]:  # DESIGN.md Z: the reads (and the gate) start at 0
+        for lin in [*(model.vel_branches or ()), *(model.motion_branches or ())]:  # DESIGN.md Z: the reads start at 0
             lin = lin[-1] if isinstance(lin, nn.Sequential) else lin
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
