@@ -83,7 +83,7 @@ def step0_batch(cfg):
     mcfg = train.model_config(cfg)
     ds = train.synthetic_split(cfg, 'train')
     epoch, items = train.step_items(0, 0, 1, cfg, len(ds), ds.scene_runs())
-    queues = [[ds.sample(j, normalize=False) for j in train.training_queue(i, epoch, cfg, mcfg.queue_length)]
+    queues = [[ds.sample(j, normalize=False) for j in train.training_queue(i, epoch, cfg, mcfg)]
               for i in items]
     batch = train.make_batch(queues, torch.device('cpu'))
     num_gt = float(sum(len(b) for b in batch['gt_labels']))
@@ -601,7 +601,7 @@ def train_step(preset='tiny', frames=12, repeats=15):
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: train.lr_factor(s, cfg))
     ds = train.synthetic_split(cfg, 'train')
     cache = train.FrameCache(ds, cfg.cache_mb)
-    queues = [[cache[j] for j in train.training_queue(i, 1, cfg, model.cfg.queue_length)] for i in range(frames)]
+    queues = [[cache[j] for j in train.training_queue(i, 1, cfg, model.cfg)] for i in range(frames)]
     trainer.train()
     k = iter(range(1 << 30))
 

@@ -28,6 +28,7 @@ Images enter normalized and zero-padded at the bottom/right to img_size = (H_pad
 backbone stride; projected pixels are normalized by that padded size (DESIGN.md O10, I).
 """
 import ast
+import collections
 import io
 import math
 import os
@@ -81,6 +82,9 @@ class BEVFormerConfig:
     tiny_cnn_depth: tuple = ()           # 3×3 convs per stage (first one stride 2); () = 1 in every stage
     # temporal
     queue_length: int = 3                # frames per training sample: queue_length - 1 history frames
+    history_gap: int = 1                 # keyframes from a frame back to its history frame (BF: 1 = 0.5 s); k > 1:
+                                         # k times the displacement seen (DESIGN.md Z); training queues
+                                         # i - k(T-1), ..., i - k, i; VideoInference keeps the last k BEVs
     use_can_bus: bool = True
     use_shift: bool = True
     rotate_prev_bev: bool = True
@@ -147,7 +151,7 @@ class BEVFormerConfig:
         need(self.num_level_embeds >= self.num_fpn_levels, 'num_level_embeds', 'must be >= num_fpn_levels')
         for name in ('num_classes', 'bev_h', 'bev_w', 'num_z_anchors', 'num_heads', 'ffn_dims', 'num_encoder_layers',
                      'num_decoder_layers', 'num_query', 'tsa_points', 'sca_points', 'dec_points', 'num_cams', 'max_num',
-                     'queue_length'):
+                     'queue_length', 'history_gap'):
             need(getattr(self, name) >= 1, name, 'must be >= 1')
         need(0.0 <= self.dropout < 1.0, 'dropout', 'must be in [0, 1)')
         need(self.prev_bev_interp in ('nearest', 'bilinear'), 'prev_bev_interp', "must be 'nearest' or 'bilinear'")
@@ -1377,8 +1381,9 @@ class VideoInference:
 
     Carries the previous BEV across consecutive frames of a scene and resets it at a scene change.
     Each call: img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18) in delta form against the
-    previous frame of the stream, scene_tokens (B hashable ids) -> (list of B result dicts, bev (B, Q, C)).
-    A sample whose token differs from the previous call's (or the first call) gets no history and its
+    history frame (the previous frame of the stream; cfg.history_gap = k: the frame k calls back),
+    scene_tokens (B hashable ids) -> (list of B result dicts, bev (B, Q, C)). The history of a call is the BEV
+    of the call k back; a sample whose token differs from that call's (or without one) gets no history and its
     can_bus [0:3] and [17] zeroed, as forward_test does. Runs in eval mode without grad, restoring the mode.
     """
 
@@ -1387,7 +1392,7 @@ class VideoInference:
         self.reset()
 
     def reset(self):
-        self.prev_bev, self.scene_tokens = None, None
+        self.held = collections.deque(maxlen=self.model.cfg.history_gap)  # (bev, scene_tokens) of the last k calls
 
     @torch.no_grad()
     def __call__(self, img, lidar2img, can_bus, scene_tokens):
@@ -1396,21 +1401,22 @@ class VideoInference:
         if len(scene_tokens) != B:
             raise ValueError(f'scene_tokens must have one token per sample ({B}), got {len(scene_tokens)}')
         device = self.model.bev_embedding.weight.device
-        if self.prev_bev is None or self.prev_bev.shape[0] != B:
-            exists = torch.zeros(B, dtype=torch.bool, device=device)
+        if len(self.held) < self.held.maxlen or self.held[0][0].shape[0] != B:
+            prev_bev, exists = None, torch.zeros(B, dtype=torch.bool, device=device)
         else:
-            exists = torch.tensor([a == b for a, b in zip(scene_tokens, self.scene_tokens)], device=device)
+            prev_bev, prev_tokens = self.held[0]
+            exists = torch.tensor([a == b for a, b in zip(scene_tokens, prev_tokens)], device=device)
         can_bus = can_bus.clone().to(device)
         can_bus[~exists, 0:3] = 0
         can_bus[~exists, 17] = 0
         was_training = self.model.training
         self.model.eval()
         try:
-            out = self.model(img, lidar2img, can_bus, self.prev_bev if bool(exists.any()) else None,
+            out = self.model(img, lidar2img, can_bus, prev_bev if bool(exists.any()) else None,
                              exists if bool(exists.any()) else None)
         finally:
             self.model.train(was_training)
-        self.prev_bev, self.scene_tokens = out['bev'], scene_tokens
+        self.held.append((out['bev'], scene_tokens))
         return self.model.get_bboxes(out['cls_logits'], out['box_code']), out['bev']
 
 

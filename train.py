@@ -21,6 +21,7 @@ current one), N cameras, (H, W) the padded image size, Q BEV queries, C width, N
 G GT queries (padded per batch), Ld decoder layers, K classes.
 """
 import ast
+import collections
 import concurrent.futures
 import glob
 import json
@@ -205,51 +206,63 @@ def lr_factor(step, cfg):
 class CanBusDeltas:
     """BEVFormer's can_bus deltas over a stream of frames in time order (union2one / forward_test).
 
-    A frame of another scene than the previous one (or the first) has no history: [0:3] and [17] are zeroed.
-    Otherwise [0:3] -= the previous ego translation and [17] = Δyaw in degrees, wrapped to (-180, 180]
-    (DESIGN.md E: the official Δ jumps by ±360 across north; the rotation is
+    The delta is taken against the history frame: the previous frame of the stream, or with gap k the frame k
+    calls back (BEVFormerConfig.history_gap). A frame of another scene than that one (or without one) has no
+    history: [0:3] and [17] are zeroed. Otherwise [0:3] -= the history frame's ego translation and [17] = Δyaw
+    in degrees, wrapped to (-180, 180] (DESIGN.md E: the official Δ jumps by ±360 across north; the rotation is
     periodic either way, only the MLP input differs). The other entries stay absolute.
     wrap=False (official_quirks): Δyaw = current - previous angle unwrapped, as BF's union2one / forward_test.
     """
 
-    def __init__(self, wrap=True):
-        self.scene, self.pos, self.angle, self.wrap = None, None, None, wrap
+    def __init__(self, wrap=True, gap=1):
+        if not isinstance(gap, int) or gap < 1:
+            raise ValueError(f'gap must be an int >= 1, got {gap!r}')
+        self.wrap, self.held = wrap, collections.deque(maxlen=gap)  # (scene, pos, angle) of the last gap frames
 
     def __call__(self, sample):
         """sample (scenes dict) -> (can_bus (18,) float64 tensor in delta form, prev_bev_exists bool)."""
         cb = torch.as_tensor(sample['can_bus'], dtype=torch.float64).clone()
         pos, angle = cb[:3].clone(), float(cb[17])
-        exists = sample['scene_token'] == self.scene
+        exists = len(self.held) == self.held.maxlen and sample['scene_token'] == self.held[0][0]
         if exists:
-            cb[:3] -= self.pos
-            cb[17] = (angle - self.angle + 180.0) % 360.0 - 180.0 if self.wrap else angle - self.angle
+            _, prev_pos, prev_angle = self.held[0]
+            cb[:3] -= prev_pos
+            cb[17] = (angle - prev_angle + 180.0) % 360.0 - 180.0 if self.wrap else angle - prev_angle
             if cb[17] == -180.0 and self.wrap:
                 cb[17] = 180.0
         else:
             cb[:3] = 0.0
             cb[17] = 0.0
-        self.scene, self.pos, self.angle = sample['scene_token'], pos, angle
+        self.held.append((sample['scene_token'], pos, angle))
         return cb, exists
 
 
-def queue_indices(i, queue_length, rng, history='random'):
+HISTORIES = ('random', 'last', 'stream')  # TrainConfig.history
+
+
+def queue_indices(i, queue_length, rng, history='random', gap=1):
     """The frames of sample i's training queue, clamped >= 0. history 'random' (BF prepare_train_data):
-    queue_length - 1 random frames of the queue_length previous ones, sorted, then i; 'last': i - queue_length
-    + 1, ..., i (the gap to the last history frame is then always one keyframe, as at inference); 'stream' as
-    'last' (its frames feed the can_bus deltas, and the history pass where StreamHistory holds no BEV)."""
+    queue_length - 1 random frames of the queue_length previous ones, sorted, then i; 'last': i - gap·(queue_length
+    - 1), ..., i - gap, i (the gap to the last history frame is then always `gap` keyframes, as at inference);
+    'stream' as 'last' (its frames feed the can_bus deltas, and the history pass where StreamHistory holds no BEV).
+    gap > 1 (BEVFormerConfig.history_gap) needs history 'last'."""
+    if history not in HISTORIES:
+        raise ValueError(f"history must be one of {', '.join(HISTORIES)}, got {history!r}")
+    if not isinstance(gap, int) or gap < 1 or (gap > 1 and history != 'last'):
+        raise ValueError(f"gap must be an int >= 1 (> 1 only with history 'last'), got {gap!r} with {history!r}")
     if history in ('last', 'stream'):
-        return [max(0, c) for c in range(i - queue_length + 1, i + 1)]
-    if history != 'random':
-        raise ValueError(f"history must be 'random', 'last' or 'stream', got {history!r}")
+        return [max(0, c) for c in range(i - gap * (queue_length - 1), i + 1, gap)]
     cand = list(range(i - queue_length, i))
     rng.shuffle(cand)
     return [max(0, c) for c in sorted(cand[1:])] + [i]
 
 
-def training_queue(i, epoch, cfg, queue_length):
-    """Dataset indices of sample i's queue at an epoch, its random pick seeded by (seed, epoch, i), so a run
-    (and experiments.py rebuilding its first batch) always draws the same queue for the same sample."""
-    return queue_indices(i, queue_length, np.random.default_rng([cfg.seed, epoch, i]), cfg.history)
+def training_queue(i, epoch, cfg, mcfg):
+    """Dataset indices of sample i's queue at an epoch (model config mcfg: queue_length, history_gap), its random
+    pick seeded by (seed, epoch, i), so a run (and experiments.py rebuilding its first batch) always draws the same
+    queue for the same sample."""
+    return queue_indices(i, mcfg.queue_length, np.random.default_rng([cfg.seed, epoch, i]), cfg.history,
+                         mcfg.history_gap)
 
 
 class FrameCache:
@@ -688,7 +701,7 @@ def infer_video(model, ds, indices, device, mask_camera='none', seed=0):
     Table 3 protocol.
     """
     infer = bevformer.VideoInference(model)
-    deltas = CanBusDeltas(wrap=not model.cfg.official_quirks)
+    deltas = CanBusDeltas(wrap=not model.cfg.official_quirks, gap=model.cfg.history_gap)
     for i in indices:
         s = ds[i]
         cb, _ = deltas(s)
@@ -859,8 +872,10 @@ def parse_args(argv):
             raise UsageError(f'--{name} must be >= 0, got {getattr(cfg, name)}')
     if not 0 <= cfg.off_street <= 1:
         raise UsageError(f'--off_street must be in [0, 1], got {cfg.off_street}')
-    if cfg.history not in ('random', 'last', 'stream'):
-        raise UsageError(f"--history must be 'random', 'last' or 'stream', got {cfg.history!r}")
+    if cfg.history not in HISTORIES:
+        raise UsageError(f"--history must be one of {', '.join(HISTORIES)}, got {cfg.history!r}")
+    if model_config(cfg).history_gap > 1 and cfg.history != 'last':
+        raise UsageError(f'--history_gap={model_config(cfg).history_gap} needs --history=last, got {cfg.history!r}')
     if cfg.gt_encoder not in ('mlp',) + LM_BACKENDS:
         raise UsageError(f"--gt_encoder must be one of mlp, {', '.join(LM_BACKENDS)}, got {cfg.gt_encoder!r}")
     if cfg.gt_format not in FORMATS or (cfg.gt_encoder == 'mlp' and cfg.gt_format != 'digit'):
@@ -1039,7 +1054,6 @@ def run(argv):
     if trainer.gt_bev is not None and isinstance(trainer.gt_bev.encoder, LMGTEncoder):
         trainer.gt_bev.encoder.backend.to(device)  # the frozen LM is no submodule: trainer.to() leaves it
         precompute_lm_features(trainer.gt_bev.encoder, train_ds, master, world, log)
-    T = mcfg.queue_length
 
     log(f'{command}\nconfig: {json.dumps(asdict(cfg))}\nmodel: {json.dumps(asdict(mcfg))}')
     log(f'{variant_name(cfg)} | inference parameters {inference_params:,} | training-only parameters '
@@ -1068,7 +1082,7 @@ def run(argv):
 
     def load_step(s):  # this process's samples at step s: epoch, dataset indices, queues (B lists of T frames)
         epoch, items = step_items(s, rank, world, cfg, len(train_ds), runs)
-        return epoch, items, [[frames[j] for j in training_queue(i, epoch, cfg, T)] for i in items]
+        return epoch, items, [[frames[j] for j in training_queue(i, epoch, cfg, mcfg)] for i in items]
 
     # --prefetch=True: one thread loads step s + 1 while step s runs (JPEG decoding and resizing release the GIL)
     loader = concurrent.futures.ThreadPoolExecutor(1) if cfg.prefetch else None

@@ -5,6 +5,7 @@ The nuScenes rig of scene-0061 is rebuilt here from its calibration table, indep
 import math
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -460,6 +461,30 @@ def test_video_inference_carries_and_resets(small_model):
     _, bev_c = video(img * 0.5, l2i, cb, ['scene-2'])            # scene change: no history, can_bus deltas zeroed
     with torch.no_grad():
         assert torch.allclose(bev_c, m(img * 0.5, l2i, z)['bev'], atol=1e-12)
+
+
+def test_video_inference_over_a_gap_reads_the_bev_k_calls_back(small_model):
+    m, cfg = small_model, small_model.cfg
+    img, l2i, cb, _ = batch_inputs(cfg, seed=7)
+    img, l2i, cb = img[:1], l2i[:1], cb[:1]
+    z = cb.clone()
+    z[:, :3], z[:, 17] = 0, 0
+    m.cfg = replace(cfg, history_gap=2)
+    try:
+        video = bf.VideoInference(m)
+        frames = [img * s for s in (1.0, 0.5, -0.7, 0.3)]
+        bevs = [video(f, l2i, cb, ['scene-1'])[1] for f in frames[:3]]
+        _, bev_d = video(frames[3], l2i, cb, ['scene-2'])
+    finally:
+        m.cfg = cfg
+    with torch.no_grad():
+        first, second = m(frames[0], l2i, z)['bev'], m(frames[1], l2i, z)['bev']  # nothing 2 calls back: afresh
+        third = m(frames[2], l2i, cb, first, torch.tensor([True]))['bev']          # the BEV of call 1, not call 2
+        fourth = m(frames[3], l2i, z)['bev']                      # the call 2 back is of another scene
+    assert torch.allclose(bevs[0], first, atol=1e-12) and torch.allclose(bevs[1], second, atol=1e-12)
+    assert torch.allclose(bevs[2], third, atol=1e-12) and torch.allclose(bev_d, fourth, atol=1e-12)
+    with torch.no_grad():
+        assert not torch.allclose(third, m(frames[2], l2i, cb, second, torch.tensor([True]))['bev'], atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -145,6 +146,8 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(smoke, tmp_path):
     (['--smoke', '--embed_dims=1.5'], '--embed_dims'),
     (['--smoke', '--off_street=1.5'], '--off_street'),
     (['--smoke', '--history=first'], '--history'),
+    (['--smoke', '--history_gap=2'], '--history_gap'),  # the smoke preset's history is 'random'
+    (['--smoke', '--history=last', '--history_gap=0'], 'history_gap'),
     (['--smoke', '--device', 'tpu'], '--device'),
     (['--tiny', '--smoke'], 'preset'),
     (['--eval-only'], '--ckpt'),
@@ -244,6 +247,33 @@ def test_can_bus_deltas_follow_union2one():
     assert not ex and cb[:3].abs().sum() == 0 and cb[17] == 0
 
 
+def test_can_bus_deltas_over_a_gap_match_the_training_pairs():
+    # inference with history_gap k: each frame's delta against the frame k back of the same scene, which is what
+    # training's queue [i - k, i] (make_batch: CanBusDeltas over the queue) gives the current frame
+    rng = np.random.default_rng(3)
+    stream = [{'can_bus': np.r_[rng.uniform(-50, 50, 3), rng.normal(size=14), rng.uniform(0, 360)],
+               'scene_token': 'ab'[i // 6]} for i in range(12)]
+    for k in (1, 2, 3):
+        d = train.CanBusDeltas(gap=k)
+        for i, s in enumerate(stream):
+            cb, ex = d(s)
+            back = stream[i - k] if i >= k else None
+            assert ex == (back is not None and back['scene_token'] == s['scene_token'])
+            if ex:
+                pair = train.CanBusDeltas()
+                pair(back)
+                ref, _ = pair(s)
+                assert torch.equal(cb, ref)
+                dyaw = (s['can_bus'][17] - back['can_bus'][17] + 180) % 360 - 180  # by hand
+                assert cb[:3].numpy() == pytest.approx(s['can_bus'][:3] - back['can_bus'][:3], abs=1e-12)
+                assert float(cb[17]) == pytest.approx(dyaw, abs=1e-9)
+            else:
+                assert cb[:3].abs().sum() == 0 and cb[17] == 0
+            assert torch.equal(cb[3:17], torch.as_tensor(s['can_bus'][3:17]))
+    with pytest.raises(ValueError, match='gap'):
+        train.CanBusDeltas(gap=0)
+
+
 def test_queue_and_lr_schedule():
     import numpy as np
     rng = np.random.default_rng(0)
@@ -257,6 +287,12 @@ def test_queue_and_lr_schedule():
     # 'last': the frames right before i, whatever the rng (the gap of inference)
     assert [train.queue_indices(i, 3, rng, 'last') for i in (0, 1, 5)] == [[0, 0, 0], [0, 0, 1], [3, 4, 5]]
     assert train.queue_indices(7, 2, rng, 'last') == [6, 7]
+    # history_gap k: every k-th frame back, as VideoInference holds them
+    assert [train.queue_indices(i, 2, rng, 'last', 2) for i in (0, 1, 5)] == [[0, 0], [0, 1], [3, 5]]
+    assert train.queue_indices(9, 3, rng, 'last', 3) == [3, 6, 9]
+    for history, gap in (('random', 2), ('stream', 2), ('last', 0), ('last', 1.0)):
+        with pytest.raises(ValueError, match='gap'):
+            train.queue_indices(7, 2, rng, history, gap)
     with pytest.raises(ValueError, match='history'):
         train.queue_indices(7, 2, rng, 'first')
     cfg = train.TRAIN_PRESETS['tiny']
