@@ -121,10 +121,11 @@ TRAIN_PRESETS = {
     # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 10 min on 2 cores.
     # history='last': the history frame is always the previous keyframe, as at inference (DESIGN.md Z).
     'tiny': TrainConfig(**CPU_RECIPE, history='last'),
-    # DESIGN.md Z: tiny (its velocity gate included) + the loss levers of VELOCITY_LEVERS (TUNING.md Y5: moving
-    # cars at 0.66-0.76 of their speed against Y8's 0.39-0.50 for tiny, NDS and mAP within the seed spread).
-    'tiny-velocity': TrainConfig(model_overrides=dict(bevformer.VELOCITY_LEVERS), velocity_read_weight=0.25,
-                                 **CPU_RECIPE, history='last'),
+    # DESIGN.md Z: tiny (its velocity gate included) + the loss levers of VELOCITY_LEVERS (TUNING.md Y5) + the
+    # history frame two keyframes back (Y18: moving cars at 0.69-0.79 of their speed against 0.37-0.53 for tiny,
+    # mAVE -0.23 in 3/3 seeds, NDS and mAP within the seed spread).
+    'tiny-velocity': TrainConfig(model_overrides=dict(bevformer.VELOCITY_LEVERS, history_gap=2),
+                                 velocity_read_weight=0.25, **CPU_RECIPE, history='last'),
     # Seconds, for tests: a narrow model on 160x96 images, a handful of frames.
     'smoke': TrainConfig(
         model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,

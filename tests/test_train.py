@@ -413,14 +413,16 @@ def test_velocity_gate_terms_weights_and_gradients():
 
 
 def test_tiny_velocity_preset_is_tiny_with_the_levers_and_the_gate():
-    """--preset tiny-velocity is exactly `--tiny` + train.VELOCITY_LEVERS (TUNING.md Y5's command), and tiny's model
-    is exactly TUNING.md Y8's `--tiny --velocity_gate=1.0 --velocity_gate_detach=True` on the preset before the
-    gate, so the measured runs and the presets cannot drift apart."""
+    """--preset tiny-velocity is exactly `--tiny` + train.VELOCITY_LEVERS + `--history_gap=2` (TUNING.md Y18's
+    command; Y5's without the gap), and tiny's model is exactly TUNING.md Y8's `--tiny --velocity_gate=1.0
+    --velocity_gate_detach=True` on the preset before the gate, so the measured runs and the presets cannot
+    drift apart."""
     _, by_preset, _ = train.parse_args(['--preset', 'tiny-velocity'])
-    _, by_flags, _ = train.parse_args(['--tiny', *train.VELOCITY_LEVERS])
+    _, by_flags, _ = train.parse_args(['--tiny', *train.VELOCITY_LEVERS, '--history_gap=2'])
     assert by_preset == by_flags
     mcfg = train.model_config(by_preset)
     assert mcfg.velocity_gate == 1.0 and mcfg.velocity_gate_detach and mcfg.velocity_scale == 5.0
+    assert mcfg.history_gap == 2 and train.model_config(train.parse_args(['--tiny'])[1]).history_gap == 1
     _, tiny, _ = train.parse_args(['--tiny'])
     _, y8, _ = train.parse_args(['--tiny', '--velocity_gate=1.0', '--velocity_gate_detach=True'])
     assert train.model_config(tiny) == train.model_config(y8)
