@@ -875,8 +875,9 @@ def parse_args(argv):
         raise UsageError(f'--off_street must be in [0, 1], got {cfg.off_street}')
     if cfg.history not in HISTORIES:
         raise UsageError(f"--history must be one of {', '.join(HISTORIES)}, got {cfg.history!r}")
-    if model_config(cfg).history_gap > 1 and cfg.history != 'last':
-        raise UsageError(f'--history_gap={model_config(cfg).history_gap} needs --history=last, got {cfg.history!r}')
+    mcfg = model_config(cfg)
+    if mcfg.history_gap > 1 and cfg.history != 'last':
+        raise UsageError(f'--history_gap={mcfg.history_gap} needs --history=last, got {cfg.history!r}')
     if cfg.gt_encoder not in ('mlp',) + LM_BACKENDS:
         raise UsageError(f"--gt_encoder must be one of mlp, {', '.join(LM_BACKENDS)}, got {cfg.gt_encoder!r}")
     if cfg.gt_format not in FORMATS or (cfg.gt_encoder == 'mlp' and cfg.gt_format != 'digit'):
@@ -884,7 +885,7 @@ def parse_args(argv):
                          f"got {cfg.gt_format!r}")
     if cfg.gt_encoder_path and cfg.gt_encoder == 'mlp':
         raise UsageError('--gt_encoder_path is for a language-model --gt_encoder (minilm, clip, gpt2)')
-    if cfg.velocity_read_weight < 0 or (cfg.velocity_read_weight > 0 and not model_config(cfg).bev_velocity):
+    if cfg.velocity_read_weight < 0 or (cfg.velocity_read_weight > 0 and not mcfg.bev_velocity):
         raise UsageError(f'--velocity_read_weight={cfg.velocity_read_weight:g} must be >= 0, and > 0 only with '
                          f'the model\'s BEV velocity read (bev_velocity > 0)')
     return args, cfg, explicit

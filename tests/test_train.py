@@ -275,7 +275,6 @@ def test_can_bus_deltas_over_a_gap_match_the_training_pairs():
 
 
 def test_queue_and_lr_schedule():
-    import numpy as np
     rng = np.random.default_rng(0)
     for i in range(6):
         q = train.queue_indices(i, 3, rng)
@@ -432,7 +431,6 @@ def test_tiny_velocity_preset_is_tiny_with_the_levers_and_the_gate():
 
 
 def test_stream_order_walks_each_scene_on_one_rank():
-    import numpy as np
     runs = [(0, 5), (5, 3), (8, 4), (12, 1), (13, 6)]                   # unequal scenes, as nuScenes has
     scene_of = {i: s for s, (a, n) in enumerate(runs) for i in range(a, a + n)}
     for world in (1, 2):
