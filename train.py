@@ -764,9 +764,10 @@ def run_eval(model, cfg, out_dir, device, mask_camera, log):
     write_json(os.path.join(out_dir, 'gt_val.json'), gt)
     write_json(os.path.join(out_dir, f'metrics_val{tag}.json'), metrics)
     log(nuscenes_metrics.format_summary(metrics))
-    moving = nuscenes_metrics.moving_speed(gt, results)  # does the temporal half show? (DESIGN.md Z)
+    by_class = nuscenes_metrics.velocity_by_class(metrics, gt, results)  # does the temporal half show? (DESIGN.md Z)
+    moving = {k: v for k, v in by_class['car'].items() if k != 'ave'}    # = moving_speed(gt, results), cars
     log(nuscenes_metrics.format_moving_speed(moving))
-    log(nuscenes_metrics.format_velocity_by_class(nuscenes_metrics.velocity_by_class(metrics, gt, results)))
+    log(nuscenes_metrics.format_velocity_by_class(by_class))
     return metrics, moving
 
 
