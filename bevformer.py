@@ -172,7 +172,8 @@ PRESETS = {
     # narrow widths (64-d, 4 heads, FFN 2×C), 1 encoder and 3 decoder layers, 480×288 images (scenes.py renders
     # 1600×900 × 0.3 = 480×270, padded to 288) through a stride-16 CNN (18×30 features). Sized and tuned for the
     # 10-minute CPU run (TUNING.md): 100 queries (≤ 40 objects per frame), no dropout (2400
-    # steps do not overfit), one history frame (queue_length 2: one BEV pass less per step).
+    # steps do not overfit), one history frame (queue_length 2: one BEV pass less per step; two cost
+    # localization, TUNING.md Y22).
     # Velocity: BEVFormer's head and loss plus the BEV velocity read (4×4 reads in the predicted box) and the
     # motion read (the same reads of the current and the ego-aligned previous BEV over the box grown by 3 m):
     # NDS +0.022, mAP +0.018 over BEVFormer's head on two seeds (DESIGN.md Z); the other levers cost NDS.
