@@ -421,8 +421,8 @@ def test_tiny_velocity_preset_is_tiny_with_the_levers_and_the_gate():
     assert by_preset == by_flags
     mcfg = train.model_config(by_preset)
     assert mcfg.velocity_gate == 1.0 and mcfg.velocity_gate_detach and mcfg.velocity_scale == 5.0
-    assert mcfg.history_gap == 2 and train.model_config(train.parse_args(['--tiny'])[1]).history_gap == 1
     _, tiny, _ = train.parse_args(['--tiny'])
+    assert mcfg.history_gap == 2 and train.model_config(tiny).history_gap == 1
     _, y8, _ = train.parse_args(['--tiny', '--velocity_gate=1.0', '--velocity_gate_detach=True'])
     assert train.model_config(tiny) == train.model_config(y8)
     assert train.model_config(tiny) == bevformer.get_config('tiny')
