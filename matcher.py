@@ -175,7 +175,7 @@ def moving_bce(logits, target_velocity, threshold):
 
 def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_norm=None, query_valid=None,
                     weight_cls=2.0, weight_bbox=0.25, alpha=0.25, gamma=2.0, code_weights=CODE_WEIGHTS,
-                    velocity_huber=0.0, moving_logits=None, moving_threshold=None, class_weights=None):
+                    velocity_huber=0.0, moving_logits=None, moving_threshold=None):
     """L_perc of Eq. (1) for one decoder layer, given the assignment -> {'loss_cls', 'loss_bbox'} (+ 'loss_moving').
 
     cls_logits (B, Nq, K), box_preds (B, Nq, 10); gt_labels / gt_boxes lists of B (G_b,) / (G_b, 10) code;
@@ -191,8 +191,6 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
       target velocity code, moving_threshold in code units) / n over the rows of loss_bbox, weight 1; and the
       velocity entries of loss_bbox count only on rows whose target moves (|v| >= moving_threshold): how fast is
       asked of moving objects, whether they move of all.
-    - class_weights (K,) or None (train.velocity_class_weights): each matched row's velocity entries and
-      loss_moving term weighed by its GT class (mAVE is a mean over classes, the loss a sum over objects).
     - n = max(num_norm, 1), num_norm defaulting to the number of matched queries (official cls_avg_factor and
       num_total_pos, which train.py replaces by the DDP-averaged count).
     Deviation: no nan_to_num on the losses (official does it), so a diverging run is caught by train.py.
@@ -207,8 +205,6 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
         if isinstance(moving_threshold, bool) or not isinstance(moving_threshold, (int, float)) \
                 or moving_threshold <= 0:
             raise ValueError(f'moving_threshold must be a number > 0 with moving_logits, got {moving_threshold!r}')
-    if class_weights is not None:
-        _check_tensor('class_weights', class_weights, 1, (K,), kind='float')
     dev = cls_logits.device
 
     # flat positions of the matched queries in (B·Nq) and their targets
@@ -232,9 +228,6 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     w = torch.as_tensor(code_weights, dtype=box_preds.dtype, device=dev)
     err = box_preds.reshape(B * Nq, 10)[rows[keep]] - targets[keep]                              # (M', 10)
     rho_v = velocity_rho(err[:, 8:], velocity_huber)                                            # (M', 2)
-    cw = None if class_weights is None else class_weights.to(rho_v)[labels[keep]]                # (M',)
-    if cw is not None:
-        rho_v = rho_v * cw[:, None]
     if moving_logits is not None:
         target_v = targets[keep][:, 8:10]
         rho_v = rho_v * is_moving(target_v, moving_threshold)[:, None].to(rho_v)
@@ -243,8 +236,7 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     out = {'loss_cls': loss_cls, 'loss_bbox': loss_bbox}
     if moving_logits is not None:
         logit = moving_logits.reshape(B * Nq)[rows[keep]]
-        bce = moving_bce(logit, target_v, moving_threshold)
-        out['loss_moving'] = (bce if cw is None else bce * cw).sum() / n
+        out['loss_moving'] = moving_bce(logit, target_v, moving_threshold).sum() / n
     return out
 
 

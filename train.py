@@ -87,9 +87,6 @@ class TrainConfig:
     velocity_read_weight: float = 0.0   # DESIGN.md Z: the BEV velocity read (model bev_velocity > 0) applied to the
                                         # BEV inside every GT box must give its velocity (a detection loss: baseline
                                         # and CLIP-BEVFormer alike)
-    velocity_balance: float = 0.0       # DESIGN.md Z: α > 0 weighs the velocity terms and the gate's BCE of each GT
-                                        # by its class's count of moving train GT^-α (velocity_class_weights; needs
-                                        # the model's velocity gate); 0: every object alike (BF)
     history: str = 'random'             # training queue: 'random' (BF: queue_length - 1 of the last queue_length
                                         # frames), 'last' (the frames right before, as at inference) or 'stream'
                                         # ('last', each scene's frames in time order, the previous frame's BEV
@@ -436,7 +433,6 @@ class CLIPBEVFormer(nn.Module):
             raise ValueError('velocity_read_weight > 0 needs the model\'s BEV velocity read (bev_velocity > 0)')
         # DESIGN.md Z: the velocity gate's target |v| >= τ, in code units (None: no gate)
         self.moving_threshold = mcfg.velocity_gate / mcfg.velocity_scale if mcfg.velocity_gate else None
-        self.class_weights = None  # (K,) per-class weights of the velocity terms (velocity_balance; set by run)
 
     def gt_modules(self):
         return {name: m for name, m in (('gt_bev', self.gt_bev), ('gt_qi', self.gt_qi)) if m is not None}
@@ -473,8 +469,6 @@ class CLIPBEVFormer(nn.Module):
                        code_weights=m.cfg.code_weights, velocity_huber=m.cfg.velocity_huber)
         if self.moving_threshold is not None:
             loss_kw['moving_threshold'] = self.moving_threshold
-        if self.class_weights is not None:
-            loss_kw['class_weights'] = self.class_weights
         losses = detection_losses(out['cls_logits'], out['box_code'], gt_labels, gt_codes, matcher=self.matcher,
                                   num_norm=num_norm, all_moving=out.get('moving_logits'), **loss_kw)  # L_base, Eq. (1)
         if self.cfg.gt_bev_weight > 0:                                                           # Eq. (3)-(4)
@@ -482,16 +476,15 @@ class CLIPBEVFormer(nn.Module):
         if self.gt_qi is not None:
             losses.update(gt_qi_loss(gt_out, gt_labels, gt_codes, gtq['valid'], num_norm=num_norm, **loss_kw))
         if self.cfg.velocity_read_weight > 0:
-            losses.update(self.velocity_read_loss(bev, gt_boxes, gt_codes, num_norm, motion, gt_labels))
+            losses.update(self.velocity_read_loss(bev, gt_boxes, gt_codes, num_norm, motion))
         return losses
 
-    def velocity_read_loss(self, bev, gt_boxes, gt_codes, num_norm=None, motion=None, gt_labels=None):
+    def velocity_read_loss(self, bev, gt_boxes, gt_codes, num_norm=None, motion=None):
         """DESIGN.md Z: the last decoder layer's BEV velocity read (bevformer.velocity_read, the same reads the
         head makes inside its predicted boxes; with the motion read when `motion` is given) inside each GT box
         against the GT velocity code -> {'loss_vel_read': Σ_GT Σ_{x,y} ρ / n} with ρ the velocity loss of the box
         code (Huber δ = velocity_huber, or L1), n as in L_perc; with the velocity gate, as in L_perc, the
-        velocity counts on moving GT only and 'loss_moving_read' = Σ_GT moving_bce / n trains the gate there; each
-        GT's terms weighed by self.class_weights of its class (gt_labels) where set, as in L_perc."""
+        velocity counts on moving GT only and 'loss_moving_read' = Σ_GT moving_bce / n trains the gate there."""
         m = self.model
         bev_map, cfg = m.bev_map(bev), m.cfg
         mb = None if motion is None else m.motion_branches[-1]
@@ -503,15 +496,12 @@ class CLIPBEVFormer(nn.Module):
         target = torch.cat(gt_codes)[:, 8:10].to(read)                                           # (ΣG, 2)
         n = torch.clamp(torch.as_tensor(float(len(read)) if num_norm is None else num_norm, dtype=read.dtype), min=1.0)
         rho = velocity_rho(read - target, m.cfg.velocity_huber)                                 # (ΣG, 2)
-        cw = torch.ones_like(read[:, 0]) if self.class_weights is None else \
-            self.class_weights.to(read)[torch.cat(gt_labels).to(read.device)]                    # (ΣG,)
         tau = self.moving_threshold
         if tau is None or motion is None:
-            return {'loss_vel_read': (rho * cw[:, None]).sum() / n}
+            return {'loss_vel_read': rho.sum() / n}
         logit = torch.cat([g[0] for _, g in reads])                                              # (ΣG,)
         moving = is_moving(target, tau)[:, None].to(rho)
-        return {'loss_vel_read': (rho * moving * cw[:, None]).sum() / n,
-                'loss_moving_read': (moving_bce(logit, target, tau) * cw).sum() / n}
+        return {'loss_vel_read': (rho * moving).sum() / n, 'loss_moving_read': moving_bce(logit, target, tau).sum() / n}
 
 
 def loss_weight(key, cfg):
@@ -555,22 +545,6 @@ def train_step(ddp, optimizer, scheduler, batch, cfg, world=1):
     if scheduler is not None:  # None: a fixed lr (bench.py's timings)
         scheduler.step()
     return losses, loss
-
-
-def velocity_class_weights(ds, alpha, threshold, num_classes):
-    """DESIGN.md Z, velocity_balance: (K,) weights w_c ∝ n_c^-α, n_c the moving GT of class c in the train
-    split (training GT, |v| >= threshold m/s, read with ds.meta), scaled so that the moving GT weigh 1 on
-    average (the loss keeps its size); classes without a moving GT weigh 1. -> (weights, counts)."""
-    counts = torch.zeros(num_classes, dtype=torch.float64)
-    for i in range(len(ds)):
-        boxes, labels = training_gt(ds.meta(i), 'cpu')
-        counts += torch.bincount(labels[boxes[:, 7:9].double().norm(dim=1) >= threshold], minlength=num_classes)
-    has = counts > 0
-    w = torch.ones(num_classes, dtype=torch.float64)
-    if has.any():
-        raw = counts[has] ** -alpha
-        w[has] = raw * counts[has].sum() / (raw * counts[has]).sum()
-    return w.float(), counts.long()
 
 
 def training_gt_texts(ds):
@@ -912,9 +886,6 @@ def parse_args(argv):
                          f"got {cfg.gt_format!r}")
     if cfg.gt_encoder_path and cfg.gt_encoder == 'mlp':
         raise UsageError('--gt_encoder_path is for a language-model --gt_encoder (minilm, clip, gpt2)')
-    if cfg.velocity_balance < 0 or (cfg.velocity_balance > 0 and not mcfg.velocity_gate):
-        raise UsageError(f'--velocity_balance={cfg.velocity_balance:g} must be >= 0, and > 0 only with the model\'s '
-                         f'velocity gate (velocity_gate > 0: the moving GT it counts)')
     if cfg.velocity_read_weight < 0 or (cfg.velocity_read_weight > 0 and not mcfg.bev_velocity):
         raise UsageError(f'--velocity_read_weight={cfg.velocity_read_weight:g} must be >= 0, and > 0 only with '
                          f'the model\'s BEV velocity read (bev_velocity > 0)')
@@ -1093,11 +1064,6 @@ def run(argv):
         f'{len(train_ds)} train samples | {world} process(es) x batch {cfg.batch_size} | device {device}')
     if cfg.dataroot:
         log(f'train data: {train_ds.describe()}')
-    if cfg.velocity_balance > 0:  # the same on every rank: read from the same split
-        w, counts = velocity_class_weights(train_ds, cfg.velocity_balance, mcfg.velocity_gate, mcfg.num_classes)
-        trainer.class_weights = w.to(device)
-        log('velocity_balance: moving train GT by class ' + ', '.join(
-            f'{scenes.CLASS_NAMES[c]} {int(counts[c])} (x{w[c]:.2f})' for c in range(mcfg.num_classes) if counts[c]))
     if cfg.steps > cfg.schedule_steps:
         log(f'note: steps {cfg.steps} > schedule_steps {cfg.schedule_steps}: the lr stays at its final value after that')
     attempt = int(os.environ.get('TORCHELASTIC_RESTART_COUNT', '0'))  # set by torchrun: 0, then 1, 2, ... per restart

@@ -172,16 +172,6 @@ def test_moving_loss_of_the_velocity_gate_equals_hand_computation():
     terms = detection_losses(cls.expand(2, 1, 4, 2), box.expand(2, 1, 4, 10), labels, [gt], indices=idx,
                              all_moving=all_moving, moving_threshold=0.5)
     assert float(terms['d0.loss_moving']) == float(terms['loss_moving']) == pytest.approx(want, rel=1e-12)
-    # class_weights (velocity_balance): row 0 (class 0, moving) x 2, row 1 (class 1) x 3 in loss_moving; in the L1
-    # only row 0's velocity counts (row 1 is static), so it gains one more 0.25 · 0.2 · (0.3 + 0.4) / 3
-    cw = torch.tensor([2.0, 3.0], dtype=torch.float64)
-    out_w = perception_loss(cls, box, labels, [gt], idx, moving_logits=logits, moving_threshold=0.5, class_weights=cw)
-    want_w = (-2 * math.log(sig(0.4)) - 3 * math.log(1 - sig(-1.2))) / 3
-    assert float(out_w['loss_moving']) == pytest.approx(want_w, rel=1e-12)
-    assert float(out_w['loss_bbox'] - out['loss_bbox']) == pytest.approx(0.25 * 0.2 * 0.7 / 3, rel=1e-6)
-    assert float(out_w['loss_cls']) == float(out['loss_cls'])
-    with pytest.raises(ValueError, match='class_weights'):
-        perception_loss(cls, box, labels, [gt], idx, class_weights=cw[:1])
     with pytest.raises(ValueError, match='moving_threshold'):
         perception_loss(cls, box, labels, [gt], idx, moving_logits=logits)
     with pytest.raises(ValueError, match='moving_logits'):

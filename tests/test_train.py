@@ -4,7 +4,6 @@ Runs that train go through a subprocess (`run`); inputs rejected before any trai
 (conftest.py's `call_main`: the same train.main, without the seconds of a fresh interpreter importing torch),
 and one of them through the real command line too."""
 import json
-import math
 import os
 import shutil
 import subprocess
@@ -153,8 +152,6 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(smoke, tmp_path):
     (['--tiny', '--smoke'], 'preset'),
     (['--eval-only'], '--ckpt'),
     (['--smoke', '--velocity_read_weight=0.5', '--bev_velocity=0'], 'bev_velocity'),
-    (['--smoke', '--velocity_balance=0.5', '--velocity_gate=0'], '--velocity_balance'),
-    (['--smoke', '--velocity_balance=-1'], '--velocity_balance'),
 ])
 def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, call_main):
     rc, _, err = call_main(train.main, *args, '--out', str(tmp_path / 'x'))
@@ -409,46 +406,9 @@ def test_velocity_gate_terms_weights_and_gradients():
     assert 0 < int(moving.sum()) < len(boxes)
     torch.testing.assert_close(losses['loss_vel_read'].detach(), read, rtol=1e-5, atol=1e-7)
     torch.testing.assert_close(losses['loss_moving_read'].detach(), bce, rtol=1e-5, atol=1e-7)
-    # velocity_balance: each GT's read terms weighed by its class; weights of 1 change nothing
-    trainer.class_weights = torch.ones(m.cfg.num_classes)
-    with torch.no_grad():
-        ones = trainer(batch, num_norm=num_norm)
-    assert all(torch.equal(ones[k], losses[k].detach()) for k in losses)
-    trainer.class_weights = torch.arange(1.0, m.cfg.num_classes + 1)
-    with torch.no_grad():
-        weighed = trainer(batch, num_norm=num_norm)
-        w = trainer.class_weights[batch['gt_labels'][0]]
-        read_w = (velocity_rho(v[0] - target, m.cfg.velocity_huber) * moving * w[:, None]).sum() / num_norm
-        bce_w = (moving_bce(g[0], target, 1.0 / m.cfg.velocity_scale) * w).sum() / num_norm
-    torch.testing.assert_close(weighed['loss_vel_read'], read_w, rtol=1e-5, atol=1e-7)
-    torch.testing.assert_close(weighed['loss_moving_read'], bce_w, rtol=1e-5, atol=1e-7)
-    assert torch.equal(weighed['loss_cls'], ones['loss_cls']) and weighed['loss_moving'] != ones['loss_moving']
-    trainer.class_weights = None
     (losses['loss_moving'] + losses['gt_qi.loss_moving']).backward()
     gate_row = m.motion_branches[-1][-1].weight.grad[2]
     assert gate_row.abs().sum() > 0 and (m.motion_branches[-1][-1].weight.grad[:2] == 0).all()
-
-
-def test_velocity_class_weights_against_a_count_by_hand():
-    """DESIGN.md Z, velocity_balance α: w_c ∝ n_c^-α over the train split's moving training GT (visible, |v| >=
-    τ), the moving GT weighing 1 on average; a class without a moving GT weighs 1."""
-    cfg = train.parse_args(['--smoke', '--train_scenes=3', '--frames_per_scene=4'])[1]
-    ds = train.synthetic_split(cfg, 'train')
-    counts = [0] * 10
-    for i in range(len(ds)):
-        s = ds.meta(i)
-        for box, label, pts in zip(s['gt_boxes'], s['gt_labels'], s['num_pts']):
-            if pts > 0 and math.hypot(box[7], box[8]) >= 1.0:
-                counts[int(label)] += 1
-    w, got = train.velocity_class_weights(ds, 0.5, 1.0, 10)
-    assert got.tolist() == counts and sum(c > 0 for c in counts) >= 2
-    moving = [c for c in range(10) if counts[c]]
-    scale = sum(counts) / sum(counts[c] ** 0.5 for c in moving)
-    for c in range(10):
-        assert float(w[c]) == pytest.approx(scale / counts[c] ** 0.5 if counts[c] else 1.0, rel=1e-6)
-    assert sum(counts[c] * float(w[c]) for c in moving) == pytest.approx(sum(counts), rel=1e-6)
-    flat, _ = train.velocity_class_weights(ds, 0.0, 1.0, 10)  # α = 0: every object alike
-    assert torch.allclose(flat, torch.ones(10))
 
 
 def test_tiny_velocity_preset_is_tiny_with_the_levers_and_the_gate():
