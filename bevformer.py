@@ -825,6 +825,7 @@ class Decoder(nn.Module):
         self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
         self.velocity_grid, self.motion_margin, self.motion_cost = cfg.bev_velocity, cfg.bev_motion, cfg.bev_motion_cost
         self.gate_detach = cfg.velocity_gate_detach
+        self.gate_at_eval = True  # False: eval mode keeps the ungated velocity (nuscenes_metrics.velocity_oracles)
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
 
     def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, vel_branches=None,
@@ -854,7 +855,7 @@ class Decoder(nn.Module):
                 v = code[..., 8:] + v
                 if g is not None:  # cfg.velocity_gate: moving or not (g), then how fast (v)
                     moving_all.append(g)
-                    if not self.training:  # the loss sees v and g apart; a prediction is v or 0
+                    if not self.training and self.gate_at_eval:  # the loss sees v and g apart; a prediction is v or 0
                         v = torch.where(g.unsqueeze(-1) > 0, v, v.new_zeros(()))
                 code = torch.cat([code[..., :8], v], -1)
             code_all.append(code)

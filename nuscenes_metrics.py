@@ -759,13 +759,36 @@ MOVING_SPEED = 1.0  # m/s: a GT at least this fast counts as moving (moving_spee
 STATIC_SPEED = 0.2  # m/s: a GT at most this fast counts as static (moving_speed; default_attribute's bound)
 
 
+def _gt_boxes(entry):
+    return entry['boxes'] if isinstance(entry, dict) else entry
+
+
+def centre_matches(gt_boxes, dets, dist=2.0):
+    """The devkit's greedy rule at one threshold, for one sample and class: the predictions `dets` in descending
+    score each take the nearest GT of `gt_boxes` not yet taken within `dist` m (centre distance in x, y) ->
+    [(index in dets, index in gt_boxes)] (official box dicts; moving_speed, velocity_oracles)."""
+    if not gt_boxes:
+        return []
+    g_xy = np.array([b['translation'][:2] for b in gt_boxes], np.float64)
+    taken = np.zeros(len(gt_boxes), bool)
+    pairs = []
+    for i in sorted(range(len(dets)), key=lambda i: -dets[i]['detection_score']):
+        gap = np.hypot(*(g_xy - np.asarray(dets[i]['translation'][:2])).T)
+        gap[taken] = np.inf
+        k = int(np.argmin(gap))
+        if gap[k] < dist:
+            taken[k] = True
+            pairs.append((i, k))
+    return pairs
+
+
 def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
     """How fast the detector thinks matched moving objects go (DESIGN.md Z; not a devkit metric).
 
     gt: {token: {'boxes': [...]}} (or {token: [...]}), results: {token: [...]} (or {'results': ...}), both in the
-    official box dicts. Per sample, predictions of class `name` in descending score take the nearest unmatched
-    GT of that class within `dist` m (centre distance in x, y; the devkit's greedy rule at its 2 m TP
-    threshold). Over the matched GT with speed >= `moving` m/s -> dict(n, gt_speed, pred_speed: medians in m/s,
+    official box dicts. Per sample, predictions of class `name` take GT of that class by centre_matches (the
+    devkit's greedy rule at its 2 m TP threshold). Over the matched GT with speed >= `moving` m/s -> dict(n,
+    gt_speed, pred_speed: medians in m/s,
     ratio: median |v_pred| / |v_gt|, aligned: share with a positive cosine between v_pred and v_gt); NaN if n = 0;
     over the matched GT with speed <= STATIC_SPEED: static_n, static_speed (the median predicted speed), and
     static_moving (the share predicted faster than STATIC_SPEED, i.e. given a moving attribute); and of the
@@ -775,23 +798,12 @@ def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
     results = results.get('results', results) if isinstance(results, dict) else results
     ratios, gts, preds, cosines, still = [], [], [], [], []
     for token, entry in gt.items():
-        boxes = [b for b in (entry['boxes'] if isinstance(entry, dict) else entry) if b['detection_name'] == name]
-        if not boxes:
-            continue
-        g_xy = np.array([b['translation'][:2] for b in boxes], np.float64)
-        g_v = np.array([b['velocity'][:2] for b in boxes], np.float64)
-        taken = np.zeros(len(boxes), bool)
-        dets = sorted((d for d in results.get(token, []) if d['detection_name'] == name),
-                      key=lambda d: -d['detection_score'])
-        for d in dets:
-            gap = np.hypot(*(g_xy - np.asarray(d['translation'][:2])).T)
-            gap[taken] = np.inf
-            k = int(np.argmin(gap))
-            if gap[k] >= dist:
-                continue
-            taken[k] = True
-            speed = float(np.hypot(*g_v[k]))
-            v = np.asarray(d['velocity'][:2], np.float64)
+        boxes = [b for b in _gt_boxes(entry) if b['detection_name'] == name]
+        dets = [d for d in results.get(token, []) if d['detection_name'] == name]
+        for i, k in centre_matches(boxes, dets, dist):
+            g_v = np.asarray(boxes[k]['velocity'][:2], np.float64)
+            speed = float(np.hypot(*g_v))
+            v = np.asarray(dets[i]['velocity'][:2], np.float64)
             if speed <= STATIC_SPEED:
                 still.append(float(np.hypot(*v)))
             if not speed >= moving:  # NaN velocity (annotated once) is neither
@@ -799,7 +811,7 @@ def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
             gts.append(speed)
             preds.append(float(np.hypot(*v)))
             ratios.append(preds[-1] / speed)
-            cosines.append(float(v @ g_v[k]) / (speed * max(preds[-1], 1e-12)))
+            cosines.append(float(v @ g_v) / (speed * max(preds[-1], 1e-12)))
     out = dict(name=name, moving=moving, n=len(ratios), static_n=len(still),
                static_speed=float(np.median(still)) if still else math.nan,
                static_moving=float(np.mean(np.array(still) > STATIC_SPEED)) if still else math.nan)
@@ -810,6 +822,45 @@ def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
     return dict(out, gt_speed=float(np.median(gts)), pred_speed=float(np.median(preds)),
                 ratio=float(np.median(ratios)), aligned=float(np.mean(np.array(cosines) > 0)),
                 stopped=1.0 - len(passed) / len(ratios), passed_ratio=float(np.median(passed)) if passed else math.nan)
+
+
+def velocity_oracles(gt, results, ungated, moving=MOVING_SPEED, dist=2.0):
+    """What a velocity gate's mAVE waits for (DESIGN.md Z; not a devkit metric): the run's results with one of
+    the gate's two answers, "does it move?" and "how fast?", replaced by the truth.
+
+    results: the gated predictions (official dict or {token: [...]}); ungated: the same predictions, box for box,
+    with the velocity before the gate (bevformer.Decoder.gate_at_eval = False). Each prediction takes its GT by
+    centre_matches (per sample and class, at `dist` m). -> {'gate': results whose matched predictions have the
+    true answer to "does it move?" (the ungated velocity where the GT moves, |v| >= `moving` m/s, else 0),
+    'speed': results whose matched predictions the gate let through (velocity != 0) have the GT velocity}, both
+    in the official layout. Unmatched predictions and GT without a velocity (NaN) keep theirs; attributes are
+    left as they are, so only the velocity errors change.
+    """
+    rows = results.get('results', results)
+    free = ungated.get('results', ungated)
+    if set(free) != set(rows) or any(len(free[t]) != len(rows[t]) or any(
+            a['translation'] != b['translation'] or a['detection_score'] != b['detection_score']
+            for a, b in zip(free[t], rows[t])) for t in rows):
+        raise ValueError('ungated must hold the predictions of results, box for box (only their velocity differs)')
+    out = {'gate': {}, 'speed': {}}
+    for token, dets in rows.items():
+        gate = [dict(d) for d in dets]
+        speed = [dict(d) for d in dets]
+        boxes = _gt_boxes(gt.get(token, []))
+        for name in {d['detection_name'] for d in dets}:
+            idx = [i for i, d in enumerate(dets) if d['detection_name'] == name]
+            own = [b for b in boxes if b['detection_name'] == name]
+            for j, k in centre_matches(own, [dets[i] for i in idx], dist):
+                i, v = idx[j], [float(x) for x in own[k]['velocity'][:2]]
+                if not all(map(math.isfinite, v)):
+                    continue
+                gate[i]['velocity'] = list(free[token][i]['velocity']) if math.hypot(*v) >= moving else [0.0, 0.0]
+                if any(float(x) != 0.0 for x in dets[i]['velocity'][:2]):
+                    speed[i]['velocity'] = v
+        out['gate'][token], out['speed'][token] = gate, speed
+    if 'results' in results:
+        out = {k: dict(results, results=v) for k, v in out.items()}
+    return out
 
 
 def velocity_by_class(metrics, gt, results):

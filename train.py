@@ -9,6 +9,7 @@ the val split, frames in order with the previous BEV carried through each scene.
     python train.py --tiny --baseline           # plain BEVFormer, same data / steps / hyperparameters
     python train.py --tiny --resume             # continue runs/tiny-clip from its checkpoint.pt
     python train.py --eval-only --ckpt runs/tiny-clip/checkpoint.pt --mask-camera random   # paper Table 3
+    python train.py --eval-only --ckpt runs/tiny-clip/checkpoint.pt --velocity-oracle  # what mAVE waits for
     python train.py --tiny --dataroot data/nuscenes --version v1.0-mini  # a nuScenes dataroot (nuscenes_data.py)
     torchrun --nproc_per_node=2 train.py --smoke  # the same script under DistributedDataParallel
     torchrun --nproc_per_node=2 --max-restarts=3 train.py --smoke --resume=auto  # a killed worker: restart, resume
@@ -640,8 +641,16 @@ def official_checkpoint(obj, path):
             'config': {'preset': 'bevformer-tiny', 'train': asdict(cfg), 'model': asdict(model_config(cfg))}}
 
 
+# TrainConfig fields this tree no longer has, each with the value at which a run that set it trained as this tree
+# trains (a checkpoint with another value is refused): --amp=bf16 was measured and dropped (TUNING.md)
+RETIRED_FIELDS = {'amp': 'none'}
+
+
 def config_from_checkpoint(ckpt, path):
     d = dict(ckpt['config']['train'])
+    for key, neutral in RETIRED_FIELDS.items():
+        if key in d and d[key] == neutral:
+            del d[key]
     unknown = set(d) - {f.name for f in fields(TrainConfig)}
     if unknown:
         raise UsageError(f'checkpoint {path} has unknown config keys {sorted(unknown)}')
@@ -754,7 +763,10 @@ def synthetic_split(cfg, split):
                                   density=cfg.density, off_street=cfg.off_street)
 
 
-def run_eval(model, cfg, out_dir, device, mask_camera, log):
+def run_eval(model, cfg, out_dir, device, mask_camera, log, velocity_oracle=False):
+    """Evaluate the val split: results, GT and metrics written to out_dir, the summary and the velocity
+    diagnostics logged -> (metrics, the matched moving cars' speeds). velocity_oracle: also the run's mAVE with
+    the velocity gate's answers replaced by the truth (velocity_oracle_report)."""
     val = synthetic_split(cfg, 'val')
     if cfg.dataroot:
         log(f'eval data: {val.describe()}')
@@ -768,7 +780,33 @@ def run_eval(model, cfg, out_dir, device, mask_camera, log):
     moving = {k: v for k, v in by_class['car'].items() if k != 'ave'}    # = moving_speed(gt, results), cars
     log(nuscenes_metrics.format_moving_speed(moving))
     log(nuscenes_metrics.format_velocity_by_class(by_class))
+    if velocity_oracle:
+        velocity_oracle_report(model, val, results, gt, metrics, cfg, os.path.join(out_dir, f'velocity_oracle{tag}.json'),
+                               device, mask_camera, log)
     return metrics, moving
+
+
+def velocity_oracle_report(model, val, results, gt, metrics, cfg, path, device, mask_camera, log):
+    """--velocity-oracle (DESIGN.md Z): what the gated velocity's mAVE waits for. The val split once more with
+    the gate off (bevformer.Decoder.gate_at_eval), then nuscenes_metrics.velocity_oracles: mAVE and each class's
+    AVE as run, with the true answer to "does it move?", with the true speed where the gate passes, and
+    without the gate -> logged and written to `path`."""
+    decoder = model.decoder
+    decoder.gate_at_eval = False
+    try:
+        ungated, _, free = evaluate_split(model, val, device, mask_camera, cfg.seed, lambda msg: None)
+    finally:
+        decoder.gate_at_eval = True
+    oracle = nuscenes_metrics.velocity_oracles(gt, results, ungated, model.cfg.velocity_gate)
+    rows = {'as run': metrics, 'true moving or static': nuscenes_metrics.evaluate(gt, oracle['gate']),
+            'true speed where it passes': nuscenes_metrics.evaluate(gt, oracle['speed']), 'no gate': free}
+    report = {k: dict(mAVE=m['tp_errors']['vel_err'], NDS=m['nd_score'],
+                      AVE={c: e['vel_err'] for c, e in m['label_tp_errors'].items() if math.isfinite(e['vel_err'])})
+              for k, m in rows.items()}
+    log(f'velocity oracle (matched predictions; the gate at {model.cfg.velocity_gate:g} m/s):')
+    for k, r in report.items():
+        log(f'  {k:27s} mAVE {r["mAVE"]:.3f} NDS {r["NDS"]:.3f} | ' + ' '.join(f'{c} {v:.2f}' for c, v in r['AVE'].items()))
+    write_json(path, report)
 
 
 #### Command line ####
@@ -820,6 +858,9 @@ def build_parser():
     p.add_argument('--overwrite', action='store_true', help='start afresh even if OUT/checkpoint.pt exists')
     p.add_argument('--eval-only', action='store_true', help='only evaluate the checkpoint given by --ckpt')
     p.add_argument('--ckpt', help='checkpoint to evaluate with --eval-only')
+    p.add_argument('--velocity-oracle', action='store_true',
+                   help="with --eval-only and a velocity gate: mAVE with the gate's answers replaced by the truth, one "
+                        'at a time (OUT/velocity_oracle.json)')
     p.add_argument('--mask-camera', type=camera_arg, default='none',
                    help="blank one camera at inference: none, random, or 0-5 / a camera name (paper Table 3)")
     p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu', help='cpu or cuda')
@@ -843,6 +884,8 @@ def parse_args(argv):
         raise UsageError('--baseline already switches the GT flow off; do not combine it with --no-gt-*')
     if args.eval_only != bool(args.ckpt):
         raise UsageError('--eval-only and --ckpt go together')
+    if args.velocity_oracle and not args.eval_only:
+        raise UsageError('--velocity-oracle goes with --eval-only')
     if args.resume and (args.eval_only or args.overwrite):
         raise UsageError('--resume cannot be combined with --eval-only or --overwrite')
     cfg, overrides = TRAIN_PRESETS[args.preset], dict(TRAIN_PRESETS[args.preset].model_overrides)
@@ -978,6 +1021,8 @@ def run(argv):
         for split in ('val',) if args.eval_only else ('train', 'val'):
             synthetic_split(cfg, split)
     mcfg = model_config(cfg)
+    if args.velocity_oracle and not mcfg.velocity_gate:
+        raise UsageError(f'--velocity-oracle needs a model with a velocity gate; {args.ckpt} has none')
     name = args.preset
     ckpt_path = os.path.join(out_dir, 'checkpoint.pt')
 
@@ -1011,7 +1056,7 @@ def run(argv):
                              f'(missing {len(missing.missing_keys)}, unexpected {len(missing.unexpected_keys)} keys)')
         log(f'eval-only: {args.ckpt} (step {ckpt["step"]}, {variant_name(cfg)}), mask-camera {args.mask_camera}')
         if master:
-            metrics, moving = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
+            metrics, moving = run_eval(model, cfg, out_dir, device, args.mask_camera, log, args.velocity_oracle)
             write_json(os.path.join(out_dir, f'summary_eval{mask_tag(args.mask_camera)}.json'), summary_dict(
                 ckpt['step'], time.time() - t_start, None, inference_params, metrics, moving, command))
         if world > 1:

@@ -833,6 +833,9 @@ def test_velocity_gate_zeroes_the_velocity_where_its_logit_says_static():
         g = got['moving_logits']
         assert 0 < (g > 0).double().mean() < 1
         assert torch.equal(got['box_code'][..., 8:], torch.where(g[..., None] > 0, base['box_code'][..., 8:], 0.0))
+        on.decoder.gate_at_eval = False  # the velocity oracle's ungated pass: eval keeps the velocity before the gate
+        assert torch.equal(on.decode(bev, motion)['box_code'], base['box_code'])
+        on.decoder.gate_at_eval = True
         on.train(), off.train()
         assert torch.equal(on.decode(bev, motion)['box_code'], off.decode(bev, motion)['box_code'])
     empty = on.decode_queries(bev, bev.new_zeros(2, 0, 32), bev.new_zeros(2, 0, 32), bev.new_zeros(2, 0, 3),

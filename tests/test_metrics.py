@@ -856,3 +856,45 @@ def test_velocity_by_class_splits_mave():
     assert rows['truck']['n'] == 1 and rows['truck']['stopped'] == 1.0 and rows['bus']['n'] == 0
     table = nm.format_velocity_by_class(rows).splitlines()
     assert len(table) == 1 + len(rows) and table[2].startswith('truck') and ' 4.00 ' in table[2]
+
+
+def test_velocity_oracles_hand_computed():
+    """train.py --velocity-oracle: matched predictions (greedy by score within 2 m, class-wise) take the true answer
+    to "does it move?" (their ungated velocity where the GT moves, else 0) or, where the gate let them through,
+    the true velocity; unmatched ones and GT without a velocity keep theirs; the official layout is kept."""
+    nan = float('nan')
+    gt, gated = case({'a': [box(0, 0, vel=(3.0, 0.0)), box(10, 0, vel=(0.1, 0.0)), box(20, 0, vel=(0.0, 4.0)),
+                            box(30, 0, vel=(nan, nan)), box(40, 0, name='pedestrian', vel=(1.5, 0.0))]},
+                     {'a': [pred('a', 0.5, 0, 0.9),                       # a moving car the gate missed
+                            pred('a', 10, 0.3, 0.8, vel=(1.0, 0.0)),      # a static car it let through
+                            pred('a', 20, 0, 0.7, vel=(0.0, 3.0)),        # a moving car it let through
+                            pred('a', 0.2, 0, 0.6, vel=(2.0, 0.0)),       # the GT at x = 0 is taken: unmatched
+                            pred('a', 30, 0, 0.5, vel=(1.0, 1.0)),        # its GT has no velocity
+                            pred('a', 40.5, 0, 0.4, name='pedestrian')]})  # a walking pedestrian, missed
+    ungated = {'meta': gated['meta'], 'results': {'a': [dict(d) for d in gated['results']['a']]}}
+    for d, v in zip(ungated['results']['a'], [(2.5, 0.0), (1.0, 0.0), (0.0, 3.0), (2.0, 0.0), (1.0, 1.0), (0.7, 0.0)]):
+        d['velocity'] = list(v)
+    out = nm.velocity_oracles(gt, gated, ungated, moving=1.0)
+    assert out['gate']['meta'] == gated['meta'] and out['speed']['meta'] == gated['meta']
+    gate = [d['velocity'] for d in out['gate']['results']['a']]
+    speed = [d['velocity'] for d in out['speed']['results']['a']]
+    assert gate == [[2.5, 0.0], [0.0, 0.0], [0.0, 3.0], [2.0, 0.0], [1.0, 1.0], [0.7, 0.0]]
+    assert speed == [[0.0, 0.0], [0.1, 0.0], [0.0, 4.0], [2.0, 0.0], [1.0, 1.0], [0.0, 0.0]]
+    assert [d['velocity'] for d in gated['results']['a']][0] == [0.0, 0.0]  # the inputs are left alone
+    bare = nm.velocity_oracles(gt, gated['results'], ungated['results'])
+    assert bare['gate'] == out['gate']['results']
+    moved = {'a': [dict(d) for d in ungated['results']['a']]}
+    moved['a'][0] = dict(moved['a'][0], translation=[9.0, 9.0, 0.0])
+    for bad in (moved, {'a': ungated['results']['a'][:2]}, {'b': []}):
+        with pytest.raises(ValueError, match='ungated'):
+            nm.velocity_oracles(gt, gated, bad)
+
+
+def test_centre_matches_greedy_by_score():
+    """The devkit's rule at one threshold: by descending score, the nearest GT not yet taken, strictly within dist."""
+    gts = [box(0, 0), box(3, 0)]
+    dets = [pred('a', 1.2, 0, 0.5), pred('a', 0.4, 0, 0.9), pred('a', 5.5, 0, 0.7)]
+    assert nm.centre_matches(gts, dets) == [(1, 0), (0, 1)]     # det 2 is 2.5 m from GT 1; det 0 takes it, 1.8 m
+    assert nm.centre_matches(gts, dets, dist=3.0) == [(1, 0), (2, 1)]  # det 2 (score 0.7) comes first now
+    assert nm.centre_matches(gts, [pred('a', 2.0, 0, 0.5)], dist=1.0) == []  # 1 m from GT 1: not strictly within
+    assert nm.centre_matches([], dets) == [] and nm.centre_matches(gts, []) == []

@@ -152,6 +152,7 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(smoke, tmp_path):
     (['--tiny', '--smoke'], 'preset'),
     (['--eval-only'], '--ckpt'),
     (['--smoke', '--velocity_read_weight=0.5', '--bev_velocity=0'], 'bev_velocity'),
+    (['--smoke', '--velocity-oracle'], '--velocity-oracle'),
 ])
 def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, call_main):
     rc, _, err = call_main(train.main, *args, '--out', str(tmp_path / 'x'))
@@ -199,6 +200,45 @@ def test_bad_checkpoints_exit_2_and_touch_nothing(smoke, tmp_path, call_main):
     rc, _, err = call_main(train.main, '--smoke', '--out', str(other))
     assert rc == 2 and '--resume' in err
     assert (other / 'checkpoint.pt').read_bytes() == before
+
+
+def test_a_checkpoint_of_a_retired_option_at_its_neutral_value_loads(smoke):
+    """A TrainConfig field this tree dropped (train.RETIRED_FIELDS: --amp) loads at the value that trained as this
+    tree trains ('none': fp32) and is refused at any other; a key no tree had is refused."""
+    clip, _ = smoke
+    ckpt = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))
+    want = train.config_from_checkpoint(ckpt, 'x')
+    ckpt['config']['train']['amp'] = 'none'
+    assert train.config_from_checkpoint(ckpt, 'x') == want
+    for key, value in (('amp', 'bf16'), ('no_such_field', 1)):
+        bad = dict(ckpt, config=dict(ckpt['config'], train={**train.asdict(want), key: value}))
+        with pytest.raises(train.UsageError, match=f"unknown config keys \\['{key}'\\]"):
+            train.config_from_checkpoint(bad, 'x')
+
+
+def test_velocity_oracle_of_a_checkpoint(smoke, tmp_path, call_main):
+    """--eval-only --velocity-oracle: the run's own evaluation, then mAVE with the gate's answers replaced by the
+    truth (nuscenes_metrics.velocity_oracles on a second, ungated pass) in OUT/velocity_oracle.json; a model
+    without a velocity gate is refused with one line."""
+    clip, _ = smoke
+    out = tmp_path / 'oracle'
+    rc, text, err = call_main(train.main, '--eval-only', '--ckpt', os.path.join(clip, 'checkpoint.pt'),
+                              '--velocity-oracle', '--out', str(out))
+    assert rc == 0, err
+    report = json.load(open(out / 'velocity_oracle.json'))
+    assert list(report) == ['as run', 'true moving or static', 'true speed where it passes', 'no gate']
+    metrics = json.load(open(out / 'metrics_val.json'))
+    assert metrics['nd_score'] == json.load(open(os.path.join(clip, 'metrics_val.json')))['nd_score']
+    want = metrics['tp_errors']['vel_err']
+    assert report['as run']['mAVE'] == want or (math.isnan(want) and math.isnan(report['as run']['mAVE']))
+    assert 'velocity oracle' in text and 'no gate' in text
+    ckpt = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))
+    ckpt['config']['model']['velocity_gate'] = 0.0
+    ungated = tmp_path / 'nogate.pt'
+    torch.save(ckpt, ungated)
+    rc, _, err = call_main(train.main, '--eval-only', '--ckpt', str(ungated), '--velocity-oracle',
+                           '--out', str(tmp_path / 'x'))
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and '--velocity-oracle' in err, err
 
 
 def test_a_checkpoint_rebuilds_its_own_model_after_the_preset_changes(smoke, tmp_path, monkeypatch, call_main):
