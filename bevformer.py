@@ -313,6 +313,19 @@ def motion_cost(boxes, bev_map, prev_map, shift, pc_range, grid, reach, shifts):
     return torch.einsum('bcns,bcngs->bng', cur, prev) / (grid * grid)
 
 
+def motion_features(boxes, bev_map, motion, pc_range, grid, margin, cost_shifts=0):
+    """The motion branch's input for boxes (B, n, ≥7) (velocity_read): the [current ‖ previous] K×K reads kept
+    apart over the box grown by `margin` m on each side (B, n, 2C·K²), or with cost_shifts = G the cost volume
+    (B, n, G²). motion = (prev_map (B, C, H, W) the ego-aligned previous BEV, shift (B, 2))."""
+    prev_map, shift = motion
+    if cost_shifts:
+        return motion_cost(boxes, bev_map, prev_map, shift, pc_range, grid, margin, cost_shifts)  # (B, n, G²)
+    grown = torch.cat([boxes[..., :3], boxes[..., 3:5] + 2 * margin, boxes[..., 5:]], -1)
+    x = torch.cat([read_footprints(bev_map, grown, pc_range, grid),
+                   read_footprints(prev_map, grown, pc_range, grid, shift)], 1)                 # (B, 2C, n, S)
+    return x.transpose(1, 2).flatten(2)                                                          # (B, n, 2C·S)
+
+
 def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None, motion=None, margin=0.0,
                   cost_shifts=0, gate_detach=False):
     """DESIGN.md Z: the velocity code (B, n, 2) read from the BEV for boxes (B, n, ≥7) (geometry not a gradient
@@ -328,14 +341,7 @@ def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None
     v = vel_branch(pool_footprints(bev_map, boxes, pc_range, grid))                             # (B, n, 2)
     if motion is None:
         return v, None
-    prev_map, shift = motion
-    if cost_shifts:
-        x = motion_cost(boxes, bev_map, prev_map, shift, pc_range, grid, margin, cost_shifts)  # (B, n, G²)
-    else:
-        grown = torch.cat([boxes[..., :3], boxes[..., 3:5] + 2 * margin, boxes[..., 5:]], -1)
-        x = torch.cat([read_footprints(bev_map, grown, pc_range, grid),
-                       read_footprints(prev_map, grown, pc_range, grid, shift)], 1)             # (B, 2C, n, S)
-        x = x.transpose(1, 2).flatten(2)                                                         # (B, n, 2C·S)
+    x = motion_features(boxes, bev_map, motion, pc_range, grid, margin, cost_shifts)
     out = motion_branch(x)                                                                       # (B, n, 2 or 3)
     a, b = out[..., 0], out[..., 1]
     g = None

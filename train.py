@@ -88,6 +88,9 @@ class TrainConfig:
     velocity_read_weight: float = 0.0   # DESIGN.md Z: the BEV velocity read (model bev_velocity > 0) applied to the
                                         # BEV inside every GT box must give its velocity (a detection loss: baseline
                                         # and CLIP-BEVFormer alike)
+    gate_refit: float = 0.0             # DESIGN.md Z: λ > 0 re-trains the last decoder layer's velocity gate after the
+                                        # last step, to convergence on the train split's GT (refit_gate, L2 λ);
+                                        # needs the detached gate on the linear motion read
     history: str = 'random'             # training queue: 'random' (BF: queue_length - 1 of the last queue_length
                                         # frames), 'last' (the frames right before, as at inference) or 'stream'
                                         # ('last', each scene's frames in time order, the previous frame's BEV
@@ -548,6 +551,69 @@ def train_step(ddp, optimizer, scheduler, batch, cfg, world=1):
     return losses, loss
 
 
+def fit_logistic(x, y, l2, iters=500):
+    """Logistic regression fitted to convergence: x (n, d), y (n,) in {0, 1} -> (w (d,), b ()) minimizing
+    mean BCE(x·w + b, y) + l2·|w_std|², w_std the weights of the standardized features (each column to mean 0,
+    std 1; L-BFGS, strong Wolfe line search), mapped back to x's scale."""
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    z = (x - mu) / sd
+    w = torch.zeros(x.shape[1], dtype=x.dtype, requires_grad=True)
+    b = torch.zeros((), dtype=x.dtype, requires_grad=True)
+    opt = torch.optim.LBFGS([w, b], max_iter=iters, tolerance_grad=1e-9, tolerance_change=1e-12,
+                            line_search_fn='strong_wolfe')
+
+    def objective():
+        opt.zero_grad()
+        loss = nn.functional.binary_cross_entropy_with_logits(z @ w + b, y.to(x.dtype)) + l2 * (w * w).sum()
+        loss.backward()
+        return loss
+    opt.step(objective)
+    w, b = w.detach() / sd, b.detach()
+    return w, b - mu @ w
+
+
+REFIT_MAX_SAMPLES = 2000  # refit_gate reads at most this many train samples, evenly spaced (memory: 2C·K² floats a GT)
+
+
+def refit_gate(model, ds, frames, cfg, device):
+    """DESIGN.md Z, gate_refit λ: the last decoder layer's velocity gate re-trained after training, as long-tail
+    detectors re-train their classifier on the learned representation. Its moving logit is a linear map of the
+    motion read's features, and with velocity_gate_detach its loss never shaped them, so the map is fitted to
+    convergence on them (fit_logistic, L2 λ): the features at every training GT box of the train split (eval mode,
+    each sample's training queue of epoch 0; at most REFIT_MAX_SAMPLES samples, evenly spaced), target
+    |v| >= velocity_gate; written into the gate's row.
+    The features do not depend on that row: refitting twice gives the same row.
+    -> dict(n GT, moving share, bce before, bce after) on those features."""
+    m, mcfg = model, model.cfg
+    branch = m.motion_branches[-1]
+    was = m.training
+    m.eval()
+    xs, ys = [], []
+    with torch.no_grad():
+        for i in range(0, len(ds), -(-len(ds) // REFIT_MAX_SAMPLES)):
+            batch = make_batch([[frames[j] for j in training_queue(i, 0, cfg, mcfg)]], device)
+            boxes = batch['gt_boxes'][0]
+            if not len(boxes):
+                continue
+            img, l2i, cb, ex = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
+            prev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], ex[:, :-1]) if img.shape[1] > 1 else None
+            prev_exists = ex[:, -1] if prev is not None else None
+            bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev, prev_exists)
+            motion = m.motion_context(bev, cb[:, -1], prev, prev_exists)
+            xs.append(bevformer.motion_features(boxes[None], m.bev_map(bev), motion, mcfg.pc_range, mcfg.bev_velocity,
+                                                mcfg.bev_motion)[0].float().cpu())
+            ys.append((boxes[:, 7:9].norm(dim=1) >= mcfg.velocity_gate).cpu())
+    m.train(was)
+    x, y = torch.cat(xs), torch.cat(ys).float()
+    bce = lambda w, b: float(nn.functional.binary_cross_entropy_with_logits(x @ w + b, y))
+    before = bce(branch.weight[2].detach().float().cpu(), branch.bias[2].detach().float().cpu())
+    w, b = fit_logistic(x, y, cfg.gate_refit)
+    with torch.no_grad():
+        branch.weight[2] = w.to(branch.weight)
+        branch.bias[2] = b.to(branch.bias)
+    return dict(n=len(y), moving=float(y.mean()), bce_before=before, bce_after=bce(w, b))
+
+
 def training_gt_texts(ds):
     """(labels, boxes, scene descriptions) of every sample's training GT, read with ds.meta (no rendering)."""
     for i in range(len(ds)):
@@ -929,6 +995,10 @@ def parse_args(argv):
                          f"got {cfg.gt_format!r}")
     if cfg.gt_encoder_path and cfg.gt_encoder == 'mlp':
         raise UsageError('--gt_encoder_path is for a language-model --gt_encoder (minilm, clip, gpt2)')
+    if cfg.gate_refit < 0 or (cfg.gate_refit > 0 and not (mcfg.velocity_gate and mcfg.velocity_gate_detach
+                                                           and not mcfg.bev_motion_cost)):
+        raise UsageError(f'--gate_refit={cfg.gate_refit:g} must be >= 0, and > 0 only with the detached velocity gate '
+                         f'on the linear motion read (velocity_gate > 0, velocity_gate_detach, bev_motion_cost 0)')
     if cfg.velocity_read_weight < 0 or (cfg.velocity_read_weight > 0 and not mcfg.bev_velocity):
         raise UsageError(f'--velocity_read_weight={cfg.velocity_read_weight:g} must be >= 0, and > 0 only with '
                          f'the model\'s BEV velocity read (bev_velocity > 0)')
@@ -1167,6 +1237,11 @@ def run(argv):
             if master:
                 with open(os.path.join(out_dir, 'losses.jsonl'), 'a') as f:
                     f.write(json.dumps({'step': step, 'loss': loss.item(), **{k: v.item() for k, v in losses.items()}}) + '\n')
+        if step == cfg.steps and cfg.gate_refit > 0 and master:  # before the last checkpoint, which then holds it
+            t_refit = time.time()                                 # (rank 0 alone: its weights are saved and evaluated)
+            r = refit_gate(model, train_ds, frames, cfg, device)
+            log(f'gate refit: the last layer\'s velocity gate fitted to {r["n"]} train GT ({r["moving"]:.3f} moving), '
+                f'BCE {r["bce_before"]:.4f} -> {r["bce_after"]:.4f} in {time.time() - t_refit:.0f} s')
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             mine = (rng_state(device), None if stream is None else stream.state_dict())  # this process's state
             states = [mine]

@@ -153,6 +153,9 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(smoke, tmp_path):
     (['--eval-only'], '--ckpt'),
     (['--smoke', '--velocity_read_weight=0.5', '--bev_velocity=0'], 'bev_velocity'),
     (['--smoke', '--velocity-oracle'], '--velocity-oracle'),
+    (['--smoke', '--gate_refit=0.01', '--velocity_gate=0'], '--gate_refit'),
+    (['--smoke', '--gate_refit=0.01', '--velocity_gate_detach=False'], '--gate_refit'),
+    (['--smoke', '--gate_refit=-1'], '--gate_refit'),
 ])
 def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, call_main):
     rc, _, err = call_main(train.main, *args, '--out', str(tmp_path / 'x'))
@@ -449,6 +452,76 @@ def test_velocity_gate_terms_weights_and_gradients():
     (losses['loss_moving'] + losses['gt_qi.loss_moving']).backward()
     gate_row = m.motion_branches[-1][-1].weight.grad[2]
     assert gate_row.abs().sum() > 0 and (m.motion_branches[-1][-1].weight.grad[:2] == 0).all()
+
+
+def test_fit_logistic_reaches_the_optimum_of_plain_gradient_descent():
+    """fit_logistic: the standardized, L2-penalized logistic regression at its optimum (an independent slow
+    reference: full-batch gradient descent on the same objective, many steps), mapped back to raw features."""
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(300, 4, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 5.0, 0.2, 2.0], dtype=torch.float64) \
+        + torch.tensor([0.0, 3.0, -1.0, 0.5], dtype=torch.float64)
+    y = (x[:, 0] - 0.4 * x[:, 1] + torch.randn(300, generator=gen, dtype=torch.float64) > -1.0).double()
+    w, b = train.fit_logistic(x, y, 0.01)
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    z = (x - mu) / sd
+    ws, bs = torch.zeros(4, dtype=torch.float64), torch.zeros((), dtype=torch.float64)
+    for _ in range(20000):  # gradient of mean BCE + 0.01 |ws|²
+        p = torch.sigmoid(z @ ws + bs)
+        ws, bs = ws - 0.5 * (z.T @ (p - y) / len(y) + 0.02 * ws), bs - 0.5 * (p - y).mean()
+    torch.testing.assert_close(w, ws / sd, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(b, bs - mu @ (ws / sd), rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(x @ w + b, z @ ws + bs, rtol=1e-5, atol=1e-5)
+
+
+def test_refit_gate_changes_only_the_last_gate_row_and_is_idempotent(monkeypatch):
+    """refit_gate (gate_refit λ): the last decoder layer's moving-logit row is fitted to the train GT's motion
+    features (fit_logistic on them lowers their BCE), every other weight stays bit-identical, and refitting the
+    refitted model gives the same row (the features do not depend on it); bad flags are one line, exit 2."""
+    import experiments
+    cfg = experiments.variant_config('smoke', 'clip', 0, ['--gate_refit=0.01'])
+    trainer, _ = experiments.build_trainer(cfg)
+    m = trainer.model
+    ds = train.synthetic_split(cfg, 'train')
+    frames = train.FrameCache(ds, 100)
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    m.train()
+    r = train.refit_gate(m, ds, frames, cfg, 'cpu')
+    assert m.training and r['n'] > 0 and 0 < r['moving'] < 1 and r['bce_after'] < r['bce_before']
+    key = f'motion_branches.{m.cfg.num_decoder_layers - 1}'
+    after = m.state_dict()
+    for k, v in before.items():
+        if k in (key + '.weight', key + '.bias'):
+            assert torch.equal(after[k][:2], v[:2]) and not torch.equal(after[k][2], v[2]), k
+        else:
+            assert torch.equal(after[k], v), k
+    row = after[key + '.weight'][2].clone(), after[key + '.bias'][2].clone()
+    again = train.refit_gate(m, ds, frames, cfg, 'cpu')
+    assert again['bce_before'] == pytest.approx(r['bce_after'], rel=1e-5)
+    torch.testing.assert_close(m.state_dict()[key + '.weight'][2], row[0], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(m.state_dict()[key + '.bias'][2], row[1], rtol=1e-4, atol=1e-6)
+    monkeypatch.setattr(train, 'REFIT_MAX_SAMPLES', 2)  # a large split: at most that many samples, evenly spaced
+    stride = -(-len(ds) // 2)
+    want = sum(len(train.training_gt(ds.meta(i), 'cpu')[1]) for i in range(0, len(ds), stride))
+    assert train.refit_gate(m, ds, frames, cfg, 'cpu')['n'] == want < r['n']
+
+
+def test_gate_refit_run_differs_from_its_run_without_only_in_the_gate_row(smoke, tmp_path):
+    """`train.py --gate_refit=λ` trains exactly as without it and refits before the last checkpoint: its weights are
+    the smoke run's but the last layer's gate row, and the log says so."""
+    clip, _ = smoke
+    out = str(tmp_path / 'refit')
+    proc = run('--smoke', '--gate_refit=0.01', '--no-viz', '--out', out)
+    ok(proc)
+    assert 'gate refit: the last layer' in proc.stdout
+    a = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))['model']
+    b = train.load_checkpoint(os.path.join(out, 'checkpoint.pt'))['model']
+    key = f'motion_branches.{len([k for k in a if k.startswith("motion_branches.") and k.endswith(".weight")]) - 1}'
+    assert set(a) == set(b)
+    for k in a:
+        if k in (key + '.weight', key + '.bias'):
+            assert torch.equal(a[k][:2], b[k][:2]) and not torch.equal(a[k][2], b[k][2]), k
+        else:
+            assert torch.equal(a[k], b[k]), k
 
 
 def test_tiny_velocity_preset_is_tiny_with_the_levers_and_the_gate():
