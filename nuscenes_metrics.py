@@ -788,8 +788,8 @@ def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
     gt: {token: {'boxes': [...]}} (or {token: [...]}), results: {token: [...]} (or {'results': ...}), both in the
     official box dicts. Per sample, predictions of class `name` take GT of that class by centre_matches (the
     devkit's greedy rule at its 2 m TP threshold). Over the matched GT with speed >= `moving` m/s -> dict(n,
-    gt_speed, pred_speed: medians in m/s,
-    ratio: median |v_pred| / |v_gt|, aligned: share with a positive cosine between v_pred and v_gt); NaN if n = 0;
+    gt_speed, pred_speed: medians in m/s, ratio: median |v_pred| / |v_gt|, aligned: share with a positive cosine
+    between v_pred and v_gt); NaN if n = 0;
     over the matched GT with speed <= STATIC_SPEED: static_n, static_speed (the median predicted speed), and
     static_moving (the share predicted faster than STATIC_SPEED, i.e. given a moving attribute); and of the
     moving ones, stopped (the share predicted at most STATIC_SPEED: a velocity gate's misses) and passed_ratio
