@@ -411,6 +411,19 @@ class StreamHistory:
 #### The training model: BEVFormer + the GT flow ####
 
 
+def encode_queue(model, batch):
+    """The current frame's BEV of a batch of training queues -> (bev (B, Q, C), the motion read's input or None,
+    DESIGN.md Z). The history frames run without grad, in eval mode (BF obtain_history_bev), unless the batch
+    brings the previous frames' BEV (history='stream', StreamHistory); then the current frame."""
+    img, l2i, cb, exists = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
+    prev_bev = batch.get('prev_bev')
+    if prev_bev is None and img.shape[1] > 1:
+        prev_bev = model.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1])
+    prev_exists = exists[:, -1] if prev_bev is not None else None
+    bev = model.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, prev_exists)
+    return bev, model.motion_context(bev, cb[:, -1], prev_bev, prev_exists)
+
+
 class CLIPBEVFormer(nn.Module):
     """Training-time CLIP-BEVFormer. `model` is the inference BEVFormer and nothing else; the GT encoder and
     logit scale (GT-BEV, gt_bev.py) and the GT-query projection (GT-QI, gt_qi.py) sit beside it and are only
@@ -443,19 +456,11 @@ class CLIPBEVFormer(nn.Module):
 
     def forward(self, batch, num_norm=None):
         m = self.model
-        img, l2i, cb, exists = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
         gt_boxes, gt_labels = batch['gt_boxes'], batch['gt_labels']
         gt_codes = [bevformer.encode_boxes(b, m.cfg.velocity_scale) for b in gt_boxes]
-        B = img.shape[0]
-        # history frames without grad, in eval mode (BF obtain_history_bev), unless the batch brings the previous
-        # frames' BEV (history='stream', StreamHistory), then the current frame
-        prev_bev = batch.get('prev_bev')
-        if prev_bev is None and img.shape[1] > 1:
-            prev_bev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1])
-        prev_exists = exists[:, -1] if prev_bev is not None else None
-        bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, prev_exists)
+        B = batch['img'].shape[0]
+        bev, motion = encode_queue(m, batch)
         self.last_bev = bev.detach()                                                            # StreamHistory
-        motion = m.motion_context(bev, cb[:, -1], prev_bev, prev_exists)                        # DESIGN.md Z
 
         if self.gt_bev is not None:
             beta, batch_index, boxes_cat, _ = self.gt_bev.encode(gt_labels, gt_boxes, batch.get('gt_scenes'))  # Eq. (2)
@@ -595,11 +600,7 @@ def refit_gate(model, ds, frames, cfg, device):
             boxes = batch['gt_boxes'][0]
             if not len(boxes):
                 continue
-            img, l2i, cb, ex = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
-            prev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], ex[:, :-1]) if img.shape[1] > 1 else None
-            prev_exists = ex[:, -1] if prev is not None else None
-            bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev, prev_exists)
-            motion = m.motion_context(bev, cb[:, -1], prev, prev_exists)
+            bev, motion = encode_queue(m, batch)
             xs.append(bevformer.motion_features(boxes[None], m.bev_map(bev), motion, mcfg.pc_range, mcfg.bev_velocity,
                                                 mcfg.bev_motion)[0].float().cpu())
             ys.append((boxes[:, 7:9].norm(dim=1) >= mcfg.velocity_gate).cpu())
