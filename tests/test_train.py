@@ -476,7 +476,8 @@ def test_fit_logistic_reaches_the_optimum_of_plain_gradient_descent():
 def test_refit_gate_changes_only_the_last_gate_row_and_is_idempotent(monkeypatch):
     """refit_gate (gate_refit λ): the last decoder layer's moving-logit row is fitted to the train GT's motion
     features (fit_logistic on them lowers their BCE), every other weight stays bit-identical, and refitting the
-    refitted model gives the same row (the features do not depend on it); bad flags are one line, exit 2."""
+    refitted model gives the same row (the features do not depend on it); REFIT_MAX_SAMPLES caps the samples read
+    (the bad flags are in test_bad_flags_exit_2_with_one_line)."""
     import experiments
     cfg = experiments.variant_config('smoke', 'clip', 0, ['--gate_refit=0.01'])
     trainer, _ = experiments.build_trainer(cfg)
