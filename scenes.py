@@ -89,7 +89,7 @@ import zlib
 import numpy as np
 import torch
 
-from nuscenes_metrics import (CLASS_NAMES, VEHICLES, boxes_from_global, gt_entry, quaternion_yaw,
+from nuscenes_metrics import (CLASS_NAMES, CLASS_RANGE, VEHICLES, boxes_from_global, gt_entry, quaternion_yaw,
                               transform_matrix, yaw_to_quat)
 from utils import PC_RANGE, Parser, write_atomic
 
@@ -990,26 +990,38 @@ def write_gt_json(ds, path):
 
 
 def dataset_stats(ds, num_samples):
-    """Per-sample statistics over the first num_samples samples (GT path only, no shading)."""
+    """Per-sample statistics over the first num_samples samples (GT path only, no shading).
+
+    'eval_instances': per class, the distinct instances (gt_instance_ids) that the evaluation's filter keeps in
+    at least one of those samples (ego distance < CLASS_RANGE, num_pts > 0), moving (speed > 0.2 m/s) or
+    static: how many objects a class's AP and AVE rest on."""
     n = min(num_samples, len(ds))
     gt, vis, moving = [], [], []
     by_class = np.zeros(len(CLASS_NAMES), np.int64)
     pts_class = np.zeros(len(CLASS_NAMES), np.float64)
     vis_class = np.zeros(len(CLASS_NAMES), np.int64)
+    max_dist = np.array([CLASS_RANGE[c] for c in CLASS_NAMES])
+    seen = {(c, m): set() for c in CLASS_NAMES for m in ('moving', 'static')}
     for i in range(n):
         d = ds.frame_data(i, render=False)
         gt.append(len(d['gt_labels']))
         vis.append(int((d['num_pts'] > 0).sum()))
-        moving.extend(np.hypot(d['gt_boxes'][:, 7], d['gt_boxes'][:, 8]) > 0.2)
+        fast = np.hypot(d['gt_boxes'][:, 7], d['gt_boxes'][:, 8]) > 0.2
+        moving.extend(fast)
         np.add.at(by_class, d['gt_labels'], 1)
         np.add.at(pts_class, d['gt_labels'], d['num_pts'])
         np.add.at(vis_class, d['gt_labels'], d['num_pts'] > 0)
+        ego_xy = d['gt_boxes'][:, :3] @ d['lidar2ego'][:2, :3].T + d['lidar2ego'][:2, 3]  # (G, 2) ego frame
+        kept = (np.hypot(ego_xy[:, 0], ego_xy[:, 1]) < max_dist[d['gt_labels']]) & (d['num_pts'] > 0)
+        for k in np.nonzero(kept)[0]:
+            seen[CLASS_NAMES[d['gt_labels'][k]], 'moving' if fast[k] else 'static'].add(int(d['gt_instance_ids'][k]))
     total = max(by_class.sum(), 1)
     return {'samples': n, 'gt_per_sample': float(np.mean(gt)), 'gt_min': int(min(gt)), 'gt_max': int(max(gt)),
             'visible_per_sample': float(np.mean(vis)), 'fraction_moving': float(np.mean(moving)) if moving else 0.0,
             'class_share': {c: float(by_class[k] / total) for k, c in enumerate(CLASS_NAMES)},
             'table2_share': {c: float(CLASS_PROBS[k]) for k, c in enumerate(CLASS_NAMES)},
-            'mean_num_pts_visible': {c: float(pts_class[k] / max(vis_class[k], 1)) for k, c in enumerate(CLASS_NAMES)}}
+            'mean_num_pts_visible': {c: float(pts_class[k] / max(vis_class[k], 1)) for k, c in enumerate(CLASS_NAMES)},
+            'eval_instances': {c: {m: len(seen[c, m]) for m in ('moving', 'static')} for c in CLASS_NAMES}}
 
 
 def png_bytes(rgb):

@@ -446,6 +446,26 @@ def test_gt_json_round_trip(tmp_path, ds):
     assert (np.abs(np.array([b['velocity'] for b in boxes]) - world.velocity[k]).max(1) <= 1e-3 * speed + 1e-12).all()
 
 
+def test_eval_instances_against_the_gt_json(ds):
+    """dataset_stats' eval_instances, recounted through the global-frame GT JSON with the devkit's filter
+    written out (distance from ego_translation < class range, num_pts > 0), box by box."""
+    from nuscenes_metrics import CLASS_RANGE
+    n = 14  # a partial last scene too
+    gt = scenes.gt_json(ds)
+    want = {(c, m): set() for c in CLASS_NAMES for m in ('moving', 'static')}
+    for i in range(n):
+        d = ds.frame_data(i)
+        entry = gt[d['sample_token']]
+        for box, iid in zip(entry['boxes'], d['gt_instance_ids']):
+            dx, dy = (box['translation'][k] - entry['ego_translation'][k] for k in (0, 1))
+            if math.sqrt(dx * dx + dy * dy) < CLASS_RANGE[box['detection_name']] and box['num_pts'] > 0:
+                fast = math.hypot(*box['velocity']) > 0.2
+                want[box['detection_name'], 'moving' if fast else 'static'].add(int(iid))
+    got = scenes.dataset_stats(ds, n)['eval_instances']
+    assert got == {c: {m: len(want[c, m]) for m in ('moving', 'static')} for c in CLASS_NAMES}
+    assert sum(v['moving'] for v in got.values()) > 0 and sum(v['static'] for v in got.values()) > 0
+
+
 def test_normalize_images():
     x = torch.zeros(2, 3, 4, 5, dtype=torch.uint8)
     x[:, 0], x[:, 1], x[:, 2] = 255, 116, 0
