@@ -109,10 +109,12 @@ def test_torchrun_restarts_a_killed_worker_bit_identically(tmp_path):
                 job.terminate()
                 job.wait(timeout=60)
         assert job.returncode == 0, (tmp_path / f'{name}.out').read_text()[-3000:]
-    assert 'exitcode: -9' in (tmp_path / 'killed.out').read_text()  # torchrun saw the SIGKILL
-    log = (tmp_path / 'killed' / 'log.txt').read_text()
-    assert log.count('--resume=auto: no checkpoint') == 1
-    assert f'resumed from {tmp_path / "killed" / "checkpoint.pt"} at step 2 (torchrun restart 1)' in log
+    out = (tmp_path / 'killed.out').read_text()
+    assert 'exitcode: -9' in out, out[-3000:]  # torchrun saw the SIGKILL
+    log = (tmp_path / 'killed' / 'log.txt').read_text()  # a failure below shows both, to tell why
+    assert log.count('--resume=auto: no checkpoint') == 1, log + out[-3000:]
+    resumed = f'resumed from {tmp_path / "killed" / "checkpoint.pt"} at step 2 (torchrun restart 1)'
+    assert resumed in log, log + out[-3000:]
     assert 'resumed from' not in (tmp_path / 'whole' / 'log.txt').read_text()
     a, b = load(tmp_path / 'whole' / 'checkpoint.pt'), load(tmp_path / 'killed' / 'checkpoint.pt')
     assert a['step'] == b['step'] == 4 and a['model'].keys() == b['model'].keys()
