@@ -62,6 +62,7 @@ from dataclasses import asdict
 import numpy as np
 
 import nuscenes_metrics as nm
+import scenes
 import train
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
 # (tests/test_train.py)
@@ -263,41 +264,6 @@ def class_order(instances):
     return by_count(nm.LONG_TAIL) + by_count([c for c in nm.CLASS_NAMES if c not in nm.LONG_TAIL])
 
 
-#### The val split: instance and box counts (Table 2) ####
-
-
-def val_counts(ds):
-    """Per class of the val split: instances = unique (scene, instance id) seen (num_pts > 0) in some frame;
-    boxes = GT boxes with num_pts > 0; evaluated = those also closer to the ego than the class range, the
-    boxes the evaluator scores (nuscenes_metrics._keep on gt_json: the same float operations).
-
-    ds: anything with len(ds) and ds.frame_data(i) -> dict(gt_labels, gt_instance_ids, num_pts, scene_idx,
-    gt_boxes (G, 9) lidar frame, lidar2ego, ego2global), as scenes.SyntheticScenes.
-    """
-    seen = {c: set() for c in nm.CLASS_NAMES}
-    boxes = dict.fromkeys(nm.CLASS_NAMES, 0)
-    evaluated = dict.fromkeys(nm.CLASS_NAMES, 0)
-    max_dist = np.array([nm.CLASS_RANGE[c] for c in nm.CLASS_NAMES])
-    for i in range(len(ds)):
-        d = ds.frame_data(i)
-        labels = np.asarray(d['gt_labels'], np.int64)
-        if len(labels) == 0:
-            continue
-        ids, num_pts = np.asarray(d['gt_instance_ids']), np.asarray(d['num_pts'])
-        # the GT JSON's global centres (gt_entry -> boxes_to_global) and the evaluator's ego distance
-        t = nm.boxes_to_global(d['gt_boxes'], d['lidar2ego'], d['ego2global'])['translation']
-        ego = np.asarray(d['ego2global'], np.float64)[:3, 3]
-        dx, dy = t[:, 0] - ego[0], t[:, 1] - ego[1]
-        inside = np.sqrt(dx * dx + dy * dy) < max_dist[labels]
-        for k, lab in enumerate(labels.tolist()):
-            if num_pts[k] > 0:
-                c = nm.CLASS_NAMES[lab]
-                seen[c].add((int(d['scene_idx']), int(ids[k])))
-                boxes[c] += 1
-                evaluated[c] += bool(inside[k])
-    return {c: {'instances': len(seen[c]), 'boxes': boxes[c], 'evaluated': evaluated[c]} for c in nm.CLASS_NAMES}
-
-
 #### Collecting the results of a set ####
 
 
@@ -408,9 +374,10 @@ def render_report(ctx, analysis=None):
     """The whole EXPERIMENTS.md from the collected set (pure: ctx holds everything, see `report_context`).
 
     ctx keys: runs ({(variant, seed): dict(summary, metrics, mask, losses)}), seeds, setup (dict of strings),
-    commands (dict: all, table1, table2, table3, table5, efficiency), counts (val_counts), efficiency
-    (dict or None), missing (list of run / evaluation names not done), figures (optional: markdown lines of
-    `comparison_figures`). analysis: the hand-written text kept between the markers (None: the default line).
+    commands (dict: all, table1, table2, table3, table5, efficiency), counts (scenes.class_counts of the val
+    split), efficiency (dict or None), missing (list of run / evaluation names not done), figures (optional:
+    markdown lines of `comparison_figures`). analysis: the hand-written text kept between the markers (None: the
+    default line).
     """
     runs, setup, cmds = ctx['runs'], ctx['setup'], ctx['commands']
     counts, eff = ctx['counts'], ctx['efficiency']
@@ -1107,8 +1074,9 @@ def report_context(args, overrides, plan, default_out):
     missing = [run_name(v, s) for s in args.seeds for v in DEFAULT_VARIANTS if (v, s) not in runs]
     missing += [f'{run_name(v, s)} masked' for s in args.seeds for v in MASK_VARIANTS
                 if (v, s) in runs and runs[(v, s)]['mask'] is None]
+    counts = scenes.class_counts(val.frame_data(i) for i in range(len(val)))
     return {'runs': runs, 'seeds': list(args.seeds), 'setup': setup_lines(args, overrides, plan, runs),
-            'commands': commands(args, overrides, default_out), 'counts': val_counts(val),
+            'commands': commands(args, overrides, default_out), 'counts': counts,
             'efficiency': read_json(os.path.join(args.out, 'efficiency.json')), 'missing': missing,
             'probe': read_json(os.path.join(args.out, PROBE_FILE))}
 

@@ -89,8 +89,8 @@ import zlib
 import numpy as np
 import torch
 
-from nuscenes_metrics import (CLASS_NAMES, CLASS_RANGE, VEHICLES, boxes_from_global, gt_entry, quaternion_yaw,
-                              transform_matrix, yaw_to_quat)
+from nuscenes_metrics import (CLASS_NAMES, CLASS_RANGE, STATIC_SPEED, VEHICLES, boxes_from_global, boxes_to_global,
+                              gt_entry, quaternion_yaw, transform_matrix, yaw_to_quat)
 from utils import PC_RANGE, Parser, write_atomic
 
 #### Rig: the scene-0061 cameras and LIDAR_TOP (DESIGN.md: The synthetic world) ####
@@ -989,39 +989,64 @@ def write_gt_json(ds, path):
 #### Statistics and previews (the CLI) ####
 
 
-def dataset_stats(ds, num_samples):
-    """Per-sample statistics over the first num_samples samples (GT path only, no shading).
+def class_counts(frames):
+    """Per class of a split's frames (frame_data dicts: gt_labels, gt_instance_ids, num_pts, scene_idx, gt_boxes
+    (G, 9) lidar frame, lidar2ego, ego2global) -> {class: dict(instances, boxes, evaluated, moving, static)}:
+    instances = unique (scene, instance id) seen (num_pts > 0) in some frame; boxes = GT boxes with num_pts > 0;
+    evaluated = those also closer to the ego than the class range, the boxes the evaluator scores (the GT JSON's
+    global centres, gt_entry -> boxes_to_global, and the evaluator's ego distance: the same float operations);
+    moving / static = the unique instances of the evaluated boxes faster than STATIC_SPEED or not (Table 2;
+    how many objects a class's AVE rests on)."""
+    seen = {c: set() for c in CLASS_NAMES}
+    kept = {(c, m): set() for c in CLASS_NAMES for m in ('moving', 'static')}
+    boxes = dict.fromkeys(CLASS_NAMES, 0)
+    evaluated = dict.fromkeys(CLASS_NAMES, 0)
+    max_dist = np.array([CLASS_RANGE[c] for c in CLASS_NAMES])
+    for d in frames:
+        labels = np.asarray(d['gt_labels'], np.int64)
+        if len(labels) == 0:
+            continue
+        ids, num_pts = np.asarray(d['gt_instance_ids']), np.asarray(d['num_pts'])
+        t = boxes_to_global(d['gt_boxes'], d['lidar2ego'], d['ego2global'])['translation']
+        ego = np.asarray(d['ego2global'], np.float64)[:3, 3]
+        dx, dy = t[:, 0] - ego[0], t[:, 1] - ego[1]
+        inside = np.sqrt(dx * dx + dy * dy) < max_dist[labels]
+        fast = np.hypot(d['gt_boxes'][:, 7], d['gt_boxes'][:, 8]) > STATIC_SPEED
+        for k, lab in enumerate(labels.tolist()):
+            if num_pts[k] > 0:
+                c, key = CLASS_NAMES[lab], (int(d['scene_idx']), int(ids[k]))
+                seen[c].add(key)
+                boxes[c] += 1
+                if inside[k]:
+                    evaluated[c] += 1
+                    kept[c, 'moving' if fast[k] else 'static'].add(key)
+    return {c: {'instances': len(seen[c]), 'boxes': boxes[c], 'evaluated': evaluated[c],
+                'moving': len(kept[c, 'moving']), 'static': len(kept[c, 'static'])} for c in CLASS_NAMES}
 
-    'eval_instances': per class, the distinct instances (gt_instance_ids) that the evaluation's filter keeps in
-    at least one of those samples (ego distance < CLASS_RANGE, num_pts > 0), moving (speed > 0.2 m/s) or
-    static: how many objects a class's AP and AVE rest on."""
-    n = min(num_samples, len(ds))
+
+def dataset_stats(ds, num_samples):
+    """Per-sample statistics over the first num_samples samples (GT path only, no shading), and their
+    class_counts."""
+    frames = [ds.frame_data(i, render=False) for i in range(min(num_samples, len(ds)))]
     gt, vis, moving = [], [], []
     by_class = np.zeros(len(CLASS_NAMES), np.int64)
     pts_class = np.zeros(len(CLASS_NAMES), np.float64)
     vis_class = np.zeros(len(CLASS_NAMES), np.int64)
-    max_dist = np.array([CLASS_RANGE[c] for c in CLASS_NAMES])
-    seen = {(c, m): set() for c in CLASS_NAMES for m in ('moving', 'static')}
-    for i in range(n):
-        d = ds.frame_data(i, render=False)
+    for d in frames:
         gt.append(len(d['gt_labels']))
         vis.append(int((d['num_pts'] > 0).sum()))
-        fast = np.hypot(d['gt_boxes'][:, 7], d['gt_boxes'][:, 8]) > 0.2
-        moving.extend(fast)
+        moving.extend(np.hypot(d['gt_boxes'][:, 7], d['gt_boxes'][:, 8]) > STATIC_SPEED)
         np.add.at(by_class, d['gt_labels'], 1)
         np.add.at(pts_class, d['gt_labels'], d['num_pts'])
         np.add.at(vis_class, d['gt_labels'], d['num_pts'] > 0)
-        ego_xy = d['gt_boxes'][:, :3] @ d['lidar2ego'][:2, :3].T + d['lidar2ego'][:2, 3]  # (G, 2) ego frame
-        kept = (np.hypot(ego_xy[:, 0], ego_xy[:, 1]) < max_dist[d['gt_labels']]) & (d['num_pts'] > 0)
-        for k in np.nonzero(kept)[0]:
-            seen[CLASS_NAMES[d['gt_labels'][k]], 'moving' if fast[k] else 'static'].add(int(d['gt_instance_ids'][k]))
     total = max(by_class.sum(), 1)
-    return {'samples': n, 'gt_per_sample': float(np.mean(gt)), 'gt_min': int(min(gt)), 'gt_max': int(max(gt)),
-            'visible_per_sample': float(np.mean(vis)), 'fraction_moving': float(np.mean(moving)) if moving else 0.0,
+    return {'samples': len(frames), 'gt_per_sample': float(np.mean(gt)), 'gt_min': int(min(gt)),
+            'gt_max': int(max(gt)), 'visible_per_sample': float(np.mean(vis)),
+            'fraction_moving': float(np.mean(moving)) if moving else 0.0,
             'class_share': {c: float(by_class[k] / total) for k, c in enumerate(CLASS_NAMES)},
             'table2_share': {c: float(CLASS_PROBS[k]) for k, c in enumerate(CLASS_NAMES)},
             'mean_num_pts_visible': {c: float(pts_class[k] / max(vis_class[k], 1)) for k, c in enumerate(CLASS_NAMES)},
-            'eval_instances': {c: {m: len(seen[c, m]) for m in ('moving', 'static')} for c in CLASS_NAMES}}
+            'class_counts': class_counts(frames)}
 
 
 def png_bytes(rgb):

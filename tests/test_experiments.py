@@ -109,46 +109,6 @@ def test_report_temporal_ablation_and_probe_sections():
     assert 'flip 0.912 of the target (4.43 of 4.86 m/s over 17 moving GT)' in ex.format_probe(probe)
 
 
-#### Val split counts ####
-
-
-class FakeScenes:
-    """Two scenes; lidar = ego = global frames (identity), so the ego distance is the lidar xy norm."""
-
-    def __init__(self):
-        I = np.eye(4)
-
-        def frame(scene, labels, ids, num_pts, xy):
-            boxes = np.zeros((len(labels), 9))
-            boxes[:, :2] = xy
-            boxes[:, 3:6] = 1.0
-            return {'gt_labels': np.array(labels), 'gt_instance_ids': np.array(ids), 'num_pts': np.array(num_pts),
-                    'scene_idx': scene, 'gt_boxes': boxes, 'lidar2ego': I, 'ego2global': I}
-        car, cone = nm.CLASS_NAMES.index('car'), nm.CLASS_NAMES.index('traffic_cone')
-        self.frames = [
-            # scene 0: car 1 seen twice, car 2 never seen, a cone at 35 m (beyond its 30 m range)
-            frame(0, [car, car, cone], [1, 2, 3], [10, 0, 5], [(10, 0), (5, 5), (35, 0)]),
-            frame(0, [car, car], [1, 2], [4, 0], [(49.9, 0), (5, 5)]),
-            # scene 1: an instance id equal to scene 0's car 1 is another object; a car at 50 m (range is strict)
-            frame(1, [car, cone], [1, 4], [7, 3], [(30, 40), (3, 4)]),
-            frame(1, [], [], [], np.zeros((0, 2))),
-        ]
-
-    def __len__(self):
-        return len(self.frames)
-
-    def frame_data(self, i):
-        return self.frames[i]
-
-
-def test_val_counts_of_a_hand_made_split():
-    counts = ex.val_counts(FakeScenes())
-    assert counts['car'] == {'instances': 2, 'boxes': 3, 'evaluated': 2}
-    assert counts['traffic_cone'] == {'instances': 2, 'boxes': 2, 'evaluated': 1}
-    assert all(counts[c] == {'instances': 0, 'boxes': 0, 'evaluated': 0} for c in nm.CLASS_NAMES
-               if c not in ('car', 'traffic_cone'))
-
-
 #### Report ####
 
 

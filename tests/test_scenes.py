@@ -446,9 +446,42 @@ def test_gt_json_round_trip(tmp_path, ds):
     assert (np.abs(np.array([b['velocity'] for b in boxes]) - world.velocity[k]).max(1) <= 1e-3 * speed + 1e-12).all()
 
 
-def test_eval_instances_against_the_gt_json(ds):
-    """dataset_stats' eval_instances, recounted through the global-frame GT JSON with the devkit's filter
-    written out (distance from ego_translation < class range, num_pts > 0), box by box."""
+def hand_made_frames():
+    """Two scenes of frame_data dicts; lidar = ego = global frames (identity), so the ego distance is the lidar
+    xy norm."""
+    I = np.eye(4)
+
+    def frame(scene, labels, ids, num_pts, xy, v=None):
+        boxes = np.zeros((len(labels), 9))
+        boxes[:, :2] = xy
+        boxes[:, 3:6] = 1.0
+        if v is not None:
+            boxes[:, 7:9] = v
+        return {'gt_labels': np.array(labels), 'gt_instance_ids': np.array(ids), 'num_pts': np.array(num_pts),
+                'scene_idx': scene, 'gt_boxes': boxes, 'lidar2ego': I, 'ego2global': I}
+    car, cone = CLASS_NAMES.index('car'), CLASS_NAMES.index('traffic_cone')
+    return [
+        # scene 0: car 1 (5 m/s) seen twice, car 2 never seen, a cone at 35 m (beyond its 30 m range)
+        frame(0, [car, car, cone], [1, 2, 3], [10, 0, 5], [(10, 0), (5, 5), (35, 0)], [(3, 4), (0, 0), (0, 0)]),
+        frame(0, [car, car], [1, 2], [4, 0], [(49.9, 0), (5, 5)], [(3, 4), (0, 0)]),
+        # scene 1: an instance id equal to scene 0's car 1 is another object; a moving car at 50 m (the range is
+        # strict); a cone at 0.2 m/s (static: moving is faster than STATIC_SPEED)
+        frame(1, [car, cone], [1, 4], [7, 3], [(30, 40), (3, 4)], [(6, 0), (0.2, 0)]),
+        frame(1, [], [], [], np.zeros((0, 2))),
+    ]
+
+
+def test_class_counts_of_a_hand_made_split():
+    counts = scenes.class_counts(hand_made_frames())
+    assert counts['car'] == {'instances': 2, 'boxes': 3, 'evaluated': 2, 'moving': 1, 'static': 0}
+    assert counts['traffic_cone'] == {'instances': 2, 'boxes': 2, 'evaluated': 1, 'moving': 0, 'static': 1}
+    assert all(counts[c] == {'instances': 0, 'boxes': 0, 'evaluated': 0, 'moving': 0, 'static': 0}
+               for c in CLASS_NAMES if c not in ('car', 'traffic_cone'))
+
+
+def test_moving_and_static_instances_against_the_gt_json(ds):
+    """dataset_stats' class_counts (moving and static), recounted through the global-frame GT JSON with the
+    devkit's filter written out (distance from ego_translation < class range, num_pts > 0), box by box."""
     from nuscenes_metrics import CLASS_RANGE
     n = 14  # a partial last scene too
     gt = scenes.gt_json(ds)
@@ -461,7 +494,7 @@ def test_eval_instances_against_the_gt_json(ds):
             if math.sqrt(dx * dx + dy * dy) < CLASS_RANGE[box['detection_name']] and box['num_pts'] > 0:
                 fast = math.hypot(*box['velocity']) > 0.2
                 want[box['detection_name'], 'moving' if fast else 'static'].add(int(iid))
-    got = scenes.dataset_stats(ds, n)['eval_instances']
+    got = {c: {m: v[m] for m in ('moving', 'static')} for c, v in scenes.dataset_stats(ds, n)['class_counts'].items()}
     assert got == {c: {m: len(want[c, m]) for m in ('moving', 'static')} for c in CLASS_NAMES}
     assert sum(v['moving'] for v in got.values()) > 0 and sum(v['static'] for v in got.values()) > 0
 
