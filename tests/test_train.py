@@ -473,6 +473,17 @@ def test_fit_logistic_reaches_the_optimum_of_plain_gradient_descent():
     torch.testing.assert_close(x @ w + b, z @ ws + bs, rtol=1e-5, atol=1e-5)
 
 
+def assert_only_the_gate_row_differs(a, b, key):
+    """State dicts a and b hold the same keys and equal tensors, but for row 2 (the moving logit) of the motion
+    branch `key` (its weight and bias), which differs."""
+    assert set(a) == set(b)
+    for k in a:
+        if k in (key + '.weight', key + '.bias'):
+            assert torch.equal(a[k][:2], b[k][:2]) and not torch.equal(a[k][2], b[k][2]), k
+        else:
+            assert torch.equal(a[k], b[k]), k
+
+
 def test_refit_gate_changes_only_the_last_gate_row_and_is_idempotent(monkeypatch):
     """refit_gate (gate_refit λ): the last decoder layer's moving-logit row is fitted to the train GT's motion
     features (fit_logistic on them lowers their BCE), every other weight stays bit-identical, and refitting the
@@ -490,11 +501,7 @@ def test_refit_gate_changes_only_the_last_gate_row_and_is_idempotent(monkeypatch
     assert m.training and r['n'] > 0 and 0 < r['moving'] < 1 and r['bce_after'] < r['bce_before']
     key = f'motion_branches.{m.cfg.num_decoder_layers - 1}'
     after = m.state_dict()
-    for k, v in before.items():
-        if k in (key + '.weight', key + '.bias'):
-            assert torch.equal(after[k][:2], v[:2]) and not torch.equal(after[k][2], v[2]), k
-        else:
-            assert torch.equal(after[k], v), k
+    assert_only_the_gate_row_differs(before, after, key)
     row = after[key + '.weight'][2].clone(), after[key + '.bias'][2].clone()
     again = train.refit_gate(m, ds, frames, cfg, 'cpu')
     assert again['bce_before'] == pytest.approx(r['bce_after'], rel=1e-5)
@@ -517,12 +524,7 @@ def test_gate_refit_run_differs_from_its_run_without_only_in_the_gate_row(smoke,
     a = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))['model']
     b = train.load_checkpoint(os.path.join(out, 'checkpoint.pt'))['model']
     key = f'motion_branches.{len([k for k in a if k.startswith("motion_branches.") and k.endswith(".weight")]) - 1}'
-    assert set(a) == set(b)
-    for k in a:
-        if k in (key + '.weight', key + '.bias'):
-            assert torch.equal(a[k][:2], b[k][:2]) and not torch.equal(a[k][2], b[k][2]), k
-        else:
-            assert torch.equal(a[k], b[k]), k
+    assert_only_the_gate_row_differs(a, b, key)
 
 
 def test_tiny_velocity_preset_is_tiny_with_the_levers_and_the_gate():
