@@ -71,7 +71,7 @@ def build_trainer(cfg):
     import torch
     import train
     torch.manual_seed(cfg.seed)
-    model = train.bevformer.BEVFormer(train.model_config(cfg))
+    model = train.build_model(cfg)
     trainer = train.CLIPBEVFormer(model, cfg)
     return trainer, train.make_optimizer(trainer, cfg)
 
@@ -82,7 +82,7 @@ def step0_batch(cfg):
     import train
     mcfg = train.model_config(cfg)
     ds = train.synthetic_split(cfg, 'train')
-    epoch, items = train.step_items(0, 0, 1, cfg, len(ds), ds.scene_runs())
+    epoch, items = train.step_items(0, 0, 1, cfg, len(ds))
     queues = [[ds.sample(j, normalize=False) for j in train.training_queue(i, epoch, cfg, mcfg)]
               for i in items]
     batch = train.make_batch(queues, torch.device('cpu'))
@@ -588,8 +588,7 @@ def lm_gt_encoders():
 def train_step(preset='tiny', frames=12, repeats=15):
     """train.py's real optimization step (train.train_step: history BEV, forward, matching, GT flow, losses,
     backward, clipping, AdamW) on frames rendered beforehand, as in the second epoch of `python train.py
-    --tiny`, at train.py's thread count. Prints the median ms, that step against the step of history='stream'
-    (the previous BEV held, no history pass; alternating) and the share of each part of one step."""
+    --tiny`, at train.py's thread count. Prints the median ms and the share of each part of one step."""
     import os
     import torch
     import train
@@ -605,17 +604,12 @@ def train_step(preset='tiny', frames=12, repeats=15):
     trainer.train()
     k = iter(range(1 << 30))
 
-    def step(held=False):  # held: the batch brings the previous BEV (history='stream' when StreamHistory holds it)
+    def step():
         batch = train.make_batch([queues[next(k) % frames]], 'cpu')
-        if held:
-            batch['prev_bev'] = trainer.last_bev
         train.train_step(trainer, optimizer, scheduler, batch, cfg)
     step()  # warm-up
     print(f'  {preset}: torch threads {torch.get_num_threads()}, median step {median_time(step, repeats) * 1e3:.1f} ms '
           f'over {repeats} steps on {frames} cached frames')
-    med = alternating_medians({'pass': step, 'held': lambda: step(held=True)}, repeats, 1)
-    print(f'  history pass (history last / random) {med["pass"] * 1e3:.1f} ms, held BEV (history stream) '
-          f'{med["held"] * 1e3:.1f} ms: {med["pass"] / med["held"]:.2f}x (alternating)')
     # where the time goes: wall time inside each part, one instrumented pass over the same number of steps
     parts = {}
     inside_forward = ('history BEV (no grad)', 'encoder, current frame', 'decoder + head', 'matching + perception loss')

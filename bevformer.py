@@ -35,7 +35,7 @@ import os
 import re
 import sys
 from dataclasses import dataclass, fields, replace
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -75,61 +75,32 @@ class BEVFormerConfig:
     backbone: str = 'resnet50'           # 'tiny_cnn' | 'resnet50' | 'resnet101' (no DCN)
     out_indices: tuple = (3,)            # ResNet stages fed to the FPN: 0..3 = C2..C5
     num_fpn_levels: int = 1              # L; outputs beyond len(out_indices) come from stride-2 convs
-    num_level_embeds: int = 4            # official keeps 4 rows even with 1 level (DESIGN.md O6: parity)
     frozen_stages: int = 1               # stem + layer1 frozen (ResNet only)
     frozen_bn: bool = True               # BN affine requires_grad=False and BN always in eval (norm_eval)
-    tiny_cnn_channels: tuple = (16, 32, 64, 128)  # one stride-2 stage per entry (backbone='tiny_cnn')
-    tiny_cnn_depth: tuple = ()           # 3×3 convs per stage (first one stride 2); () = 1 in every stage
+    tiny_cnn_channels: tuple = (16, 32, 64, 128)  # one stride-2 3×3 conv stage per entry (backbone='tiny_cnn')
     # temporal
     queue_length: int = 3                # frames per training sample: queue_length - 1 history frames
-    history_gap: int = 1                 # keyframes from a frame back to its history frame (BF: 1 = 0.5 s); k > 1:
-                                         # k times the displacement seen (DESIGN.md Z); training queues
-                                         # i - k(T-1), ..., i - k, i; VideoInference keeps the last k BEVs
-    use_can_bus: bool = True
-    use_shift: bool = True
-    rotate_prev_bev: bool = True
-    prev_bev_interp: str = 'nearest'     # resampling of the rotated previous BEV: 'nearest' (BF) | 'bilinear' (DESIGN.md Z)
+    history_gap: int = 1                 # keyframes from a frame back to its history frame (BF: 1 = 0.5 s; DESIGN.md H)
+    prev_bev_interp: str = 'nearest'     # resampling of the rotated previous BEV: 'nearest' (BF) | 'bilinear' (DESIGN.md A)
     # True: the temporal behaviours the official checkpoints were trained with, for evaluating them
-    # (load_official), undoing DESIGN.md A, B, E: the previous BEV rotates about BF's rotate_center pixel
-    # (100, 100), both TSA queue halves sample at ref + shift, Δyaw unwrapped (train.evaluate_split)
+    # (official.py), undoing DESIGN.md A, B, E: the previous BEV rotates about BF's rotate_center pixel
+    # (100, 100), both TSA queue halves sample at ref + shift, Δyaw unwrapped (train.CanBusDeltas)
     official_quirks: bool = False
     # NMS-free decoding (BF NMSFreeCoder)
     max_num: int = 300
-    score_threshold: Optional[float] = None
-    post_center_range: tuple = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
     # loss side (train.py / matcher.py); not a parameter of the model (the official head keeps it as a frozen
     # nn.Parameter, 10 more values in its state dict)
     code_weights: tuple = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
-    # velocity (DESIGN.md Z; BF: scale 1, L1, no BEV read): the code holds (vx, vy) / velocity_scale; its loss is
-    # Huber of that δ in code units (0: L1, as BF); bev_velocity K > 0 adds Linear(mean of K×K bilinear BEV
-    # reads inside each query's predicted box) to the head's velocity, one Linear per decoder layer; bev_motion
-    # M > 0 (metres) adds the motion read: the K×K reads kept apart, of the current BEV and of the ego-aligned
-    # previous BEV over the box grown by M on every side -> (along, across) the box's heading (velocity_read);
-    # bev_motion_cost G > 0 makes the motion read a cost volume instead: the box's K×K reads of the current BEV
-    # matched (cosine) against the previous BEV at G×G shifts of the box over ±M along / across its heading,
-    # -> MLP -> (along, across) (motion_cost); velocity_gate τ > 0 (m/s, needs bev_motion) makes the motion read
-    # also answer a moving logit g, trained to say |v_GT| >= τ (loss_moving), while the velocity loss sees moving
-    # GT only; at inference (eval mode) the velocity is (head + reads) where g > 0, else 0: moving or not, then
-    # how fast, so the static majority neither pulls moving objects' speed towards 0 nor gets speed itself
-    velocity_scale: float = 1.0
-    velocity_huber: float = 0.0
-    bev_velocity: int = 0
-    bev_motion: float = 0.0
-    bev_motion_cost: int = 0
-    velocity_gate: float = 0.0
-    velocity_gate_detach: bool = False  # the gate reads the motion features detached: its loss leaves the BEV alone
 
     def __post_init__(self):
         def need(ok, name, what):
             if not ok:
                 raise ValueError(f'BEVFormerConfig.{name} {what}, got {getattr(self, name)!r}')
-        for name in ('pc_range', 'img_size', 'out_indices', 'tiny_cnn_channels', 'tiny_cnn_depth', 'post_center_range',
-                     'code_weights'):
+        for name in ('pc_range', 'img_size', 'out_indices', 'tiny_cnn_channels', 'code_weights'):
             setattr(self, name, tuple(getattr(self, name)))
         pc = self.pc_range
         need(len(pc) == 6 and pc[3] > pc[0] and pc[4] > pc[1] and pc[5] > pc[2], 'pc_range',
              'must be (x0, y0, z0, x1, y1, z1) with x1 > x0, y1 > y0, z1 > z0')
-        need(len(self.post_center_range) == 6, 'post_center_range', 'must have 6 entries')
         need(len(self.code_weights) == 10, 'code_weights', 'must have 10 entries')
         need(len(self.img_size) == 2 and min(self.img_size) > 0, 'img_size', 'must be (H_pad, W_pad)')
         need(self.embed_dims % self.num_heads == 0, 'embed_dims', 'must be divisible by num_heads')
@@ -140,49 +111,33 @@ class BEVFormerConfig:
         if self.backbone == 'tiny_cnn':
             need(len(self.out_indices) == 1, 'out_indices', 'must have one entry for tiny_cnn (its last stage)')
             need(len(self.tiny_cnn_channels) >= 1, 'tiny_cnn_channels', 'must not be empty')
-            need(self.tiny_cnn_depth == () or (len(self.tiny_cnn_depth) == len(self.tiny_cnn_channels)
-                                               and min(self.tiny_cnn_depth) >= 1), 'tiny_cnn_depth',
-                 'must be () or one count >= 1 per entry of tiny_cnn_channels')
         else:
             need(len(self.out_indices) >= 1 and all(0 <= i <= 3 for i in self.out_indices)
                  and list(self.out_indices) == sorted(set(self.out_indices)), 'out_indices',
                  'must be increasing stages in 0..3')
-        need(self.num_fpn_levels >= len(self.out_indices), 'num_fpn_levels', 'must be >= len(out_indices)')
-        need(self.num_level_embeds >= self.num_fpn_levels, 'num_level_embeds', 'must be >= num_fpn_levels')
+        need(len(self.out_indices) <= self.num_fpn_levels <= NUM_LEVEL_EMBEDS, 'num_fpn_levels',
+             f'must be in [len(out_indices), {NUM_LEVEL_EMBEDS}]')
         for name in ('num_classes', 'bev_h', 'bev_w', 'num_z_anchors', 'num_heads', 'ffn_dims', 'num_encoder_layers',
                      'num_decoder_layers', 'num_query', 'tsa_points', 'sca_points', 'dec_points', 'num_cams', 'max_num',
                      'queue_length', 'history_gap'):
             need(getattr(self, name) >= 1, name, 'must be >= 1')
         need(0.0 <= self.dropout < 1.0, 'dropout', 'must be in [0, 1)')
         need(self.prev_bev_interp in ('nearest', 'bilinear'), 'prev_bev_interp', "must be 'nearest' or 'bilinear'")
-        need(self.velocity_scale > 0, 'velocity_scale', 'must be > 0')
-        need(self.velocity_huber >= 0, 'velocity_huber', 'must be >= 0 (0 = L1)')
-        need(self.bev_velocity >= 0, 'bev_velocity', 'must be >= 0 (0 = off)')
-        need(self.bev_motion >= 0, 'bev_motion', 'must be >= 0 (0 = off)')
-        need(self.bev_motion == 0 or self.bev_velocity > 0, 'bev_motion', 'needs bev_velocity > 0 (its K × K grid)')
-        need(self.bev_motion_cost == 0 or (self.bev_motion_cost >= 3 and self.bev_motion_cost % 2 == 1),
-             'bev_motion_cost', 'must be 0 (off) or odd and >= 3 (the shift grid holds 0)')
-        need(self.bev_motion_cost == 0 or self.bev_motion > 0, 'bev_motion_cost', 'needs bev_motion > 0 (its ± range)')
-        need(self.velocity_gate >= 0, 'velocity_gate', 'must be >= 0 (0 = off)')
-        need(self.velocity_gate == 0 or self.bev_motion > 0, 'velocity_gate', 'needs bev_motion > 0 (its input)')
 
+
+NUM_LEVEL_EMBEDS = 4  # level_embeds rows: the official 4 even with one level (DESIGN.md O6: checkpoint parity)
+POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)  # decoded centres kept inside (BF NMSFreeCoder, O19)
 
 PRESETS = {
-    # CPU preset: the paper's BEV geometry (50×50 over ±51.2 m, 4 Z anchors, TSA 4 / SCA 8 / decoder 4 points),
-    # narrow widths (64-d, 4 heads, FFN 2×C), 1 encoder and 3 decoder layers, 480×288 images (scenes.py renders
-    # 1600×900 × 0.3 = 480×270, padded to 288) through a stride-16 CNN (18×30 features). Sized and tuned for the
-    # 10-minute CPU run (TUNING.md): 100 queries (≤ 40 objects per frame), no dropout (2400
-    # steps do not overfit), one history frame (queue_length 2: one BEV pass less per step; two cost
-    # localization, TUNING.md Y22).
-    # Velocity: BEVFormer's head and loss plus the BEV velocity read (4×4 reads in the predicted box) and the
-    # motion read (the same reads of the current and the ego-aligned previous BEV over the box grown by 3 m):
-    # NDS +0.022, mAP +0.018 over BEVFormer's head on two seeds (DESIGN.md Z); the other levers cost NDS.
-    # The velocity gate (moving or not, then how fast) on detached motion features: static cars at 0 m/s,
-    # NDS +0.008, mAVE -0.16 paired over three seeds (TUNING.md Y8).
+    # The BEVFormer of the CPU run (DESIGN.md H): the paper's BEV geometry (50×50 over ±51.2 m, 4 Z anchors,
+    # TSA 4 / SCA 8 / decoder 4 points), narrow widths (64-d, 4 heads, FFN 2×C), 1 encoder and 3 decoder
+    # layers, 100 queries (≤ 40 objects per frame), no dropout, 480×288 images (scenes.py renders 1600×900 ×
+    # 0.3 = 480×270, padded to 288) through a stride-16 CNN; one history frame 1 s back (TUNING.md V7),
+    # rotated bilinearly, and the velocity weighed 1 in the box loss. train.py's tiny preset adds velocity.py.
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
-                            num_query=100, dropout=0.0, queue_length=2, img_size=(288, 480), backbone='tiny_cnn',
-                            frozen_stages=0, frozen_bn=False, bev_velocity=4, bev_motion=3.0,
-                            velocity_gate=1.0, velocity_gate_detach=True),
+                            num_query=100, dropout=0.0, queue_length=2, history_gap=2, prev_bev_interp='bilinear',
+                            img_size=(288, 480), backbone='tiny_cnn', frozen_stages=0, frozen_bn=False,
+                            code_weights=(1.0,) * 10),
     # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).
     'bevformer-tiny': BEVFormerConfig(),
     # BF bevformer_base.py without DCN (the official R101 has DCNv2 in stages 3-4 and caffe style; here plain
@@ -190,12 +145,6 @@ PRESETS = {
     'bevformer-base': BEVFormerConfig(bev_h=200, bev_w=200, num_encoder_layers=6, backbone='resnet101',
                                       out_indices=(1, 2, 3), num_fpn_levels=4, img_size=(928, 1600), queue_length=4),
 }
-
-
-# DESIGN.md Z: the velocity levers measured on the tiny run (run Z2 of TUNING.md), as BEVFormerConfig overrides;
-# train.py adds velocity_read_weight=0.25 and history='last' (train.VELOCITY_LEVERS)
-VELOCITY_LEVERS = dict(code_weights=(1.0,) * 10, velocity_scale=5.0, velocity_huber=1.0, bev_velocity=4,
-                       bev_motion=3.0, prev_bev_interp='bilinear')
 
 
 def get_config(name, **overrides):
@@ -208,12 +157,6 @@ def get_config(name, **overrides):
         if key not in known:
             raise ValueError(f'unknown config key {key!r}')
         old = getattr(base, key)
-        if old is None or value is None:
-            if key != 'score_threshold':
-                raise TypeError(f'config key {key!r} cannot be None')
-            if value is not None and not isinstance(value, (int, float)):
-                raise TypeError(f'config key {key!r} must be a number or None, got {type(value).__name__}')
-            continue
         ok = (isinstance(value, bool) == isinstance(old, bool)) and (
             isinstance(value, type(old)) or (isinstance(old, float) and isinstance(value, int))
             or (isinstance(old, tuple) and isinstance(value, list)))
@@ -243,112 +186,16 @@ def _check_tensor(name, t, ndim, shape=None, kind=None):
 #### Box coder ####
 
 
-def encode_boxes(boxes, velocity_scale=1.0):
-    """(..., 9) boxes -> (..., 10) code (BEVFormer normalize_bbox; centres stay in metres, velocity / scale)."""
+def encode_boxes(boxes):
+    """(..., 9) boxes -> (..., 10) code (BEVFormer normalize_bbox; centres stay in metres)."""
     cx, cy, cz, w, l, h, yaw, vx, vy = boxes.unbind(-1)
-    vx, vy = vx / velocity_scale, vy / velocity_scale  # exact at scale 1
     return torch.stack([cx, cy, w.log(), l.log(), cz, h.log(), yaw.sin(), yaw.cos(), vx, vy], -1)
 
 
-def decode_boxes(code, velocity_scale=1.0):
-    """(..., 10) code -> (..., 9) boxes (BEVFormer denormalize_bbox: yaw = atan2(sin, cos); velocity × scale)."""
+def decode_boxes(code):
+    """(..., 10) code -> (..., 9) boxes (BEVFormer denormalize_bbox: yaw = atan2(sin, cos))."""
     cx, cy, lw, ll, cz, lh, s, c, vx, vy = code.unbind(-1)
-    vx, vy = vx * velocity_scale, vy * velocity_scale  # exact at scale 1
     return torch.stack([cx, cy, cz, lw.exp(), ll.exp(), lh.exp(), torch.atan2(s, c), vx, vy], -1)
-
-
-def bev_as_map(bev, bev_h, bev_w):
-    """(B, Q, C) -> (B, C, H, W) view: row i <-> lidar y, column j <-> lidar x (q = i·W + j)."""
-    return bev.view(bev.shape[0], bev_h, bev_w, -1).permute(0, 3, 1, 2)
-
-
-def footprint_points(boxes, grid=4):
-    """(..., ≥7) boxes -> (..., grid², 2) lidar (x, y) points spread uniformly inside each rotated footprint.
-
-    p = c + u·l·e_l + v·w·e_w, u, v ∈ {(k + ½)/grid − ½}, e_l = (cos yaw, sin yaw), e_w = (−sin yaw, cos yaw).
-    """
-    u = (torch.arange(grid, dtype=boxes.dtype, device=boxes.device) + 0.5) / grid - 0.5          # (grid,)
-    uu, vv = torch.meshgrid(u, u, indexing='ij')
-    uu, vv = uu.reshape(-1), vv.reshape(-1)                                                       # (S,)
-    cx, cy, w, l, yaw = (boxes[..., k:k + 1] for k in (0, 1, 3, 4, 6))
-    cos, sin = yaw.cos(), yaw.sin()
-    a, b = uu * l, vv * w                                                                        # (..., S)
-    return torch.stack([cx + a * cos - b * sin, cy + a * sin + b * cos], -1)                     # (..., S, 2)
-
-
-def read_footprints(bev_map, boxes, pc_range, grid=4, shift=None):
-    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, C, n, grid²): bilinear reads at footprint_points (grid_sample,
-    align_corners=False, zero padding; off the map reads 0), each at its normalized position + shift (B, 2)
-    when given (the previous BEV's ego-motion shift, as TSA samples it). Row <-> lidar y, column <-> lidar x:
-    the grid is (2·x_n − 1, 2·y_n − 1) of the normalized position."""
-    x0, y0, _, x1, y1, _ = pc_range
-    pts = footprint_points(boxes.to(bev_map.dtype), grid)                                         # (B, n, S, 2)
-    loc = torch.stack([(pts[..., 0] - x0) / (x1 - x0), (pts[..., 1] - y0) / (y1 - y0)], -1)
-    if shift is not None:
-        loc = loc + shift[:, None, None, :].to(loc)
-    return F.grid_sample(bev_map, loc * 2 - 1, mode='bilinear', padding_mode='zeros', align_corners=False)
-
-
-def pool_footprints(bev_map, boxes, pc_range, grid=4):
-    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, n, C): the mean of the grid × grid reads inside each
-    rotated box footprint (read_footprints)."""
-    return read_footprints(bev_map, boxes, pc_range, grid).mean(-1).transpose(1, 2)               # (B, n, C)
-
-
-def motion_cost(boxes, bev_map, prev_map, shift, pc_range, grid, reach, shifts):
-    """DESIGN.md Z, the cost volume: boxes (B, n, ≥7), the current and the ego-aligned previous BEV (B, C, H, W),
-    shift (B, 2) -> (B, n, G²) with G = shifts: entry (i, j) = the mean over the grid² reads of the box of
-    cos(current read, previous read at the same point moved by (o_i·e_l + o_j·e_w)), o = linspace(−reach, reach,
-    G) metres along / across the heading (i major). Where it peaks, the object stood one frame ago."""
-    B, n = boxes.shape[:2]
-    o = torch.linspace(-reach, reach, shifts, dtype=bev_map.dtype, device=bev_map.device)        # (G,)
-    oa, ob = (t.reshape(-1) for t in torch.meshgrid(o, o, indexing='ij'))                      # (G²,)
-    cos, sin = boxes[..., 6:7].cos(), boxes[..., 6:7].sin()                                     # (B, n, 1)
-    moved = boxes[..., None, :7].expand(B, n, oa.numel(), 7).clone()                           # (B, n, G², 7)
-    moved[..., 0] += oa * cos - ob * sin
-    moved[..., 1] += oa * sin + ob * cos
-    cur = F.normalize(read_footprints(bev_map, boxes, pc_range, grid), dim=1)                  # (B, C, n, S)
-    prev = F.normalize(read_footprints(prev_map, moved.flatten(1, 2), pc_range, grid, shift), dim=1)
-    prev = prev.view(B, -1, n, oa.numel(), grid * grid)                                        # (B, C, n, G², S)
-    return torch.einsum('bcns,bcngs->bng', cur, prev) / (grid * grid)
-
-
-def motion_features(boxes, bev_map, motion, pc_range, grid, margin, cost_shifts=0):
-    """The motion branch's input for boxes (B, n, ≥7) (velocity_read): the [current ‖ previous] K×K reads kept
-    apart over the box grown by `margin` m on each side (B, n, 2C·K²), or with cost_shifts = G the cost volume
-    (B, n, G²). motion = (prev_map (B, C, H, W) the ego-aligned previous BEV, shift (B, 2))."""
-    prev_map, shift = motion
-    if cost_shifts:
-        return motion_cost(boxes, bev_map, prev_map, shift, pc_range, grid, margin, cost_shifts)  # (B, n, G²)
-    grown = torch.cat([boxes[..., :3], boxes[..., 3:5] + 2 * margin, boxes[..., 5:]], -1)
-    x = torch.cat([read_footprints(bev_map, grown, pc_range, grid),
-                   read_footprints(prev_map, grown, pc_range, grid, shift)], 1)                 # (B, 2C, n, S)
-    return x.transpose(1, 2).flatten(2)                                                          # (B, n, 2C·S)
-
-
-def velocity_read(boxes, bev_map, vel_branch, pc_range, grid, motion_branch=None, motion=None, margin=0.0,
-                  cost_shifts=0, gate_detach=False):
-    """DESIGN.md Z: the velocity code (B, n, 2) read from the BEV for boxes (B, n, ≥7) (geometry not a gradient
-    path: pass them detached), added to the head's, and the moving logit (B, n) or None -> (v, logit).
-
-    vel_branch(mean of grid² reads inside the box); with motion = (prev_map (B, C, H, W) the ego-aligned previous
-    BEV, shift (B, 2)) also motion_branch(x) = (a, b) along / across the heading, rotated into the lidar frame:
-    a·e_l + b·e_w. Where the object was in the previous BEV, relative to where it is now, is its displacement in
-    1 frame. x: the [current ‖ previous] reads kept apart over the box grown by `margin` m on each side, or with
-    cost_shifts = G > 0 the cost volume of motion_cost over ±margin m (B, n, G²). A motion branch with a third
-    output (cfg.velocity_gate) gives the moving logit g; the caller gates with it (the read is returned ungated);
-    gate_detach: g from the branch on x detached (the gate's loss reaches the branch, not the BEV)."""
-    v = vel_branch(pool_footprints(bev_map, boxes, pc_range, grid))                             # (B, n, 2)
-    if motion is None:
-        return v, None
-    x = motion_features(boxes, bev_map, motion, pc_range, grid, margin, cost_shifts)
-    out = motion_branch(x)                                                                       # (B, n, 2 or 3)
-    a, b = out[..., 0], out[..., 1]
-    g = None
-    if out.shape[-1] == 3:  # cfg.velocity_gate: the moving logit
-        g = motion_branch(x.detach())[..., 2] if gate_detach else out[..., 2]
-    cos, sin = boxes[..., 6].cos(), boxes[..., 6].sin()
-    return v + torch.stack([a * cos - b * sin, a * sin + b * cos], -1), g
 
 
 #### Multi-scale deformable attention (DESIGN.md O20) ####
@@ -369,24 +216,21 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
     """
     _check_tensor('value', value, 4)
     bs, S, nH, Ch = value.shape
-    shapes = spatial_shapes.tolist() if isinstance(spatial_shapes, torch.Tensor) else list(spatial_shapes)
-    if not shapes or any(len(s) != 2 for s in shapes):
-        raise ValueError(f'spatial_shapes must be (L, 2) rows of (H, W), got {spatial_shapes!r}')
-    shapes = [(int(h), int(w)) for h, w in shapes]
+    shapes = [tuple(int(n) for n in hw) for hw in spatial_shapes]                                 # [(h, w)] * L
     L = len(shapes)
-    if sum(h * w for h, w in shapes) != S:
-        raise ValueError(f'spatial_shapes {shapes} cover {sum(h * w for h, w in shapes)} cells but value has S = {S}')
+    if not shapes or any(len(hw) != 2 for hw in shapes) or sum(h * w for h, w in shapes) != S:
+        raise ValueError(f'spatial_shapes must be L >= 1 rows (H, W) covering the S = {S} cells of value, '
+                         f'got {spatial_shapes!r}')
     _check_tensor('sampling_locations', sampling_locations, 6, (bs, None, nH, L, None, 2))
     Q, P = sampling_locations.shape[1], sampling_locations.shape[4]
     _check_tensor('attention_weights', attention_weights, 5, (bs, Q, nH, L, P))
     maps = [v.flatten(2).transpose(1, 2).reshape(bs * nH, Ch, h, w)                           # (bs·nH, Ch, h, w)
             for v, (h, w) in zip(value.split([h * w for h, w in shapes], dim=1), shapes)]
     # Queries are independent: chunks bound the (bs·nH, Ch, Q, P) samples to MSDA_CHUNK_BYTES. Larger blocks are
-    # fresh pages from the OS on every call (glibc mmap above 32 MiB): unchunked, TSA at 100² ran 3x slower on
-    # 2 CPU threads (333 vs 115 ms).
+    # fresh pages from the OS on every call (glibc mmap above 32 MiB), several times slower on the CPU.
     step = max(1, MSDA_CHUNK_BYTES // (bs * nH * Ch * P * value.element_size()))
     outs = []
-    for q0 in range(0, Q, step):
+    for q0 in range(0, max(Q, 1), step):  # Q = 0 (no GT queries) runs one empty chunk
         grids = 2 * sampling_locations[:, q0:q0 + step] - 1                                      # (bs, Qc, nH, L, P, 2)
         aw = attention_weights[:, q0:q0 + step]
         out = None
@@ -397,14 +241,14 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
             o = (s * a).sum(-1)                                                                  # (bs·nH, Ch, Qc)
             out = o if out is None else out + o
         outs.append(out.view(bs, nH * Ch, -1).transpose(1, 2))                                   # (bs, Qc, nH·Ch)
-    return torch.cat(outs, 1) if len(outs) > 1 else outs[0].contiguous()
+    return torch.cat(outs, 1)
 
 
 def project_value(linear, value, num_heads):
     """linear(value) for ms_deform_attn: (bs, S, C) -> (bs, S, nH, Ch), stored channel-planar (bs, C, S).
 
     Same values as linear(value).view(bs, S, nH, Ch), but ms_deform_attn's per-level (bs·nH, Ch, h, w) maps
-    are then views instead of a transposing copy (TSA at 100² on CPU: 220 -> 148 ms for the sampling).
+    are then views instead of a transposing copy (faster sampling on the CPU).
     """
     bs, S, C = value.shape
     v = torch.baddbmm(linear.bias[None, :, None], linear.weight[None].expand(bs, C, C), value.transpose(1, 2))
@@ -484,7 +328,7 @@ def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range, center=None, mode='neares
     Official sign (DESIGN.md O8): rotated(x, y) = prev(x·cos Δ - y·sin Δ, x·sin Δ + y·cos Δ) about the centre,
     the right alignment for the row <-> y layout (ego turns left: static content turns clockwise).
     DESIGN.md A: about the true grid centre (lidar (0, 0) for a symmetric range), not BF's rotate_center
-    [100, 100]. Nearest interpolation, zero fill, as torchvision's rotate (mode='bilinear': DESIGN.md Z). The
+    [100, 100]. Nearest interpolation, zero fill, as torchvision's rotate (mode='bilinear': DESIGN.md A). The
     rotation is metric (cells of unequal size along x and y are handled), which equals torchvision's pixel
     rotation for square cells.
     center (official_quirks): BF's rotate_center (x = column, y = row) in pixels from the grid's top-left
@@ -821,32 +665,25 @@ class Decoder(nn.Module):
     (code 0:2) and z (code 4) in logit space; the next reference is sigmoid(.) detached (O15). The head's
     centre is that same refined reference before the detach, in metres: computed once here (BF evaluates
     the reg branch twice, in the decoder and in the head, with the same values and gradients).
-    vel_branches (cfg.bev_velocity = K > 0, DESIGN.md Z): the layer's velocity code gets + vel_branches[lid](the
-    BEV pooled by K × K reads inside the layer's predicted box, its geometry detached), a direct path from the
-    BEV's motion cues to the velocity output; with motion_branches (cfg.bev_motion) also from the previous BEV.
     """
 
     def __init__(self, cfg):
         super().__init__()
         self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
-        self.velocity_grid, self.motion_margin, self.motion_cost = cfg.bev_velocity, cfg.bev_motion, cfg.bev_motion_cost
-        self.gate_detach = cfg.velocity_gate_detach
-        self.gate_at_eval = True  # False: eval mode keeps the ungated velocity (nuscenes_metrics.velocity_oracles)
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
 
-    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, vel_branches=None,
-                motion_branches=None, motion=None):
-        """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None;
-        motion (BEVFormer.motion_context) or None -> dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10)), with a
-        gated motion read (cfg.velocity_gate) and motion also moving_logits (Ld, B, Nt) g; in eval mode the velocity
-        code is then 0 where g <= 0."""
+    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, extension=None, context=None):
+        """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None ->
+        dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10)), plus the extension's extras stacked per layer.
+        extension (the seam, BEVFormer.__init__): extension(lid, code, bev_map, context) -> (code, extras dict),
+        bev_map the BEV as a (B, C, H, W) map (one view per pass)."""
         pc = self.pc_range
         lo = ref.new_tensor([pc[0], pc[1], pc[2]])
         size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
         bev_shapes = [(self.bev_h, self.bev_w)]
-        if vel_branches is not None:
-            bev_map = bev_as_map(bev, self.bev_h, self.bev_w)                                    # (B, C, H, W)
-        cls_all, code_all, moving_all = [], [], []
+        cls_all, code_all, extras = [], [], {}
+        if extension is not None:
+            bev_map = bev.view(bev.shape[0], self.bev_h, self.bev_w, -1).permute(0, 3, 1, 2)       # (B, C, H, W)
         for lid, layer in enumerate(self.layers):
             query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask)   # (B, Nt, C)
             t = reg_branches[lid](query)                                                         # (B, Nt, 10)
@@ -854,23 +691,15 @@ class Decoder(nn.Module):
             new = new.sigmoid()
             xyz = new * size + lo                                                                # metres
             code = torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1)        # (B, Nt, 10)
-            if vel_branches is not None:
-                v, g = velocity_read(decode_boxes(code.detach()), bev_map, vel_branches[lid], pc, self.velocity_grid,
-                                     None if motion is None else motion_branches[lid], motion, self.motion_margin,
-                                     self.motion_cost, self.gate_detach)
-                v = code[..., 8:] + v
-                if g is not None:  # cfg.velocity_gate: moving or not (g), then how fast (v)
-                    moving_all.append(g)
-                    if not self.training and self.gate_at_eval:  # the loss sees v and g apart; a prediction is v or 0
-                        v = torch.where(g.unsqueeze(-1) > 0, v, v.new_zeros(()))
-                code = torch.cat([code[..., :8], v], -1)
+            if extension is not None:
+                code, extra = extension(lid, code, bev_map, context)
+                for k, v in extra.items():
+                    extras.setdefault(k, []).append(v)
             code_all.append(code)
             cls_all.append(cls_branches[lid](query))
             ref = new.detach()
-        out = dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all))
-        if moving_all:
-            out['moving_logits'] = torch.stack(moving_all)                                       # (Ld, B, Nt)
-        return out
+        return dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all),
+                    **{k: torch.stack(v) for k, v in extras.items()})
 
 
 #### Head (DESIGN.md O16) ####
@@ -882,17 +711,6 @@ def cls_branch(C, num_classes):
                          nn.ReLU(inplace=True), nn.Linear(C, num_classes))
 
 
-def motion_branch(cfg):
-    """DESIGN.md Z, the motion read's map to (along, across): Linear(2·K²·C, 2) of the kept-apart reads, or for
-    the cost volume (bev_motion_cost = G) [LayerNorm(G²), Linear(G², C), ReLU, Linear(C, 2)]: where a cost
-    volume peaks is not a linear function of it. With cfg.velocity_gate a third output: the moving logit."""
-    C, K, G = cfg.embed_dims, cfg.bev_velocity, cfg.bev_motion_cost
-    out = 3 if cfg.velocity_gate else 2
-    if not G:
-        return nn.Linear(2 * C * K * K, out)
-    return nn.Sequential(nn.LayerNorm(G * G), nn.Linear(G * G, C), nn.ReLU(), nn.Linear(C, out))
-
-
 def reg_branch(C, code_size):
     """[Linear(C, C), ReLU] × 2 -> Linear(C, 10) (BEVFormerHead, Sequential indices 0-4)."""
     return nn.Sequential(nn.Linear(C, C), nn.ReLU(), nn.Linear(C, C), nn.ReLU(), nn.Linear(C, code_size))
@@ -901,29 +719,18 @@ def reg_branch(C, code_size):
 #### NMS-free decoding (DESIGN.md O19) ####
 
 
-def nms_free_decode(cls_logits, box_code, max_num, post_center_range, score_threshold=None, velocity_scale=1.0):
+def nms_free_decode(cls_logits, box_code, max_num):
     """BF NMSFreeCoder.decode_single: (Nq, K) logits, (Nq, 10) code -> dict(boxes (n, 9), scores, labels).
 
     Top-max_num over sigmoid scores of every (query, class) pair (a query may appear with several labels);
-    optional score threshold relaxed ×0.9 until something survives (below 0.01 keep all); centres inside
-    post_center_range, bounds inclusive.
+    centres inside POST_CENTER_RANGE, bounds inclusive (the official configs set no score threshold).
     """
     K = cls_logits.shape[-1]
     scores, idx = cls_logits.sigmoid().flatten().topk(min(max_num, cls_logits.numel()))
     labels = idx % K
-    boxes = decode_boxes(box_code[torch.div(idx, K, rounding_mode='floor')], velocity_scale)
-    pcr = boxes.new_tensor(post_center_range)
+    boxes = decode_boxes(box_code[torch.div(idx, K, rounding_mode='floor')])
+    pcr = boxes.new_tensor(POST_CENTER_RANGE)
     mask = (boxes[:, :3] >= pcr[:3]).all(1) & (boxes[:, :3] <= pcr[3:]).all(1)
-    if score_threshold is not None:
-        thr = score_threshold
-        keep = scores > thr
-        while not bool(keep.any()):
-            thr *= 0.9
-            if thr < 0.01:
-                keep = scores > -1
-                break
-            keep = scores >= thr
-        mask = mask & keep
     return dict(boxes=boxes[mask], scores=scores[mask], labels=labels[mask])
 
 
@@ -1022,20 +829,17 @@ class ResNet(nn.Module):
 
 
 class TinyCNN(nn.Module):
-    """CPU backbone of the `tiny` preset: per entry of `channels` a stage of `depth` 3×3 conv + BN + ReLU, the
-    first of stride 2 (depth () = one conv per stage).
+    """CPU backbone of the `tiny` preset: per entry of `channels` one stride-2 3×3 conv + BN + ReLU.
 
     Output stride 2^len(channels); returns [last stage]. BN is trained (there are no pretrained weights).
     """
 
-    def __init__(self, channels=(16, 32, 64, 128), depth=()):
+    def __init__(self, channels=(16, 32, 64, 128)):
         super().__init__()
         mods, cin = [], 3
-        for c, d in zip(channels, depth or [1] * len(channels)):
-            for k in range(d):
-                mods += [nn.Conv2d(cin, c, 3, 2 if k == 0 else 1, 1, bias=False), nn.BatchNorm2d(c),
-                         nn.ReLU(inplace=True)]
-                cin = c
+        for c in channels:
+            mods += [nn.Conv2d(cin, c, 3, 2, 1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
+            cin = c
         self.body = nn.Sequential(*mods)
         self.out_channels, self.stride = [cin], 2 ** len(channels)
         for m in self.modules():
@@ -1081,8 +885,7 @@ def init_bevformer_(model):
     1. Xavier-uniform on every transformer parameter with dim > 1 (encoder, decoder, reference_points,
        can_bus_mlp, level/cams embeds); 2. each deformable module's own init (and SCA output_proj Xavier);
     3. normal_ on level_embeds and cams_embeds; 4. reference_points Xavier with bias 0;
-    head: branches keep torch's Linear default, the last cls bias = -log(0.99/0.01) ≈ -4.595 (prior 0.01);
-    the BEV velocity and motion reads (cfg.bev_velocity, bev_motion, DESIGN.md Z) start at zero.
+    head: branches keep torch's Linear default, the last cls bias = -log(0.99/0.01) ≈ -4.595 (prior 0.01).
     bev_embedding / query_embedding stay N(0, 1); the positional tables U(0, 1) (set in their module)."""
     transformer = [model.encoder, model.decoder, model.reference_points, model.can_bus_mlp]
     with torch.no_grad():
@@ -1104,10 +907,6 @@ def init_bevformer_(model):
         nn.init.zeros_(model.reference_points.bias)
         for branch in model.cls_branches:
             nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
-        for lin in [*(model.vel_branches or ()), *(model.motion_branches or ())]:  # DESIGN.md Z: the reads start at 0
-            lin = lin[-1] if isinstance(lin, nn.Sequential) else lin
-            nn.init.zeros_(lin.weight)
-            nn.init.zeros_(lin.bias)
 
 
 #### Detector (DESIGN.md O3, O6, O23) ####
@@ -1117,9 +916,15 @@ class BEVFormer(nn.Module):
     """BEVFormer (BF P/bevformer/detectors/bevformer.py + PerceptionTransformer + BEVFormerHead), flat.
 
     No GridMask (DESIGN.md D). Nothing is placed on a device in __init__; float32 and float64 both work.
+
+    The one seam (DESIGN.md: The seam): `extension`, a module class built as extension(cfg) after the head's
+    branches, adds to each decoder layer's box code. The decoder calls extension(lid, code, bev_map, context)
+    per layer -> (code, extras dict), the extras stacked into the outputs; forward builds the context once per
+    frame with extension.context(model, bev, can_bus, prev_bev, prev_exists). velocity.py's motion head is the one user;
+    the paper presets and the official weights have none (extension=None: exactly BEVFormer).
     """
 
-    def __init__(self, cfg: BEVFormerConfig):
+    def __init__(self, cfg: BEVFormerConfig, extension=None):
         super().__init__()
         if not isinstance(cfg, BEVFormerConfig):
             raise TypeError(f'cfg must be a BEVFormerConfig, got {type(cfg).__name__}')
@@ -1127,7 +932,7 @@ class BEVFormer(nn.Module):
         C, Q = cfg.embed_dims, cfg.bev_h * cfg.bev_w
         # image backbone + neck
         if cfg.backbone == 'tiny_cnn':
-            self.img_backbone = TinyCNN(cfg.tiny_cnn_channels, cfg.tiny_cnn_depth)
+            self.img_backbone = TinyCNN(cfg.tiny_cnn_channels)
         else:
             self.img_backbone = ResNet(50 if cfg.backbone == 'resnet50' else 101, cfg.out_indices,
                                        cfg.frozen_stages, cfg.frozen_bn)
@@ -1139,7 +944,7 @@ class BEVFormer(nn.Module):
         self.can_bus_mlp = nn.Sequential(nn.Linear(18, C // 2), nn.ReLU(inplace=True), nn.Linear(C // 2, C),
                                          nn.ReLU(inplace=True))
         self.can_bus_mlp.add_module('norm', nn.LayerNorm(C))
-        self.level_embeds = nn.Parameter(torch.empty(cfg.num_level_embeds, C))
+        self.level_embeds = nn.Parameter(torch.empty(NUM_LEVEL_EMBEDS, C))
         self.cams_embeds = nn.Parameter(torch.empty(cfg.num_cams, C))
         self.encoder = Encoder(cfg)
         # decoder side
@@ -1149,15 +954,10 @@ class BEVFormer(nn.Module):
         # one cls / reg branch per decoder layer (with_box_refine=True), BEVFormerHead._init_layers (DESIGN.md O16)
         self.cls_branches = nn.ModuleList(cls_branch(C, cfg.num_classes) for _ in range(cfg.num_decoder_layers))
         self.reg_branches = nn.ModuleList(reg_branch(C, 10) for _ in range(cfg.num_decoder_layers))
-        # DESIGN.md Z: the BEV velocity read, zero-initialized (at init the outputs are the head's own)
-        self.vel_branches = nn.ModuleList(nn.Linear(C, 2) for _ in range(cfg.num_decoder_layers)) \
-            if cfg.bev_velocity else None
-        self.motion_branches = nn.ModuleList(motion_branch(cfg) for _ in range(cfg.num_decoder_layers)) \
-            if cfg.bev_motion else None
+        self.extension = None if extension is None else extension(cfg)  # the seam (built here: the same init)
         init_bevformer_(self)
-        # convolutions run channels-last (NHWC), oneDNN's preferred layout on the CPU and cuDNN's on tensor cores:
-        # the tiny backbone's forward + backward alone ran 1.8x faster, the whole training step 5-7 % (README,
-        # Benchmarks); same values up to rounding
+        # convolutions run channels-last (NHWC), oneDNN's preferred layout on the CPU and cuDNN's on tensor cores
+        # (faster, bench.py train_step); the same values up to rounding
         self.img_backbone.to(memory_format=torch.channels_last)
         self.img_neck.to(memory_format=torch.channels_last)
 
@@ -1209,8 +1009,7 @@ class BEVFormer(nn.Module):
         # BEV queries + learned positional embedding + can_bus MLP (DESIGN.md O6-O8)
         bev_query = self.bev_embedding.weight[None].expand(B, Q, C)                              # (B, Q, C)
         bev_pos = self.positional_encoding(B).to(dtype)                                          # (B, Q, C)
-        if cfg.use_can_bus:
-            bev_query = bev_query + self.can_bus_mlp(can_bus.to(dtype))[:, None, :]
+        bev_query = bev_query + self.can_bus_mlp(can_bus.to(dtype))[:, None, :]
         shift = self.ego_shift(can_bus).to(dtype)                                                # (B, 2)
         prev = None
         if prev_bev is not None:
@@ -1234,39 +1033,27 @@ class BEVFormer(nn.Module):
                             cams=cams)
 
     def ego_shift(self, can_bus):
-        """(B, 18) -> (B, 2): where TSA reads the previous BEV, + shift of each reference (0 without use_shift)."""
+        """(B, 18) -> (B, 2): where TSA reads the previous BEV, + shift of each reference (DESIGN.md O7)."""
         cfg = self.cfg
-        return bev_shift(can_bus, cfg.bev_h, cfg.bev_w, cfg.pc_range) * cfg.use_shift
+        return bev_shift(can_bus, cfg.bev_h, cfg.bev_w, cfg.pc_range)
 
     def rotate_prev(self, prev_bev, can_bus):
-        """The previous BEV (B, Q, C) rotated by the ego's Δyaw (can_bus[:, 17]) when cfg.rotate_prev_bev (BF)."""
+        """The previous BEV (B, Q, C) rotated by the ego's Δyaw (can_bus[:, 17]) (DESIGN.md O8, A)."""
         cfg = self.cfg
-        if not cfg.rotate_prev_bev:
-            return prev_bev
         return rotate_bev(prev_bev, can_bus[:, 17], cfg.bev_h, cfg.bev_w, cfg.pc_range,
                           OFFICIAL_ROTATE_CENTER if cfg.official_quirks else None, cfg.prev_bev_interp)
 
-    def motion_context(self, bev, can_bus, prev_bev=None, prev_exists=None):
-        """The motion read's input (cfg.bev_motion > 0, DESIGN.md Z), else None: (prev_map (B, C, H, W), shift
-        (B, 2)) = the previous BEV aligned as TSA sees it (rotated; read at + shift). A sample without history
-        gets its own current BEV and no shift (no displacement seen). Never a gradient path (as the history)."""
-        if not self.cfg.bev_motion:
-            return None
-        can_bus = can_bus.to(bev.device)
-        cur = bev.detach()
-        shift = self.ego_shift(can_bus).to(bev.dtype)                                            # as encode's
-        if prev_bev is None:
-            return self.bev_map(cur), torch.zeros_like(shift)
-        prev = self.rotate_prev(prev_bev.to(bev.dtype), can_bus).detach()
-        if prev_exists is not None:
-            keep = prev_exists.to(bev.device)
-            prev, shift = torch.where(keep[:, None, None], prev, cur), shift * keep[:, None].to(shift)
-        return self.bev_map(prev), shift
-
     def bev_map(self, bev):
-        """(B, Q, C) -> (B, C, H, W): row i <-> lidar y, column j <-> lidar x (q = i·W + j)."""
-        _check_tensor('bev', bev, 3, (None, self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims))
-        return bev_as_map(bev, self.cfg.bev_h, self.cfg.bev_w)
+        """(B, Q, C) -> (B, C, H, W) view: row i <-> lidar y, column j <-> lidar x (q = i·W + j)."""
+        H, W, C = self.cfg.bev_h, self.cfg.bev_w, self.cfg.embed_dims
+        _check_tensor('bev', bev, 3, (None, H * W, C))
+        return bev.view(bev.shape[0], H, W, C).permute(0, 3, 1, 2)
+
+    def frame_context(self, bev, can_bus, prev_bev=None, prev_exists=None):
+        """What the extension (the seam) reads of a frame besides each layer's box code, or None without one."""
+        if self.extension is None:
+            return None
+        return self.extension.context(self, bev, can_bus, prev_bev, prev_exists)
 
     # ---- decoder + head, Eq. (1) q'_dec = Dec(z_bev, q_dec); Head ----
 
@@ -1278,26 +1065,25 @@ class BEVFormer(nn.Module):
         query_pos, query = query_pos[None].expand(batch_size, Nq, C), query[None].expand(batch_size, Nq, C)
         return query, query_pos, self.reference_points(query_pos).sigmoid()                    # ref (B, Nq, 3)
 
-    def decode(self, bev, motion=None):
+    def decode(self, bev, context=None):
         """Decoder + head over the BEV (B, Q, C) -> dict(cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10)).
 
         Exactly official BEVFormer: the Nq learned queries through the decoder with iterative refinement.
         Per-layer outputs; box_code (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy) with
-        cx, cy, cz = sigmoid(t + inverse_sigmoid(ref)) in metres (DESIGN.md O16).
+        cx, cy, cz = sigmoid(t + inverse_sigmoid(ref)) in metres (DESIGN.md O16). context: frame_context's.
         """
-        _check_tensor('bev', bev, 3, (None, self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims))
-        return self.decode_queries(bev, *self.learned_queries(bev.shape[0]), motion=motion)
+        return self.decode_queries(bev, *self.learned_queries(bev.shape[0]), context=context)
 
-    def decode_queries(self, bev, query, query_pos, reference_points, self_attn_mask=None, motion=None):
+    def decode_queries(self, bev, query, query_pos, reference_points, self_attn_mask=None, context=None):
         """A given query set through the same decoder layers, refinement and head as decode(bev).
 
         bev (B, Q, C); query, query_pos (B, G, C); reference_points (B, G, 3) in (0, 1); self_attn_mask
         (B, G, G) bool, True = blocked (repeated per head inside), or None -> dict(cls_logits (Ld, B, G, K),
-        box_code (Ld, B, G, 10), with cfg.velocity_gate and motion also moving_logits (Ld, B, G)). GT-QI
-        (CLIP-BEVFormer Eq. (5)) decodes its GT queries here, a pass of their own beside decode(bev)
-        (train.CLIPBEVFormer.forward): the paper's "parallel manner" without leakage, as every decoder op
-        other than self-attention acts per query. A row blocked everywhere would give NaN: let padded rows
-        attend themselves (gt_qi.build_gt_self_attn_mask). An all-False mask is no mask.
+        box_code (Ld, B, G, 10), and the extension's extras). GT-QI (CLIP-BEVFormer Eq. (5)) decodes its GT
+        queries here, a pass of their own beside decode(bev) (train.CLIPBEVFormer.forward): the paper's
+        "parallel manner" without leakage, as every decoder op other than self-attention acts per query. A row
+        blocked everywhere would give NaN: let padded rows attend themselves (gt_qi.build_gt_self_attn_mask).
+        An all-False mask is no mask.
         """
         cfg = self.cfg
         C, dtype = cfg.embed_dims, self.query_embedding.weight.dtype
@@ -1311,19 +1097,13 @@ class BEVFormer(nn.Module):
         if mask is not None:
             _check_tensor('self_attn_mask', mask, 3, (B, G, G), kind='bool')
             mask = mask if bool(mask.any()) else None  # the very ops of official BEVFormer
-        if G == 0:  # nothing to decode (a batch without GT)
-            out = dict(cls_logits=bev.new_zeros(cfg.num_decoder_layers, B, 0, cfg.num_classes),
-                       box_code=bev.new_zeros(cfg.num_decoder_layers, B, 0, 10))
-            if cfg.velocity_gate and motion is not None:
-                out['moving_logits'] = bev.new_zeros(cfg.num_decoder_layers, B, 0)
-            return out
         return self.decoder(query.to(dtype), query_pos.to(dtype), reference_points.to(dtype), bev, self.reg_branches,
-                            self.cls_branches, mask, self.vel_branches, self.motion_branches, motion)
+                            self.cls_branches, mask, self.extension, context)
 
     def forward(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None):
         """One frame: encode + decode -> dict(bev (B, Q, C), cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10))."""
         bev = self.encode(img, lidar2img, can_bus, prev_bev, prev_exists)
-        return dict(bev=bev, **self.decode(bev, self.motion_context(bev, can_bus, prev_bev, prev_exists)))
+        return dict(bev=bev, **self.decode(bev, self.frame_context(bev, can_bus, prev_bev, prev_exists)))
 
     # ---- history (BF obtain_history_bev) ----
 
@@ -1363,25 +1143,16 @@ class BEVFormer(nn.Module):
 
     @torch.no_grad()
     def get_bboxes(self, cls_logits, box_code):
-        """Last-layer (B, Nq, K), (B, Nq, 10) -> list over B of dict(boxes (n, 9), scores (n,), labels (n,)).
-
-        Also accepts (Ld, B, Nt, ·) decoder outputs, Nt >= Nq: the last layer is taken and only the first Nq
-        (the learned queries) are decoded (GT queries never are). Top-k (cfg.max_num) over the sigmoid scores of all
-        (query, class) pairs, decode_boxes, centres inside post_center_range (inclusive).
-        """
-        cfg = self.cfg
-        if isinstance(cls_logits, torch.Tensor) and cls_logits.dim() == 4:
-            cls_logits = cls_logits[-1]
-        if isinstance(box_code, torch.Tensor) and box_code.dim() == 4:
-            box_code = box_code[-1]
-        _check_tensor('cls_logits', cls_logits, 3, (None, None, cfg.num_classes))
-        _check_tensor('box_code', box_code, 3, (cls_logits.shape[0], cls_logits.shape[1], 10))
-        if cls_logits.shape[1] < cfg.num_query:
-            raise ValueError(f'cls_logits must hold at least the {cfg.num_query} learned queries, '
-                             f'got {cls_logits.shape[1]}')
-        Nq = cfg.num_query
-        return [nms_free_decode(c[:Nq], b[:Nq], cfg.max_num, cfg.post_center_range, cfg.score_threshold,
-                                cfg.velocity_scale) for c, b in zip(cls_logits, box_code)]
+        """Decoder outputs (Ld, B, Nt, K), (Ld, B, Nt, 10), Nt >= Nq -> list over B of dict(boxes (n, 9), scores (n,),
+        labels (n,)): the last layer's first Nq queries (the learned ones; GT queries never are decoded), top-k
+        (cfg.max_num) over the sigmoid scores of all (query, class) pairs, decode_boxes, centres inside
+        POST_CENTER_RANGE (inclusive)."""
+        cfg, Nq = self.cfg, self.cfg.num_query
+        _check_tensor('cls_logits', cls_logits, 4, (None, None, None, cfg.num_classes))
+        _check_tensor('box_code', box_code, 4, tuple(cls_logits.shape[:3]) + (10,))
+        if cls_logits.shape[2] < Nq:
+            raise ValueError(f'cls_logits must hold at least the {Nq} learned queries, got {cls_logits.shape[2]}')
+        return [nms_free_decode(c[:Nq], b[:Nq], cfg.max_num) for c, b in zip(cls_logits[-1], box_code[-1])]
 
 
 class VideoInference:
@@ -1420,8 +1191,7 @@ class VideoInference:
         was_training = self.model.training
         self.model.eval()
         try:
-            out = self.model(img, lidar2img, can_bus, prev_bev if bool(exists.any()) else None,
-                             exists if bool(exists.any()) else None)
+            out = self.model(img, lidar2img, can_bus, prev_bev, exists)  # a sample without history: its own rule
         finally:
             self.model.train(was_training)
         self.held.append((out['bev'], scene_tokens))
@@ -1505,10 +1275,11 @@ def _expected_state(cfg, model=None):
     (a CPU build: the meta device would be cheaper in memory but imports torch._dynamo, seconds more)."""
     if model is not None and (not isinstance(model, BEVFormer) or model.cfg != cfg):
         raise TypeError('model must be a BEVFormer built from cfg')
+    if model is not None:
+        return {k: (tuple(v.shape), v.dtype) for k, v in model.state_dict().items()}
     key = repr(cfg)
     if key not in _EXPECTED:
-        sd = (model if model is not None else BEVFormer(cfg)).state_dict()
-        _EXPECTED[key] = {k: (tuple(v.shape), v.dtype) for k, v in sd.items()}
+        _EXPECTED[key] = {k: (tuple(v.shape), v.dtype) for k, v in BEVFormer(cfg).state_dict().items()}
     return _EXPECTED[key]
 
 

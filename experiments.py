@@ -23,7 +23,7 @@ Protocol
      bench.measure_efficiency, beside the benchmarks' other timing helpers.
   4. The time-reversal probe (`--only probe`, minutes): does the history reach the velocity output? A fresh
      model trains on standing-ego frames seen with their past and with their future as history (GT +v / -v),
-     once with the set's config and once with the velocity levers of DESIGN.md Z (time_reversal_probe).
+     once with the set's config and once with BEVFormer's own head instead of velocity.py's (time_reversal_probe).
   5. The report (EXPERIMENTS.md): the setup, Tables 1 to 5 (Table 4 and the LM rows of Tables 1 and 5 once the
      LM variants below have run), the temporal ablation, the probe and the efficiency table, each with the command
      that reproduces it, and an Analysis section of computed facts (differences, paired per seed, against the
@@ -64,6 +64,7 @@ import numpy as np
 import nuscenes_metrics as nm
 import scenes
 import train
+from velocity import MOVING_SPEED
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
 # (tests/test_train.py)
 from bench import build_trainer, machine_info, measure_efficiency, step0_batch  # noqa: F401
@@ -507,9 +508,8 @@ def render_report(ctx, analysis=None):
             'past frame as history (GT velocity +v) and with its future frame as history (GT −v); only the '
             'history tells the two apart. Then, for the queries matched to moving GT (>= 1 m/s): flip = '
             'Σ ((v_past − v_future)/2 · û) / Σ |u| (1: the velocity follows the history, 0: it ignores it) and the '
-            'cosine of each output to its target. Beside it the same probe with the velocity levers of DESIGN.md Z '
-            '(v / 5 at weight 1, Huber, the reads\' GT loss, bilinear rotation); the preset already has the BEV '
-            'velocity and motion reads and the velocity gate.', '']
+            'cosine of each output to its target. Beside it the same probe with BEVFormer\'s own head and loss '
+            '(`--velocity_head=False`) instead of velocity.py\'s.', '']
     probe = ctx.get('probe')
     if not probe:
         out += ['Not measured yet.', '']
@@ -517,8 +517,8 @@ def render_report(ctx, analysis=None):
         out += [md_table(['Velocity head and loss', 'Steps', 'Moving GT', 'Flip', 'cos (past)', 'cos (future)'],
                          [[name, r['steps'], r['moving_gt'], f'{r["flip"]:.3f}', f'{r["cos_forward"]:.3f}',
                            f'{r["cos_reversed"]:.3f}']
-                          for name, r in (('the preset\'s (BEVFormer\'s + the reads + the gate)', probe['preset']),
-                                          ('the levers of DESIGN.md Z', probe['levers']))]), '']
+                          for name, r in (('BEVFormer\'s', probe['bevformer']),
+                                          ('the preset\'s (velocity.py)', probe['preset']))]), '']
 
     # ---- Efficiency ----
     out += ['## Efficiency: baseline vs CLIP-BEVFormer, measured in one run', '', command_block(cmds['efficiency']),
@@ -677,7 +677,7 @@ def probe_samples(ds, cfg, n):
             if np.linalg.norm(b - a) > 0.1:
                 continue
             boxes, _ = train.training_gt(ds.meta(i), 'cpu')
-            picks.append((-int((boxes[:, 7:9].norm(dim=1) >= nm.MOVING_SPEED).sum()), i))
+            picks.append((-int((boxes[:, 7:9].norm(dim=1) >= MOVING_SPEED).sum()), i))
     if len(picks) < n:
         raise train.UsageError(f'the time-reversal probe needs {n} standing-ego frames, the train split has '
                                f'{len(picks)}')
@@ -718,7 +718,7 @@ def time_reversal_probe(argv, steps=450, n_samples=6, log=print):
         losses, loss = train.train_step(trainer, optimizer, scheduler, batches[k % len(batches)], cfg)
         if (k + 1) % 50 == 0:
             log(f'probe step {k + 1}/{steps} loss {loss.item():.3f} ({time.time() - t0:.0f} s)')
-    model, scale = trainer.model.eval(), trainer.model.cfg.velocity_scale
+    model = trainer.model.eval()
     flip, speed, cos_f, cos_r = [], [], [], []
     with torch.no_grad():
         for j in range(0, len(batches), 2):
@@ -727,15 +727,15 @@ def time_reversal_probe(argv, steps=450, n_samples=6, log=print):
                 img, l2i, cb, ex = b['img'], b['lidar2img'], b['can_bus'], b['exists']
                 prev = model.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], ex[:, :-1])
                 out = model(img[:, -1], l2i[:, -1], cb[:, -1], prev, ex[:, -1])
-                codes = [train.bevformer.encode_boxes(g, scale) for g in b['gt_boxes']]
+                codes = [train.bevformer.encode_boxes(g) for g in b['gt_boxes']]
                 p, g = trainer.matcher.match_batch(out['cls_logits'][-1], out['box_code'][-1], b['gt_labels'],
                                                    codes)[0]
                 v = torch.full((len(b['gt_labels'][0]), 2), float('nan'))
-                v[g] = out['box_code'][-1, 0, p, 8:10] * scale
+                v[g] = out['box_code'][-1, 0, p, 8:10]
                 vel.append(v)
             u = batches[j]['gt_boxes'][0][:, 7:9]
             sp = u.norm(dim=1)
-            keep = (sp >= nm.MOVING_SPEED) & torch.isfinite(vel[0]).all(1) & torch.isfinite(vel[1]).all(1)
+            keep = (sp >= MOVING_SPEED) & torch.isfinite(vel[0]).all(1) & torch.isfinite(vel[1]).all(1)
             uh = u[keep] / sp[keep, None]
             flip += (((vel[0][keep] - vel[1][keep]) / 2) * uh).sum(1).tolist()
             speed += sp[keep].tolist()
@@ -1051,7 +1051,7 @@ def setup_lines(args, overrides, plan, runs):
                     f'steps, gradient clip {cfg.grad_clip:g}',
         'Data': f'{cfg.train_scenes} train scenes and {cfg.val_scenes} val scenes of {cfg.frames_per_scene} '
                 f'frames ({n_train} train / {n_val} val samples), images 1600x900 x {cfg.image_scale:g} padded '
-                f'to {mcfg.img_size[1]}x{mcfg.img_size[0]}, object density x{cfg.density:g}',
+                f'to {mcfg.img_size[1]}x{mcfg.img_size[0]}',
         'Model': f'bevformer preset `{cfg.model}`: C = {mcfg.embed_dims}, BEV {mcfg.bev_h}x{mcfg.bev_w}, '
                  f'{mcfg.num_encoder_layers} encoder / {mcfg.num_decoder_layers} decoder layers, {mcfg.num_query} '
                  f'queries, queue {mcfg.queue_length} frames, backbone {mcfg.backbone}',
@@ -1159,8 +1159,8 @@ def run(argv):
         base = variant_args(args.preset, 'clip', args.seeds[0], overrides)
         if args.threads:
             base.append(f'--threads={args.threads}')
-        probe = {'preset': time_reversal_probe(base, log=lambda m: print(m, flush=True)),
-                 'levers': time_reversal_probe(base + train.VELOCITY_LEVERS, log=lambda m: print(m, flush=True))}
+        probe = {'bevformer': time_reversal_probe(base + ['--velocity_head=False'], log=lambda m: print(m, flush=True)),
+                 'preset': time_reversal_probe(base, log=lambda m: print(m, flush=True))}
         train.write_json(probe_path, probe)
         for name, r in probe.items():
             print(f'probe ({name}) {format_probe(r)}', flush=True)

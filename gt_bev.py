@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from bevformer import _check_tensor, footprint_points, pool_footprints  # noqa: F401 (footprint_points: API)
+from bevformer import _check_tensor
 from utils import PC_RANGE
 
 
@@ -84,6 +84,39 @@ class GTEncoder(nn.Module):
 
 
 #### Crop and pool, Eq. (3) ####
+
+
+def footprint_points(boxes, grid=4):
+    """(..., ≥7) boxes -> (..., grid², 2) lidar (x, y) points spread uniformly inside each rotated footprint.
+
+    p = c + u·l·e_l + v·w·e_w, u, v ∈ {(k + ½)/grid − ½}, e_l = (cos yaw, sin yaw), e_w = (−sin yaw, cos yaw).
+    """
+    u = (torch.arange(grid, dtype=boxes.dtype, device=boxes.device) + 0.5) / grid - 0.5          # (grid,)
+    uu, vv = torch.meshgrid(u, u, indexing='ij')
+    uu, vv = uu.reshape(-1), vv.reshape(-1)                                                       # (S,)
+    cx, cy, w, l, yaw = (boxes[..., k:k + 1] for k in (0, 1, 3, 4, 6))
+    cos, sin = yaw.cos(), yaw.sin()
+    a, b = uu * l, vv * w                                                                        # (..., S)
+    return torch.stack([cx + a * cos - b * sin, cy + a * sin + b * cos], -1)                     # (..., S, 2)
+
+
+def read_footprints(bev_map, boxes, pc_range, grid=4, shift=None):
+    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, C, n, grid²): bilinear reads at footprint_points (grid_sample,
+    align_corners=False, zero padding; off the map reads 0), each at its normalized position + shift (B, 2)
+    when given (a previous BEV's ego-motion shift, as TSA samples it). Row <-> lidar y, column <-> lidar x:
+    the grid is (2·x_n − 1, 2·y_n − 1) of the normalized position."""
+    x0, y0, _, x1, y1, _ = pc_range
+    pts = footprint_points(boxes.to(bev_map.dtype), grid)                                         # (B, n, S, 2)
+    loc = torch.stack([(pts[..., 0] - x0) / (x1 - x0), (pts[..., 1] - y0) / (y1 - y0)], -1)
+    if shift is not None:
+        loc = loc + shift[:, None, None, :].to(loc)
+    return F.grid_sample(bev_map, loc * 2 - 1, mode='bilinear', padding_mode='zeros', align_corners=False)
+
+
+def pool_footprints(bev_map, boxes, pc_range, grid=4):
+    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, n, C): the mean of the grid × grid reads inside each
+    rotated box footprint (read_footprints)."""
+    return read_footprints(bev_map, boxes, pc_range, grid).mean(-1).transpose(1, 2)               # (B, n, C)
 
 
 def box_pool(bev, boxes, batch_index, pc_range=PC_RANGE, grid=4):

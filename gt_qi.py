@@ -109,13 +109,12 @@ def split_outputs(out, num_query):
 def gt_qi_loss(gt_out, gt_labels, gt_boxes_code, valid, num_norm=None, prefix='gt_qi.', **loss_kwargs):
     """L_GT-QI of Eq. (5): L_perc on every decoder layer with the fixed assignment GT query i ↔ GT i.
 
-    gt_out: dict(cls_logits (Ld, B, G, K), box_code (Ld, B, G, 10), moving_logits (Ld, B, G) with the velocity
-    gate) from BEVFormer.decode_queries; gt_labels /
+    gt_out: dict(cls_logits (Ld, B, G, K), box_code (Ld, B, G, 10)) from BEVFormer.decode_queries; gt_labels /
     gt_boxes_code: lists of B (G_b,) / (G_b, 10) in the box code; valid (B, G) from GTQueries. No matching;
     padded slots weigh 0; normalized by the number of GT queries (num_norm, default max(#valid, 1)).
     Keys: 'gt_qi.loss_cls', 'gt_qi.loss_bbox', 'gt_qi.d0.loss_cls', ... (with the default prefix).
-    loss_kwargs (weight_cls, weight_bbox, alpha, gamma, code_weights) go to matcher.perception_loss, so that
-    L_GT-QI uses the very L_perc of the learned queries.
+    loss_kwargs (weight_cls, weight_bbox, alpha, gamma, code_weights, extension) go to matcher.detection_losses,
+    so that L_GT-QI uses the very L_perc of the learned queries.
     """
     _check_tensor('valid', valid, 2, kind='bool')
     B, G = valid.shape
@@ -132,5 +131,4 @@ def gt_qi_loss(gt_out, gt_labels, gt_boxes_code, valid, num_norm=None, prefix='g
     if num_norm is None:
         num_norm = max(float(valid.sum()), 1.0)
     return detection_losses(gt_out['cls_logits'], gt_out['box_code'], gt_labels, gt_boxes_code, indices=indices,
-                            num_norm=num_norm, query_valid=valid, prefix=prefix,
-                            all_moving=gt_out.get('moving_logits'), **loss_kwargs)
+                            num_norm=num_norm, query_valid=valid, prefix=prefix, **loss_kwargs)

@@ -142,14 +142,6 @@ class HungarianMatcher:
 #### Perception loss (BEVFormerHead.loss_single) ####
 
 
-def velocity_rho(err, velocity_huber=0.0):
-    """Element-wise loss of velocity-code errors: |e| (BF's L1), or Huber of δ = velocity_huber > 0
-    (e²/2 for |e| < δ, else δ(|e| − δ/2); DESIGN.md Z)."""
-    if velocity_huber > 0:
-        return F.huber_loss(err, torch.zeros_like(err), reduction='none', delta=velocity_huber)
-    return err.abs()
-
-
 def sigmoid_focal_loss(logits, targets, alpha=0.25, gamma=2.0):
     """Element-wise sigmoid focal loss (mmdet py_sigmoid_focal_loss, reduction='none').
 
@@ -161,38 +153,23 @@ def sigmoid_focal_loss(logits, targets, alpha=0.25, gamma=2.0):
     return F.binary_cross_entropy_with_logits(logits, targets, reduction='none') * weight
 
 
-def is_moving(target_velocity, threshold):
-    """DESIGN.md Z, the velocity gate's target: (M, 2) velocities -> (M,) bool, |v| >= threshold, both in the
-    same units (code units: m/s / velocity_scale)."""
-    return target_velocity.norm(dim=-1) >= threshold
-
-
-def moving_bce(logits, target_velocity, threshold):
-    """The velocity gate's loss, element-wise: BCE(logit, is_moving(target velocity)). logits (M,) -> (M,)."""
-    return F.binary_cross_entropy_with_logits(logits, is_moving(target_velocity, threshold).to(logits),
-                                              reduction='none')
-
-
 def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_norm=None, query_valid=None,
                     weight_cls=2.0, weight_bbox=0.25, alpha=0.25, gamma=2.0, code_weights=CODE_WEIGHTS,
-                    velocity_huber=0.0, moving_logits=None, moving_threshold=None):
-    """L_perc of Eq. (1) for one decoder layer, given the assignment -> {'loss_cls', 'loss_bbox'} (+ 'loss_moving').
+                    extension=None):
+    """L_perc of Eq. (1) for one decoder layer, given the assignment -> {'loss_cls', 'loss_bbox', ...}.
 
     cls_logits (B, Nq, K), box_preds (B, Nq, 10); gt_labels / gt_boxes lists of B (G_b,) / (G_b, 10) code;
     indices list of B (pred_idx, gt_idx); query_valid (B, Nq) bool or None (False rows contribute nothing).
     - loss_cls = weight_cls · Σ_{valid q, c} focal(q, c) / n: matched queries target their GT's one-hot
       class, every other valid query is background (all-zero target).
-    - loss_bbox = weight_bbox · Σ_{matched q} Σ_d code_weights[d]·ρ_d(pred − target) / n, ρ_d(e) = |e|; with
-      velocity_huber δ > 0 the velocity entries (d = 8, 9) take Huber ρ(e) = e²/2 for |e| < δ, else δ(|e| − δ/2)
-      (DESIGN.md Z: under L1 the static majority pins the velocity at 0, its median).
+    - loss_bbox = weight_bbox · Σ_{matched q} Σ_d code_weights[d]·|pred − target|_d / n.
       Matched rows only (official: background rows leave through the isfinite filter on log 0); like the
       official filter, a matched GT whose code is not finite (e.g. a zero size) is left out of the L1.
-    - with moving_logits (B, Nq) (the velocity gate, DESIGN.md Z): loss_moving = Σ_{matched q} moving_bce(logit,
-      target velocity code, moving_threshold in code units) / n over the rows of loss_bbox, weight 1; and the
-      velocity entries of loss_bbox count only on rows whose target moves (|v| >= moving_threshold): how fast is
-      asked of moving objects, whether they move of all.
     - n = max(num_norm, 1), num_norm defaulting to the number of matched queries (official cls_avg_factor and
       num_total_pos, which train.py replaces by the DDP-averaged count).
+    - extension (the seam of bevformer.BEVFormer's head, here for its loss): extension(rows, targets, rho, n)
+      -> (rho, terms) on the matched rows (flat indices into B·Nq) with finite targets: it may replace the
+      element-wise |pred − target| terms rho (M, 10) before the weighting and add named terms after these two.
     Deviation: no nan_to_num on the losses (official does it), so a diverging run is caught by train.py.
     """
     _check_inputs(cls_logits, box_preds, gt_labels, gt_boxes, batched=True)
@@ -200,11 +177,6 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     if query_valid is not None:
         _check_tensor('query_valid', query_valid, 2, (B, Nq), kind='bool')
     _check_indices(indices, B, Nq, gt_labels, query_valid)
-    if moving_logits is not None:
-        _check_tensor('moving_logits', moving_logits, 2, (B, Nq), kind='float')
-        if isinstance(moving_threshold, bool) or not isinstance(moving_threshold, (int, float)) \
-                or moving_threshold <= 0:
-            raise ValueError(f'moving_threshold must be a number > 0 with moving_logits, got {moving_threshold!r}')
     dev = cls_logits.device
 
     # flat positions of the matched queries in (B·Nq) and their targets
@@ -226,29 +198,23 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     # regression: matched rows with a finite target code
     keep = torch.isfinite(targets).all(-1)                                                       # (M,)
     w = torch.as_tensor(code_weights, dtype=box_preds.dtype, device=dev)
-    err = box_preds.reshape(B * Nq, 10)[rows[keep]] - targets[keep]                              # (M', 10)
-    rho_v = velocity_rho(err[:, 8:], velocity_huber)                                            # (M', 2)
-    if moving_logits is not None:
-        target_v = targets[keep][:, 8:10]
-        rho_v = rho_v * is_moving(target_v, moving_threshold)[:, None].to(rho_v)
-    diff = torch.cat([err[:, :8].abs(), rho_v], 1) * w
-    loss_bbox = weight_bbox * diff.sum() / n
-    out = {'loss_cls': loss_cls, 'loss_bbox': loss_bbox}
-    if moving_logits is not None:
-        logit = moving_logits.reshape(B * Nq)[rows[keep]]
-        out['loss_moving'] = moving_bce(logit, target_v, moving_threshold).sum() / n
-    return out
+    rho = (box_preds.reshape(B * Nq, 10)[rows[keep]] - targets[keep]).abs()                      # (M', 10)
+    terms = {}
+    if extension is not None:
+        rho, terms = extension(rows[keep], targets[keep], rho, n)
+    return {'loss_cls': loss_cls, 'loss_bbox': weight_bbox * (rho * w).sum() / n, **terms}
 
 
 def detection_losses(all_cls, all_box, gt_labels, gt_boxes, matcher=None, indices=None, num_norm=None,
-                     query_valid=None, prefix='', all_moving=None, **loss_kwargs):
+                     query_valid=None, prefix='', extension=None, **loss_kwargs):
     """L_perc on every decoder layer, summed with equal weights by the caller (BEVFormerHead.loss).
 
     all_cls (Ld, B, Nq, K), all_box (Ld, B, Nq, 10). Either `indices` (one fixed assignment for all layers, as
     GT-QI uses) or a `matcher` (matched again on every layer, as BEVFormer does; default HungarianMatcher()).
     Keys: f'{prefix}loss_cls', f'{prefix}loss_bbox' for the last layer and f'{prefix}d{i}.loss_cls',
-    f'{prefix}d{i}.loss_bbox' for layers i = 0..Ld-2 (mmdet DETRHead naming), and '...loss_moving' with all_moving
-    (Ld, B, Nq) the gate's logits (give moving_threshold then). loss_kwargs go to perception_loss.
+    f'{prefix}d{i}.loss_bbox' for layers i = 0..Ld-2 (mmdet DETRHead naming), and the extension's terms alike.
+    extension(layer, rows, targets, rho, n): perception_loss's seam, told the layer. loss_kwargs go to
+    perception_loss.
     """
     _check_tensor('all_cls', all_cls, 4)
     _check_tensor('all_box', all_box, 4, tuple(all_cls.shape[:-1]) + (10,))
@@ -261,9 +227,9 @@ def detection_losses(all_cls, all_box, gt_labels, gt_boxes, matcher=None, indice
     for i in range(Ld):
         idx = indices if indices is not None else matcher.match_batch(all_cls[i].detach(), all_box[i].detach(),
                                                                       gt_labels, gt_boxes)
+        ext = None if extension is None else (lambda *a, _i=i: extension(_i, *a))
         terms = perception_loss(all_cls[i], all_box[i], gt_labels, gt_boxes, idx, num_norm=num_norm,
-                                query_valid=query_valid, moving_logits=None if all_moving is None else all_moving[i],
-                                **loss_kwargs)
+                                query_valid=query_valid, extension=ext, **loss_kwargs)
         tag = prefix if i == Ld - 1 else f'{prefix}d{i}.'
         losses.update({tag + k: v for k, v in terms.items()})
     return losses

@@ -510,15 +510,6 @@ class NuScenesDataset(torch.utils.data.Dataset):
     def __len__(self):
         return len(self.samples)
 
-    def scene_runs(self):
-        """[(first index, frames)] of each scene: a scene's samples are consecutive, in time order."""
-        runs = []
-        for k, s in enumerate(self.samples):
-            if s['frame_idx'] == 0:
-                runs.append([k, 0])
-            runs[-1][1] += 1
-        return [tuple(r) for r in runs]
-
     def describe(self):
         """One line: dataroot, version, split, scenes, samples, image size, where can_bus entries 7-15 came from."""
         n_can = self.can_bus_source.count('can_bus')

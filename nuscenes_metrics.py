@@ -198,6 +198,9 @@ def boxes_from_global(translation, size, rotation, velocity, lidar2ego, ego2glob
     return out
 
 
+STATIC_SPEED = 0.2  # m/s: at most this fast is not moving (the attribute rule below; scenes.py's attributes)
+
+
 def default_attribute(name, velocity):
     """The attribute of a prediction from its class and velocity (mmdet3d NuScenesDataset rule).
 
@@ -750,143 +753,6 @@ def _summary(label_aps, label_tp, eval_time, meta):
             'label_tp_errors': label_tp, 'tp_errors': tp_errors, 'tp_scores': tp_scores,
             'nd_score': nd_score, 'eval_time': eval_time, 'cfg': detection_config(),
             'meta': None if meta is None else dict(meta)}
-
-
-#### A project diagnostic beside the devkit's metrics: do moving objects get their speed? ####
-
-
-MOVING_SPEED = 1.0  # m/s: a GT at least this fast counts as moving (moving_speed, experiments.py's probe)
-STATIC_SPEED = 0.2  # m/s: a GT at most this fast counts as static (moving_speed; default_attribute's bound)
-
-
-def _gt_boxes(entry):
-    return entry['boxes'] if isinstance(entry, dict) else entry
-
-
-def centre_matches(gt_boxes, dets, dist=2.0):
-    """The devkit's greedy rule at one threshold, for one sample and class: the predictions `dets` in descending
-    score each take the nearest GT of `gt_boxes` not yet taken within `dist` m (centre distance in x, y) ->
-    [(index in dets, index in gt_boxes)] (official box dicts; moving_speed, velocity_oracles)."""
-    if not gt_boxes:
-        return []
-    g_xy = np.array([b['translation'][:2] for b in gt_boxes], np.float64)
-    taken = np.zeros(len(gt_boxes), bool)
-    pairs = []
-    for i in sorted(range(len(dets)), key=lambda i: -dets[i]['detection_score']):
-        gap = np.hypot(*(g_xy - np.asarray(dets[i]['translation'][:2])).T)
-        gap[taken] = np.inf
-        k = int(np.argmin(gap))
-        if gap[k] < dist:
-            taken[k] = True
-            pairs.append((i, k))
-    return pairs
-
-
-def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
-    """How fast the detector thinks matched moving objects go (DESIGN.md Z; not a devkit metric).
-
-    gt: {token: {'boxes': [...]}} (or {token: [...]}), results: {token: [...]} (or {'results': ...}), both in the
-    official box dicts. Per sample, predictions of class `name` take GT of that class by centre_matches (the
-    devkit's greedy rule at its 2 m TP threshold). Over the matched GT with speed >= `moving` m/s -> dict(n,
-    gt_speed, pred_speed: medians in m/s, ratio: median |v_pred| / |v_gt|, aligned: share with a positive cosine
-    between v_pred and v_gt); NaN if n = 0;
-    over the matched GT with speed <= STATIC_SPEED: static_n, static_speed (the median predicted speed), and
-    static_moving (the share predicted faster than STATIC_SPEED, i.e. given a moving attribute); and of the
-    moving ones, stopped (the share predicted at most STATIC_SPEED: a velocity gate's misses) and passed_ratio
-    (the median ratio over the others).
-    """
-    results = results.get('results', results) if isinstance(results, dict) else results
-    ratios, gts, preds, cosines, still = [], [], [], [], []
-    for token, entry in gt.items():
-        boxes = [b for b in _gt_boxes(entry) if b['detection_name'] == name]
-        dets = [d for d in results.get(token, []) if d['detection_name'] == name]
-        for i, k in centre_matches(boxes, dets, dist):
-            g_v = np.asarray(boxes[k]['velocity'][:2], np.float64)
-            speed = float(np.hypot(*g_v))
-            v = np.asarray(dets[i]['velocity'][:2], np.float64)
-            if speed <= STATIC_SPEED:
-                still.append(float(np.hypot(*v)))
-            if not speed >= moving:  # NaN velocity (annotated once) is neither
-                continue
-            gts.append(speed)
-            preds.append(float(np.hypot(*v)))
-            ratios.append(preds[-1] / speed)
-            cosines.append(float(v @ g_v) / (speed * max(preds[-1], 1e-12)))
-    out = dict(name=name, moving=moving, n=len(ratios), static_n=len(still),
-               static_speed=float(np.median(still)) if still else math.nan,
-               static_moving=float(np.mean(np.array(still) > STATIC_SPEED)) if still else math.nan)
-    if not ratios:
-        return dict(out, gt_speed=math.nan, pred_speed=math.nan, ratio=math.nan, aligned=math.nan, stopped=math.nan,
-                    passed_ratio=math.nan)
-    passed = [r for r, p in zip(ratios, preds) if p > STATIC_SPEED]
-    return dict(out, gt_speed=float(np.median(gts)), pred_speed=float(np.median(preds)),
-                ratio=float(np.median(ratios)), aligned=float(np.mean(np.array(cosines) > 0)),
-                stopped=1.0 - len(passed) / len(ratios), passed_ratio=float(np.median(passed)) if passed else math.nan)
-
-
-def velocity_oracles(gt, results, ungated, moving=MOVING_SPEED, dist=2.0):
-    """What a velocity gate's mAVE waits for (DESIGN.md Z; not a devkit metric): the run's results with one of
-    the gate's two answers, "does it move?" and "how fast?", replaced by the truth.
-
-    results: the gated predictions (official dict or {token: [...]}); ungated: the same predictions, box for box,
-    with the velocity before the gate (bevformer.Decoder.gate_at_eval = False). Each prediction takes its GT by
-    centre_matches (per sample and class, at `dist` m). -> {'gate': results whose matched predictions have the
-    true answer to "does it move?" (the ungated velocity where the GT moves, |v| >= `moving` m/s, else 0),
-    'speed': results whose matched predictions the gate let through (velocity != 0) have the GT velocity}, both
-    in the official layout. Unmatched predictions and GT without a velocity (NaN) keep theirs; attributes are
-    left as they are, so only the velocity errors change.
-    """
-    rows = results.get('results', results)
-    free = ungated.get('results', ungated)
-    if set(free) != set(rows) or any(len(free[t]) != len(rows[t]) or any(
-            a['translation'] != b['translation'] or a['detection_score'] != b['detection_score']
-            for a, b in zip(free[t], rows[t])) for t in rows):
-        raise ValueError('ungated must hold the predictions of results, box for box (only their velocity differs)')
-    out = {'gate': {}, 'speed': {}}
-    for token, dets in rows.items():
-        gate = [dict(d) for d in dets]
-        speed = [dict(d) for d in dets]
-        boxes = _gt_boxes(gt.get(token, []))
-        for name in {d['detection_name'] for d in dets}:
-            idx = [i for i, d in enumerate(dets) if d['detection_name'] == name]
-            own = [b for b in boxes if b['detection_name'] == name]
-            for j, k in centre_matches(own, [dets[i] for i in idx], dist):
-                i, v = idx[j], [float(x) for x in own[k]['velocity'][:2]]
-                if not all(map(math.isfinite, v)):
-                    continue
-                gate[i]['velocity'] = list(free[token][i]['velocity']) if math.hypot(*v) >= moving else [0.0, 0.0]
-                if any(float(x) != 0.0 for x in dets[i]['velocity'][:2]):
-                    speed[i]['velocity'] = v
-        out['gate'][token], out['speed'][token] = gate, speed
-    if 'results' in results:
-        out = {k: dict(results, results=v) for k, v in out.items()}
-    return out
-
-
-def velocity_by_class(metrics, gt, results):
-    """Where mAVE comes from (DESIGN.md Z; not a devkit metric): {class: dict(ave=the devkit's AVE of the class,
-    **moving_speed(gt, results, class))} for the classes that have a velocity error (all but barrier and
-    traffic_cone)."""
-    return {c: dict(ave=metrics['label_tp_errors'][c]['vel_err'], **moving_speed(gt, results, c))
-            for c in CLASS_NAMES if 'vel_err' not in NAN_ERRORS.get(c, ())}
-
-
-def format_velocity_by_class(rows):
-    """velocity_by_class as a table: AVE, then the matched moving GT (n, median GT speed, median ratio, share
-    predicted static) and the matched static GT (n, share predicted moving)."""
-    lines = [f'{"velocity by class":21s} {"AVE":>5s} | {"moving n":>8s} {"GT m/s":>6s} {"ratio":>5s} {"static":>6s} '
-             f'| {"static n":>8s} {"moving":>6s}']
-    for c, r in rows.items():
-        lines.append(f'{c:21s} {r["ave"]:5.2f} | {r["n"]:8d} {r["gt_speed"]:6.2f} {r["ratio"]:5.2f} {r["stopped"]:6.2f} '
-                     f'| {r["static_n"]:8d} {r["static_moving"]:6.2f}')
-    return '\n'.join(lines)
-
-
-def format_moving_speed(r):
-    return (f'moving {r["name"]} (matched, >= {r["moving"]:g} m/s): n {r["n"]}, median speed GT {r["gt_speed"]:.2f} '
-            f'm/s, predicted {r["pred_speed"]:.2f} m/s, median ratio {r["ratio"]:.3f}, direction right '
-            f'{r["aligned"]:.3f}, {r["stopped"]:.3f} predicted static, the rest at {r["passed_ratio"]:.3f}; static (<= {STATIC_SPEED:g} m/s): n {r["static_n"]}, predicted {r["static_speed"]:.2f} '
-            f'm/s, {r["static_moving"]:.3f} of them moving')
 
 
 #### Output: summary table and metrics JSON ####

@@ -864,10 +864,6 @@ class SyntheticScenes(torch.utils.data.Dataset):
     def __len__(self):
         return self.num_scenes * self.frames_per_scene
 
-    def scene_runs(self):
-        """[(first index, frames)] of each scene: a scene's samples are consecutive, in time order."""
-        return [(s * self.frames_per_scene, self.frames_per_scene) for s in range(self.num_scenes)]
-
     def _index(self, i):
         if isinstance(i, bool) or not isinstance(i, (int, np.integer)):
             raise TypeError(f'index must be an int, got {type(i).__name__}')

@@ -9,7 +9,6 @@ the val split, frames in order with the previous BEV carried through each scene.
     python train.py --tiny --baseline           # plain BEVFormer, same data / steps / hyperparameters
     python train.py --tiny --resume             # continue runs/tiny-clip from its checkpoint.pt
     python train.py --eval-only --ckpt runs/tiny-clip/checkpoint.pt --mask-camera random   # paper Table 3
-    python train.py --eval-only --ckpt runs/tiny-clip/checkpoint.pt --velocity-oracle  # what mAVE waits for
     python train.py --tiny --dataroot data/nuscenes --version v1.0-mini  # a nuScenes dataroot (nuscenes_data.py)
     torchrun --nproc_per_node=2 train.py --smoke  # the same script under DistributedDataParallel
     torchrun --nproc_per_node=2 --max-restarts=3 train.py --smoke --resume=auto  # a killed worker: restart, resume
@@ -23,8 +22,8 @@ G GT queries (padded per batch), Ld decoder layers, K classes.
 """
 import ast
 import collections
-import concurrent.futures
 import glob
+import io
 import json
 import math
 import os
@@ -42,9 +41,10 @@ import bevformer
 import nuscenes_data
 import nuscenes_metrics
 import scenes
+import velocity
 from gt_bev import FORMATS, GTBEV, LM_BACKENDS, LMGTEncoder, build_gt_encoder
 from gt_qi import GTQueries, build_gt_self_attn_mask, gt_qi_loss
-from matcher import HungarianMatcher, detection_losses, is_moving, moving_bce, velocity_rho
+from matcher import HungarianMatcher, detection_losses
 from utils import Parser, peak_rss_mb, write_atomic
 
 #### Config ####
@@ -58,14 +58,13 @@ class TrainConfig:
     """
     model: str = 'tiny'                 # preset name in bevformer.PRESETS
     model_overrides: dict = field(default_factory=dict)  # BEVFormerConfig fields set by this train preset
+    velocity_head: bool = False         # the CPU preset's motion head on BEVFormer's (velocity.py, the one seam)
     # data: scenes.SyntheticScenes
     train_scenes: int = 40
     val_scenes: int = 10
     frames_per_scene: int = 20
     data_seed: int = 0                  # the scenes; fixed across run seeds so every variant sees the same data
     image_scale: float = 0.3            # 1600x900 x s, padded to a multiple of 32
-    density: float = 1.0                # objects per frame, x scenes' default
-    off_street: float = 0.25            # share of objects off the street (1.0: the street-less world)
     dataroot: str = ''                  # a nuScenes dataroot (nuscenes_data.py) instead of the synthetic scenes:
     nusc_version: str = 'v1.0-mini'     # train on this version's train split, evaluate on its val split
     # optimization (DESIGN.md O22)
@@ -85,16 +84,8 @@ class TrainConfig:
     gt_bev_weight: float = 1.0
     gt_qi_weight: float = 1.0
     gt_pool_grid: int = 4               # K x K bilinear reads inside each rotated GT footprint (Eq. 3)
-    velocity_read_weight: float = 0.0   # DESIGN.md Z: the BEV velocity read (model bev_velocity > 0) applied to the
-                                        # BEV inside every GT box must give its velocity (a detection loss: baseline
-                                        # and CLIP-BEVFormer alike)
-    gate_refit: float = 0.0             # DESIGN.md Z: λ > 0 re-trains the last decoder layer's velocity gate after the
-                                        # last step, to convergence on the train split's GT (refit_gate, L2 λ);
-                                        # needs the detached gate on the linear motion read
     history: str = 'random'             # training queue: 'random' (BF: queue_length - 1 of the last queue_length
-                                        # frames), 'last' (the frames right before, as at inference) or 'stream'
-                                        # ('last', each scene's frames in time order, the previous frame's BEV
-                                        # reused from when it was trained: StreamHistory)
+                                        # frames) or 'last' (every history_gap-th frame before, as at inference)
     gt_encoder: str = 'mlp'             # GTEnc (Eq. 2): 'mlp', or a frozen LM + trained projection (gt_bev.py):
                                         # 'minilm', 'clip', 'gpt2' (pip install -r requirements-lm.txt)
     gt_format: str = 'digit'            # GT input format (paper Table 4): 'digit', 'semantic', 'scene' (LM only)
@@ -106,36 +97,26 @@ class TrainConfig:
     ckpt_every: int = 250
     threads: int = 0                    # torch threads per process; 0 = cores / local processes
     cache_mb: int = 3000                # rendered training frames kept in memory (uint8)
-    prefetch: bool = False              # load (render / decode) the next step's frames in a thread during a step
 
 
-BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb', 'prefetch')
+BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb')
 
 # What the CPU preset changes from BEVFormer's recipe, and why (measured, see TUNING.md):
 # the backbone is trained from scratch (nothing is downloaded), so it gets the full lr instead of x0.1; one
 # sample per step for 2400 steps instead of 8 per step for 84k takes a 5x higher lr and a short warm-up.
 CPU_RECIPE = dict(lr=1e-3, backbone_lr_mult=1.0, warmup_steps=150)
 
-# DESIGN.md Z: the velocity levers as train.py flags (the model's and the training's), for --key=value use
-VELOCITY_LEVERS = [f'--{k}=' + (','.join(map(str, v)) if isinstance(v, tuple) else str(v))
-                   for k, v in bevformer.VELOCITY_LEVERS.items()] + [
-    '--velocity_read_weight=0.25', '--history=last']
-
 TRAIN_PRESETS = {
     # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 10 min on 2 cores.
-    # history='last': the history frame is always the previous keyframe, as at inference (DESIGN.md Z).
-    'tiny': TrainConfig(**CPU_RECIPE, history='last'),
-    # DESIGN.md Z: tiny (its velocity gate included) + the loss levers of VELOCITY_LEVERS (TUNING.md Y5) + the
-    # history frame two keyframes back (Y18: moving cars at 0.69-0.79 of their speed against 0.37-0.53 for tiny,
-    # mAVE -0.23 in 3/3 seeds, NDS and mAP within the seed spread).
-    'tiny-velocity': TrainConfig(model_overrides=dict(bevformer.VELOCITY_LEVERS, history_gap=2),
-                                 velocity_read_weight=0.25, **CPU_RECIPE, history='last'),
-    # Seconds, for tests: a narrow model on 160x96 images, a handful of frames.
+    # BEVFormer's head + velocity.py's motion head; history='last': the history frame is always the one
+    # history_gap keyframes back, as at inference (DESIGN.md H).
+    'tiny': TrainConfig(**CPU_RECIPE, history='last', velocity_head=True),
+    # Seconds, for tests: the tiny preset narrowed to 160x96 images and a handful of frames.
     'smoke': TrainConfig(
         model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,
                              num_query=20, max_num=20, tiny_cnn_channels=(8, 16, 32, 32)),
         train_scenes=2, val_scenes=1, frames_per_scene=3, image_scale=0.1, steps=4, schedule_steps=8,
-        log_every=1, ckpt_every=2, **{**CPU_RECIPE, 'warmup_steps': 2}),
+        log_every=1, ckpt_every=2, history='last', velocity_head=True, **{**CPU_RECIPE, 'warmup_steps': 2}),
     # The paper's schedules (GPU): 24 epochs of 28k samples at a global batch of 8 (BF bevformer_tiny.py /
     # bevformer_base.py), here on synthetic scenes of the nuScenes size.
     'bevformer-tiny': TrainConfig(model='bevformer-tiny', train_scenes=700, val_scenes=150, frames_per_scene=40,
@@ -195,6 +176,11 @@ def model_config(cfg):
         raise UsageError(str(e)) from None
 
 
+def build_model(cfg):
+    """The inference model of a run: BEVFormer(model_config(cfg)), with velocity.py's head when cfg.velocity_head."""
+    return bevformer.BEVFormer(model_config(cfg), extension=velocity.VelocityHead if cfg.velocity_head else None)
+
+
 def lr_factor(step, cfg):
     """The learning-rate multiplier at a step (pure): linear warm-up from warmup_ratio, then cosine to
     min_lr_ratio at schedule_steps, then flat. Official: warm-up per iteration, cosine per epoch (DESIGN.md O22, H)."""
@@ -242,20 +228,19 @@ class CanBusDeltas:
         return cb, exists
 
 
-HISTORIES = ('random', 'last', 'stream')  # TrainConfig.history
+HISTORIES = ('random', 'last')  # TrainConfig.history
 
 
 def queue_indices(i, queue_length, rng, history='random', gap=1):
     """The frames of sample i's training queue, clamped >= 0. history 'random' (BF prepare_train_data):
     queue_length - 1 random frames of the queue_length previous ones, sorted, then i; 'last': i - gap·(queue_length
-    - 1), ..., i - gap, i (the gap to the last history frame is then always `gap` keyframes, as at inference);
-    'stream' as 'last' (its frames feed the can_bus deltas, and the history pass where StreamHistory holds no BEV).
+    - 1), ..., i - gap, i (the gap to the last history frame is then always `gap` keyframes, as at inference).
     gap > 1 (BEVFormerConfig.history_gap) needs history 'last'."""
     if history not in HISTORIES:
         raise ValueError(f"history must be one of {', '.join(HISTORIES)}, got {history!r}")
     if not isinstance(gap, int) or gap < 1 or (gap > 1 and history != 'last'):
         raise ValueError(f"gap must be an int >= 1 (> 1 only with history 'last'), got {gap!r} with {history!r}")
-    if history in ('last', 'stream'):
+    if history == 'last':
         return [max(0, c) for c in range(i - gap * (queue_length - 1), i + 1, gap)]
     cand = list(range(i - queue_length, i))
     rng.shuffle(cand)
@@ -322,21 +307,9 @@ def make_batch(queues, device):
             'gt_scenes': scene_text}                          # B strings
 
 
-def step_items(step, rank, world, cfg, n, runs=None):
+def step_items(step, rank, world, cfg, n):
     """Dataset indices of this process at a step: an epoch-wise permutation seeded by (seed, epoch), cut into
-    global batches of world x batch_size and dealt to the ranks (a stateless distributed sampler); with
-    history='stream' the order of stream_order over the scene runs [(first index, frames)] of the split."""
-    if cfg.history == 'stream':
-        if runs is None:
-            raise ValueError("step_items: history='stream' needs the split's scene runs (runs=ds.scene_runs())")
-        per_rank = [sum(length for s, (_, length) in enumerate(runs) if s % world == r) for r in range(world)]
-        steps_per_epoch = min(per_rank) // cfg.batch_size  # the same every epoch: a scene stays on its rank
-        if steps_per_epoch == 0:
-            raise UsageError(f'the train split has {len(runs)} scenes, too few for a batch of {cfg.batch_size} '
-                             f'on each of {world} process(es)')
-        epoch, k = divmod(step, steps_per_epoch)
-        order = stream_order(cfg.seed, epoch, rank, world, runs)
-        return epoch, order[k * cfg.batch_size:(k + 1) * cfg.batch_size]
+    global batches of world x batch_size and dealt to the ranks (a stateless distributed sampler)."""
     per_step = world * cfg.batch_size
     steps_per_epoch = n // per_step
     if steps_per_epoch == 0:
@@ -347,81 +320,18 @@ def step_items(step, rank, world, cfg, n, runs=None):
     return epoch, perm[start:start + cfg.batch_size].tolist()
 
 
-def stream_order(seed, epoch, rank, world, runs):
-    """history='stream': this process's samples of an epoch, in rounds. Scene s (of runs, [(first index,
-    frames)]) is trained by rank s mod world, so its frames stay on one process; each epoch permutes the
-    rank's scenes and starts each at a random frame, seeded by (seed, epoch); a scene walks on one frame per
-    round, wrapping to its frame 0, and a round visits each of the rank's scenes once, in the permuted order.
-    A frame's previous one is then trained one round (≈ scenes / world steps) earlier in the same epoch,
-    except at a scene's first visit of the epoch."""
-    rng = np.random.default_rng([seed, epoch])
-    perm = rng.permutation(len(runs))
-    starts = rng.integers(0, [n for _, n in runs])                  # per scene, in the split's order
-    mine = [int(s) for s in perm if s % world == rank]
-    order = []
-    for k in range(max((runs[s][1] for s in mine), default=0)):
-        order += [int(runs[s][0] + (starts[s] + k) % runs[s][1]) for s in mine if k < runs[s][1]]
-    return order
-
-
-class StreamHistory:
-    """history='stream': the history BEV of a training sample is the BEV this process computed for the previous
-    frame when that frame was trained, earlier in the epoch (stream_order), detached. That BEV had its own
-    history, as at inference, where the previous BEV is the model's own output for the frame before; the
-    'last' history is instead a fresh no-grad pass of the previous frame without history (BF
-    obtain_history_bev), one backbone + encoder pass more per step. The price: the reused BEV comes from
-    weights one round of steps older, and from train mode (BN batch statistics).
-
-    One BEV per scene is held, for the epoch it was computed in. lookup -> (B, Q, C) or None: None when a
-    sample with history has no held BEV (the scene's first visit of an epoch), then the history pass runs
-    as for 'last'; a sample without history (scene start) gets zeros, which the model ignores (prev_exists).
-    """
-
-    def __init__(self, shape, device):
-        self.shape, self.device = tuple(shape), device  # (Q, C) of a BEV, where it lives
-        self.epoch, self.bevs = None, {}              # dataset index -> (1, Q, C) BEV of this epoch
-        self.passes = self.lookups = 0                # lookups in all, and those that fell back to the pass
-
-    def lookup(self, epoch, items, exists):
-        """items: the batch's dataset indices, exists (B,) bool: which have history."""
-        if epoch != self.epoch:
-            self.epoch, self.bevs = epoch, {}
-        exists = exists.tolist()
-        held = [self.bevs.get(i - 1) if e else None for i, e in zip(items, exists)]
-        self.lookups += 1
-        if any(e and h is None for h, e in zip(held, exists)):
-            self.passes += 1
-            return None
-        return torch.cat([torch.zeros((1,) + self.shape, device=self.device) if h is None else h for h in held])
-
-    def store(self, items, bev):
-        for b, i in enumerate(items):
-            self.bevs.pop(i - 1, None)                # consumed: the scene's next frame reads i's BEV
-            self.bevs[int(i)] = bev[b:b + 1].detach().clone()
-
-    def state_dict(self):
-        return {'epoch': -1 if self.epoch is None else self.epoch, 'index': list(self.bevs),
-                'bev': [b.cpu() for b in self.bevs.values()]}
-
-    def load_state_dict(self, state):
-        self.epoch = None if state['epoch'] < 0 else int(state['epoch'])
-        self.bevs = {int(i): b.to(self.device) for i, b in zip(state['index'], state['bev'])}
-
-
 #### The training model: BEVFormer + the GT flow ####
 
 
 def encode_queue(model, batch):
-    """The current frame's BEV of a batch of training queues -> (bev (B, Q, C), the motion read's input or None,
-    DESIGN.md Z). The history frames run without grad, in eval mode (BF obtain_history_bev), unless the batch
-    brings the previous frames' BEV (history='stream', StreamHistory); then the current frame."""
+    """The current frame's BEV of a batch of training queues -> (bev (B, Q, C), the frame context of the model's
+    extension or None). The history frames run without grad, in eval mode (BF obtain_history_bev); then the
+    current frame."""
     img, l2i, cb, exists = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
-    prev_bev = batch.get('prev_bev')
-    if prev_bev is None and img.shape[1] > 1:
-        prev_bev = model.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1])
+    prev_bev = model.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1]) if img.shape[1] > 1 else None
     prev_exists = exists[:, -1] if prev_bev is not None else None
     bev = model.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, prev_exists)
-    return bev, model.motion_context(bev, cb[:, -1], prev_bev, prev_exists)
+    return bev, model.frame_context(bev, cb[:, -1], prev_bev, prev_exists)
 
 
 class CLIPBEVFormer(nn.Module):
@@ -446,10 +356,6 @@ class CLIPBEVFormer(nn.Module):
         if self.gt_bev is not None and cfg.gt_bev_weight == 0:
             self.gt_bev.logit_scale.requires_grad_(False)  # GT-QI only: λ unused
         self.gt_qi = GTQueries(mcfg.embed_dims, mcfg.pc_range) if cfg.gt_qi_weight > 0 else None
-        if cfg.velocity_read_weight > 0 and not mcfg.bev_velocity:
-            raise ValueError('velocity_read_weight > 0 needs the model\'s BEV velocity read (bev_velocity > 0)')
-        # DESIGN.md Z: the velocity gate's target |v| >= τ, in code units (None: no gate)
-        self.moving_threshold = mcfg.velocity_gate / mcfg.velocity_scale if mcfg.velocity_gate else None
 
     def gt_modules(self):
         return {name: m for name, m in (('gt_bev', self.gt_bev), ('gt_qi', self.gt_qi)) if m is not None}
@@ -457,68 +363,46 @@ class CLIPBEVFormer(nn.Module):
     def forward(self, batch, num_norm=None):
         m = self.model
         gt_boxes, gt_labels = batch['gt_boxes'], batch['gt_labels']
-        gt_codes = [bevformer.encode_boxes(b, m.cfg.velocity_scale) for b in gt_boxes]
+        gt_codes = [bevformer.encode_boxes(b) for b in gt_boxes]
         B = batch['img'].shape[0]
-        bev, motion = encode_queue(m, batch)
-        self.last_bev = bev.detach()                                                            # StreamHistory
+        bev, context = encode_queue(m, batch)
 
         if self.gt_bev is not None:
             beta, batch_index, boxes_cat, _ = self.gt_bev.encode(gt_labels, gt_boxes, batch.get('gt_scenes'))  # Eq. (2)
-        out = m.decode(bev, motion)                                                              # learned queries
+        out = m.decode(bev, context)                                                             # learned queries
         outs = [out]
         if self.gt_qi is not None:  # Eq. (5): the GT queries through the same layers, a pass of their own
             gtq = self.gt_qi(beta, batch_index, boxes_cat, B)
             gt_out = m.decode_queries(bev, gtq['query'], gtq['query_pos'], gtq['reference_points'],
-                                      build_gt_self_attn_mask(gtq['valid']), motion)  # GT -> valid GT, own sample
+                                      build_gt_self_attn_mask(gtq['valid']), context)  # GT -> valid GT, own sample
             outs.append(gt_out)
         if not all(torch.isfinite(o['cls_logits']).all() and torch.isfinite(o['box_code']).all() for o in outs):
             raise NonFinite('non-finite model outputs (the matcher cannot assign them)')
 
-        loss_kw = dict(weight_cls=self.cfg.cls_weight, weight_bbox=self.cfg.bbox_weight,
-                       code_weights=m.cfg.code_weights, velocity_huber=m.cfg.velocity_huber)
-        if self.moving_threshold is not None:
-            loss_kw['moving_threshold'] = self.moving_threshold
+        loss_kw = dict(weight_cls=self.cfg.cls_weight, weight_bbox=self.cfg.bbox_weight, code_weights=m.cfg.code_weights)
         losses = detection_losses(out['cls_logits'], out['box_code'], gt_labels, gt_codes, matcher=self.matcher,
-                                  num_norm=num_norm, all_moving=out.get('moving_logits'), **loss_kw)  # L_base, Eq. (1)
+                                  num_norm=num_norm, extension=self.extension_loss(out), **loss_kw)  # L_base, Eq. (1)
         if self.cfg.gt_bev_weight > 0:                                                           # Eq. (3)-(4)
             losses['loss_gt_bev'] = self.gt_bev.loss(m.bev_map(bev), boxes_cat, batch_index, beta)
         if self.gt_qi is not None:
-            losses.update(gt_qi_loss(gt_out, gt_labels, gt_codes, gtq['valid'], num_norm=num_norm, **loss_kw))
-        if self.cfg.velocity_read_weight > 0:
-            losses.update(self.velocity_read_loss(bev, gt_boxes, gt_codes, num_norm, motion))
+            losses.update(gt_qi_loss(gt_out, gt_labels, gt_codes, gtq['valid'], num_norm=num_norm,
+                                     extension=self.extension_loss(gt_out), **loss_kw))
+        if m.extension is not None:  # velocity.py: its reads at the GT boxes
+            losses.update(m.extension.read_loss(m.bev_map(bev), gt_boxes, context, num_norm))
         return losses
 
-    def velocity_read_loss(self, bev, gt_boxes, gt_codes, num_norm=None, motion=None):
-        """DESIGN.md Z: the last decoder layer's BEV velocity read (bevformer.velocity_read, the same reads the
-        head makes inside its predicted boxes; with the motion read when `motion` is given) inside each GT box
-        against the GT velocity code -> {'loss_vel_read': Σ_GT Σ_{x,y} ρ / n} with ρ the velocity loss of the box
-        code (Huber δ = velocity_huber, or L1), n as in L_perc; with the velocity gate, as in L_perc, the
-        velocity counts on moving GT only and 'loss_moving_read' = Σ_GT moving_bce / n trains the gate there."""
-        m = self.model
-        bev_map, cfg = m.bev_map(bev), m.cfg
-        mb = None if motion is None else m.motion_branches[-1]
-        reads = [bevformer.velocity_read(
-            boxes[None].to(bev), bev_map[b:b + 1], m.vel_branches[-1], cfg.pc_range, cfg.bev_velocity, mb,
-            None if motion is None else (motion[0][b:b + 1], motion[1][b:b + 1]), cfg.bev_motion,
-            cfg.bev_motion_cost, cfg.velocity_gate_detach) for b, boxes in enumerate(gt_boxes)]
-        read = torch.cat([v[0] for v, _ in reads])                                              # (ΣG, 2)
-        target = torch.cat(gt_codes)[:, 8:10].to(read)                                           # (ΣG, 2)
-        n = torch.clamp(torch.as_tensor(float(len(read)) if num_norm is None else num_norm, dtype=read.dtype), min=1.0)
-        rho = velocity_rho(read - target, m.cfg.velocity_huber)                                 # (ΣG, 2)
-        tau = self.moving_threshold
-        if tau is None or motion is None:
-            return {'loss_vel_read': rho.sum() / n}
-        logit = torch.cat([g[0] for _, g in reads])                                              # (ΣG,)
-        moving = is_moving(target, tau)[:, None].to(rho)
-        return {'loss_vel_read': (rho * moving).sum() / n, 'loss_moving_read': moving_bce(logit, target, tau).sum() / n}
+    def extension_loss(self, out):
+        """The loss seam of matcher.py for a decoder pass's outputs: velocity.py's VelocityLoss, or None."""
+        return None if self.model.extension is None else velocity.VelocityLoss(out)
 
 
 def loss_weight(key, cfg):
-    """Eq. (6): L = L_base + w_bev·L_GT-BEV + w_qi·L_GT-QI (every decoder layer of L_base / L_GT-QI weighs 1)."""
+    """Eq. (6): L = L_base + w_bev·L_GT-BEV + w_qi·L_GT-QI (every decoder layer of L_base / L_GT-QI weighs 1),
+    plus velocity.py's read terms at their weight."""
     if key == 'loss_gt_bev':
         return cfg.gt_bev_weight
-    if key in ('loss_vel_read', 'loss_moving_read'):
-        return cfg.velocity_read_weight
+    if key in velocity.READ_TERMS:
+        return velocity.READ_WEIGHT
     if key.startswith('gt_qi.'):
         return cfg.gt_qi_weight
     return 1.0
@@ -554,65 +438,6 @@ def train_step(ddp, optimizer, scheduler, batch, cfg, world=1):
     if scheduler is not None:  # None: a fixed lr (bench.py's timings)
         scheduler.step()
     return losses, loss
-
-
-def fit_logistic(x, y, l2, iters=500):
-    """Logistic regression fitted to convergence: x (n, d), y (n,) in {0, 1} -> (w (d,), b ()) minimizing
-    mean BCE(x·w + b, y) + l2·|w_std|², w_std the weights of the standardized features (each column to mean 0,
-    std 1; L-BFGS, strong Wolfe line search), mapped back to x's scale."""
-    mu, sd = x.mean(0), x.std(0) + 1e-6
-    z = (x - mu) / sd
-    w = torch.zeros(x.shape[1], dtype=x.dtype, requires_grad=True)
-    b = torch.zeros((), dtype=x.dtype, requires_grad=True)
-    opt = torch.optim.LBFGS([w, b], max_iter=iters, tolerance_grad=1e-9, tolerance_change=1e-12,
-                            line_search_fn='strong_wolfe')
-
-    def objective():
-        opt.zero_grad()
-        loss = nn.functional.binary_cross_entropy_with_logits(z @ w + b, y.to(x.dtype)) + l2 * (w * w).sum()
-        loss.backward()
-        return loss
-    opt.step(objective)
-    w, b = w.detach() / sd, b.detach()
-    return w, b - mu @ w
-
-
-REFIT_MAX_SAMPLES = 2000  # refit_gate reads at most this many train samples, evenly spaced (memory: 2C·K² floats a GT)
-
-
-def refit_gate(model, ds, frames, cfg, device):
-    """DESIGN.md Z, gate_refit λ: the last decoder layer's velocity gate re-trained after training, as long-tail
-    detectors re-train their classifier on the learned representation. Its moving logit is a linear map of the
-    motion read's features, and with velocity_gate_detach its loss never shaped them, so the map is fitted to
-    convergence on them (fit_logistic, L2 λ): the features at every training GT box of the train split (eval mode,
-    each sample's training queue of epoch 0; at most REFIT_MAX_SAMPLES samples, evenly spaced), target
-    |v| >= velocity_gate; written into the gate's row.
-    The features do not depend on that row: refitting twice gives the same row.
-    -> dict(n GT, moving share, bce before, bce after) on those features."""
-    m, mcfg = model, model.cfg
-    branch = m.motion_branches[-1]
-    was = m.training
-    m.eval()
-    xs, ys = [], []
-    with torch.no_grad():
-        for i in range(0, len(ds), -(-len(ds) // REFIT_MAX_SAMPLES)):
-            batch = make_batch([[frames[j] for j in training_queue(i, 0, cfg, mcfg)]], device)
-            boxes = batch['gt_boxes'][0]
-            if not len(boxes):
-                continue
-            bev, motion = encode_queue(m, batch)
-            xs.append(bevformer.motion_features(boxes[None], m.bev_map(bev), motion, mcfg.pc_range, mcfg.bev_velocity,
-                                                mcfg.bev_motion)[0].float().cpu())
-            ys.append((boxes[:, 7:9].norm(dim=1) >= mcfg.velocity_gate).cpu())
-    m.train(was)
-    x, y = torch.cat(xs), torch.cat(ys).float()
-    bce = lambda w, b: float(nn.functional.binary_cross_entropy_with_logits(x @ w + b, y))
-    before = bce(branch.weight[2].detach().float().cpu(), branch.bias[2].detach().float().cpu())
-    w, b = fit_logistic(x, y, cfg.gate_refit)
-    with torch.no_grad():
-        branch.weight[2] = w.to(branch.weight)
-        branch.bias[2] = b.to(branch.bias)
-    return dict(n=len(y), moving=float(y.mean()), bce_before=before, bce_after=bce(w, b))
 
 
 def training_gt_texts(ds):
@@ -655,9 +480,8 @@ def make_optimizer(trainer, cfg):
 #### Checkpoints ####
 
 
-def save_checkpoint(path, trainer, optimizer, scheduler, step, cfg, preset, rng_states, stream_states=None):
-    """Atomic: write a temp file beside it, then rename. `model` = the inference BEVFormer's state_dict only;
-    stream_states: each process's StreamHistory (history='stream'), so a resume continues bit-identically."""
+def save_checkpoint(path, trainer, optimizer, scheduler, step, cfg, preset, rng_states):
+    """Atomic (utils.write_atomic). `model` = the inference BEVFormer's state_dict only."""
     state = {
         'model': trainer.model.state_dict(),
         'gt_modules': {k: m.state_dict() for k, m in trainer.gt_modules().items()},
@@ -667,11 +491,9 @@ def save_checkpoint(path, trainer, optimizer, scheduler, step, cfg, preset, rng_
         'config': {'preset': preset, 'train': asdict(cfg), 'model': asdict(trainer.model.cfg)},
         'rng': rng_states,
     }
-    if stream_states is not None:
-        state['stream'] = stream_states
-    tmp = f'{path}.tmp.{os.getpid()}'
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    write_atomic(path, buf.getvalue())
 
 
 def load_checkpoint(path):
@@ -708,16 +530,8 @@ def official_checkpoint(obj, path):
             'config': {'preset': 'bevformer-tiny', 'train': asdict(cfg), 'model': asdict(model_config(cfg))}}
 
 
-# TrainConfig fields this tree no longer has, each with the value at which a run that set it trained as this tree
-# trains (a checkpoint with another value is refused): --amp=bf16 was measured and dropped (TUNING.md)
-RETIRED_FIELDS = {'amp': 'none'}
-
-
 def config_from_checkpoint(ckpt, path):
     d = dict(ckpt['config']['train'])
-    for key, neutral in RETIRED_FIELDS.items():
-        if key in d and d[key] == neutral:
-            del d[key]
     unknown = set(d) - {f.name for f in fields(TrainConfig)}
     if unknown:
         raise UsageError(f'checkpoint {path} has unknown config keys {sorted(unknown)}')
@@ -826,14 +640,12 @@ def synthetic_split(cfg, split):
         except (ValueError, TypeError) as e:
             raise UsageError(str(e)) from None
     return scenes.SyntheticScenes(split, cfg.train_scenes if split == 'train' else cfg.val_scenes,
-                                  cfg.frames_per_scene, seed=cfg.data_seed, scale=cfg.image_scale,
-                                  density=cfg.density, off_street=cfg.off_street)
+                                  cfg.frames_per_scene, seed=cfg.data_seed, scale=cfg.image_scale)
 
 
-def run_eval(model, cfg, out_dir, device, mask_camera, log, velocity_oracle=False):
+def run_eval(model, cfg, out_dir, device, mask_camera, log):
     """Evaluate the val split: results, GT and metrics written to out_dir, the summary and the velocity
-    diagnostics logged -> (metrics, the matched moving cars' speeds). velocity_oracle: also the run's mAVE with
-    the velocity gate's answers replaced by the truth (velocity_oracle_report)."""
+    diagnostics (velocity.py: does the temporal half show?) logged -> (metrics, the matched moving cars' speeds)."""
     val = synthetic_split(cfg, 'val')
     if cfg.dataroot:
         log(f'eval data: {val.describe()}')
@@ -843,37 +655,11 @@ def run_eval(model, cfg, out_dir, device, mask_camera, log, velocity_oracle=Fals
     write_json(os.path.join(out_dir, 'gt_val.json'), gt)
     write_json(os.path.join(out_dir, f'metrics_val{tag}.json'), metrics)
     log(nuscenes_metrics.format_summary(metrics))
-    by_class = nuscenes_metrics.velocity_by_class(metrics, gt, results)  # does the temporal half show? (DESIGN.md Z)
+    by_class = velocity.velocity_by_class(metrics, gt, results)
     moving = {k: v for k, v in by_class['car'].items() if k != 'ave'}    # = moving_speed(gt, results), cars
-    log(nuscenes_metrics.format_moving_speed(moving))
-    log(nuscenes_metrics.format_velocity_by_class(by_class))
-    if velocity_oracle:
-        velocity_oracle_report(model, val, results, gt, metrics, cfg, os.path.join(out_dir, f'velocity_oracle{tag}.json'),
-                               device, mask_camera, log)
+    log(velocity.format_moving_speed(moving))
+    log(velocity.format_velocity_by_class(by_class))
     return metrics, moving
-
-
-def velocity_oracle_report(model, val, results, gt, metrics, cfg, path, device, mask_camera, log):
-    """--velocity-oracle (DESIGN.md Z): what the gated velocity's mAVE waits for. The val split once more with
-    the gate off (bevformer.Decoder.gate_at_eval), then nuscenes_metrics.velocity_oracles: mAVE and each class's
-    AVE as run, with the true answer to "does it move?", with the true speed where the gate passes, and
-    without the gate -> logged and written to `path`."""
-    decoder = model.decoder
-    decoder.gate_at_eval = False
-    try:
-        ungated, _, free = evaluate_split(model, val, device, mask_camera, cfg.seed, lambda msg: None)
-    finally:
-        decoder.gate_at_eval = True
-    oracle = nuscenes_metrics.velocity_oracles(gt, results, ungated, model.cfg.velocity_gate)
-    rows = {'as run': metrics, 'true moving or static': nuscenes_metrics.evaluate(gt, oracle['gate']),
-            'true speed where it passes': nuscenes_metrics.evaluate(gt, oracle['speed']), 'no gate': free}
-    report = {k: dict(mAVE=m['tp_errors']['vel_err'], NDS=m['nd_score'],
-                      AVE={c: e['vel_err'] for c, e in m['label_tp_errors'].items() if math.isfinite(e['vel_err'])})
-              for k, m in rows.items()}
-    log(f'velocity oracle (matched predictions; the gate at {model.cfg.velocity_gate:g} m/s):')
-    for k, r in report.items():
-        log(f'  {k:27s} mAVE {r["mAVE"]:.3f} NDS {r["NDS"]:.3f} | ' + ' '.join(f'{c} {v:.2f}' for c, v in r['AVE'].items()))
-    write_json(path, report)
 
 
 #### Command line ####
@@ -925,9 +711,6 @@ def build_parser():
     p.add_argument('--overwrite', action='store_true', help='start afresh even if OUT/checkpoint.pt exists')
     p.add_argument('--eval-only', action='store_true', help='only evaluate the checkpoint given by --ckpt')
     p.add_argument('--ckpt', help='checkpoint to evaluate with --eval-only')
-    p.add_argument('--velocity-oracle', action='store_true',
-                   help="with --eval-only and a velocity gate: mAVE with the gate's answers replaced by the truth, one "
-                        'at a time (OUT/velocity_oracle.json)')
     p.add_argument('--mask-camera', type=camera_arg, default='none',
                    help="blank one camera at inference: none, random, or 0-5 / a camera name (paper Table 3)")
     p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu', help='cpu or cuda')
@@ -951,8 +734,6 @@ def parse_args(argv):
         raise UsageError('--baseline already switches the GT flow off; do not combine it with --no-gt-*')
     if args.eval_only != bool(args.ckpt):
         raise UsageError('--eval-only and --ckpt go together')
-    if args.velocity_oracle and not args.eval_only:
-        raise UsageError('--velocity-oracle goes with --eval-only')
     if args.resume and (args.eval_only or args.overwrite):
         raise UsageError('--resume cannot be combined with --eval-only or --overwrite')
     cfg, overrides = TRAIN_PRESETS[args.preset], dict(TRAIN_PRESETS[args.preset].model_overrides)
@@ -975,15 +756,13 @@ def parse_args(argv):
                  'ckpt_every', 'gt_pool_grid'):
         if getattr(cfg, name) < 1:
             raise UsageError(f'--{name} must be >= 1, got {getattr(cfg, name)}')
-    for name in ('lr', 'image_scale', 'density', 'grad_clip'):
+    for name in ('lr', 'image_scale', 'grad_clip'):
         if not getattr(cfg, name) > 0:
             raise UsageError(f'--{name} must be > 0, got {getattr(cfg, name)}')
     for name in ('gt_bev_weight', 'gt_qi_weight', 'cls_weight', 'bbox_weight', 'weight_decay', 'warmup_steps',
                  'threads', 'cache_mb', 'steps', 'seed', 'data_seed'):
         if getattr(cfg, name) < 0:
             raise UsageError(f'--{name} must be >= 0, got {getattr(cfg, name)}')
-    if not 0 <= cfg.off_street <= 1:
-        raise UsageError(f'--off_street must be in [0, 1], got {cfg.off_street}')
     if cfg.history not in HISTORIES:
         raise UsageError(f"--history must be one of {', '.join(HISTORIES)}, got {cfg.history!r}")
     mcfg = model_config(cfg)
@@ -996,13 +775,6 @@ def parse_args(argv):
                          f"got {cfg.gt_format!r}")
     if cfg.gt_encoder_path and cfg.gt_encoder == 'mlp':
         raise UsageError('--gt_encoder_path is for a language-model --gt_encoder (minilm, clip, gpt2)')
-    if cfg.gate_refit < 0 or (cfg.gate_refit > 0 and not (mcfg.velocity_gate and mcfg.velocity_gate_detach
-                                                           and not mcfg.bev_motion_cost)):
-        raise UsageError(f'--gate_refit={cfg.gate_refit:g} must be >= 0, and > 0 only with the detached velocity gate '
-                         f'on the linear motion read (velocity_gate > 0, velocity_gate_detach, bev_motion_cost 0)')
-    if cfg.velocity_read_weight < 0 or (cfg.velocity_read_weight > 0 and not mcfg.bev_velocity):
-        raise UsageError(f'--velocity_read_weight={cfg.velocity_read_weight:g} must be >= 0, and > 0 only with '
-                         f'the model\'s BEV velocity read (bev_velocity > 0)')
     return args, cfg, explicit
 
 
@@ -1092,8 +864,6 @@ def run(argv):
         for split in ('val',) if args.eval_only else ('train', 'val'):
             synthetic_split(cfg, split)
     mcfg = model_config(cfg)
-    if args.velocity_oracle and not mcfg.velocity_gate:
-        raise UsageError(f'--velocity-oracle needs a model with a velocity gate; {args.ckpt} has none')
     name = args.preset
     ckpt_path = os.path.join(out_dir, 'checkpoint.pt')
 
@@ -1117,7 +887,7 @@ def run(argv):
 
     # ---- model ----
     torch.manual_seed(cfg.seed)           # same seed -> same BEVFormer init for every variant
-    model = bevformer.BEVFormer(mcfg).to(device)
+    model = build_model(cfg).to(device)
     inference_params = sum(p.numel() for p in model.parameters())
 
     if args.eval_only:
@@ -1127,7 +897,7 @@ def run(argv):
                              f'(missing {len(missing.missing_keys)}, unexpected {len(missing.unexpected_keys)} keys)')
         log(f'eval-only: {args.ckpt} (step {ckpt["step"]}, {variant_name(cfg)}), mask-camera {args.mask_camera}')
         if master:
-            metrics, moving = run_eval(model, cfg, out_dir, device, args.mask_camera, log, args.velocity_oracle)
+            metrics, moving = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
             write_json(os.path.join(out_dir, f'summary_eval{mask_tag(args.mask_camera)}.json'), summary_dict(
                 ckpt['step'], time.time() - t_start, None, inference_params, metrics, moving, command))
         if world > 1:
@@ -1189,41 +959,23 @@ def run(argv):
     elif args.resume == 'auto':
         log(f'--resume=auto: no checkpoint at {ckpt_path}, starting fresh{restarted}')
     if master:  # a writer killed mid-save leaves its temp file behind (the checkpoint is whole: os.replace is atomic)
-        for tmp in glob.glob(glob.escape(ckpt_path) + '.tmp.*'):
+        for tmp in glob.glob(os.path.join(glob.escape(out_dir), '.tmp-*')):
             os.remove(tmp)
-            log(f'removed {tmp}: a checkpoint write cut off by a kill')
+            log(f'removed {tmp}: a write cut off by a kill')
 
     # ---- training loop ----
-    runs = train_ds.scene_runs() if cfg.history == 'stream' else None
-    stream = StreamHistory((mcfg.bev_h * mcfg.bev_w, mcfg.embed_dims), device) if cfg.history == 'stream' else None
-    if stream is not None and ckpt is not None and len(ckpt.get('stream', [])) == world:
-        stream.load_state_dict(ckpt['stream'][rank])
-
-    def load_step(s):  # this process's samples at step s: epoch, dataset indices, queues (B lists of T frames)
-        epoch, items = step_items(s, rank, world, cfg, len(train_ds), runs)
-        return epoch, items, [[frames[j] for j in training_queue(i, epoch, cfg, mcfg)] for i in items]
-
-    # --prefetch=True: one thread loads step s + 1 while step s runs (JPEG decoding and resizing release the GIL)
-    loader = concurrent.futures.ThreadPoolExecutor(1) if cfg.prefetch else None
-    pending = loader.submit(load_step, start) if loader is not None and start < cfg.steps else None
     step_times, t_loop, step = [], time.time(), start
     trainer.train()
     while step < cfg.steps:
         sigkill_hook(rank, step)
         t0 = time.time()
-        epoch, items, queues = load_step(step) if loader is None else pending.result()
-        if loader is not None and step + 1 < cfg.steps:
-            pending = loader.submit(load_step, step + 1)
-        batch = make_batch(queues, device)
-        if stream is not None:
-            batch['prev_bev'] = stream.lookup(epoch, items, batch['exists'][:, -1])
+        epoch, items = step_items(step, rank, world, cfg, len(train_ds))
+        batch = make_batch([[frames[j] for j in training_queue(i, epoch, cfg, mcfg)] for i in items], device)
         try:
             losses, loss = train_step(ddp, optimizer, scheduler, batch, cfg, world)
         except NonFinite as e:
             log(f'error: {e} at step {step}; stopping without writing a checkpoint (the last good one is kept)')
             return 1
-        if stream is not None:
-            stream.store(items, trainer.last_bev)
         step += 1
         step_times.append(time.time() - t0)
 
@@ -1238,25 +990,13 @@ def run(argv):
             if master:
                 with open(os.path.join(out_dir, 'losses.jsonl'), 'a') as f:
                     f.write(json.dumps({'step': step, 'loss': loss.item(), **{k: v.item() for k, v in losses.items()}}) + '\n')
-        if step == cfg.steps and cfg.gate_refit > 0 and master:  # before the last checkpoint, which then holds it
-            t_refit = time.time()                                 # (rank 0 alone: its weights are saved and evaluated)
-            r = refit_gate(model, train_ds, frames, cfg, device)
-            log(f'gate refit: the last layer\'s velocity gate fitted to {r["n"]} train GT ({r["moving"]:.3f} moving), '
-                f'BCE {r["bce_before"]:.4f} -> {r["bce_after"]:.4f} in {time.time() - t_refit:.0f} s')
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
-            mine = (rng_state(device), None if stream is None else stream.state_dict())  # this process's state
-            states = [mine]
+            states = [rng_state(device)]  # this process's RNG, every process's in the checkpoint
             if world > 1:
                 states = [None] * world
-                dist.all_gather_object(states, mine)
+                dist.all_gather_object(states, rng_state(device))
             if master:
-                save_checkpoint(ckpt_path, trainer, optimizer, scheduler, step, cfg, name, [r for r, _ in states],
-                                None if stream is None else [h for _, h in states])
-    if loader is not None:
-        loader.shutdown()
-    if stream is not None and stream.lookups:
-        log(f'history stream: {stream.lookups - stream.passes} of {stream.lookups} steps of this process read a held '
-            f'BEV, {stream.passes} ran the history pass')
+                save_checkpoint(ckpt_path, trainer, optimizer, scheduler, step, cfg, name, states)
 
     # ---- evaluation (rank 0) and summary ----
     train_seconds = time.time() - t_start

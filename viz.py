@@ -612,7 +612,7 @@ def load_run(path, device='cpu'):
     """A train.py checkpoint -> Run (train.UsageError, one line, when it is missing, unreadable or does not fit)."""
     ckpt = train.load_checkpoint(path)
     cfg = train.config_from_checkpoint(ckpt, path)
-    model = bevformer.BEVFormer(train.model_config(cfg))
+    model = train.build_model(cfg)
     trainer = train.CLIPBEVFormer(model, cfg)
     try:
         model.load_state_dict(ckpt['model'])
@@ -809,8 +809,7 @@ def _run(args):
     other = None
     if args.compare:
         other = load_run(args.compare, args.device)
-        keys = ('val_scenes', 'frames_per_scene', 'data_seed', 'image_scale', 'density', 'off_street', 'dataroot',
-                'nusc_version')
+        keys = ('val_scenes', 'frames_per_scene', 'data_seed', 'image_scale', 'dataroot', 'nusc_version')
         diff = [k for k in keys if getattr(other.cfg, k) != getattr(run.cfg, k)]
         if diff and not args.dataroot:
             raise ValueError(f'--compare {args.compare} has another val split ({", ".join(diff)} differ)')

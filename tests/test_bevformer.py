@@ -54,11 +54,10 @@ def rig_lidar2img(scale=1.0):
 
 
 def small_cfg(**kw):
-    """The 'tiny' preset, narrow and with BEVFormer's own velocity head (the BEV velocity and motion reads and the
-    velocity gate of the preset have their own tests, which switch them on)."""
+    """The 'tiny' preset, narrow, with BEVFormer's one keyframe of history and nearest rotation."""
     base = dict(embed_dims=32, num_heads=4, ffn_dims=64, num_encoder_layers=2, num_decoder_layers=2, num_query=30,
-                bev_h=20, bev_w=20, img_size=(64, 96), tiny_cnn_channels=(8, 16, 16, 32), bev_velocity=0,
-                bev_motion=0.0, velocity_gate=0.0, velocity_gate_detach=False)
+                bev_h=20, bev_w=20, img_size=(64, 96), tiny_cnn_channels=(8, 16, 16, 32), history_gap=1,
+                prev_bev_interp='nearest')
     base.update(kw)
     return bf.get_config('tiny', **base)
 
@@ -586,269 +585,6 @@ def test_box_code_round_trip_and_head_centres(small_model):
     assert ((c[..., 4] > -5) & (c[..., 4] < 3)).all()
 
 
-def test_velocity_scale_round_trips_through_code_decoding_loss_and_results():
-    """DESIGN.md Z: the code holds v / velocity_scale; decoding, the exported results and a zero loss at the
-    target all see metres per second again."""
-    from matcher import perception_loss
-    from nuscenes_metrics import result_boxes
-    g = torch.Generator().manual_seed(11)
-    boxes = torch.cat([torch.rand(6, 3, generator=g) * 60 - 30, torch.rand(6, 3, generator=g) * 4 + 0.5,
-                       torch.rand(6, 1, generator=g) * 6 - 3, torch.randn(6, 2, generator=g) * 8], 1).double()
-    code = bf.encode_boxes(boxes, 5.0)
-    assert torch.allclose(code[:, 8:], boxes[:, 7:9] / 5.0, atol=1e-15, rtol=0)
-    assert torch.allclose(code[:, :8], bf.encode_boxes(boxes)[:, :8], atol=0, rtol=0)
-    assert torch.allclose(bf.decode_boxes(code, 5.0), boxes, atol=1e-12)
-    # the model decodes with its config's scale: a velocity code of (0.4, -1.2) leaves as (2, -6) m/s
-    cfg = small_cfg(num_query=4, max_num=4, velocity_scale=5.0)
-    m = bf.BEVFormer(cfg).eval()
-    cls = torch.full((1, 4, 10), -9.0)
-    cls[0, 0, 0] = 9.0                                             # one confident car
-    box_code = torch.zeros(1, 4, 10)
-    box_code[0, :, 2:4], box_code[0, :, 7], box_code[0, :, 8:] = 0.5, 1.0, torch.tensor([0.4, -1.2])
-    det = m.get_bboxes(cls, box_code)[0]
-    assert det['boxes'][0, 7:9].tolist() == pytest.approx([2.0, -6.0], abs=1e-6)
-    res = result_boxes('tok', det['boxes'][:1].double().numpy(), [0.9], [0], np.eye(4), np.eye(4))
-    assert res[0]['velocity'] == pytest.approx([2.0, -6.0], abs=1e-6)
-    # the loss is zero at the scaled target, and Huber (δ) / L1 agree with their formulas on an error
-    pred = code.float()[None].clone().requires_grad_()
-    labels = [torch.zeros(6, dtype=torch.int64)]
-    idx = [(torch.arange(6), torch.arange(6))]
-    logits = torch.zeros(1, 6, 10)
-    kw = dict(weight_bbox=1.0, code_weights=(1.0,) * 10)
-    assert perception_loss(logits, pred, labels, [code.float()], idx, **kw)['loss_bbox'].item() == pytest.approx(0, abs=1e-6)
-    err = torch.tensor([0.3, -2.5])                               # |e| < δ and |e| > δ for δ = 1
-    shifted = code.float().clone()
-    shifted[0, 8:] += err
-    for huber, want in ((0.0, 0.3 + 2.5), (1.0, 0.5 * 0.3 ** 2 + (2.5 - 0.5))):
-        got = perception_loss(logits, shifted[None], labels, [code.float()], idx, velocity_huber=huber, **kw)
-        assert got['loss_bbox'].item() * 6 == pytest.approx(want, rel=1e-5)   # / n = 6 matched
-
-
-def test_bev_velocity_read_is_absent_when_off_and_reads_the_predicted_box_when_on(monkeypatch):
-    """DESIGN.md Z, cfg.bev_velocity: 0 builds nothing and runs nothing; K > 0 adds Linear(the BEV pooled by K×K
-    reads inside each layer's predicted box) to that layer's velocity code (nothing else changes), starts at 0
-    and gets gradients."""
-    from gt_bev import box_pool
-    torch.manual_seed(0)
-    on_cfg, off_cfg = small_cfg(bev_velocity=3), small_cfg(bev_velocity=0)
-    on, off = bf.BEVFormer(on_cfg).double().eval(), bf.BEVFormer(off_cfg).double().eval()
-    assert off.vel_branches is None and not any('vel_branches' in k for k in off.state_dict())
-    extra = {k for k in on.state_dict()} - {k for k in off.state_dict()}
-    assert extra == {f'vel_branches.{i}.{w}' for i in range(on_cfg.num_decoder_layers) for w in ('weight', 'bias')}
-    assert all((p == 0).all() for p in on.vel_branches.parameters())              # starts at the head's output
-    off.load_state_dict({k: v for k, v in on.state_dict().items() if k not in extra})
-    bev = torch.randn(2, 400, 32, dtype=torch.float64)
-    with torch.no_grad():
-        a, b = on.decode(bev), off.decode(bev)
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    with torch.no_grad():
-        for lin in on.vel_branches:
-            lin.weight.normal_(0, 0.5)
-            lin.bias.normal_(0, 0.1)
-        a = on.decode(bev)
-    assert torch.equal(a['cls_logits'], b['cls_logits']) and torch.equal(a['box_code'][..., :8], b['box_code'][..., :8])
-    bev_map = on.bev_map(bev)
-    for lid, lin in enumerate(on.vel_branches):  # the read, against gt_bev.box_pool on the decoded boxes
-        boxes = bf.decode_boxes(b['box_code'][lid])                                        # (B, Nq, 9)
-        for s in range(2):
-            pooled = box_pool(bev_map[s:s + 1], boxes[s], torch.zeros(len(boxes[s]), dtype=torch.int64),
-                              on_cfg.pc_range, grid=3)
-            want = b['box_code'][lid, s, :, 8:] + lin(pooled)
-            assert torch.allclose(a['box_code'][lid, s, :, 8:], want, atol=1e-12), lid
-    # gradients reach the read's weights and, through it, the BEV (the box geometry it reads at is detached)
-    bev.requires_grad_()
-    on.decode(bev)['box_code'][..., 8:].square().sum().backward()
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in on.vel_branches.parameters())
-    assert bev.grad.abs().sum() > 0
-    # off: the read never runs
-    monkeypatch.setattr(bf, 'pool_footprints', lambda *a, **k: pytest.fail('pool_footprints called with the read off'))
-    with torch.no_grad():
-        off.decode(bev.detach())
-
-
-def test_bev_motion_read_against_explicit_reads_rotation_and_context():
-    """DESIGN.md Z, cfg.bev_motion M: per layer, Linear([current ‖ previous] reads at the K×K points of the predicted
-    box grown by M on each side, previous read at + shift) = (a, b) along / across the heading, rotated to the lidar
-    frame, added to the velocity code; zero-initialized; gets gradients, the previous BEV none. motion_context:
-    the previous BEV as TSA aligns it, the current BEV and no shift for a sample without history."""
-    torch.manual_seed(0)
-    K, M = 2, 1.5
-    on, off = (bf.BEVFormer(small_cfg(bev_velocity=K, bev_motion=mm)).double().eval() for mm in (M, 0.0))
-    extra = set(on.state_dict()) - set(off.state_dict())
-    assert extra == {f'motion_branches.{i}.{w}' for i in range(2) for w in ('weight', 'bias')}
-    assert all((p == 0).all() for p in on.motion_branches.parameters())
-    off.load_state_dict({k: v for k, v in on.state_dict().items() if k not in extra})
-    bev, prev = torch.randn(2, 400, 32, dtype=torch.float64), torch.randn(2, 400, 32, dtype=torch.float64)
-    cb = torch.zeros(2, 18, dtype=torch.float64)
-    cb[:, 0:2] = torch.tensor([[0.8, 2.0], [-1.0, 0.5]])                 # ego moved: a shift
-    cb[:, 16], cb[:, 17] = 0.3, torch.tensor([4.0, -7.0])                 # and turned: a rotation
-    motion = on.motion_context(bev, cb, prev, torch.tensor([True, False]))
-    shift = bf.bev_shift(cb, 20, 20, on.cfg.pc_range)
-    rot = bf.rotate_bev(prev, cb[:, 17], 20, 20, on.cfg.pc_range, mode=on.cfg.prev_bev_interp)
-    assert torch.equal(motion[0][0], on.bev_map(rot)[0]) and torch.equal(motion[1][0], shift[0])
-    assert torch.equal(motion[0][1], on.bev_map(bev)[1]) and (motion[1][1] == 0).all()   # no history
-    none = on.motion_context(bev, cb)
-    assert torch.equal(none[0], on.bev_map(bev)) and (none[1] == 0).all()
-    assert off.motion_context(bev, cb, prev) is None
-    with torch.no_grad():
-        assert all(torch.equal(a, b) for a, b in zip(on.decode(bev, motion).values(), off.decode(bev).values()))
-        for lin in on.motion_branches:
-            lin.weight.normal_(0, 0.2)
-            lin.bias.normal_(0, 0.1)
-        got, base = on.decode(bev, motion), off.decode(bev)
-    assert torch.equal(got['box_code'][..., :8], base['box_code'][..., :8])
-    cur_map, prev_map = on.bev_map(bev), motion[0]
-    u = [(k + 0.5) / K - 0.5 for k in range(K)]
-    for lid, lin in enumerate(on.motion_branches):
-        for s in range(2):
-            for q in (0, 7, 29):
-                cx, cy, _, w, l, _, yaw, _, _ = bf.decode_boxes(base['box_code'][lid, s, q]).tolist()
-                feats = []
-                for which, sh in ((cur_map[s], (0.0, 0.0)), (prev_map[s], motion[1][s].tolist())):
-                    for c in range(32):
-                        for a in u:
-                            for b in u:  # footprint_points order: length index outer, width inner
-                                x = cx + a * (l + 2 * M) * math.cos(yaw) - b * (w + 2 * M) * math.sin(yaw)
-                                y = cy + a * (l + 2 * M) * math.sin(yaw) + b * (w + 2 * M) * math.cos(yaw)
-                                feats.append(bilinear_ref(which[c], (x + 51.2) / 102.4 + sh[0],
-                                                          (y + 51.2) / 102.4 + sh[1]))
-                along, across = lin(torch.tensor(feats, dtype=torch.float64)).tolist()
-                want = torch.tensor([along * math.cos(yaw) - across * math.sin(yaw),
-                                     along * math.sin(yaw) + across * math.cos(yaw)], dtype=torch.float64)
-                torch.testing.assert_close(got['box_code'][lid, s, q, 8:] - base['box_code'][lid, s, q, 8:], want,
-                                           rtol=1e-9, atol=1e-10)
-    bev.requires_grad_()
-    prev.requires_grad_()
-    on.decode(bev, on.motion_context(bev, cb, prev, torch.tensor([True, True])))['box_code'][..., 8:].sum().backward()
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in on.motion_branches.parameters())
-    assert prev.grad is None                                              # the history is never a gradient path
-    with pytest.raises(ValueError, match='bev_motion'):
-        small_cfg(bev_motion=2.0)                                         # needs the K × K grid of bev_velocity
-    with pytest.raises(ValueError, match='bev_motion'):
-        small_cfg(bev_velocity=2, bev_motion=-1.0)
-
-
-def test_bev_motion_cost_volume_against_explicit_matching_and_a_known_displacement():
-    """DESIGN.md Z, cfg.bev_motion_cost G: the motion read as a cost volume, entry (i, j) = mean over the K×K
-    footprint reads of cos(current read, previous read at the point moved by o_i along + o_j across the heading,
-    + shift), o = linspace(−M, M, G); its argmax is where the object stood; an MLP to (along, across), its last
-    Linear zero-initialized (at init the model without it); gradients reach the MLP and never the history."""
-    torch.manual_seed(0)
-    K, M, G = 2, 2.0, 3
-    cur, prev = torch.randn(2, 6, 20, 20, dtype=torch.float64), torch.randn(2, 6, 20, 20, dtype=torch.float64)
-    boxes = torch.tensor([[[3.0, -7.0, 0.0, 2.0, 4.5, 1.5, 0.6], [-20.0, 12.0, 0.0, 3.0, 9.0, 3.0, -2.2]],
-                          [[0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0], [40.0, 45.0, 0.0, 2.5, 5.0, 2.0, 2.9]]],
-                         dtype=torch.float64)                              # the last one reads partly off the map
-    shift = torch.tensor([[0.01, -0.02], [0.0, 0.03]], dtype=torch.float64)
-    got = bf.motion_cost(boxes, cur, prev, shift, bf.PC_RANGE, K, M, G)
-    assert got.shape == (2, 2, G * G)
-    u, o = [(k + 0.5) / K - 0.5 for k in range(K)], [-M, 0.0, M]
-    for s in range(2):
-        for n in range(2):
-            cx, cy, _, w, l, _, yaw = boxes[s, n].tolist()
-            ca, sa = math.cos(yaw), math.sin(yaw)
-            for i, da in enumerate(o):
-                for j, db in enumerate(o):
-                    total = 0.0
-                    for a in u:
-                        for b in u:
-                            x, y = cx + a * l * ca - b * w * sa, cy + a * l * sa + b * w * ca
-                            f = torch.tensor([bilinear_ref(cur[s, c], (x + 51.2) / 102.4, (y + 51.2) / 102.4)
-                                              for c in range(6)], dtype=torch.float64)
-                            xm, ym = x + da * ca - db * sa, y + da * sa + db * ca
-                            g = torch.tensor([bilinear_ref(prev[s, c], (xm + 51.2) / 102.4 + shift[s, 0].item(),
-                                                           (ym + 51.2) / 102.4 + shift[s, 1].item()) for c in range(6)],
-                                             dtype=torch.float64)
-                            total += float(f @ g / (f.norm().clamp(min=1e-12) * g.norm().clamp(min=1e-12)))
-                    assert abs(got[s, n, i * G + j].item() - total / K ** 2) < 1e-12
-    # a known displacement: the previous BEV is the current one moved one cell (5.12 m) towards -x; a box heading
-    # +x (yaw 0) then finds its past one cell back along its heading (i = 0), no shift across (j = 1), cos 1
-    cell = 102.4 / 20
-    moved = torch.roll(cur, shifts=-1, dims=3)
-    box = torch.tensor([[[cell / 2, cell / 2, 0.0, 4.0, 4.0, 1.0, 0.0]]], dtype=torch.float64).expand(2, 1, 7)
-    c = bf.motion_cost(box, cur, moved, torch.zeros(2, 2, dtype=torch.float64), bf.PC_RANGE, K, cell, G)
-    assert (c.argmax(-1) == 0 * G + 1).all() and torch.allclose(c[..., 1], torch.ones(2, 1, dtype=torch.float64))
-    # in the model: the MLP's last Linear starts at 0, then gets gradients; the previous BEV none
-    on, off = (bf.BEVFormer(small_cfg(bev_velocity=K, **kw)).double().eval()
-               for kw in (dict(bev_motion=M, bev_motion_cost=G), {}))
-    assert isinstance(on.motion_branches[0], torch.nn.Sequential) and on.motion_branches[0][0].normalized_shape == (G * G,)
-    assert all((p == 0).all() for p in on.motion_branches[0][-1].parameters())
-    bev, prev_bev = torch.randn(2, 400, 32, dtype=torch.float64), torch.randn(2, 400, 32, dtype=torch.float64)
-    cb = torch.zeros(2, 18, dtype=torch.float64)
-    motion = on.motion_context(bev, cb, prev_bev, torch.tensor([True, True]))
-    with torch.no_grad():
-        off.load_state_dict({k: v for k, v in on.state_dict().items() if not k.startswith('motion_branches')})
-        assert all(torch.equal(a, b) for a, b in zip(on.decode(bev, motion).values(), off.decode(bev).values()))
-        for branch in on.motion_branches:
-            branch[-1].weight.normal_(0, 0.2)
-    bev.requires_grad_()
-    prev_bev.requires_grad_()
-    on.decode(bev, on.motion_context(bev, cb, prev_bev, torch.tensor([True, True])))['box_code'][..., 8:].sum().backward()
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in on.motion_branches.parameters())
-    assert prev_bev.grad is None and bev.grad.abs().sum() > 0
-    for bad in (dict(bev_velocity=2, bev_motion=2.0, bev_motion_cost=4), dict(bev_velocity=2, bev_motion_cost=3),
-                dict(bev_velocity=2, bev_motion=2.0, bev_motion_cost=1)):
-        with pytest.raises(ValueError, match='bev_motion_cost'):
-            small_cfg(**bad)
-
-
-def test_velocity_gate_zeroes_the_velocity_where_its_logit_says_static():
-    """DESIGN.md Z, cfg.velocity_gate τ: the motion branch's third output g (moving_logits (Ld, B, Nq)) gates the
-    layer's whole velocity (head + reads) in eval mode: v where g > 0, else 0; in training mode the velocity is
-    the ungated one (the loss sees v and g apart); everything else as without the gate; bad τ raises."""
-    torch.manual_seed(0)
-    K, M, G = 2, 2.0, 3
-    on, off = (bf.BEVFormer(small_cfg(bev_velocity=K, bev_motion=M, bev_motion_cost=G, velocity_gate=t)).double().eval()
-               for t in (1.0, 0.0))
-    assert on.motion_branches[0][-1].out_features == 3 and off.motion_branches[0][-1].out_features == 2
-    with torch.no_grad():
-        for branch in off.motion_branches:
-            branch[-1].weight.normal_(0, 0.3)
-            branch[-1].bias.normal_(0, 0.3)
-        state = dict(off.state_dict())
-        for i, branch in enumerate(on.motion_branches):  # the same (a, b) rows, the gate row on top
-            for w in ('weight', 'bias'):
-                key = f'motion_branches.{i}.{len(branch) - 1}.{w}'
-                state[key] = torch.cat([state[key], getattr(branch[-1], w)[2:]])
-        on.load_state_dict(state)
-    bev, prev = torch.randn(2, 400, 32, dtype=torch.float64), torch.randn(2, 400, 32, dtype=torch.float64)
-    cb = torch.zeros(2, 18, dtype=torch.float64)
-    cb[:, 0:2] = 0.7
-    motion = on.motion_context(bev, cb, prev, torch.tensor([True, True]))
-    with torch.no_grad():
-        base = off.decode(bev, motion)
-        assert 'moving_logits' not in base
-        for bias, scale in ((40.0, 1.0), (-40.0, 0.0), (0.0, 0.0)):
-            for branch in on.motion_branches:
-                branch[-1].weight[2].zero_()
-                branch[-1].bias[2] = bias
-            got = on.decode(bev, motion)
-            assert got['moving_logits'].shape == (2, 2, 30) and (got['moving_logits'] == bias).all()
-            assert torch.equal(got['cls_logits'], base['cls_logits'])
-            assert torch.equal(got['box_code'][..., :8], base['box_code'][..., :8])
-            assert torch.equal(got['box_code'][..., 8:], scale * base['box_code'][..., 8:])
-        for branch in on.motion_branches:
-            branch[-1].weight[2].normal_(0, 0.5)
-        got = on.decode(bev, motion)
-        g = got['moving_logits']
-        assert 0 < (g > 0).double().mean() < 1
-        assert torch.equal(got['box_code'][..., 8:], torch.where(g[..., None] > 0, base['box_code'][..., 8:], 0.0))
-        on.decoder.gate_at_eval = False  # the velocity oracle's ungated pass: eval keeps the velocity before the gate
-        assert torch.equal(on.decode(bev, motion)['box_code'], base['box_code'])
-        on.decoder.gate_at_eval = True
-        on.train(), off.train()
-        assert torch.equal(on.decode(bev, motion)['box_code'], off.decode(bev, motion)['box_code'])
-    empty = on.decode_queries(bev, bev.new_zeros(2, 0, 32), bev.new_zeros(2, 0, 32), bev.new_zeros(2, 0, 3),
-                              motion=motion)
-    assert empty['moving_logits'].shape == (2, 2, 0)
-    bev.requires_grad_()
-    on.decode(bev, motion)['moving_logits'].sum().backward()
-    assert on.motion_branches[0][-1].weight.grad[2].abs().sum() > 0 and bev.grad.abs().sum() > 0
-    for bad in (dict(velocity_gate=-1.0, bev_velocity=2, bev_motion=2.0), dict(velocity_gate=1.0, bev_velocity=2)):
-        with pytest.raises(ValueError, match='velocity_gate'):
-            small_cfg(**bad)
-
-
 def test_elongated_rotated_box_footprint_on_bev_map(small_model):
     """Devkit convention on the BEV layout: l along (cos yaw, sin yaw), rows <-> y, columns <-> x."""
     cfg = bf.get_config('tiny')
@@ -957,20 +693,6 @@ def test_bevformer_tiny_parameter_count_and_init():
     assert 0.9 < m.level_embeds.std().item() < 1.1 and m.positional_encoding.row_embed.weight.min() >= 0
 
 
-def test_tiny_cnn_depth():
-    """tiny_cnn_depth: stage i has depth[i] 3×3 conv + BN + ReLU, only its first of stride 2; () = one each."""
-    convs = lambda net: [(m.in_channels, m.out_channels, m.stride[0]) for m in net.modules()
-                         if isinstance(m, torch.nn.Conv2d)]
-    assert convs(bf.TinyCNN((8, 16))) == convs(bf.TinyCNN((8, 16), (1, 1))) == [(3, 8, 2), (8, 16, 2)]
-    net = bf.TinyCNN((8, 16, 24), (1, 3, 2))
-    assert convs(net) == [(3, 8, 2), (8, 16, 2), (16, 16, 1), (16, 16, 1), (16, 24, 2), (24, 24, 1)]
-    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules()) == 6
-    assert net.stride == 8 and net(torch.zeros(2, 3, 64, 96))[0].shape == (2, 24, 8, 12)
-    for bad in ((1, 1), (1, 0, 1)):
-        with pytest.raises(ValueError, match='tiny_cnn_depth'):
-            bf.get_config('tiny', tiny_cnn_channels=(8, 16, 24), tiny_cnn_depth=bad)
-
-
 def test_config_errors_and_overrides():
     with pytest.raises(ValueError, match='nope'):
         bf.get_config('nope')
@@ -980,7 +702,7 @@ def test_config_errors_and_overrides():
         bf.get_config('tiny', embed_dims='64')
     with pytest.raises(ValueError, match='sca_points'):
         bf.get_config('tiny', sca_points=6)
-    cfg = bf.get_config('tiny', dropout=0, img_size=[96, 160], score_threshold=0.2)
+    cfg = bf.get_config('tiny', dropout=0, img_size=[96, 160])
     assert cfg.dropout == 0 and cfg.img_size == (96, 160) and bf.PRESETS['tiny'].img_size == (288, 480)
     m = bf.BEVFormer(small_cfg())
     with pytest.raises(ValueError, match='img'):
@@ -1007,23 +729,3 @@ def test_command_line():
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and 'nope' in bad.stderr
 
 
-def test_velocity_gate_detach_keeps_the_gate_loss_out_of_the_bev():
-    """cfg.velocity_gate_detach: the same logits, but their gradient reaches the motion branch and not the BEV."""
-    torch.manual_seed(0)
-    m = bf.BEVFormer(small_cfg(bev_velocity=2, bev_motion=2.0, velocity_gate=1.0, velocity_gate_detach=True)).double()
-    with torch.no_grad():
-        for branch in m.motion_branches:
-            branch.weight.normal_(0, 0.3)
-    bev, prev = torch.randn(2, 400, 32, dtype=torch.float64), torch.randn(2, 400, 32, dtype=torch.float64)
-    cb = torch.zeros(2, 18, dtype=torch.float64)
-    attached = bf.BEVFormer(small_cfg(bev_velocity=2, bev_motion=2.0, velocity_gate=1.0)).double()
-    attached.load_state_dict(m.state_dict())
-    for model, reaches in ((m, False), (attached, True)):
-        b = bev.clone().requires_grad_()
-        out = model.decode(b, model.motion_context(b, cb, prev, torch.tensor([True, True])))
-        out['moving_logits'].sum().backward()
-        assert model.motion_branches[0].weight.grad[2].abs().sum() > 0
-        assert (b.grad is not None and b.grad.abs().sum() > 0) == reaches
-    with torch.no_grad():
-        assert torch.equal(m.decode(bev, m.motion_context(bev, cb, prev))['moving_logits'],
-                           attached.decode(bev, attached.motion_context(bev, cb, prev))['moving_logits'])

@@ -147,35 +147,33 @@ def test_loss_equals_hand_computation():
     assert float(out0['loss_bbox']) == pytest.approx(0.25 * l1, rel=1e-12)
 
 
-def test_moving_loss_of_the_velocity_gate_equals_hand_computation():
-    """DESIGN.md Z, the velocity gate: loss_moving = Σ_matched BCE(logit, |target v| >= τ) / n over the rows of the
-    L1 (a non-finite target row is left out), in the layers' naming; absent without moving_logits; with it the
-    velocity entries of the L1 count on moving targets only."""
-    cls = torch.zeros(1, 4, 2, dtype=torch.float64)
-    box = torch.zeros(1, 4, 10, dtype=torch.float64)
-    labels = [torch.tensor([0, 1, 0])]
-    gt = torch.zeros(3, 10, dtype=torch.float64)
-    gt[0, 8:10] = torch.tensor([0.3, 0.4])          # |v| = 0.5 >= τ: moving
-    gt[1, 8:10] = torch.tensor([0.1, 0.0])          # static
-    gt[2, 8:10] = torch.tensor([3.0, 0.0])
-    gt[2, 2] = float('-inf')                        # a zero-size GT: out of the L1 and of this loss
-    idx = [(torch.tensor([3, 1, 0]), torch.tensor([0, 1, 2]))]
-    logits = torch.tensor([[0.7, -1.2, 5.0, 0.4]], dtype=torch.float64)
-    out = perception_loss(cls, box, labels, [gt], idx, moving_logits=logits, moving_threshold=0.5)
-    want = (-math.log(sig(0.4)) - math.log(1 - sig(-1.2))) / 3
-    assert float(out['loss_moving']) == pytest.approx(want, rel=1e-12)
-    plain = perception_loss(cls, box, labels, [gt], idx)
-    assert 'loss_moving' not in plain
-    # rows 0 (moving, |v| = 0.5) and 1 (static, 0.1) in the L1: the gate drops row 1's velocity, 0.2 · 0.1
-    assert float(plain['loss_bbox'] - out['loss_bbox']) == pytest.approx(0.25 * 0.2 * 0.1 / 3, rel=1e-6)
-    all_moving = logits.expand(2, 1, 4)
-    terms = detection_losses(cls.expand(2, 1, 4, 2), box.expand(2, 1, 4, 10), labels, [gt], indices=idx,
-                             all_moving=all_moving, moving_threshold=0.5)
-    assert float(terms['d0.loss_moving']) == float(terms['loss_moving']) == pytest.approx(want, rel=1e-12)
-    with pytest.raises(ValueError, match='moving_threshold'):
-        perception_loss(cls, box, labels, [gt], idx, moving_logits=logits)
-    with pytest.raises(ValueError, match='moving_logits'):
-        perception_loss(cls, box, labels, [gt], idx, moving_logits=logits[0], moving_threshold=0.5)
+def test_the_extension_seam_sees_the_matched_finite_rows_and_its_terms_follow():
+    """perception_loss's seam: extension(rows, targets, rho, n) gets the flat (B·Nq) indices of the matched queries
+    whose target code is finite, those targets and L1's element-wise terms; loss_bbox weighs the rho it returns,
+    its terms follow loss_cls and loss_bbox; detection_losses tells it the layer and names its terms per layer."""
+    cls = torch.zeros(2, 4, 2, dtype=torch.float64)
+    box = torch.arange(80, dtype=torch.float64).view(2, 4, 10) / 10
+    labels = [torch.tensor([0, 1, 0]), torch.tensor([1])]
+    gt = [torch.zeros(3, 10, dtype=torch.float64), torch.ones(1, 10, dtype=torch.float64)]
+    gt[0][2, 2] = float('-inf')                     # a zero-size GT: out of the L1 and of the seam
+    idx = [(torch.tensor([3, 1, 0]), torch.tensor([0, 1, 2])), (torch.tensor([2]), torch.tensor([0]))]
+    seen = []
+
+    def ext(rows, targets, rho, n):
+        seen.append((rows.tolist(), targets.clone(), rho.clone(), float(n)))
+        return 2 * rho, {'loss_extra': rho.sum()}
+    out = perception_loss(cls, box, labels, gt, idx, code_weights=(1.0,) * 10, extension=ext)
+    rows, targets, rho, n = seen[0]
+    assert rows == [3, 1, 6] and n == 4              # sample 1: row 4 + 2; n counts every matched query
+    assert torch.equal(targets, torch.stack([gt[0][0], gt[0][1], gt[1][0]]))
+    assert torch.equal(rho, (box.view(8, 10)[rows] - targets).abs())
+    plain = perception_loss(cls, box, labels, gt, idx, code_weights=(1.0,) * 10)
+    assert float(out['loss_bbox']) == pytest.approx(2 * float(plain['loss_bbox']), rel=1e-12)
+    assert list(out) == ['loss_cls', 'loss_bbox', 'loss_extra'] and out['loss_cls'] == plain['loss_cls']
+    layers = []
+    terms = detection_losses(cls.expand(2, 2, 4, 2), box.expand(2, 2, 4, 10), labels, gt, indices=idx,
+                             extension=lambda layer, *a: (layers.append(layer), ext(*a))[1])
+    assert layers == [0, 1] and {'d0.loss_extra', 'loss_extra'} <= set(terms)
 
 
 def test_no_gt_is_all_background_and_finite():

@@ -59,10 +59,10 @@ def test_export_reads_back_as_the_synthetic_samples(export_root):
         ds = nd.NuScenesDataset(export_root, 'v1.0-mini', split, scale=SCALE)
         sy = scenes.SyntheticScenes(synth, n, FRAMES, 0, scale=SCALE)
         assert len(ds) == len(sy) and ds.can_bus_source == ['can_bus'] * n
-        # the scenes' runs of consecutive samples (history='stream'), from the scene tokens
+        # a scene's samples are consecutive and in time order, as in the synthetic split
         runs = [(i, sum(1 for j in range(len(ds)) if ds.meta(j)['scene_token'] == ds.meta(i)['scene_token']))
                 for i in range(len(ds)) if ds.meta(i)['prev_token'] == '']
-        assert ds.scene_runs() == sy.scene_runs() == runs == [(k * FRAMES, FRAMES) for k in range(n)]
+        assert runs == [(k * FRAMES, FRAMES) for k in range(n)]
         tokens = [ds.meta(i)['sample_token'] for i in range(len(ds))]
         for i in range(len(ds)):
             a, b = ds[i], sy.sample(i, normalize=False)
@@ -573,7 +573,7 @@ def test_cli_summary_and_example(hand_root, call_main):
 def test_train_and_eval_only_on_a_dataroot(export_root, tmp_path, call_main):
     out = tmp_path / 'run'
     rc, _, err = call_main(train.main, '--smoke', '--baseline', '--dataroot', export_root, '--version', 'v1.0-mini',
-                           '--steps', '2', '--out', str(out), '--no-viz', '--threads=1', '--prefetch=True')
+                           '--steps', '2', '--out', str(out), '--no-viz', '--threads=1')
     assert rc == 0, err
     val = nd.NuScenesDataset(export_root, 'v1.0-mini', 'mini_val', scale=SCALE)
     results = json.loads((out / 'results_val.json').read_text())

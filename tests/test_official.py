@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import bevformer as bf
+from velocity import VelocityHead
 import scenes
 import train
 from nuscenes_metrics import CLASS_NAMES
@@ -149,7 +150,7 @@ def test_yaw_conversion_through_decoded_boxes(official):
         code = model.reg_branches[-1](h)                                      # (1, Nq, 10)
         code[..., [0, 1, 4]] = torch.rand(1, cfg.num_query, 3, generator=g) * 6 - 4     # centres (m), in range
         logits = model.cls_branches[-1](h)
-        det = model.get_bboxes(logits, code)[0]
+        det = model.get_bboxes(logits[None], code[None])[0]
         feats = model.reg_branches[-1][:4](h)[0]                              # input of the last Linear
     last = f'pts_bbox_head.reg_branches.{cfg.num_decoder_layers - 1}.4.'
     t_off = feats @ state[last + 'weight'].T + state[last + 'bias']           # (Nq, 10) in the file's rows
@@ -288,13 +289,13 @@ def test_bad_checkpoint_one_clear_line(official, case):
 def test_another_preset_and_not_official_one_clear_line(official):
     path, ckpt, cfg, sd, model = official
     # the CPU preset: another backbone, widths
-    small = bf.get_config('tiny', official_quirks=True, bev_velocity=0, bev_motion=0.0, velocity_gate=0.0)
+    small = bf.get_config('tiny', official_quirks=True)
     with pytest.raises(ValueError, match=r"^fake.pth: unknown key '.*another preset") as e:
         bf.official_state_dict(ckpt, small, 'fake.pth', bf.BEVFormer(small))
     assert '\n' not in str(e.value)
-    vel = bf.get_config('bevformer-tiny', official_quirks=True, bev_velocity=4)  # a module BEVFormer does not have
-    with pytest.raises(ValueError, match=r"^fake.pth: this config's 'vel_branches.0.weight' has no counterpart"):
-        bf.official_state_dict(ckpt, vel, 'fake.pth', bf.BEVFormer(vel))
+    with_head = bf.BEVFormer(cfg, extension=VelocityHead)  # a module BEVFormer does not have
+    with pytest.raises(ValueError, match=r"^fake.pth: this config's 'extension.vel_branches.0.weight' has no counterp"):
+        bf.official_state_dict(ckpt, cfg, 'fake.pth', with_head)
     with pytest.raises(ValueError, match='^fake.pth: not an official BEVFormer checkpoint'):
         bf.official_state_dict({'model': ckpt['state_dict']}, cfg, 'fake.pth', model)   # train.py's layout
 

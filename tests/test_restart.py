@@ -43,13 +43,14 @@ def test_resume_auto_starts_fresh_continues_and_refuses_another_run(tmp_path, ca
     first = load(ckpt)
     assert first['step'] == 1
     # the same command, one step further: continues from step 1 (a temp file of a save cut off by a kill goes)
-    with open(ckpt + '.tmp.12345', 'wb') as f:
+    cut = os.path.join(out, '.tmp-12345')  # utils.write_atomic's temp file
+    with open(cut, 'wb') as f:
         f.write(b'half a checkpoint')
     rc, stdout, err = call_main(train.main, *TINY, '--threads=2', '--resume=auto', '--steps=2', '--out', out)
     assert rc == 0, err
     assert f'resumed from {ckpt} at step 1' in stdout and 'no checkpoint' not in stdout
-    assert 'trained 1 steps' in stdout and f'removed {ckpt}.tmp.12345' in stdout
-    assert load(ckpt)['step'] == 2 and not os.path.exists(ckpt + '.tmp.12345')
+    assert 'trained 1 steps' in stdout and f'removed {cut}' in stdout
+    assert load(ckpt)['step'] == 2 and not os.path.exists(cut)
     assert any(not torch.equal(first['model'][k], v) for k, v in load(ckpt)['model'].items())  # it trained
     log = open(os.path.join(out, 'log.txt')).read()  # the log keeps both starts
     assert log.count('--resume=auto: no checkpoint') == 1 and log.count('resumed from') == 1

@@ -69,24 +69,22 @@ def test_baseline_and_clip_checkpoints_share_the_inference_model(smoke):
     assert clip['model'].keys() == baseline['model'].keys()
     assert all(clip['model'][k].shape == baseline['model'][k].shape for k in clip['model'])
     assert baseline['gt_modules'] == {}
-    # a CLIP-BEVFormer checkpoint loads into a plain BEVFormer, strict
+    # a CLIP-BEVFormer checkpoint loads into the run's inference model (BEVFormer + velocity.py's head), strict
     cfg = bevformer.BEVFormerConfig(**{k: tuple(v) if isinstance(v, list) else v
                                        for k, v in clip['config']['model'].items()})
-    model = bevformer.BEVFormer(cfg)
+    assert clip['config']['train']['velocity_head']
+    model = bevformer.BEVFormer(cfg, extension=train.velocity.VelocityHead)
     model.load_state_dict(clip['model'], strict=True)
     assert sum(p.numel() for p in model.parameters()) == json.load(
         open(os.path.join(smoke[0], 'summary.json')))['inference_parameters']
 
 
-@pytest.mark.parametrize('history', [[], ['--history=stream']], ids=['preset', 'stream'])
-def test_resume_is_bit_identical(tmp_path, history):
+def test_resume_is_bit_identical(tmp_path):
     once, twice = str(tmp_path / 'once'), str(tmp_path / 'twice')
-    ok(run('--smoke', *history, '--steps', '4', '--out', once, '--no-viz'))  # --no-viz: no figures to wait for
-    ok(run('--smoke', *history, '--steps', '2', '--out', twice, '--no-viz'))
+    ok(run('--smoke', '--steps', '4', '--out', once, '--no-viz'))  # --no-viz: no figures to wait for
+    ok(run('--smoke', '--steps', '2', '--out', twice, '--no-viz'))
     assert load(os.path.join(twice, 'checkpoint.pt'))['step'] == 2
-    if history:  # the BEVs held for the next frames travel in the checkpoint
-        assert len(load(os.path.join(twice, 'checkpoint.pt'))['stream'][0]['bev']) == 2
-    ok(run('--smoke', *history, '--resume', '--steps', '4', '--out', twice, '--no-viz'))
+    ok(run('--smoke', '--resume', '--steps', '4', '--out', twice, '--no-viz'))
     assert not os.path.exists(os.path.join(once, 'viz')) and not os.path.exists(os.path.join(twice, 'viz'))
     a, b = load(os.path.join(once, 'checkpoint.pt')), load(os.path.join(twice, 'checkpoint.pt'))
     assert a['step'] == b['step'] == 4
@@ -144,18 +142,22 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(smoke, tmp_path):
     (['--smoke', '--no_such_key=3'], 'no_such_key'),
     (['--smoke', '--lr=fast'], '--lr'),
     (['--smoke', '--embed_dims=1.5'], '--embed_dims'),
-    (['--smoke', '--off_street=1.5'], '--off_street'),
     (['--smoke', '--history=first'], '--history'),
-    (['--smoke', '--history_gap=2'], '--history_gap'),  # the smoke preset's history is 'random'
-    (['--smoke', '--history=last', '--history_gap=0'], 'history_gap'),
+    (['--smoke', '--history=random'], '--history_gap'),  # the smoke preset's history_gap is 2
+    (['--smoke', '--history_gap=0'], 'history_gap'),
     (['--smoke', '--device', 'tpu'], '--device'),
     (['--tiny', '--smoke'], 'preset'),
     (['--eval-only'], '--ckpt'),
-    (['--smoke', '--velocity_read_weight=0.5', '--bev_velocity=0'], 'bev_velocity'),
+    # what the one-model change deleted fails as any unknown flag does
+    (['--preset', 'tiny-velocity'], 'tiny-velocity'),
     (['--smoke', '--velocity-oracle'], '--velocity-oracle'),
-    (['--smoke', '--gate_refit=0.01', '--velocity_gate=0'], '--gate_refit'),
-    (['--smoke', '--gate_refit=0.01', '--velocity_gate_detach=False'], '--gate_refit'),
-    (['--smoke', '--gate_refit=-1'], '--gate_refit'),
+    (['--smoke', '--gate_refit=0.01'], 'gate_refit'),
+    (['--smoke', '--history=stream'], '--history'),
+    (['--smoke', '--velocity_read_weight=0.5'], 'velocity_read_weight'),
+    (['--smoke', '--bev_motion_cost=3'], 'bev_motion_cost'),
+    (['--smoke', '--velocity_scale=5.0'], 'velocity_scale'),
+    (['--smoke', '--prefetch=True'], 'prefetch'),
+    (['--smoke', '--off_street=0.5'], 'off_street'),
 ])
 def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, call_main):
     rc, _, err = call_main(train.main, *args, '--out', str(tmp_path / 'x'))
@@ -205,61 +207,19 @@ def test_bad_checkpoints_exit_2_and_touch_nothing(smoke, tmp_path, call_main):
     assert (other / 'checkpoint.pt').read_bytes() == before
 
 
-def test_a_checkpoint_of_a_retired_option_at_its_neutral_value_loads(smoke):
-    """A TrainConfig field this tree dropped (train.RETIRED_FIELDS: --amp) loads at the value that trained as this
-    tree trains ('none': fp32) and is refused at any other; a key no tree had is refused."""
-    clip, _ = smoke
-    ckpt = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))
-    want = train.config_from_checkpoint(ckpt, 'x')
-    ckpt['config']['train']['amp'] = 'none'
-    assert train.config_from_checkpoint(ckpt, 'x') == want
-    for key, value in (('amp', 'bf16'), ('no_such_field', 1)):
-        bad = dict(ckpt, config=dict(ckpt['config'], train={**train.asdict(want), key: value}))
-        with pytest.raises(train.UsageError, match=f"unknown config keys \\['{key}'\\]"):
-            train.config_from_checkpoint(bad, 'x')
-
-
-def test_velocity_oracle_of_a_checkpoint(smoke, tmp_path, call_main):
-    """--eval-only --velocity-oracle: the run's own evaluation, then mAVE with the gate's answers replaced by the
-    truth (nuscenes_metrics.velocity_oracles on a second, ungated pass) in OUT/velocity_oracle.json; a model
-    without a velocity gate is refused with one line."""
-    clip, _ = smoke
-    out = tmp_path / 'oracle'
-    rc, text, err = call_main(train.main, '--eval-only', '--ckpt', os.path.join(clip, 'checkpoint.pt'),
-                              '--velocity-oracle', '--out', str(out))
-    assert rc == 0, err
-    report = json.load(open(out / 'velocity_oracle.json'))
-    assert list(report) == ['as run', 'true moving or static', 'true speed where it passes', 'no gate']
-    metrics = json.load(open(out / 'metrics_val.json'))
-    assert metrics['nd_score'] == json.load(open(os.path.join(clip, 'metrics_val.json')))['nd_score']
-    want = metrics['tp_errors']['vel_err']
-    assert report['as run']['mAVE'] == want or (math.isnan(want) and math.isnan(report['as run']['mAVE']))
-    assert 'velocity oracle' in text and 'no gate' in text
-    ckpt = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))
-    ckpt['config']['model']['velocity_gate'] = 0.0
-    ungated = tmp_path / 'nogate.pt'
-    torch.save(ckpt, ungated)
-    rc, _, err = call_main(train.main, '--eval-only', '--ckpt', str(ungated), '--velocity-oracle',
-                           '--out', str(tmp_path / 'x'))
-    assert rc == 2 and len(err.strip().splitlines()) == 1 and '--velocity-oracle' in err, err
-
-
 def test_a_checkpoint_rebuilds_its_own_model_after_the_preset_changes(smoke, tmp_path, monkeypatch, call_main):
-    """Presets change (the tiny one took the velocity reads, then the gate): a checkpoint keeps the model it was
-    trained with, its saved model config pinned as overrides where the preset now differs (resume and --eval-only
-    alike)."""
+    """Presets change: a checkpoint keeps the model it was trained with, its saved model config pinned as
+    overrides where the preset now differs (resume and --eval-only alike)."""
     clip, _ = smoke
     ckpt = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))
     trained = ckpt['config']['model']
-    assert trained['bev_velocity'] == 4 and trained['bev_motion'] == 3.0 and trained['velocity_gate'] == 1.0
-    changed = bevformer.replace(bevformer.PRESETS['tiny'], bev_velocity=0, bev_motion=0.0, velocity_gate=0.0,
-                                velocity_gate_detach=False, num_heads=1)
+    assert trained['history_gap'] == 2 and trained['prev_bev_interp'] == 'bilinear'
+    changed = bevformer.replace(bevformer.PRESETS['tiny'], history_gap=1, prev_bev_interp='nearest', num_heads=1)
     monkeypatch.setitem(bevformer.PRESETS, 'tiny', changed)
     cfg = train.config_from_checkpoint(ckpt, 'x')
-    keys = ('bev_velocity', 'bev_motion', 'velocity_gate', 'velocity_gate_detach', 'num_heads')
+    keys = ('history_gap', 'prev_bev_interp', 'num_heads')
     assert {k: cfg.model_overrides[k] for k in keys} == \
-        {'bev_velocity': 4, 'bev_motion': 3.0, 'velocity_gate': 1.0, 'velocity_gate_detach': True,
-         'num_heads': trained['num_heads']}
+        {'history_gap': 2, 'prev_bev_interp': 'bilinear', 'num_heads': trained['num_heads']}
     mcfg = train.model_config(cfg)
     assert {k: v for k, v in vars(mcfg).items() if k != 'img_size'} == \
         {k: tuple(v) if isinstance(v, list) else v for k, v in trained.items() if k != 'img_size'}
@@ -332,7 +292,7 @@ def test_queue_and_lr_schedule():
     # history_gap k: every k-th frame back, as VideoInference holds them
     assert [train.queue_indices(i, 2, rng, 'last', 2) for i in (0, 1, 5)] == [[0, 0], [0, 1], [3, 5]]
     assert train.queue_indices(9, 3, rng, 'last', 3) == [3, 6, 9]
-    for history, gap in (('random', 2), ('stream', 2), ('last', 0), ('last', 1.0)):
+    for history, gap in (('random', 2), ('last', 0), ('last', 1.0)):
         with pytest.raises(ValueError, match='gap'):
             train.queue_indices(7, 2, rng, history, gap)
     with pytest.raises(ValueError, match='history'):
@@ -365,257 +325,21 @@ def test_config_code_weights_reach_the_loss():
     torch.testing.assert_close(losses[0.2]['loss_cls'], losses[1.0]['loss_cls'])
 
 
-def test_velocity_read_loss_against_an_explicit_pool_and_huber():
-    """DESIGN.md Z: loss_vel_read = Σ over GT of Huber(vel_branches[-1](box_pool(BEV, GT box)) + the last layer's motion
-    read of that box − v/scale) / n, weighed by velocity_read_weight in Eq. (6)'s sum; it trains the reads and the
-    BEV, and the baseline gets it too; with the cost-volume motion read (bev_motion_cost) as well."""
-    import experiments
-    from gt_bev import box_pool
-    last = lambda branch: branch[-1] if isinstance(branch, torch.nn.Sequential) else branch
-    for variant, extra in (('clip', []), ('baseline', []), ('clip', ['--bev_motion_cost=3'])):
-        # read loss at 0.25; ungated (the gated read loss has its own test)
-        cfg = experiments.variant_config('smoke', variant, 0, train.VELOCITY_LEVERS + extra + ['--velocity_gate=0.0'])
-        trainer, _ = experiments.build_trainer(cfg)
-        m = trainer.model
-        with torch.no_grad():
-            for lin in [*m.vel_branches, *m.motion_branches]:
-                last(lin).weight.normal_(0, 0.3)
-        batch, num_norm = experiments.step0_batch(cfg)
-        losses = trainer(batch, num_norm=num_norm)
-        assert 'loss_vel_read' in losses and train.loss_weight('loss_vel_read', cfg) == 0.25
-        # the reference: the same BEV, gt_bev.box_pool (tested against a loop), the Huber written out
-        img, l2i, cb, ex = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
-        with torch.no_grad():
-            prev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], ex[:, :-1])
-            bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev, ex[:, -1])
-            boxes = batch['gt_boxes'][0]
-            pooled = box_pool(m.bev_map(bev), boxes, torch.zeros(len(boxes), dtype=torch.int64), m.cfg.pc_range,
-                              m.cfg.bev_velocity)
-            motion = m.motion_context(bev, cb[:, -1], prev, ex[:, -1])
-            zero = torch.nn.Linear(m.cfg.embed_dims, 2).requires_grad_(False)
-            torch.nn.init.zeros_(zero.weight), torch.nn.init.zeros_(zero.bias)
-            moved = bevformer.velocity_read(boxes[None], m.bev_map(bev), zero, m.cfg.pc_range, m.cfg.bev_velocity,
-                                            m.motion_branches[-1], motion, m.cfg.bev_motion,
-                                            m.cfg.bev_motion_cost)[0][0]                     # tested on its own
-            e = (m.vel_branches[-1](pooled) + moved - boxes[:, 7:9] / m.cfg.velocity_scale).abs()
-            d = m.cfg.velocity_huber
-            want = torch.where(e < d, 0.5 * e ** 2, d * (e - 0.5 * d)).sum() / num_norm
-        torch.testing.assert_close(losses['loss_vel_read'].detach(), want, rtol=1e-5, atol=1e-7)
-        losses['loss_vel_read'].backward()
-        assert m.vel_branches[-1].weight.grad.abs().sum() > 0
-        assert m.encoder.layers[0].ffn.layers[0].weight.grad.abs().sum() > 0   # it reaches the BEV encoder
-        assert last(m.motion_branches[-1]).weight.grad.abs().sum() > 0
-        assert m.vel_branches[0].weight.grad is None                      # only the last layer's reads
-        assert last(m.motion_branches[0]).weight.grad is None
+def test_tiny_preset_is_the_measured_one():
+    """`--tiny` is the run TUNING.md measured as `--preset tiny-velocity` (V7): BEVFormer at the CPU size with one
+    history frame two keyframes back, bilinear rotation, velocity weighed 1 in the box loss, and velocity.py's
+    head; BEVFormer's optimization with the CPU recipe; the paper presets have no head."""
+    _, cfg, _ = train.parse_args(['--tiny'])
+    assert cfg.velocity_head and cfg.history == 'last' and cfg.model == 'tiny' and not cfg.model_overrides
+    assert (cfg.lr, cfg.backbone_lr_mult, cfg.warmup_steps, cfg.steps) == (1e-3, 1.0, 150, 2400)
+    m = train.model_config(cfg)
+    assert (m.embed_dims, m.num_heads, m.ffn_dims, m.num_encoder_layers, m.num_decoder_layers, m.num_query) == \
+        (64, 4, 128, 1, 3, 100)
+    assert (m.queue_length, m.history_gap, m.prev_bev_interp, m.code_weights) == (2, 2, 'bilinear', (1.0,) * 10)
+    assert (m.img_size, m.backbone, m.dropout, m.frozen_stages, m.frozen_bn) == ((288, 480), 'tiny_cnn', 0.0, 0, False)
+    assert isinstance(train.build_model(cfg).extension, train.velocity.VelocityHead)
+    for name in ('bevformer-tiny', 'bevformer-base'):
+        _, paper, _ = train.parse_args(['--preset', name])
+        assert not paper.velocity_head and paper.history == 'random' and train.build_model(paper).extension is None \
+            if name == 'bevformer-tiny' else not paper.velocity_head
 
-
-def test_velocity_gate_terms_weights_and_gradients():
-    """DESIGN.md Z, velocity_gate τ: the learned queries, the GT queries (GT-QI) and the read at GT boxes each get a
-    moving-BCE term (loss_moving per layer, gt_qi.loss_moving, loss_moving_read), weighed 1, the GT-QI weight and
-    velocity_read_weight in Eq. (6); the read loss counts moving GT only; gradients reach the gate's output row."""
-    import experiments
-    from matcher import moving_bce, velocity_rho
-    cfg = experiments.variant_config('smoke', 'clip', 0, train.VELOCITY_LEVERS + ['--bev_motion_cost=3',
-                                                                                  '--velocity_gate=1.0'])
-    trainer, _ = experiments.build_trainer(cfg)
-    m = trainer.model
-    with torch.no_grad():
-        for branch in m.motion_branches:
-            branch[-1].weight.normal_(0, 0.3)
-            branch[-1].bias.normal_(0, 0.3)
-    batch, num_norm = experiments.step0_batch(cfg)
-    losses = trainer(batch, num_norm=num_norm)
-    L = m.cfg.num_decoder_layers
-    want = {'loss_moving', 'loss_moving_read', 'gt_qi.loss_moving'} | {f'd{i}.loss_moving' for i in range(L - 1)} \
-        | {f'gt_qi.d{i}.loss_moving' for i in range(L - 1)}
-    assert want <= set(losses)
-    assert train.loss_weight('loss_moving', cfg) == 1.0 and train.loss_weight('d0.loss_moving', cfg) == 1.0
-    assert train.loss_weight('loss_moving_read', cfg) == cfg.velocity_read_weight
-    assert train.loss_weight('gt_qi.loss_moving', cfg) == cfg.gt_qi_weight
-    # the read at the GT boxes, gated, against the GT: recomputed from velocity_read's two outputs
-    img, l2i, cb, ex = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
-    with torch.no_grad():
-        prev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], ex[:, :-1])
-        bev = m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev, ex[:, -1])
-        motion = m.motion_context(bev, cb[:, -1], prev, ex[:, -1])
-        boxes = batch['gt_boxes'][0]
-        v, g = bevformer.velocity_read(boxes[None], m.bev_map(bev), m.vel_branches[-1], m.cfg.pc_range,
-                                       m.cfg.bev_velocity, m.motion_branches[-1], motion, m.cfg.bev_motion,
-                                       m.cfg.bev_motion_cost)
-        target = boxes[:, 7:9] / m.cfg.velocity_scale
-        moving = (boxes[:, 7:9].norm(dim=1) >= 1.0)[:, None]
-        read = (velocity_rho(v[0] - target, m.cfg.velocity_huber) * moving).sum() / num_norm
-        bce = moving_bce(g[0], target, 1.0 / m.cfg.velocity_scale).sum() / num_norm
-    assert 0 < int(moving.sum()) < len(boxes)
-    torch.testing.assert_close(losses['loss_vel_read'].detach(), read, rtol=1e-5, atol=1e-7)
-    torch.testing.assert_close(losses['loss_moving_read'].detach(), bce, rtol=1e-5, atol=1e-7)
-    (losses['loss_moving'] + losses['gt_qi.loss_moving']).backward()
-    gate_row = m.motion_branches[-1][-1].weight.grad[2]
-    assert gate_row.abs().sum() > 0 and (m.motion_branches[-1][-1].weight.grad[:2] == 0).all()
-
-
-def test_fit_logistic_reaches_the_optimum_of_plain_gradient_descent():
-    """fit_logistic: the standardized, L2-penalized logistic regression at its optimum (an independent slow
-    reference: full-batch gradient descent on the same objective, many steps), mapped back to raw features."""
-    gen = torch.Generator().manual_seed(3)
-    x = torch.randn(300, 4, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 5.0, 0.2, 2.0], dtype=torch.float64) \
-        + torch.tensor([0.0, 3.0, -1.0, 0.5], dtype=torch.float64)
-    y = (x[:, 0] - 0.4 * x[:, 1] + torch.randn(300, generator=gen, dtype=torch.float64) > -1.0).double()
-    w, b = train.fit_logistic(x, y, 0.01)
-    mu, sd = x.mean(0), x.std(0) + 1e-6
-    z = (x - mu) / sd
-    ws, bs = torch.zeros(4, dtype=torch.float64), torch.zeros((), dtype=torch.float64)
-    for _ in range(20000):  # gradient of mean BCE + 0.01 |ws|²
-        p = torch.sigmoid(z @ ws + bs)
-        ws, bs = ws - 0.5 * (z.T @ (p - y) / len(y) + 0.02 * ws), bs - 0.5 * (p - y).mean()
-    torch.testing.assert_close(w, ws / sd, rtol=1e-5, atol=1e-7)
-    torch.testing.assert_close(b, bs - mu @ (ws / sd), rtol=1e-5, atol=1e-7)
-    torch.testing.assert_close(x @ w + b, z @ ws + bs, rtol=1e-5, atol=1e-5)
-
-
-def assert_only_the_gate_row_differs(a, b, key):
-    """State dicts a and b hold the same keys and equal tensors, but for row 2 (the moving logit) of the motion
-    branch `key` (its weight and bias), which differs."""
-    assert set(a) == set(b)
-    for k in a:
-        if k in (key + '.weight', key + '.bias'):
-            assert torch.equal(a[k][:2], b[k][:2]) and not torch.equal(a[k][2], b[k][2]), k
-        else:
-            assert torch.equal(a[k], b[k]), k
-
-
-def test_refit_gate_changes_only_the_last_gate_row_and_is_idempotent(monkeypatch):
-    """refit_gate (gate_refit λ): the last decoder layer's moving-logit row is fitted to the train GT's motion
-    features (fit_logistic on them lowers their BCE), every other weight stays bit-identical, and refitting the
-    refitted model gives the same row (the features do not depend on it); REFIT_MAX_SAMPLES caps the samples read
-    (the bad flags are in test_bad_flags_exit_2_with_one_line)."""
-    import experiments
-    cfg = experiments.variant_config('smoke', 'clip', 0, ['--gate_refit=0.01'])
-    trainer, _ = experiments.build_trainer(cfg)
-    m = trainer.model
-    ds = train.synthetic_split(cfg, 'train')
-    frames = train.FrameCache(ds, 100)
-    before = {k: v.clone() for k, v in m.state_dict().items()}
-    m.train()
-    r = train.refit_gate(m, ds, frames, cfg, 'cpu')
-    assert m.training and r['n'] > 0 and 0 < r['moving'] < 1 and r['bce_after'] < r['bce_before']
-    key = f'motion_branches.{m.cfg.num_decoder_layers - 1}'
-    after = m.state_dict()
-    assert_only_the_gate_row_differs(before, after, key)
-    row = after[key + '.weight'][2].clone(), after[key + '.bias'][2].clone()
-    again = train.refit_gate(m, ds, frames, cfg, 'cpu')
-    assert again['bce_before'] == pytest.approx(r['bce_after'], rel=1e-5)
-    torch.testing.assert_close(m.state_dict()[key + '.weight'][2], row[0], rtol=1e-4, atol=1e-6)
-    torch.testing.assert_close(m.state_dict()[key + '.bias'][2], row[1], rtol=1e-4, atol=1e-6)
-    monkeypatch.setattr(train, 'REFIT_MAX_SAMPLES', 2)  # a large split: at most that many samples, evenly spaced
-    stride = -(-len(ds) // 2)
-    want = sum(len(train.training_gt(ds.meta(i), 'cpu')[1]) for i in range(0, len(ds), stride))
-    assert train.refit_gate(m, ds, frames, cfg, 'cpu')['n'] == want < r['n']
-
-
-def test_gate_refit_run_differs_from_its_run_without_only_in_the_gate_row(smoke, tmp_path):
-    """`train.py --gate_refit=λ` trains exactly as without it and refits before the last checkpoint: its weights are
-    the smoke run's but the last layer's gate row, and the log says so."""
-    clip, _ = smoke
-    out = str(tmp_path / 'refit')
-    proc = run('--smoke', '--gate_refit=0.01', '--no-viz', '--out', out)
-    ok(proc)
-    assert 'gate refit: the last layer' in proc.stdout
-    a = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))['model']
-    b = train.load_checkpoint(os.path.join(out, 'checkpoint.pt'))['model']
-    key = f'motion_branches.{len([k for k in a if k.startswith("motion_branches.") and k.endswith(".weight")]) - 1}'
-    assert_only_the_gate_row_differs(a, b, key)
-
-
-def test_tiny_velocity_preset_is_tiny_with_the_levers_and_the_gate():
-    """--preset tiny-velocity is exactly `--tiny` + train.VELOCITY_LEVERS + `--history_gap=2` (TUNING.md Y18's
-    command; Y5's without the gap), and tiny's model is exactly TUNING.md Y8's `--tiny --velocity_gate=1.0
-    --velocity_gate_detach=True` on the preset before the gate, so the measured runs and the presets cannot
-    drift apart."""
-    _, by_preset, _ = train.parse_args(['--preset', 'tiny-velocity'])
-    _, by_flags, _ = train.parse_args(['--tiny', *train.VELOCITY_LEVERS, '--history_gap=2'])
-    assert by_preset == by_flags
-    mcfg = train.model_config(by_preset)
-    assert mcfg.velocity_gate == 1.0 and mcfg.velocity_gate_detach and mcfg.velocity_scale == 5.0
-    _, tiny, _ = train.parse_args(['--tiny'])
-    assert mcfg.history_gap == 2 and train.model_config(tiny).history_gap == 1
-    _, y8, _ = train.parse_args(['--tiny', '--velocity_gate=1.0', '--velocity_gate_detach=True'])
-    assert train.model_config(tiny) == train.model_config(y8)
-    assert train.model_config(tiny) == bevformer.get_config('tiny')
-    before = bevformer.get_config('tiny', velocity_gate=0.0, velocity_gate_detach=False)
-    assert (before.bev_velocity, before.bev_motion, before.velocity_scale) == (4, 3.0, 1.0)
-
-
-def test_stream_order_walks_each_scene_on_one_rank():
-    runs = [(0, 5), (5, 3), (8, 4), (12, 1), (13, 6)]                   # unequal scenes, as nuScenes has
-    scene_of = {i: s for s, (a, n) in enumerate(runs) for i in range(a, a + n)}
-    for world in (1, 2):
-        orders = []
-        for rank in range(world):
-            order = train.stream_order(0, 3, rank, world, runs)
-            mine = [s for s in range(len(runs)) if s % world == rank]
-            # every frame of the rank's scenes once per epoch, nothing of the other ranks'
-            assert sorted(order) == [i for s in mine for i in range(runs[s][0], sum(runs[s]))]
-            # a scene walks on one frame per visit (wrapping to its frame 0), one visit per round
-            for s in mine:
-                a, n = runs[s]
-                frames = [i - a for i in order if scene_of[i] == s]
-                assert frames == [(frames[0] + k) % n for k in range(n)]
-            # so each frame's previous one was trained before it in the epoch, but at a scene's first visit
-            seen, misses = set(), 0
-            for i in order:
-                s = scene_of[i]
-                if i > runs[s][0] and i - 1 not in seen:
-                    misses += 1
-                seen.add(i)
-            assert misses <= len(mine)
-            orders.append(order)
-        assert train.stream_order(0, 3, 0, world, runs) == orders[0]               # seeded
-    assert train.stream_order(0, 4, 0, 1, runs) != train.stream_order(0, 3, 0, 1, runs)   # a new order per epoch
-    # step_items deals the order in batches; every rank has the same number of steps per epoch
-    cfg = train.TrainConfig(history='stream', batch_size=2)
-    got = [train.step_items(k, 0, 1, cfg, 19, runs) for k in range(10)]
-    assert all(e == 0 for e, _ in got[:9]) and got[9][0] == 1
-    assert sum((items for _, items in got[:9]), []) == train.stream_order(0, 0, 0, 1, runs)[:18]
-    with pytest.raises(ValueError, match='runs'):
-        train.step_items(0, 0, 1, cfg, 19)
-    np.testing.assert_equal(len(train.stream_order(0, 0, 1, 2, runs)), 3 + 1)       # scenes 1 and 3
-
-
-def test_stream_history_feeds_the_bev_back():
-    import experiments
-    cfg = experiments.variant_config('smoke', 'clip', 0, ['--history=stream'])
-    trainer, _ = experiments.build_trainer(cfg)
-    m = trainer.model
-    batch, num_norm = experiments.step0_batch(cfg)
-    img, l2i, cb, ex = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
-    assert bool(ex[0, -1])                                                 # the first sample has history
-    # a batch that brings the previous BEV skips the history pass: the same losses when it is that pass's
-    # (taken first: a forward in train mode moves the BN running statistics the eval-mode history pass reads)
-    prev = m.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], ex[:, :-1])
-    torch.manual_seed(5)
-    fresh = trainer(batch, num_norm=num_norm)
-    bev = trainer.last_bev
-    torch.manual_seed(5)
-    given = trainer({**batch, 'prev_bev': prev}, num_norm=num_norm)
-    assert fresh.keys() == given.keys() and all(torch.equal(fresh[k], given[k]) for k in fresh)
-    torch.testing.assert_close(bev, m.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev, ex[:, -1]).detach())
-    # StreamHistory: a BEV held for the epoch it was computed in, read by the scene's next frame
-    Q, C = m.cfg.bev_h * m.cfg.bev_w, m.cfg.embed_dims
-    h = train.StreamHistory((Q, C), 'cpu')
-    yes, no = torch.tensor([True]), torch.tensor([False])
-    assert h.lookup(0, [7], yes) is None                   # nothing held: the history pass runs
-    h.store([7], bev)
-    assert torch.equal(h.lookup(0, [8], yes), bev)
-    assert h.lookup(0, [9], yes) is None                   # not the previous frame
-    z = h.lookup(0, [3], no)                               # a scene start: zeros, unread
-    assert z.shape == (1, Q, C) and not z.any()
-    torch.testing.assert_close(
-        m.encode(img[:, -1], l2i[:, -1], cb[:, -1], z, no), m.encode(img[:, -1], l2i[:, -1], cb[:, -1]))
-    assert h.lookup(0, [8, 3], torch.tensor([True, False])).shape == (2, Q, C)
-    h.store([8], 2 * bev)                                                  # 7 consumed, 8 held
-    assert list(h.bevs) == [8]
-    back = train.StreamHistory((Q, C), 'cpu')
-    back.load_state_dict(h.state_dict())
-    assert back.epoch == 0 and torch.equal(back.lookup(0, [9], yes), 2 * bev)
-    assert back.lookup(1, [9], yes) is None and not back.bevs   # a new epoch starts empty
