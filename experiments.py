@@ -93,13 +93,15 @@ LM_VARIANTS = {
     'lm-gtbev': (['--gt_encoder=minilm', '--gt_format=semantic', '--no-gt-qi'], 'CLIP-BEVFormer, LM, GT-BEV only',
                  'LM (MiniLM)', 'BEV'),
 }
-# The temporal ablation (BEVFormer's own paper has one): CLIP-BEVFormer without its history frame, vs 'clip'.
+# The temporal ablation (BEVFormer's own paper has one): CLIP-BEVFormer without its history frame, vs 'clip';
+# and Table 4's precision row: the MLP on the box rounded as the sentences carry it (0.1 m, 1°), vs 'clip'.
 TEMPORAL_VARIANTS = {
     'clip-single': (['--queue_length=1'], 'CLIP-BEVFormer, no history (queue 1)', 'MLP', 'BEV & Dec'),
+    'clip-rounded': (['--gt_round=True'], 'CLIP-BEVFormer, MLP on the rounded box', 'MLP', 'BEV & Dec'),
 }
 DEFAULT_VARIANTS = {**VARIANTS, **TEMPORAL_VARIANTS}  # the default set
 ALL_VARIANTS = {**DEFAULT_VARIANTS, **LM_VARIANTS}
-MASK_VARIANTS = ('baseline', 'clip')       # Table 3
+MASK_VARIANTS = ('baseline', 'clip', 'lm-semantic')       # Table 3 (its LM row once lm-semantic has run)
 STAGES = ('train', 'mask', 'efficiency', 'probe')
 PROBE_FILE = 'time_reversal.json'
 MASK_TAG = train.mask_tag('random')        # '_maskrandom'
@@ -304,6 +306,38 @@ def collect(out_dir, seeds):
                 'mask': read_json(os.path.join(d, f'metrics_val{MASK_TAG}.json')) if mask_action(d) == 'skip' else None,
                 'losses': read_losses(os.path.join(d, 'losses.jsonl'))}
     return runs
+
+
+# TrainConfig fields that do not change a run's results (bookkeeping): left out when configurations are compared
+UNCOMPARED = ('threads', 'cache_mb', 'log_every', 'ckpt_every')
+
+
+def resolved_config(command):
+    """What a recorded train.py command line resolves to at HEAD, as summary.json records it: {'train': every
+    TrainConfig field, 'model': every BEVFormerConfig field} (JSON types, bookkeeping left out)."""
+    argv = shlex.split(command)
+    cfg = train.parse_args(argv[next(i for i, a in enumerate(argv) if a.endswith('train.py')) + 1:])[1]
+    return comparable({'train': asdict(cfg), 'model': asdict(train.model_config(cfg))})
+
+
+def comparable(config):
+    config = json.loads(json.dumps(config))
+    return {'train': {k: v for k, v in config['train'].items() if k not in UNCOMPARED}, 'model': config['model']}
+
+
+def stale_runs(runs):
+    """The runs whose recorded configuration (summary.json) differs from what their recorded command resolves to
+    at HEAD, or that recorded none: their numbers belong to another code or preset."""
+    bad = []
+    for (v, s), r in sorted(runs.items()):
+        summary = r['summary']
+        try:
+            same = 'config' in summary and comparable(summary['config']) == resolved_config(summary['command'])
+        except (train.UsageError, KeyError, StopIteration, ValueError):
+            same = False
+        if not same:
+            bad.append(run_name(v, s))
+    return bad
 
 
 def by_seed(runs, variant, key, which='metrics'):
@@ -1070,6 +1104,10 @@ def setup_lines(args, overrides, plan, runs):
 def report_context(args, overrides, plan, default_out):
     cfg = variant_config(args.preset, 'clip', args.seeds[0], overrides)
     runs = collect(args.out, args.seeds)
+    stale = stale_runs(runs)
+    if stale:
+        raise train.UsageError(f'{len(stale)} run(s) in {args.out} were made with another configuration than their '
+                               f'command resolves to now: {", ".join(stale)}; delete them and rerun to train them anew')
     val = train.synthetic_split(cfg, 'val')
     missing = [run_name(v, s) for s in args.seeds for v in DEFAULT_VARIANTS if (v, s) not in runs]
     missing += [f'{run_name(v, s)} masked' for s in args.seeds for v in MASK_VARIANTS

@@ -59,17 +59,28 @@ def digit_features(labels, boxes, num_classes, pc_range):
     return torch.cat([F.one_hot(labels, num_classes).to(box.dtype), box], -1)                  # (N, K + 8)
 
 
+def round_box(boxes):
+    """(N, ≥7) -> (N, 7) float64: the box at the sentences' precision (DESIGN.md Y), as every text format and
+    the MLP with `rounded` carry it: centre and size to 0.1 m (half to even), yaw to a whole degree in (-180, 180]."""
+    b = boxes[:, :7].double()
+    deg = torch.round(torch.rad2deg(torch.atan2(b[:, 6].sin(), b[:, 6].cos())))
+    deg = torch.where(deg == -180, torch.full_like(deg, 180.0), deg)
+    return torch.cat([torch.round(b[:, :6] * 10) / 10, torch.deg2rad(deg)[:, None]], 1)
+
+
 class GTEncoder(nn.Module):
     """GTEnc of Eq. (2), the paper's MLP on the digit format: Linear(K+8 → C) → ReLU → Linear(C → C).
 
+    rounded: the box at the sentences' precision (round_box) instead of exact (Table 4 on equal terms).
     The seam for other encoders: GTBEV accepts any module with forward(labels (N,), boxes (N, 9)) -> (N, C)
     (plus scenes, N strings, where it has needs_scene = True); LMGTEncoder below is the frozen language model
     of the paper's Table 4 (digit / semantic / scene sentences) ending in a trained projection to C.
     """
 
-    def __init__(self, num_classes=10, embed_dims=256, pc_range=PC_RANGE):
+    def __init__(self, num_classes=10, embed_dims=256, pc_range=PC_RANGE, rounded=False):
         super().__init__()
         self.num_classes, self.embed_dims, self.pc_range = num_classes, embed_dims, _check_pc_range(pc_range)
+        self.rounded = rounded
         self.mlp = nn.Sequential(nn.Linear(num_classes + 8, embed_dims), nn.ReLU(inplace=True),
                                  nn.Linear(embed_dims, embed_dims))
 
@@ -79,7 +90,8 @@ class GTEncoder(nn.Module):
         _check_tensor('labels', labels, 1, (boxes.shape[0],), kind='int')
         if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) >= self.num_classes):
             raise ValueError(f'labels must lie in [0, {self.num_classes})')
-        x = digit_features(labels, boxes, self.num_classes, self.pc_range).to(self.mlp[0].weight.dtype)
+        box = round_box(boxes).to(boxes) if self.rounded else boxes
+        x = digit_features(labels, box, self.num_classes, self.pc_range).to(self.mlp[0].weight.dtype)
         return self.mlp(x)
 
 
@@ -238,12 +250,13 @@ def class_phrase(name):
 def format_parts(fmt, label, box, class_names, pc_range=PC_RANGE, scene=None):
     """One GT instance as (head, tail) text of a format; the sentence is head + tail.
 
-    The head names the class and is never cut by a token limit (LMTextBackend truncates the tail only):
-      digit     head: the one-hot class as 0/1 digits; tail: the 8 normalized box numbers of digit_features,
-                rounded to 2 decimals ('1 0 0 0 0 0 0 0 0 0 0.62 0.45 0.58 0.65 1.53 0.44 -0.71 0.71');
+    The head names the class and is never cut by a token limit (LMTextBackend truncates the tail only). Every
+    format carries the box at one precision, round_box's (0.1 m, 1°):
+      digit     head: the one-hot class as 0/1 digits; tail: the 8 normalized box numbers of digit_features of
+                round_box, to 4 decimals ('1 0 0 0 0 0 0 0 0 0 0.6201 0.4512 ... 0.7071');
       semantic  "This is a {class}." + " Its 3D bounding box is {box}." with {box} = "at (x, y, z) m, W m wide,
-                L m long, H m high, heading Y degrees": centre and size rounded to 0.1 m, yaw to a whole
-                degree in (-180, 180] (devkit yaw, lidar frame). Velocity is left out, as in digit;
+                L m long, H m high, heading Y degrees" of round_box (devkit yaw, lidar frame). Velocity is
+                left out, as in digit;
       scene     semantic + " Its scene description is {scene}." (scene: the sample's description text).
     label: int; box: 9 floats (cx, cy, cz, w, l, h, yaw, vx, vy).
     """
@@ -252,17 +265,16 @@ def format_parts(fmt, label, box, class_names, pc_range=PC_RANGE, scene=None):
     label = int(label)
     if not 0 <= label < len(class_names):
         raise ValueError(f'label must lie in [0, {len(class_names)}), got {label}')
+    rounded = round_box(torch.as_tensor(box, dtype=torch.float64)[None])
     if fmt == 'digit':
-        x = digit_features(torch.tensor([label]), torch.as_tensor(box, dtype=torch.float64)[None, :7],
-                           len(class_names), pc_range)[0].tolist()
+        x = digit_features(torch.tensor([label]), rounded, len(class_names), pc_range)[0].tolist()
         return ' '.join(str(int(v)) for v in x[:len(class_names)]), \
-            ''.join(' ' + _number(v, 2) for v in x[len(class_names):])
-    cx, cy, cz, w, l, h, yaw = (float(v) for v in box[:7])
-    deg = round(math.degrees(math.atan2(math.sin(yaw), math.cos(yaw))))
-    deg = 180 if deg == -180 else deg
+            ''.join(' ' + _number(v, 4) for v in x[len(class_names):])
+    cx, cy, cz, w, l, h, yaw = rounded[0].tolist()
     head = f'This is a {class_phrase(class_names[label])}.'
     tail = (f' Its 3D bounding box is at ({_number(cx, 1)}, {_number(cy, 1)}, {_number(cz, 1)}) m, '
-            f'{_number(w, 1)} m wide, {_number(l, 1)} m long, {_number(h, 1)} m high, heading {deg} degrees.')
+            f'{_number(w, 1)} m wide, {_number(l, 1)} m long, {_number(h, 1)} m high, heading '
+            f'{round(math.degrees(yaw))} degrees.')
     if fmt == 'scene':
         if not isinstance(scene, str) or not scene.strip():
             raise ValueError('the scene format needs a non-empty scene description per GT instance')
@@ -622,12 +634,15 @@ class LMGTEncoder(nn.Module):
 
 
 def build_gt_encoder(kind='mlp', fmt='digit', path='', num_classes=10, embed_dims=256, pc_range=PC_RANGE,
-                     cache_dir=''):
-    """GTEnc by name: 'mlp' (GTEncoder, digit format only) or an LM backend (LMGTEncoder over its format)."""
+                     cache_dir='', rounded=False):
+    """GTEnc by name: 'mlp' (GTEncoder, digit format only; rounded: round_box first) or an LM backend
+    (LMGTEncoder over its format, always at round_box's precision)."""
     if kind == 'mlp':
         if fmt != 'digit':
             raise ValueError(f'the MLP GT encoder reads the digit format only, got fmt={fmt!r}')
-        return GTEncoder(num_classes, embed_dims, pc_range)
+        return GTEncoder(num_classes, embed_dims, pc_range, rounded)
+    if rounded:
+        raise ValueError('rounded is for the MLP GT encoder: the sentences are always at round_box precision')
     if kind not in LM_BACKENDS:
         raise ValueError(f"GT encoder must be 'mlp' or one of {LM_BACKENDS}, got {kind!r}")
     from nuscenes_metrics import CLASS_NAMES

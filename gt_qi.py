@@ -2,13 +2,13 @@
 
     q_gt = β,  q'_gt = Dec(q_gt),  q_gt^pred = Head(q'_gt),  L_GT-QI = L_perc(q_gt^pred, y)      Eq. (5)
 
-The GT queries go through the same decoder layers, refinement and head as the learned queries, in a pass of
-their own (BEVFormer.decode_queries, beside the learned queries' BEVFormer.decode): "executed in a parallel
-manner, preventing information leakage". Within that pass a GT query attends only the valid GT queries of its
-own sample (build_gt_self_attn_mask). Every decoder op other than self-attention acts per query (DESIGN.md
-O14), so the two passes equal one joint pass over [learned ‖ GT] under the block mask build_self_attn_mask,
-which the tests keep as the reference for the no-leak property. Training only: the positional projection
-lives here, never in the inference model. Project decisions: DESIGN.md S, U, V.
+The GT queries go through the same decoder layers, refinement and head as the learned queries, in one pass
+with them over [learned ‖ GT] (BEVFormer.decode_queries; train.CLIPBEVFormer.forward): "executed in a parallel
+manner, preventing information leakage". The self-attention mask build_self_attn_mask keeps the two sets apart
+(learned ↔ GT blocked both ways) and lets a GT query attend only the valid GT queries of its own sample
+(build_gt_self_attn_mask). Every other decoder op acts per query (DESIGN.md O14), so the learned rows equal
+BEVFormer's own decode(bev) up to rounding: the GT flow changes nothing the learned queries see. Training
+only: the positional projection lives here, never in the inference model. Project decisions: DESIGN.md S, U, V.
 
 Shape legend: B batch, C width, N GT instances of the batch, G the largest per-sample count (padded slots
 beyond a sample's count), Nq learned queries, Nt = Nq + G decoder queries, Ld decoder layers, K classes.
@@ -77,10 +77,9 @@ def build_gt_self_attn_mask(valid):
 
 
 def build_self_attn_mask(num_query, valid):
-    """(Nq, valid (B, G)) -> (B, Nt, Nt) bool, True = blocked, Nt = Nq + G: one joint pass over [learned ‖ GT].
+    """(Nq, valid (B, G)) -> (B, Nt, Nt) bool, True = blocked, Nt = Nq + G: the one pass over [learned ‖ GT].
 
-    The reference form of the two separate passes (the tests' no-leak check): allowed learned → learned and,
-    among the GT queries, build_gt_self_attn_mask; blocked learned ↔ GT both ways.
+    Allowed learned → learned and, among the GT queries, build_gt_self_attn_mask; blocked learned ↔ GT both ways.
     """
     B, G = valid.shape
     Nt, dev = num_query + G, valid.device
@@ -91,9 +90,9 @@ def build_self_attn_mask(num_query, valid):
 
 
 def split_outputs(out, num_query):
-    """Joint decoder/head outputs over [learned ‖ GT] -> (learned dict, GT dict), split along the query axis (dim 2).
+    """Decoder/head outputs over [learned ‖ GT] -> (learned dict, GT dict), split along the query axis (dim 2).
 
-    out: dict of (Ld, B, Nt, ...) tensors, e.g. cls_logits (Ld, B, Nt, K) and box_code (Ld, B, Nt, 10).
+    out: dict of (Ld, B, Nt, ...) tensors: cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10) and the extension's.
     """
     learned, gt = {}, {}
     for k, v in out.items():

@@ -68,10 +68,11 @@ def test_template_strings_exact():
     assert sc[0] == s[0] + ' Its scene description is Low speed, peds.'
     assert sc[1] == s[1] + ' Its scene description is Ego waits.'
     d = gt_bev.gt_sentences('digit', LABELS, BOXES, CLASS_NAMES)
-    # the MLP's numbers: one-hot, (cx, cy, cz) / pc_range -> [0, 1], log w, log l, log h, sin, cos (2 decimals)
-    x = (12.34 + 51.2) / 102.4, (-4.56 + 51.2) / 102.4, (0.84 + 5) / 8
-    want = '0 0 1 0 0 0 0 0 0 0 ' + ' '.join(f'{v:.2f}' for v in (*x, math.log(1.94), math.log(4.61),
-                                                                   math.log(1.72))) + ' 0.00 -1.00'
+    # the MLP's numbers of the box rounded as the sentence rounds it (12.3, -4.6, 0.8, 1.9, 4.6, 1.7 m, 180°):
+    # one-hot, (cx, cy, cz) / pc_range -> [0, 1], log w, log l, log h, sin, cos, to 4 decimals
+    x = (12.3 + 51.2) / 102.4, (-4.6 + 51.2) / 102.4, (0.8 + 5) / 8
+    want = '0 0 1 0 0 0 0 0 0 0 ' + ' '.join(f'{v:.4f}' for v in (*x, math.log(1.9), math.log(4.6),
+                                                                   math.log(1.7))) + ' 0.0000 -1.0000'
     assert d[0] == want
 
 
