@@ -1033,13 +1033,13 @@ def run(argv):
 
 
 def source_commit():
-    """The git commit this tree runs at ('<sha>', '<sha>-dirty' with uncommitted changes to tracked files), or
-    None outside a git checkout: what summary.json records beside the resolved configuration."""
+    """The git commit this tree runs at ('<sha>', '<sha>-dirty' with uncommitted changes to tracked files outside
+    runs/, the results), or None outside a git checkout: what summary.json records beside the resolved config."""
     root = os.path.dirname(os.path.abspath(__file__))
     try:
         sha = subprocess.run(['git', '-C', root, 'rev-parse', 'HEAD'], capture_output=True, text=True, timeout=30)
-        dirty = subprocess.run(['git', '-C', root, 'status', '--porcelain', '--untracked-files=no'],
-                               capture_output=True, text=True, timeout=30)
+        dirty = subprocess.run(['git', '-C', root, 'status', '--porcelain', '--untracked-files=no', '--', '.',
+                                ':!runs'], capture_output=True, text=True, timeout=30)
     except (OSError, subprocess.SubprocessError):
         return None
     if sha.returncode != 0:
