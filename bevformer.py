@@ -8,7 +8,8 @@ them; both are cited where they act, e.g. "(DESIGN.md O12)". No compiled ops, no
 deformable attention is the grid_sample form of mmcv's multi_scale_deformable_attn_pytorch, on CPU and GPU.
 Read top to bottom, each piece defined before its use: config and presets; primitives (input check, box coder,
 deformable attention, init, temporal alignment); TSA, SCA and the decoder's cross-attention; encoder,
-decoder, head; backbone and neck; the model (BEVFormer, VideoInference); official checkpoints; command line.
+decoder, head; backbone and neck; the model (BEVFormer, VideoInference); command line. The official checkpoint's
+format lives in official.py; velocity.py's motion head plugs into the one seam (BEVFormer, extension).
 
 Shape legend
   B   batch size                        N   cameras (6: FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT)
@@ -27,12 +28,8 @@ The BEV map is (B, C, H, W); the centre of cell (i, j) is (x_min + (j + .5)·Δx
 Images enter normalized and zero-padded at the bottom/right to img_size = (H_pad, W_pad), a multiple of the
 backbone stride; projected pixels are normalized by that padded size (DESIGN.md O10, I).
 """
-import ast
 import collections
-import io
 import math
-import os
-import re
 import sys
 from dataclasses import dataclass, fields, replace
 from typing import NamedTuple
@@ -41,7 +38,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from utils import PC_RANGE, write_atomic
+from utils import PC_RANGE, Parser, config_value, literal
 
 
 #### Config and presets (DESIGN.md O1, G, H) ####
@@ -153,16 +150,10 @@ def get_config(name, **overrides):
         raise ValueError(f'unknown preset {name!r}; choose from {", ".join(PRESETS)}')
     base = PRESETS[name]
     known = {f.name for f in fields(BEVFormerConfig)}
-    for key, value in overrides.items():
+    for key in overrides:
         if key not in known:
             raise ValueError(f'unknown config key {key!r}')
-        old = getattr(base, key)
-        ok = (isinstance(value, bool) == isinstance(old, bool)) and (
-            isinstance(value, type(old)) or (isinstance(old, float) and isinstance(value, int))
-            or (isinstance(old, tuple) and isinstance(value, list)))
-        if not ok:
-            raise TypeError(f'config key {key!r} must be {type(old).__name__}, got {type(value).__name__}')
-    return replace(base, **overrides)
+    return replace(base, **{k: config_value(k, v, getattr(base, k)) for k, v in overrides.items()})
 
 
 #### Input checks ####
@@ -1198,191 +1189,6 @@ class VideoInference:
         return self.model.get_bboxes(out['cls_logits'], out['box_code']), out['bev']
 
 
-#### Official checkpoints: BF's bevformer_tiny_epoch_24.pth -> a state_dict of BEVFormer(cfg) ####
-# mmcv's save_checkpoint writes {'meta', 'state_dict', 'optimizer'}. BF's tools/train.py and mmcv fill the meta
-# with plain types only (env_info, config text, seed, exp_name, mm* versions, CLASSES tuple, PALETTE None,
-# epoch, iter, mmcv_version, time, hook_msgs), so torch.load(weights_only=True) reads the whole file.
-# The official names differ from this file's by module paths only, one name for one name; the values differ
-# in one place, the yaw rows of the regression branches (official_yaw_rows).
-
-OFFICIAL_CODE_WEIGHTS = 'pts_bbox_head.code_weights'  # the head's frozen loss weights: checked, not loaded
-_HEAD, _TF = 'pts_bbox_head.', 'pts_bbox_head.transformer.'
-_OFFICIAL_NAMES = [  # (this file's name, the official name); the first matching pattern wins
-    (r'img_backbone\.(.+)', r'img_backbone.\1'),                                    # mmdet ResNet = torchvision
-    (r'img_neck\.(lateral_convs|fpn_convs)\.(\d+)\.(.+)', r'img_neck.\1.\2.conv.\3'),  # mmcv ConvModule
-    (r'(encoder|decoder)\.layers\.(\d+)\.ffn\.layers\.0\.(.+)', _TF + r'\1.layers.\2.ffns.0.layers.0.0.\3'),
-    (r'(encoder|decoder)\.layers\.(\d+)\.ffn\.layers\.3\.(.+)', _TF + r'\1.layers.\2.ffns.0.layers.1.\3'),
-    (r'(encoder|decoder)\.layers\.(\d+)\.norms\.(.+)', _TF + r'\1.layers.\2.norms.\3'),
-    (r'encoder\.layers\.(\d+)\.tsa\.(.+)', _TF + r'encoder.layers.\1.attentions.0.\2'),
-    (r'encoder\.layers\.(\d+)\.sca\.(.+)', _TF + r'encoder.layers.\1.attentions.1.\2'),
-    (r'decoder\.layers\.(\d+)\.self_attn\.(.+)', _TF + r'decoder.layers.\1.attentions.0.attn.\2'),
-    (r'decoder\.layers\.(\d+)\.cross_attn\.(.+)', _TF + r'decoder.layers.\1.attentions.1.\2'),
-    (r'(level_embeds|cams_embeds|reference_points\..+|can_bus_mlp\..+)', _TF + r'\1'),
-    (r'((bev_embedding|query_embedding|positional_encoding|cls_branches|reg_branches)\..+)', _HEAD + r'\1'),
-]
-_YAW_ROWS = r'reg_branches\.\d+\.4\.(weight|bias)'  # the last Linear of every reg_branch (Sequential index 4)
-_EXPECTED = {}  # repr(cfg) -> {name: (shape, dtype)} of BEVFormer(cfg).state_dict()
-
-
-def official_name(name):
-    """This file's state_dict name -> the official checkpoint's name, or None if the official layout has none."""
-    for pattern, template in _OFFICIAL_NAMES:
-        if re.fullmatch(pattern, name):
-            return re.sub(pattern, template, name)
-    return None
-
-
-def official_yaw_rows(t):
-    """Rows of the last reg-branch Linear, weight (10, C) or bias (10,): official -> devkit yaw.
-
-    The official head regresses sin/cos of mmdet3d v0.x's yaw_o = -yaw - π/2 (its info converter; the
-    export back to nuScenes is yaw = -yaw_o - π/2). sin(-yaw - π/2) = -cos yaw and cos(-yaw - π/2) = -sin yaw,
-    so sin yaw = -(row 7) and cos yaw = -(row 6): the two rows swap and change sign. Linear in the rows,
-    hence exact on the outputs. Every other code entry means the same in both (official normalize_bbox /
-    denormalize_bbox / NMSFreeCoder, BEVFormerHead.forward and get_bboxes, mmdet3d v0.17 output_to_nusc_box):
-    order (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy), w l h = nuScenes wlh (no swap), cz the box
-    centre (get_bboxes subtracts h/2 for mmdet3d's bottom-centre boxes, which add it back on export),
-    velocity in the lidar frame, the same 10 classes in the same order.
-    """
-    out = t.clone()
-    out[6], out[7] = -t[7], -t[6]
-    return out
-
-
-def is_official_checkpoint(obj):
-    """True for mmcv's checkpoint layout ({'state_dict': {...}, 'meta': ...}) or a bare official state_dict."""
-    if not isinstance(obj, dict) or 'model' in obj:
-        return False
-    state = obj.get('state_dict', obj)
-    return isinstance(state, dict) and len(state) > 0 and all(
-        isinstance(k, str) and k.startswith(('img_backbone.', 'img_neck.', 'pts_bbox_head.')) for k in state)
-
-
-def read_official(path):
-    """torch.load(path, weights_only=True) -> the loaded object; ValueError (one line) if it cannot be read."""
-    if not os.path.isfile(path):
-        raise ValueError(f'{path}: no such file')
-    try:
-        return torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as e:  # truncated, corrupt, not a torch file, or an object weights_only refuses
-        msg = (str(e).strip().splitlines() or [''])[0][:200]
-        raise ValueError(f'{path}: cannot be read with torch.load(weights_only=True) ({type(e).__name__}: {msg})') \
-            from None
-
-
-def _expected_state(cfg, model=None):
-    """{name: (shape, dtype)} of BEVFormer(cfg).state_dict(), from `model` or one built here, once per config
-    (a CPU build: the meta device would be cheaper in memory but imports torch._dynamo, seconds more)."""
-    if model is not None and (not isinstance(model, BEVFormer) or model.cfg != cfg):
-        raise TypeError('model must be a BEVFormer built from cfg')
-    if model is not None:
-        return {k: (tuple(v.shape), v.dtype) for k, v in model.state_dict().items()}
-    key = repr(cfg)
-    if key not in _EXPECTED:
-        _EXPECTED[key] = {k: (tuple(v.shape), v.dtype) for k, v in BEVFormer(cfg).state_dict().items()}
-    return _EXPECTED[key]
-
-
-def official_state_dict(obj, cfg, source='checkpoint', model=None):
-    """An official checkpoint (read_official's object) -> (state_dict for BEVFormer(cfg), report lines).
-
-    Every name of BEVFormer(cfg) must come from exactly one official key with the same shape; the official
-    code_weights must equal cfg.code_weights and is then dropped; floating tensors are cast to the model's
-    dtype (an fp16 file loads too); the yaw rows are converted (official_yaw_rows). ValueError naming
-    `source` and the first unknown, missing or misshapen key otherwise.
-    """
-    from nuscenes_metrics import CLASS_NAMES  # here: the model file needs the metrics module for this check only
-    if not is_official_checkpoint(obj):
-        raise ValueError(f'{source}: not an official BEVFormer checkpoint (no mmcv state_dict of '
-                         f'img_backbone./img_neck./pts_bbox_head. keys)')
-    state, meta = obj.get('state_dict', obj), obj.get('meta') if 'state_dict' in obj else None
-    meta = meta if isinstance(meta, dict) else {}
-    classes = meta.get('CLASSES')
-    if classes is not None and tuple(classes) != CLASS_NAMES[:cfg.num_classes]:
-        raise ValueError(f'{source}: its classes {tuple(classes)} are not the project order {CLASS_NAMES}')
-    expected = _expected_state(cfg, model)
-    names = {}  # official name -> this file's name
-    for name in expected:
-        off = official_name(name)
-        if off is None:
-            raise ValueError(f'{source}: this config\'s {name!r} has no counterpart in the official layout')
-        names[off] = name
-    if len(names) != len(expected):
-        raise ValueError(f'{source}: two names of this config map to one official key')  # cannot happen
-    unknown = [k for k in state if k not in names and k != OFFICIAL_CODE_WEIGHTS]
-    missing = [k for k in list(names) + [OFFICIAL_CODE_WEIGHTS] if k not in state]
-    for what, keys in (('unknown key', unknown), ('missing key', missing)):
-        if keys:
-            more = f' (and {len(keys) - 1} more)' if len(keys) > 1 else ''
-            raise ValueError(f'{source}: {what} {keys[0]!r}{more} for this config (a file of another preset?)')
-    cw = state[OFFICIAL_CODE_WEIGHTS]
-    if not isinstance(cw, torch.Tensor) or tuple(cw.shape) != (len(cfg.code_weights),) or not torch.allclose(
-            cw.double(), torch.tensor(cfg.code_weights, dtype=torch.float64)):
-        raise ValueError(f'{source}: {OFFICIAL_CODE_WEIGHTS} = {cw.tolist() if isinstance(cw, torch.Tensor) else cw} '
-                         f'differs from the config\'s code_weights {list(cfg.code_weights)}')
-    out, values = {}, 0
-    for off, name in names.items():
-        t, (shape, dtype) = state[off], expected[name]
-        if not isinstance(t, torch.Tensor):
-            raise ValueError(f'{source}: key {off!r} holds a {type(t).__name__}, not a tensor')
-        if tuple(t.shape) != shape:
-            raise ValueError(f'{source}: key {off!r} has shape {tuple(t.shape)}, this config needs {shape} '
-                             f'for {name!r} (a file of another preset?)')
-        if t.is_floating_point() != dtype.is_floating_point:
-            raise ValueError(f'{source}: key {off!r} has dtype {t.dtype}, this config needs {dtype}')
-        t = t.detach().to(dtype)
-        out[name] = official_yaw_rows(t) if re.fullmatch(_YAW_ROWS, name) else t
-        values += t.numel()
-    yaw = sum(1 for n in out if re.fullmatch(_YAW_ROWS, n))
-    report = [f'{len(out)} tensors mapped one to one ({values:,} values); {OFFICIAL_CODE_WEIGHTS} '
-              f'{[round(x, 4) for x in cw.tolist()]} equals the config and is dropped',
-              f'yaw rows 6, 7 of the last layer of {yaw // 2} reg branches (weight, bias) converted to the devkit '
-              f'yaw: sin, cos of yaw = -row 7, -row 6']
-    shown = {k: meta[k] for k in ('mmcv_version', 'mmdet3d_version', 'exp_name', 'epoch', 'iter', 'time') if k in meta}
-    if shown or classes is not None:
-        report.append(f'meta: {shown}' + ('; CLASSES match the project order' if classes is not None else ''))
-    return out, report
-
-
-def load_official(path, cfg, model=None):
-    """The official BEVFormer checkpoint at `path` -> a state_dict for BEVFormer(cfg) (strict load).
-
-    Read with torch.load(weights_only=True); see official_state_dict for the checks. Evaluate it with
-    cfg.official_quirks=True: the temporal behaviours the weights were trained with. model: a BEVFormer(cfg)
-    to read the expected names and shapes from (default: one is built here, once per config).
-    """
-    return official_state_dict(read_official(path), cfg, str(path), model)[0]
-
-
-def official_main(path, save_path, preset, overrides):
-    """--load-official PATH [--save OUT.pt]: map and report; -> exit status.
-
-    The mapped names and shapes are those of BEVFormer(cfg).state_dict(), so it loads with strict=True.
-    OUT.pt = {'model': state_dict, 'config': BEVFormerConfig fields (official_quirks=True)}, read back with
-    torch.load(OUT, weights_only=True) and no mm* package.
-    """
-    try:
-        cfg = get_config(preset, **{'official_quirks': True, **overrides})
-        sd, report = official_state_dict(read_official(path), cfg, path)
-    except (ValueError, TypeError) as e:
-        print(f'bevformer.py: {e}', file=sys.stderr)
-        return 2
-    print(f'{path} -> BEVFormer({preset}, official_quirks={cfg.official_quirks}): every name and shape of its '
-          f'state_dict')
-    for line in report:
-        print(f'  {line}')
-    if save_path:
-        buf = io.BytesIO()
-        torch.save({'model': sd, 'config': {f.name: getattr(cfg, f.name) for f in fields(cfg)}}, buf)
-        try:
-            write_atomic(save_path, buf.getvalue())
-        except OSError as e:
-            print(f'bevformer.py: cannot write {save_path} ({e.strerror or e})', file=sys.stderr)
-            return 2
-        print(f'saved {save_path}')
-    return 0
-
-
 #### Parameter count (DESIGN.md O24) and command line ####
 
 
@@ -1424,49 +1230,33 @@ def random_inputs(cfg, batch_size=1, img_size=None, dtype=torch.float32, generat
     return img, lidar2img, can_bus
 
 
-def main(argv):
-    """python bevformer.py [--preset NAME] [--key=value ...]: build, one random forward, print parameters.
-    python bevformer.py [--preset bevformer-tiny] --load-official PATH [--save OUT.pt]: official_main."""
-    preset, overrides, args, official, save_path = None, {}, list(argv), None, None
-    while args:
-        a = args.pop(0)
-        if a == '--preset' and args:
-            preset = args.pop(0)
-        elif a.startswith('--preset='):
-            preset = a.split('=', 1)[1]
-        elif a in ('--load-official', '--save') and args:
-            official, save_path = (args.pop(0), save_path) if a == '--load-official' else (official, args.pop(0))
-        elif a.startswith('--') and '=' in a:
-            key, val = a[2:].split('=', 1)
-            try:
-                overrides[key] = ast.literal_eval(val)
-            except (ValueError, SyntaxError):
-                overrides[key] = val
-        else:
-            print(f'bevformer.py: unexpected argument {a!r}; usage: python bevformer.py [--preset NAME] '
-                  f'[--key=value ...] [--load-official PATH [--save OUT.pt]]', file=sys.stderr)
-            return 2
-    if official is not None:
-        return official_main(official, save_path, preset or 'bevformer-tiny', overrides)
-    if save_path is not None:
-        print('bevformer.py: --save goes with --load-official PATH', file=sys.stderr)
-        return 2
-    preset = preset or 'tiny'
+def main(argv=None):
+    """python bevformer.py [--preset NAME] [--key=value ...]: build, one random forward, print the parameters."""
+    p = Parser(prog='bevformer.py', description='Build a BEVFormer preset, run one random frame, print its sizes.',
+               epilog='Any BEVFormerConfig field can be set with --key=value (type-checked).')
+    p.add_argument('--preset', default='tiny', choices=sorted(PRESETS), help='model preset (default tiny)')
+    args, rest = p.parse_known_args(argv)
     try:
-        cfg = get_config(preset, **overrides)
+        overrides = {}
+        for token in rest:
+            key, eq, text = token[2:].partition('=')
+            if not token.startswith('--') or not eq:
+                raise ValueError(f'unexpected argument {token!r}')
+            overrides[key] = literal(text)
+        cfg = get_config(args.preset, **overrides)
     except (ValueError, TypeError) as e:
-        print(f'bevformer.py: {e}', file=sys.stderr)
+        print(f'bevformer.py: error: {e}', file=sys.stderr)
         return 2
     torch.manual_seed(0)
     model = BEVFormer(cfg).eval()
-    print(f'preset {preset}: {cfg}')
+    print(f'preset {args.preset}: {cfg}')
     for part, n in parameter_breakdown(model).items():
         print(f'  {part:<22s} {n:>12,d}')
     print(f'trainable parameters: {sum(p.numel() for p in model.parameters() if p.requires_grad):,d}')
     img, lidar2img, can_bus = random_inputs(cfg)
     with torch.no_grad():
         feats = model.extract_feats(img)
-        bev = model._encode_feats(feats, lidar2img, can_bus, img.shape[-2:], prev_bev=None, prev_exists=None)
+        bev = model.encode(img, lidar2img, can_bus)
         out = model.decode(bev)
         dets = model.get_bboxes(out['cls_logits'], out['box_code'])
     print(f'img {tuple(img.shape)}  lidar2img {tuple(lidar2img.shape)}  can_bus {tuple(can_bus.shape)}')
@@ -1481,4 +1271,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(main())

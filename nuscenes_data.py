@@ -51,16 +51,20 @@ How a sample is built (what BEVFormer's converter and dataset do, with the devki
 - can_bus (18,): built as scenes.can_bus_vector builds it, [0:7] = the LIDAR_TOP ego pose (translation,
   rotation as stored), [16:18] its heading. Entries 7-15 (acceleration, rotation rate, velocity in the ego
   frame) come from the CAN-bus expansion where present (DATAROOT/can_bus or a can_bus folder beside
-  DATAROOT, file <scene name>_pose.json): the last pose message at or before the sample (the first if none);
-  BEVFormer's converter reads them from the message after it, 20 ms later at 50 Hz. Otherwise they are
-  derived from the keyframe ego poses of the scene: forward speed and yaw rate by centred differences,
-  acceleration by the centred difference of the speeds (one-sided at the ends; 0 in a one-sample scene).
-  `ds.can_bus_source[scene_idx]` says which ('can_bus' or 'ego_pose').
-- Images: Pillow decodes each JPEG to RGB; an image whose size is not the target (h, w) =
-  scenes.image_sizes(scale) (1600x900 x scale) is resized with Pillow's bilinear filter, its intrinsics
-  scaled alike (sx = w / width, sy = h / height; BEVFormer also ignores the quarter-pixel offset of a
-  resize); then padded and normalized by scenes.normalize_images. A dataroot written at scale s (the export)
-  holds images of that size with matching intrinsics, so reading it at the same scale resizes nothing.
+  DATAROOT, file <scene name>_pose.json): the last pose message at or before the sample (the first if none).
+  Otherwise they are derived from the keyframe ego poses of the scene: forward speed and yaw rate by centred
+  differences, acceleration by the centred difference of the speeds (one-sided at the ends; 0 in a
+  one-sample scene). `ds.can_bus_source[scene_idx]` says which ('can_bus' or 'ego_pose').
+  official_can_bus=True (train.py sets it with official_quirks) reads them as BEVFormer's converter does, for
+  the official weights: the first pose message after the sample (the last one if none is later), and zeros
+  for a scene without CAN data.
+- Images (`images`): as the official test pipeline makes them: the JPEG decoded by Pillow to float32 RGB,
+  normalized, resized to (h, w) = scenes.image_sizes(scale) (BEVFormer's int(900·s) x int(1600·s) of a
+  nuScenes image) where its size differs, bilinearly without antialiasing (mmcv.imresize, cv2.INTER_LINEAR),
+  its intrinsics scaled alike (sx = w / width, sy = h / height: s itself for nuScenes' 1600x900; BEVFormer
+  also ignores the quarter-pixel offset of a resize), then zero-padded to (H, W). The training cache takes
+  the same resize of the raw values, rounded to uint8. A dataroot written at scale s (the export) holds
+  images of that size with matching intrinsics, so reading it at the same scale resizes nothing.
 - GT JSON (`gt_json`, the evaluator's input): from the tables as they are (global translation, size,
   rotation, box_velocity xy, num_pts, no pc_range crop), as the devkit's load_gt, with its bike-rack rule:
   a bicycle or motorcycle whose centre lies in a static_object.bicycle_rack box of the sample is not GT.
@@ -84,6 +88,7 @@ import sys
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from PIL import Image
 
 import scenes
@@ -312,8 +317,9 @@ class NuScenesDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, dataroot, version='v1.0-mini', split='mini_train', *, scale=scenes.DEFAULT_SCALE,
-                 can_bus_root=None):
+                 can_bus_root=None, official_can_bus=False):
         _check_split(split, version)
+        self.official_can_bus = official_can_bus
         (self.h, self.w), (self.H, self.W) = scenes.image_sizes(scale)
         self.scale, self.split, self.version = scale, split, version
         self.img_shape, self.valid_shape = (self.H, self.W), (self.h, self.w)
@@ -493,9 +499,10 @@ class NuScenesDataset(torch.utils.data.Dataset):
         cb = scenes.can_bus_vector(e2g[:2, 3], yaw, speed, rate, accel)
         cb[0:3] = np.asarray(pose['translation'], np.float64)
         cb[3:7] = np.asarray(pose['rotation'], np.float64)
-        msgs = self._can[s['scene_idx']]
-        if msgs is not None:
-            t = s['record']['timestamp']
+        msgs, t = self._can[s['scene_idx']], s['record']['timestamp']
+        if self.official_can_bus:  # BF's converter: the first message after the sample, else the last; none: 0
+            cb[7:16] = 0.0 if msgs is None else next((m for m in msgs if m[0] > t), msgs[-1])[1]
+        elif msgs is not None:
             before = [m for m in msgs if m[0] <= t]
             cb[7:16] = (before[-1] if before else msgs[0])[1]
         return cb
@@ -519,11 +526,18 @@ class NuScenesDataset(torch.utils.data.Dataset):
 
     # ---- samples ----
 
-    def images(self, i):
-        """(N, 3, H, W) uint8 RGB of sample i: resized to (h, w) where needed, padded with scenes.PAD_U8."""
+    def images(self, i, normalize=True):
+        """(N, 3, H, W) images of sample i as the official test pipeline makes them (DESIGN.md: Official weights):
+        each JPEG decoded to float32 RGB, normalized (scenes.IMG_MEAN / IMG_STD), resized to (h, w) where its size
+        differs, bilinearly without antialiasing (mmcv.imresize's cv2.INTER_LINEAR: at 0.5, the mean of each
+        2×2 block), zero-padded to (H, W) -> float32. normalize=False: the same resize of the raw values, rounded
+        to uint8 and padded with scenes.PAD_U8 (the training cache, normalized per step by scenes.normalize_images;
+        bilinear weights sum to one, so that order gives the same values up to the uint8 rounding)."""
         s = self.samples[self._index(i)]
-        out = np.empty((len(CAMERA_NAMES), 3, self.H, self.W), np.uint8)
-        out[:] = scenes.PAD_U8[None, :, None, None]
+        N, (h, w) = len(CAMERA_NAMES), (self.h, self.w)
+        out = torch.zeros(N, 3, self.H, self.W) if normalize else \
+            torch.from_numpy(np.broadcast_to(scenes.PAD_U8[None, :, None, None], (N, 3, self.H, self.W)).copy())
+        mean, std = (torch.tensor(v, dtype=torch.float32).view(3, 1, 1) for v in (scenes.IMG_MEAN, scenes.IMG_STD))
         for c, sd in enumerate(s['cams']):
             path = os.path.join(self.dataroot, sd['filename'])
             try:
@@ -531,12 +545,14 @@ class NuScenesDataset(torch.utils.data.Dataset):
                     if im.size != self._image_size(sd):
                         raise ValueError(f'image {path} is {im.size[0]}x{im.size[1]}, but sample_data '
                                          f'{sd["token"]} says {sd["width"]}x{sd["height"]}')
-                    im = im.convert('RGB')
-                    if im.size != (self.w, self.h):
-                        im = im.resize((self.w, self.h), Image.BILINEAR)
-                    out[c, :, :self.h, :self.w] = np.asarray(im).transpose(2, 0, 1)
+                    x = torch.from_numpy(np.asarray(im.convert('RGB'))).permute(2, 0, 1).float()   # (3, h0, w0)
             except OSError as e:
                 raise ValueError(f'image {path} cannot be read ({type(e).__name__}: {str(e)[:100]})') from None
+            if normalize:
+                x.sub_(mean).div_(std)  # in place, as scenes.normalize_images: the same values
+            if x.shape[1:] != (h, w):
+                x = F.interpolate(x[None], size=(h, w), mode='bilinear', align_corners=False, antialias=False)[0]
+            out[c, :, :h, :w] = x if normalize else x.round().clamp(0, 255).to(torch.uint8)
         return out
 
     def frame_data(self, i, render=False):
@@ -569,7 +585,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
         keep = np.nonzero((np.abs(boxes[:, 0]) < PC_RANGE[3]) & (np.abs(boxes[:, 1]) < PC_RANGE[4]))[0]
         out = {}
         if render:
-            out['img'] = self.images(i)
+            out['img'] = self.images(i, normalize=False).numpy()
         out.update({
             'img_shape': self.img_shape, 'valid_shape': self.valid_shape,
             'lidar2img': self.lidar2img(i), 'lidar2ego': l2e, 'ego2global': e2g, 'can_bus': self.can_bus(i),
@@ -584,10 +600,9 @@ class NuScenesDataset(torch.utils.data.Dataset):
 
     def sample(self, i, *, render=True, normalize=True):
         """Sample i as a dict of tensors, as SyntheticScenes.sample (normalize=False: uint8 images)."""
-        d = self.frame_data(i, render)
+        d = self.frame_data(i)
         if render:
-            d['img'] = (scenes.normalize_images(d['img'], self.valid_shape) if normalize
-                        else torch.from_numpy(d['img']))
+            d = {'img': self.images(i, normalize), **d}
         for k in ('lidar2img', 'lidar2ego', 'ego2global', 'can_bus', 'gt_labels', 'gt_instance_ids', 'num_pts'):
             d[k] = torch.from_numpy(d[k])
         d['gt_boxes'] = torch.from_numpy(d['gt_boxes'].astype(np.float32))

@@ -138,7 +138,8 @@ DEFAULT_SCALE = 0.3
 
 
 def image_sizes(scale=DEFAULT_SCALE):
-    """Rendered (h, w) = 1600x900 scaled by `scale` (mmcv rounding), and (H, W) padded to a multiple of 32.
+    """Rendered (h, w) = 1600x900 scaled by `scale` (BEVFormer's int(900·s), int(1600·s)), and (H, W) padded to a
+    multiple of 32.
 
     Default 0.3 gives (270, 480) -> (288, 480). Why 0.3: the CPU cost grows with the pixel count (777,600
     per sample at 0.3), while the smallest objects must stay visible at their eval range: at 0.3, f ≈ 380 px,
@@ -151,7 +152,7 @@ def image_sizes(scale=DEFAULT_SCALE):
         raise TypeError(f'scale must be a number, got {type(scale).__name__}')
     if not math.isfinite(scale) or scale <= 0:
         raise ValueError(f'scale must be a positive finite number, got {scale!r}')
-    h, w = int(FULL_SIZE[0] * scale + 0.5), int(FULL_SIZE[1] * scale + 0.5)
+    h, w = int(FULL_SIZE[0] * scale), int(FULL_SIZE[1] * scale)
     if h < 1 or w < 1:
         raise ValueError(f'scale={scale!r} gives a non-positive image size ({h}, {w})')
     pad = lambda n: -(-n // SIZE_DIVISOR) * SIZE_DIVISOR

@@ -20,7 +20,6 @@ Shape legend: B samples per step (per process), T frames of the training queue (
 current one), N cameras, (H, W) the padded image size, Q BEV queries, C width, Nq learned queries,
 G GT queries (padded per batch), Ld decoder layers, K classes.
 """
-import ast
 import collections
 import glob
 import io
@@ -41,12 +40,13 @@ import torch.nn as nn
 import bevformer
 import nuscenes_data
 import nuscenes_metrics
+import official
 import scenes
 import velocity
 from gt_bev import FORMATS, GTBEV, LM_BACKENDS, LMGTEncoder, build_gt_encoder
 from gt_qi import GTQueries, build_self_attn_mask, gt_qi_loss, split_outputs
 from matcher import HungarianMatcher, detection_losses
-from utils import Parser, peak_rss_mb, write_atomic
+from utils import Parser, config_value, literal, peak_rss_mb, write_atomic
 
 #### Config ####
 
@@ -154,17 +154,9 @@ def parse_override(token, cfg, model_overrides):
     else:
         raise UsageError(f'unknown config key {key!r} (in --{key}=...)')
     try:
-        value = ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        value = text  # a bare word is a string
-    if isinstance(old, bool) != isinstance(value, bool) or not (
-            old is None or isinstance(value, type(old)) or (isinstance(old, float) and isinstance(value, int))
-            or (isinstance(old, tuple) and isinstance(value, (list, tuple)))):
-        raise UsageError(f'--{key} must be {type(old).__name__}, got {text!r}')
-    if isinstance(old, float):
-        value = float(value)
-    if isinstance(old, tuple):
-        value = tuple(value)
+        value = config_value(key, literal(text), old)
+    except TypeError:
+        raise UsageError(f'--{key} must be {type(old).__name__}, got {text!r}') from None
     if key in TRAIN_FIELDS:
         return replace(cfg, **{key: value}), model_overrides
     return cfg, {**model_overrides, key: value}
@@ -505,38 +497,27 @@ def save_checkpoint(path, trainer, optimizer, scheduler, step, cfg, preset, rng_
     write_atomic(path, buf.getvalue())
 
 
-def load_checkpoint(path):
-    """-> the checkpoint dict; UsageError (one line) if it is missing, unreadable or not one of ours."""
+def load_checkpoint(path, model_overrides=None):
+    """-> the checkpoint dict; UsageError (one line) if it is missing, unreadable or not one of ours. An official
+    BEVFormer checkpoint (official.py) becomes one of ours for --eval-only: the bevformer-tiny train preset, the
+    model with official_quirks=True (the behaviours its weights were trained with) and the command line's
+    model_overrides (the file records no config), plain BEVFormer (no GT flow)."""
     if not os.path.isfile(path):
         raise UsageError(f'checkpoint {path} does not exist')
     try:
-        ckpt = torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as e:  # corrupt, truncated, not a torch file
-        raise UsageError(f'checkpoint {path} cannot be read ({type(e).__name__}: {str(e).splitlines()[0][:200]})') from None
-    if bevformer.is_official_checkpoint(ckpt):
-        return official_checkpoint(ckpt, path)
+        ckpt = official.read_checkpoint(path)
+        if official.is_official_checkpoint(ckpt):
+            cfg = TRAIN_PRESETS['bevformer-tiny']
+            cfg = replace(cfg, model_overrides={**cfg.model_overrides, **(model_overrides or {}), 'official_quirks': True},
+                          gt_bev_weight=0.0, gt_qi_weight=0.0)
+            return official.as_train_checkpoint(ckpt, path, cfg, model_config(cfg))
+    except ValueError as e:
+        raise UsageError(f'checkpoint {e}' if str(e).startswith(path) else str(e)) from None
     need = ('model', 'gt_modules', 'optimizer', 'scheduler', 'step', 'config', 'rng')
     if not isinstance(ckpt, dict) or any(k not in ckpt for k in need) or not isinstance(ckpt['config'], dict) \
             or not {'preset', 'train', 'model'} <= set(ckpt['config']):
         raise UsageError(f'checkpoint {path} is not a train.py checkpoint (it lacks {", ".join(need)})')
     return ckpt
-
-
-def official_checkpoint(obj, path):
-    """An official BEVFormer-tiny checkpoint (mmcv layout, e.g. bevformer_tiny_epoch_24.pth) -> a checkpoint
-    dict of ours for --eval-only: the bevformer-tiny train preset with official_quirks=True (the behaviours
-    the weights were trained with), the weights mapped by bevformer.official_state_dict, no GT modules."""
-    cfg = TRAIN_PRESETS['bevformer-tiny']
-    cfg = replace(cfg, model_overrides={**cfg.model_overrides, 'official_quirks': True}, gt_bev_weight=0.0,
-                  gt_qi_weight=0.0)  # plain BEVFormer: the 'baseline' variant
-    try:
-        state, _ = bevformer.official_state_dict(obj, model_config(cfg), f'checkpoint {path}')
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    meta = obj.get('meta') if isinstance(obj.get('meta'), dict) else {}
-    return {'model': state, 'gt_modules': {}, 'optimizer': None, 'scheduler': None, 'rng': [], 'official': True,
-            'step': meta['iter'] if isinstance(meta.get('iter'), int) else 0,
-            'config': {'preset': 'bevformer-tiny', 'train': asdict(cfg), 'model': asdict(model_config(cfg))}}
 
 
 def config_from_checkpoint(ckpt, path):
@@ -645,7 +626,8 @@ def synthetic_split(cfg, split):
         try:
             names = nuscenes_data.version_splits(cfg.nusc_version)
             return nuscenes_data.NuScenesDataset(cfg.dataroot, cfg.nusc_version, names[split == 'val'],
-                                                 scale=cfg.image_scale)
+                                                 scale=cfg.image_scale,
+                                                 official_can_bus=model_config(cfg).official_quirks)
         except (ValueError, TypeError) as e:
             raise UsageError(str(e)) from None
     return scenes.SyntheticScenes(split, cfg.train_scenes if split == 'train' else cfg.val_scenes,
@@ -853,7 +835,7 @@ def resolve_run(args, cfg, explicit):
                 raise UsageError(f'{path} exists: pass --resume to continue it, --overwrite to start afresh, '
                                  f'or another --out')
             return cfg, None, out_dir
-    ckpt = load_checkpoint(path)
+    ckpt = load_checkpoint(path, {k: v for k, v in explicit.items() if k in MODEL_FIELDS})  # the official file's model
     if ckpt.get('official') and not args.eval_only:
         raise UsageError(f'checkpoint {path} is an official BEVFormer checkpoint: evaluate it with --eval-only --ckpt')
     saved = config_from_checkpoint(ckpt, path)

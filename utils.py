@@ -3,12 +3,15 @@
     PC_RANGE                      the BEV range (x0, y0, z0, x1, y1, z1) in metres, LIDAR_TOP frame
     write_atomic(path, data)      str or bytes -> a file no reader ever sees half-written
     Parser(prog=..., ...)         argparse.ArgumentParser whose errors are one line on stderr, exit 2
+    config_value(key, value, old) a config override checked against the field's current value (the one checker)
+    literal(text)                 the value of a --key=value text: a Python literal, or the bare word as a str
     peak_rss_mb()                 this process's peak resident memory in MiB (None where unknown: Windows)
 
 No tensors here: the model files (bevformer.py, gt_bev.py, gt_qi.py) take PC_RANGE as a default, the scripts
 (train.py, experiments.py, scenes.py, nuscenes_metrics.py) use the writer and the parser.
 """
 import argparse
+import ast
 import os
 import sys
 import tempfile
@@ -50,6 +53,27 @@ class Parser(argparse.ArgumentParser):
     def error(self, message):
         print(f'{self.prog}: error: {message}', file=sys.stderr)
         sys.exit(2)
+
+
+def literal(text):
+    """'--key=value' text -> its value: a Python literal (3, 0.5, True, (1, 2), 'x'), or the text itself (a bare
+    word is a str)."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def config_value(key, value, old):
+    """An override of config field `key` whose current value is `old` -> the value to set: of old's type (an int
+    for a float field becomes a float, a list for a tuple field a tuple); TypeError naming the key otherwise.
+    bevformer.get_config, train.py's --key=value and bevformer.py's command line all check through it."""
+    ok = isinstance(value, bool) == isinstance(old, bool) and (
+        isinstance(value, type(old)) or (isinstance(old, float) and isinstance(value, int))
+        or (isinstance(old, tuple) and isinstance(value, (list, tuple))))
+    if not ok:
+        raise TypeError(f'config key {key!r} must be {type(old).__name__}, got {value!r}')
+    return float(value) if isinstance(old, float) else tuple(value) if isinstance(old, tuple) else value
 
 
 def peak_rss_mb():

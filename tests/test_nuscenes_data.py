@@ -447,6 +447,77 @@ def test_handmade_images_camera_order_and_can_bus(hand_root):
         np.testing.assert_allclose(cb[7:16], [v, v + 0.1, 9.7, 0, 0, v / 10, v * 3, 0, 0])
 
 
+def bilinear_resize_ref(x, h, w):
+    """Explicit bilinear resize of x (3, H0, W0) to (3, h, w), pixel by pixel: source centre (i + ½)·H0/h − ½,
+    clamped at 0, its two neighbours (the upper one clamped to the image), no antialiasing: cv2.INTER_LINEAR."""
+    _, H0, W0 = x.shape
+    out = np.zeros((3, h, w))
+    for i in range(h):
+        sy = max((i + 0.5) * H0 / h - 0.5, 0.0)
+        y0 = int(math.floor(sy))
+        y1, ly = min(y0 + 1, H0 - 1), sy - y0
+        for j in range(w):
+            sx = max((j + 0.5) * W0 / w - 0.5, 0.0)
+            x0 = int(math.floor(sx))
+            x1, lx = min(x0 + 1, W0 - 1), sx - x0
+            out[:, i, j] = ((1 - ly) * ((1 - lx) * x[:, y0, x0] + lx * x[:, y0, x1])
+                            + ly * ((1 - lx) * x[:, y1, x0] + lx * x[:, y1, x1]))
+    return out
+
+
+def test_images_are_the_official_test_pipelines_decode_normalize_resize_pad(tmp_path):
+    """sample(i)['img']: the JPEG as float32 RGB, normalized, resized bilinearly without antialiasing (the mean of
+    each 2×2 block at 0.5), zero-padded; normalize=False the same resize of the raw values rounded to uint8 and
+    padded with PAD_U8. At ratio 0.5 (scale 0.1 of the 320×180 files) and a non-integer one (scale 0.07: 112×63)."""
+    root = build_handmade(str(tmp_path / 'nuscenes'))
+    ds = nd.NuScenesDataset(root, 'v1.0-mini', 'mini_val', scale=SCALE)
+    rng = np.random.default_rng(0)
+    for c, sd in enumerate(ds.samples[3]['cams']):  # textured images in place of the flat ones
+        Image.fromarray(rng.integers(0, 256, (*STORED, 3), dtype=np.uint8)).save(
+            os.path.join(root, sd['filename']), 'JPEG', quality=95)
+    mean, std = np.array(scenes.IMG_MEAN)[:, None, None], np.array(scenes.IMG_STD)[:, None, None]
+    for scale, (h, w) in ((0.1, (90, 160)), (0.07, (63, 112))):
+        ds = nd.NuScenesDataset(root, 'v1.0-mini', 'mini_val', scale=scale)
+        assert ds.valid_shape == (h, w)
+        img, raw = ds.sample(3)['img'].numpy(), ds.sample(3, normalize=False)['img'].numpy()
+        for c in (0, 4):
+            decoded = np.asarray(Image.open(os.path.join(root, ds.samples[3]['cams'][c]['filename'])).convert('RGB'))
+            x = decoded.transpose(2, 0, 1).astype(np.float64)
+            want = bilinear_resize_ref((x - mean) / std, h, w)
+            assert np.abs(img[c, :, :h, :w] - want).max() < 2e-4, (scale, c)  # float32 source coordinates
+            assert (img[c, :, h:] == 0).all() and (img[c, :, :, w:] == 0).all()
+            want_u8 = np.clip(np.round(bilinear_resize_ref(x, h, w)), 0, 255)
+            d = np.abs(raw[c, :, :h, :w].astype(np.float64) - want_u8)
+            assert d.max() <= 1 and (d > 0).mean() < 0.01, (scale, c)   # .5 ties may round either way
+            assert (raw[c, :, h:] == scenes.PAD_U8[:, None, None]).all()
+        if scale == 0.1:  # the mean of each 2×2 block
+            block = (x[:, 0:2, 0:2].mean((1, 2)) - mean[:, 0, 0]) / std[:, 0, 0]
+            assert np.abs(img[4, :, 0, 0] - block).max() < 1e-5
+
+
+def test_official_can_bus_rule_reads_the_message_after_the_sample(hand_root, tmp_path):
+    """official_can_bus (official_quirks): can_bus 7:16 from the first CAN pose message after the sample, the
+    last one if none is later, zeros for a scene without CAN data; every other entry as the default reading."""
+    ds, off = (nd.NuScenesDataset(hand_root, 'v1.0-mini', 'mini_val', scale=SCALE, official_can_bus=q)
+               for q in (False, True))
+    for i in range(5):
+        a, b = ds.can_bus(i), off.can_bus(i)
+        np.testing.assert_array_equal(a[:7], b[:7])
+        np.testing.assert_array_equal(a[16:], b[16:])
+    for i in range(3):                                        # scene-0103 has no CAN file
+        assert (off.can_bus(i)[7:16] == 0).all() and (ds.can_bus(i)[7:16] != 0).any()
+    for k, v in ((0, 1.0), (1, 3.0)):                         # messages at +10, +495, +520 ms; samples at 0, +500
+        np.testing.assert_allclose(off.can_bus(3 + k)[7:16], [v, v + 0.1, 9.7, 0, 0, v / 10, v * 3, 0, 0])
+    early = tmp_path / 'can_bus'                              # every message before the scene's last sample
+    early.mkdir()
+    (early / 'scene-0916_pose.json').write_text(json.dumps(
+        [{'utime': T0 + dt, 'pos': [0, 0, 0], 'orientation': [1, 0, 0, 0], 'accel': [v, 0, 0], 'rotation_rate': [0, 0, 0],
+          'vel': [0, 0, 0]} for dt, v in ((10_000, 1.0), (20_000, 2.0))]))
+    off = nd.NuScenesDataset(hand_root, 'v1.0-mini', 'mini_val', scale=SCALE, can_bus_root=str(early),
+                             official_can_bus=True)
+    assert off.can_bus(4)[7] == 2.0 and off.can_bus(3)[7] == 1.0
+
+
 def test_handmade_gt_json_drops_racked_cycles(hand_root):
     ds = nd.NuScenesDataset(hand_root, 'v1.0-mini', 'mini_val', scale=SCALE)
     gt = ds.gt_json()

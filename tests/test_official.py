@@ -1,4 +1,4 @@
-"""Loading the official BEVFormer-tiny checkpoint (bevformer.load_official) and the official_quirks switch.
+"""Loading the official BEVFormer-tiny checkpoint (official.py) and the official_quirks switch.
 
 No real checkpoint here: a fake one is built from tests/data/bevformer_tiny_keys.tsv, a copy of a public
 listing of the official bevformer_tiny_epoch_24.pth state_dict (643 keys: name, shape, dtype), with
@@ -6,6 +6,7 @@ distinct random values and a meta of mmcv's kind. The expected name mapping, the
 the official temporal formulas are written out here independently of bevformer.py.
 """
 import argparse
+import json
 import math
 import os
 
@@ -14,9 +15,10 @@ import pytest
 import torch
 
 import bevformer as bf
-from velocity import VelocityHead
+import official
 import scenes
 import train
+from velocity import VelocityHead
 from nuscenes_metrics import CLASS_NAMES
 
 KEYS_TSV = os.path.join(os.path.dirname(__file__), 'data', 'bevformer_tiny_keys.tsv')
@@ -87,7 +89,7 @@ def devkit_rows(t):
 
 
 @pytest.fixture(scope='module')
-def official(tmp_path_factory):
+def official_file(tmp_path_factory):
     """(path of the fake file, its content, cfg, mapped state_dict, the model loaded with it), built once."""
     ckpt = fake_official()
     path = str(tmp_path_factory.mktemp('official') / 'bevformer_tiny_epoch_24.pth')
@@ -95,7 +97,7 @@ def official(tmp_path_factory):
     cfg = bf.get_config('bevformer-tiny', official_quirks=True)
     torch.manual_seed(0)
     model = bf.BEVFormer(cfg).eval()
-    sd = bf.load_official(path, cfg, model)
+    sd = official.load_official(path, cfg, model)
     model.load_state_dict(sd)                                                 # strict
     return path, ckpt, cfg, sd, model
 
@@ -109,8 +111,8 @@ def test_listing_matches_the_tiny_preset():
     assert sum(math.prod(s) for k, s, _ in rows if not k.endswith(buffers)) == 33_521_147
 
 
-def test_fake_checkpoint_lands_every_tensor_once(official):
-    path, ckpt, cfg, sd, model = official
+def test_fake_checkpoint_lands_every_tensor_once(official_file):
+    path, ckpt, cfg, sd, model = official_file
     state = ckpt['state_dict']
     targets = [project_name(k) for k in state if k != 'pts_bbox_head.code_weights']
     assert len(targets) == len(set(targets)) == len(sd) == 642                # one to one
@@ -130,19 +132,19 @@ def test_fake_checkpoint_lands_every_tensor_once(official):
     assert all(len(v) == 1 for v in first.values())
 
 
-def test_meta_reads_with_weights_only(official):
+def test_meta_reads_with_weights_only(official_file):
     """mmcv's meta holds plain types only: the whole file (meta, optimizer) loads with weights_only=True."""
-    path = official[0]
+    path = official_file[0]
     obj = torch.load(path, map_location='cpu', weights_only=True)
     assert obj['meta']['CLASSES'] == tuple(CLASS_NAMES) and obj['meta']['epoch'] == 24
-    assert bf.is_official_checkpoint(obj) and not bf.is_official_checkpoint({'model': obj['state_dict']})
+    assert official.is_official_checkpoint(obj) and not official.is_official_checkpoint({'model': obj['state_dict']})
 
 
-def test_yaw_conversion_through_decoded_boxes(official):
+def test_yaw_conversion_through_decoded_boxes(official_file):
     """Last-layer features through the loaded branches and the project's NMS-free decoding, against the
     official decoding of the unconverted file rows (denormalize_bbox, then mmdet3d 0.17's nuScenes export):
     yaw = -yaw_o - π/2; sizes, velocity and scores equal."""
-    path, ckpt, cfg, sd, model = official
+    path, ckpt, cfg, sd, model = official_file
     state = ckpt['state_dict']
     g = torch.Generator().manual_seed(1)
     h = torch.randn(1, cfg.num_query, cfg.embed_dims, generator=g)            # last decoder layer output
@@ -275,62 +277,62 @@ BAD = {  # case -> (change to the fake file, words the one-line error must conta
 
 
 @pytest.mark.parametrize('case', sorted(BAD))
-def test_bad_checkpoint_one_clear_line(official, case):
-    path, ckpt, cfg, sd, model = official
+def test_bad_checkpoint_one_clear_line(official_file, case):
+    path, ckpt, cfg, sd, model = official_file
     state, meta = dict(ckpt['state_dict']), dict(ckpt['meta'])
     change, words = BAD[case]
     change(state, meta)
     with pytest.raises(ValueError) as e:
-        bf.official_state_dict({'meta': meta, 'state_dict': state}, cfg, 'fake.pth', model)
+        official.official_state_dict({'meta': meta, 'state_dict': state}, cfg, 'fake.pth', model)
     msg = str(e.value)
     assert msg.startswith('fake.pth: ') and '\n' not in msg and all(w in msg for w in words), msg
 
 
-def test_another_preset_and_not_official_one_clear_line(official):
-    path, ckpt, cfg, sd, model = official
+def test_another_preset_and_not_official_one_clear_line(official_file):
+    path, ckpt, cfg, sd, model = official_file
     # the CPU preset: another backbone, widths
     small = bf.get_config('tiny', official_quirks=True)
     with pytest.raises(ValueError, match=r"^fake.pth: unknown key '.*another preset") as e:
-        bf.official_state_dict(ckpt, small, 'fake.pth', bf.BEVFormer(small))
+        official.official_state_dict(ckpt, small, 'fake.pth', bf.BEVFormer(small))
     assert '\n' not in str(e.value)
     with_head = bf.BEVFormer(cfg, extension=VelocityHead)  # a module BEVFormer does not have
     with pytest.raises(ValueError, match=r"^fake.pth: this config's 'extension.vel_branches.0.weight' has no counterp"):
-        bf.official_state_dict(ckpt, cfg, 'fake.pth', with_head)
+        official.official_state_dict(ckpt, cfg, 'fake.pth', with_head)
     with pytest.raises(ValueError, match='^fake.pth: not an official BEVFormer checkpoint'):
-        bf.official_state_dict({'model': ckpt['state_dict']}, cfg, 'fake.pth', model)   # train.py's layout
+        official.official_state_dict({'model': ckpt['state_dict']}, cfg, 'fake.pth', model)   # train.py's layout
 
 
-def test_unreadable_files_one_clear_line(official, tmp_path, call_main):
+def test_unreadable_files_one_clear_line(official_file, tmp_path, call_main):
     """Truncated, holding an object weights_only refuses, absent: ValueError / exit 2 with one line."""
-    path, ckpt, cfg, sd, model = official
+    path, ckpt, cfg, sd, model = official_file
     truncated, unsafe = tmp_path / 'truncated.pth', tmp_path / 'unsafe.pth'
     with open(path, 'rb') as f:
         truncated.write_bytes(f.read(1 << 20))
     torch.save({'meta': argparse.Namespace(epoch=24), 'state_dict': {}}, unsafe)
     for p in (truncated, unsafe, tmp_path / 'absent.pth'):
         with pytest.raises(ValueError) as e:
-            bf.load_official(str(p), cfg, model)
+            official.load_official(str(p), cfg, model)
         assert str(e.value).startswith(f'{p}: ') and '\n' not in str(e.value)
-        rc, out, err = call_main(bf.main, '--load-official', str(p))
-        assert rc == 2 and err.startswith(f'bevformer.py: {p}: ') and err.count('\n') == 1, err
+        rc, out, err = call_main(official.main, str(p))
+        assert rc == 2 and err.startswith(f'official.py: {p}: ') and err.count('\n') == 1, err
         rc, out, err = call_main(train.main, '--eval-only', '--ckpt', str(p))
         assert rc == 2 and err.startswith('train.py: error: ') and err.count('\n') == 1, err
 
 
-def test_cli_maps_and_saves(official, tmp_path, call_main):
-    path, ckpt, cfg, sd, model = official
+def test_cli_maps_and_saves(official_file, tmp_path, call_main):
+    path, ckpt, cfg, sd, model = official_file
     out_pt = tmp_path / 'bevformer_tiny_official.pt'
-    rc, out, err = call_main(bf.main, '--load-official', path, '--save', str(out_pt))
+    rc, out, err = call_main(official.main, path, '--save', str(out_pt))
     assert rc == 0 and err == '' and '642 tensors mapped one to one' in out and 'every name and shape' in out
     saved = torch.load(out_pt, weights_only=True)
     assert bf.BEVFormerConfig(**saved['config']) == cfg
     assert saved['model'].keys() == sd.keys() and all(torch.equal(saved['model'][k], v) for k, v in sd.items())
 
 
-def test_train_eval_only_reads_an_official_file(official, tmp_path, call_main):
+def test_train_eval_only_reads_an_official_file(official_file, tmp_path, call_main):
     """train.py --eval-only --ckpt: the mmcv layout is detected and mapped, official_quirks set; it is not a
     run to --resume and not of another preset."""
-    path, ckpt, cfg, sd, model = official
+    path, ckpt, cfg, sd, model = official_file
     mine = train.load_checkpoint(path)
     assert mine['official'] and mine['config']['preset'] == 'bevformer-tiny' and mine['step'] == 84384
     run = train.config_from_checkpoint(mine, path)
@@ -341,3 +343,35 @@ def test_train_eval_only_reads_an_official_file(official, tmp_path, call_main):
     os.symlink(path, tmp_path / 'checkpoint.pt')
     rc, out, err = call_main(train.main, '--resume', '--out', str(tmp_path))
     assert rc == 2 and 'is an official BEVFormer checkpoint' in err and err.count('\n') == 1, err
+
+
+def test_eval_only_runs_an_official_file_end_to_end_on_a_dataroot(tmp_path, call_main):
+    """train.py --eval-only --ckpt on the mmcv layout, end to end: a small BEVFormer written out in the official
+    names (the yaw rows back in the official convention), evaluated with official_quirks=True and the command
+    line's model overrides (the file records no config) on the synthetic world exported as a dataroot; the
+    results are those of the small model itself run through train.evaluate_split."""
+    import nuscenes_data as nd
+    small = dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=1, num_query=20,
+                 max_num=20, bev_h=10, bev_w=10)
+    root = str(tmp_path / 'nuscenes')
+    nd.export_synthetic(root, 'v1.0-mini', 1, 1, 2, 0, scale=0.1)
+    run = train.replace(train.TRAIN_PRESETS['bevformer-tiny'], image_scale=0.1, dataroot=root, gt_bev_weight=0.0,
+                        gt_qi_weight=0.0, model_overrides={**small, 'official_quirks': True})
+    cfg = train.model_config(run)
+    torch.manual_seed(3)
+    model = bf.BEVFormer(cfg).eval()
+    state = {official.official_name(k): official.official_yaw_rows(v) if k.startswith('reg_branches.') and '.4.' in k
+             else v for k, v in model.state_dict().items()}
+    state[official.OFFICIAL_CODE_WEIGHTS] = torch.tensor(cfg.code_weights)
+    path = str(tmp_path / 'small_official.pth')
+    torch.save({'meta': {'CLASSES': tuple(CLASS_NAMES), 'iter': 7}, 'state_dict': state}, path)
+    out = tmp_path / 'eval'
+    rc, text, err = call_main(train.main, '--eval-only', '--ckpt', path, '--dataroot', root, '--version', 'v1.0-mini',
+                              '--image_scale=0.1', *[f'--{k}={v}' for k, v in small.items()], '--out', str(out),
+                              '--threads=2')
+    assert rc == 0, err
+    summary = json.load(open(out / 'summary_eval.json'))
+    assert summary['steps'] == 7 and summary['config']['model']['official_quirks'] is True
+    want, _, _ = train.evaluate_split(model, nd.NuScenesDataset(root, 'v1.0-mini', 'mini_val', scale=0.1,
+                                                                official_can_bus=True), 'cpu', log=lambda m: None)
+    assert json.load(open(out / 'results_val.json')) == json.loads(json.dumps(want))
