@@ -423,16 +423,19 @@ def sca_rebatch_vs_dense():
     torch.manual_seed(0)
     C = 256
     sca = bf.SpatialCrossAttention(C, 8, 1, 8, 4).eval()
+    dense = bf.SpatialCrossAttention(C, 8, 1, 8, 4).eval()
+    dense.load_state_dict(sca.state_dict())
+    dense.rebatch = False
     value = torch.randn(6, 15 * 25, C, requires_grad=True)
     q = torch.randn(1, 2500, C, requires_grad=True)
     _, ref_cam, mask = _model_bench_geometry(50)
     with torch.no_grad():
         a = sca(q, value, ref_cam, mask, [(15, 25)])
-        b = sca(q, value, ref_cam, mask, [(15, 25)], rebatch=False)
+        b = dense(q, value, ref_cam, mask, [(15, 25)])
         t_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]))
-        t_dn = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)], rebatch=False))
+        t_dn = median_time(lambda: dense(q, value, ref_cam, mask, [(15, 25)]))
     fb_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]).sum().backward())
-    fb_dn = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)], rebatch=False).sum().backward())
+    fb_dn = median_time(lambda: dense(q, value, ref_cam, mask, [(15, 25)]).sum().backward())
     max_len = int(mask.any(-1).sum(-1).max())
     print(f'  rebatched: max_len {max_len} of 2500 queries per camera; '
           f'max |rebatched - dense| = {(a - b).abs().max():.2e}')
@@ -579,6 +582,41 @@ def lm_gt_encoders():
     med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
     print(f'  tiny train step: mlp {med["mlp"] * 1e3:.0f} ms, minilm (cached) {med["minilm"] * 1e3:.0f} ms, '
           f'ratio {med["minilm"] / med["mlp"]:.3f}')
+
+
+#### ONNX export (export.py) ####
+
+
+@bench
+def onnx_inference(presets=('tiny', 'bevformer-tiny'), repeats=10, threads=2):
+    """One frame (batch 1, with history) of each train preset's model, random weights, in onnxruntime (the graph of
+    export.py, dense SCA) against PyTorch eager (rebatched SCA, as train.py evaluates), both at `threads` threads,
+    alternating: the median ms of each and their ratio. Needs the ONNX extra (requirements-onnx.txt)."""
+    import os
+    import tempfile
+    import torch
+    import export
+    import train
+    torch.set_num_threads(threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        for preset in presets:
+            _, cfg, _ = train.parse_args(['--preset', preset])
+            torch.manual_seed(0)
+            model = train.build_model(cfg).eval()
+            path = os.path.join(tmp, f'{preset}.onnx')
+            export.export(model, path, {'preset': preset}, log=lambda m: None)
+            for m in model.modules():  # export left SCA dense: eager evaluates with the rebatching
+                if isinstance(m, train.bevformer.SpatialCrossAttention):
+                    m.rebatch = True
+            first, second = export.frames(model.cfg)
+            step = export.ort_step(train.onnx_session(path, threads))
+            prev = step(*first)[0]
+            inputs = (*second[:3], prev, second[4])
+            with torch.no_grad():
+                med = alternating_medians({'onnxruntime': lambda: step(*inputs), 'eager': lambda: model(*inputs)},
+                                          repeats, 1)
+            print(f'  {preset}: onnxruntime {med["onnxruntime"] * 1e3:.0f} ms, PyTorch eager {med["eager"] * 1e3:.0f} '
+                  f'ms per frame ({med["onnxruntime"] / med["eager"]:.2f}x), {threads} threads, batch 1')
 
 
 #### Training (train.py) ####

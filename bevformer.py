@@ -420,8 +420,10 @@ class SpatialCrossAttention(nn.Module):
     A query hits camera n when at least one of its D anchors is visible there. Only the hitting queries are
     rebatched for a camera, with per-sample indices (DESIGN.md C: BF takes them from sample 0); the
     outputs are scattered back, divided by the number of hit cameras, projected, dropout, + residual.
-    rebatch=False is the dense form (all queries × all cameras, masked), identical up to rounding.
+    rebatch = False is the dense form (all queries × all cameras, masked), identical up to rounding and of
+    static shapes: what an ONNX graph needs (export.py sets it).
     """
+    rebatch = True
 
     def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors, dropout=0.1):
         super().__init__()
@@ -431,12 +433,12 @@ class SpatialCrossAttention(nn.Module):
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)
 
-    def forward(self, query, value, ref_cam, bev_mask, spatial_shapes, rebatch=True):
+    def forward(self, query, value, ref_cam, bev_mask, spatial_shapes):
         """query (B, Q, C); value (B·N, S, C); ref_cam (N, B, Q, D, 2); bev_mask (N, B, Q, D) -> (B, Q, C)."""
         B, Q, C = query.shape
         N, D = ref_cam.shape[0], ref_cam.shape[3]
         hit = bev_mask.any(-1).permute(1, 0, 2)                                                  # (B, N, Q)
-        if rebatch:
+        if self.rebatch:
             counts = hit.sum(-1)                                                                 # (B, N)
             max_len = max(int(counts.max()), 1)
             # per (sample, camera): the hit queries first, in ascending order, then padding
@@ -710,19 +712,23 @@ def reg_branch(C, code_size):
 #### NMS-free decoding (DESIGN.md O19) ####
 
 
-def nms_free_decode(cls_logits, box_code, max_num):
-    """BF NMSFreeCoder.decode_single: (Nq, K) logits, (Nq, 10) code -> dict(boxes (n, 9), scores, labels).
+def top_k_decode(cls_logits, box_code, max_num):
+    """BF NMSFreeCoder.decode_single before its range filter, batched and of static shapes (export.py's graph):
+    (B, Nq, K) logits, (B, Nq, 10) code -> boxes (B, k, 9), scores (B, k), labels (B, k), k = min(max_num, Nq·K):
+    the top k sigmoid scores of all (query, class) pairs (a query may appear with several labels), their boxes
+    decoded (the official configs set no score threshold)."""
+    B, Nq, K = cls_logits.shape
+    scores, idx = cls_logits.sigmoid().flatten(1).topk(min(max_num, Nq * K), dim=1)
+    code = torch.gather(box_code, 1, torch.div(idx, K, rounding_mode='floor')[..., None].expand(-1, -1, 10))
+    return decode_boxes(code), scores, idx % K
 
-    Top-max_num over sigmoid scores of every (query, class) pair (a query may appear with several labels);
-    centres inside POST_CENTER_RANGE, bounds inclusive (the official configs set no score threshold).
-    """
-    K = cls_logits.shape[-1]
-    scores, idx = cls_logits.sigmoid().flatten().topk(min(max_num, cls_logits.numel()))
-    labels = idx % K
-    boxes = decode_boxes(box_code[torch.div(idx, K, rounding_mode='floor')])
+
+def results_in_range(boxes, scores, labels):
+    """top_k_decode's (B, k, ·) outputs -> list over B of dict(boxes (n, 9), scores (n,), labels (n,)): the centres
+    inside POST_CENTER_RANGE, bounds inclusive (BF NMSFreeCoder's filter)."""
     pcr = boxes.new_tensor(POST_CENTER_RANGE)
-    mask = (boxes[:, :3] >= pcr[:3]).all(1) & (boxes[:, :3] <= pcr[3:]).all(1)
-    return dict(boxes=boxes[mask], scores=scores[mask], labels=labels[mask])
+    keep = (boxes[..., :3] >= pcr[:3]).all(-1) & (boxes[..., :3] <= pcr[3:]).all(-1)
+    return [dict(boxes=b[k], scores=s[k], labels=lab[k]) for b, s, lab, k in zip(boxes, scores, labels, keep)]
 
 
 #### Image backbone and neck (DESIGN.md O2) ####
@@ -1143,7 +1149,7 @@ class BEVFormer(nn.Module):
         _check_tensor('box_code', box_code, 4, tuple(cls_logits.shape[:3]) + (10,))
         if cls_logits.shape[2] < Nq:
             raise ValueError(f'cls_logits must hold at least the {Nq} learned queries, got {cls_logits.shape[2]}')
-        return [nms_free_decode(c[:Nq], b[:Nq], cfg.max_num) for c, b in zip(cls_logits[-1], box_code[-1])]
+        return results_in_range(*top_k_decode(cls_logits[-1, :, :Nq], box_code[-1, :, :Nq], cfg.max_num))
 
 
 class VideoInference:
@@ -1154,38 +1160,43 @@ class VideoInference:
     history frame (the previous frame of the stream; cfg.history_gap = k: the frame k calls back),
     scene_tokens (B hashable ids) -> (list of B result dicts, bev (B, Q, C)). The history of a call is the BEV
     of the call k back; a sample whose token differs from that call's (or without one) gets no history and its
-    can_bus [0:3] and [17] zeroed, as forward_test does. Runs in eval mode without grad, restoring the mode.
+    can_bus [0:3] and [17] zeroed, as forward_test does. `frame` runs the model on one frame (eval mode, no
+    grad, the mode restored); train.OnnxInference runs an exported graph there instead.
     """
 
-    def __init__(self, model):
-        self.model = model
+    def __init__(self, model, cfg=None):
+        self.model, self.cfg = model, cfg or model.cfg
         self.reset()
 
     def reset(self):
-        self.held = collections.deque(maxlen=self.model.cfg.history_gap)  # (bev, scene_tokens) of the last k calls
+        self.held = collections.deque(maxlen=self.cfg.history_gap)  # (bev, scene_tokens) of the last k calls
 
-    @torch.no_grad()
     def __call__(self, img, lidar2img, can_bus, scene_tokens):
         scene_tokens = list(scene_tokens)
         B = img.shape[0]
         if len(scene_tokens) != B:
             raise ValueError(f'scene_tokens must have one token per sample ({B}), got {len(scene_tokens)}')
-        device = self.model.bev_embedding.weight.device
         if len(self.held) < self.held.maxlen or self.held[0][0].shape[0] != B:
-            prev_bev, exists = None, torch.zeros(B, dtype=torch.bool, device=device)
+            prev_bev, exists = None, torch.zeros(B, dtype=torch.bool, device=img.device)
         else:
             prev_bev, prev_tokens = self.held[0]
-            exists = torch.tensor([a == b for a, b in zip(scene_tokens, prev_tokens)], device=device)
-        can_bus = can_bus.clone().to(device)
+            exists = torch.tensor([a == b for a, b in zip(scene_tokens, prev_tokens)], device=img.device)
+        can_bus = can_bus.clone().to(img.device)
         can_bus[~exists, 0:3] = 0
         can_bus[~exists, 17] = 0
+        dets, bev = self.frame(img, lidar2img, can_bus, prev_bev, exists)  # a sample without history: its own rule
+        self.held.append((bev, scene_tokens))
+        return dets, bev
+
+    @torch.no_grad()
+    def frame(self, img, lidar2img, can_bus, prev_bev, exists):
+        """One frame -> (list of B result dicts, bev (B, Q, C)); prev_bev None when no call is held."""
         was_training = self.model.training
         self.model.eval()
         try:
-            out = self.model(img, lidar2img, can_bus, prev_bev, exists)  # a sample without history: its own rule
+            out = self.model(img, lidar2img, can_bus, prev_bev, exists)
         finally:
             self.model.train(was_training)
-        self.held.append((out['bev'], scene_tokens))
         return self.model.get_bboxes(out['cls_logits'], out['box_code']), out['bev']
 
 

@@ -520,6 +520,61 @@ def load_checkpoint(path, model_overrides=None):
     return ckpt
 
 
+ONNX_EXTRA = 'pip install -r requirements-onnx.txt'
+
+
+def onnx_session(path, threads=0):
+    """An onnxruntime CPU session of the graph at `path` (threads 0: onnxruntime's default); UsageError (one line)
+    naming the ONNX extra when onnxruntime is missing, or the file when it cannot be read."""
+    try:
+        import onnxruntime
+    except ImportError:
+        raise UsageError(f'evaluating an ONNX graph needs the ONNX extra: {ONNX_EXTRA}') from None
+    opts = onnxruntime.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+    if not os.path.isfile(path):
+        raise UsageError(f'ONNX graph {path} does not exist')
+    try:
+        return onnxruntime.InferenceSession(path, opts, providers=['CPUExecutionProvider'])
+    except Exception as e:  # onnxruntime's own errors: not a graph, a truncated file
+        raise UsageError(f'ONNX graph {path} cannot be read ({type(e).__name__}: {str(e).splitlines()[0][:200]})') \
+            from None
+
+
+def onnx_checkpoint(path):
+    """A graph of export.py -> the checkpoint-like dict resolve_run checks (its config and step, from the graph's
+    metadata); UsageError (one line) for a graph export.py did not write."""
+    meta = onnx_session(path).get_modelmeta().custom_metadata_map
+    try:
+        config = json.loads(meta['clip_bevformer'])
+        return {'config': {k: config[k] for k in ('preset', 'train', 'model')}, 'step': config['step'], 'onnx': True,
+                'inference_parameters': config.get('inference_parameters')}
+    except (KeyError, ValueError, TypeError):
+        raise UsageError(f'ONNX graph {path} holds no export.py config (metadata clip_bevformer)') from None
+
+
+class OnnxInference(bevformer.VideoInference):
+    """bevformer.VideoInference through a graph of export.py in onnxruntime: the same history and can_bus rules,
+    the graph's positional inputs (img, lidar2img, can_bus, prev_bev, prev_exists) and outputs (bev, cls_logits,
+    box_code, boxes, scores, labels), the centre-range filter of get_bboxes applied here."""
+
+    def __init__(self, path, cfg, threads=0):
+        super().__init__(None, cfg)
+        self.session = onnx_session(path, threads)
+        self.names = [i.name for i in self.session.get_inputs()]
+        self.img_shape = tuple(self.session.get_inputs()[0].shape)
+
+    def frame(self, img, lidar2img, can_bus, prev_bev, exists):
+        if tuple(img.shape) != self.img_shape:
+            raise UsageError(f'the ONNX graph takes img {self.img_shape}, this split gives {tuple(img.shape)}')
+        if prev_bev is None:
+            prev_bev = torch.zeros(img.shape[0], self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims)
+        feed = {n: t.cpu().numpy() for n, t in zip(self.names, (img, lidar2img, can_bus, prev_bev, exists))}
+        bev, _, _, *decoded = (torch.from_numpy(o) for o in self.session.run(None, feed))
+        return bevformer.results_in_range(*decoded), bev
+
+
 def config_from_checkpoint(ckpt, path):
     d = dict(ckpt['config']['train'])
     unknown = set(d) - {f.name for f in fields(TrainConfig)}
@@ -576,13 +631,13 @@ def infer_video(model, ds, indices, device, mask_camera='none', seed=0):
     """Test-time inference over samples `indices` of ds in the given order, the previous BEV carried through
     each scene (BF forward_test, video_test_mode): yields (i, sample, det dict of tensors, bev (1, Q, C)).
 
-    Start each scene at its first frame for the history to be the one evaluation sees (VideoInference resets
-    at a scene change). mask_camera: 'none', 'random' (one camera per sample, drawn from (seed, index)) or a
-    camera index 0-5: that camera's image is blanked (zero after normalization, the mean colour), the paper's
-    Table 3 protocol.
+    model: a BEVFormer, or a bevformer.VideoInference (OnnxInference: an exported graph). Start each scene at its
+    first frame for the history to be the one evaluation sees (VideoInference resets at a scene change).
+    mask_camera: 'none', 'random' (one camera per sample, drawn from (seed, index)) or a camera index 0-5: that
+    camera's image is blanked (zero after normalization, the mean colour), the paper's Table 3 protocol.
     """
-    infer = bevformer.VideoInference(model)
-    deltas = CanBusDeltas(wrap=not model.cfg.official_quirks, gap=model.cfg.history_gap)
+    infer = model if isinstance(model, bevformer.VideoInference) else bevformer.VideoInference(model)
+    deltas = CanBusDeltas(wrap=not infer.cfg.official_quirks, gap=infer.cfg.history_gap)
     for i in indices:
         s = ds[i]
         cb, _ = deltas(s)
@@ -596,9 +651,10 @@ def infer_video(model, ds, indices, device, mask_camera='none', seed=0):
 
 
 def evaluate_split(model, ds, device, mask_camera='none', seed=0, log=print):
-    """Run the val split in order through infer_video -> (results dict in the official format, GT dict,
-    metrics dict). mask_camera and seed as in infer_video."""
-    model.eval()
+    """Run the val split in order through infer_video (model: as there) -> (results dict in the official format,
+    GT dict, metrics dict). mask_camera and seed as in infer_video."""
+    if isinstance(model, nn.Module):
+        model.eval()
     results, t0 = {}, time.time()
     for i, s, det, _ in infer_video(model, ds, range(len(ds)), device, mask_camera, seed):
         results[s['sample_token']] = nuscenes_metrics.result_boxes(
@@ -702,6 +758,7 @@ def build_parser():
     p.add_argument('--overwrite', action='store_true', help='start afresh even if OUT/checkpoint.pt exists')
     p.add_argument('--eval-only', action='store_true', help='only evaluate the checkpoint given by --ckpt')
     p.add_argument('--ckpt', help='checkpoint to evaluate with --eval-only')
+    p.add_argument('--onnx', help='with --eval-only: evaluate a graph of export.py in onnxruntime instead')
     p.add_argument('--mask-camera', type=camera_arg, default='none',
                    help="blank one camera at inference: none, random, or 0-5 / a camera name (paper Table 3)")
     p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu', help='cpu or cuda')
@@ -723,8 +780,8 @@ def parse_args(argv):
     args.preset = presets[0] if presets else 'tiny'
     if args.baseline and (args.no_gt_bev or args.no_gt_qi):
         raise UsageError('--baseline already switches the GT flow off; do not combine it with --no-gt-*')
-    if args.eval_only != bool(args.ckpt):
-        raise UsageError('--eval-only and --ckpt go together')
+    if args.eval_only != bool(args.ckpt or args.onnx) or (args.ckpt and args.onnx):
+        raise UsageError('--eval-only goes with one of --ckpt and --onnx')
     if args.resume and (args.eval_only or args.overwrite):
         raise UsageError('--resume cannot be combined with --eval-only or --overwrite')
     cfg, overrides = TRAIN_PRESETS[args.preset], dict(TRAIN_PRESETS[args.preset].model_overrides)
@@ -825,7 +882,8 @@ def resolve_run(args, cfg, explicit):
     line sets must agree with it, bookkeeping aside; --eval-only may change every TrainConfig field, not the model.
     """
     if args.eval_only:
-        out_dir, path = args.out or os.path.dirname(args.ckpt) or '.', args.ckpt
+        path = args.ckpt or args.onnx
+        out_dir = args.out or os.path.dirname(path) or '.'
     else:
         out_dir = args.out or os.path.join('runs', f'{args.preset}-{variant_name(cfg)}'
                                            + (f'-s{cfg.seed}' if cfg.seed else ''))
@@ -835,7 +893,8 @@ def resolve_run(args, cfg, explicit):
                 raise UsageError(f'{path} exists: pass --resume to continue it, --overwrite to start afresh, '
                                  f'or another --out')
             return cfg, None, out_dir
-    ckpt = load_checkpoint(path, {k: v for k, v in explicit.items() if k in MODEL_FIELDS})  # the official file's model
+    ckpt = onnx_checkpoint(path) if args.onnx else \
+        load_checkpoint(path, {k: v for k, v in explicit.items() if k in MODEL_FIELDS})  # the official file's model
     if ckpt.get('official') and not args.eval_only:
         raise UsageError(f'checkpoint {path} is an official BEVFormer checkpoint: evaluate it with --eval-only --ckpt')
     saved = config_from_checkpoint(ckpt, path)
@@ -889,11 +948,15 @@ def run(argv):
     inference_params = sum(p.numel() for p in model.parameters())
 
     if args.eval_only:
-        missing = model.load_state_dict(ckpt['model'], strict=False)
-        if missing.missing_keys or missing.unexpected_keys:
-            raise UsageError(f'checkpoint {args.ckpt} does not fit the {cfg.model} model '
-                             f'(missing {len(missing.missing_keys)}, unexpected {len(missing.unexpected_keys)} keys)')
-        log(f'eval-only: {args.ckpt} (step {ckpt["step"]}, {variant_name(cfg)}), mask-camera {args.mask_camera}')
+        if args.onnx:
+            model, inference_params = OnnxInference(args.onnx, mcfg, cfg.threads), ckpt['inference_parameters']
+        else:
+            missing = model.load_state_dict(ckpt['model'], strict=False)
+            if missing.missing_keys or missing.unexpected_keys:
+                raise UsageError(f'checkpoint {args.ckpt} does not fit the {cfg.model} model (missing '
+                                 f'{len(missing.missing_keys)}, unexpected {len(missing.unexpected_keys)} keys)')
+        log(f'eval-only: {args.ckpt or args.onnx} (step {ckpt["step"]}, {variant_name(cfg)}), '
+            f'mask-camera {args.mask_camera}')
         if master:
             metrics, moving = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
             write_json(os.path.join(out_dir, f'summary_eval{mask_tag(args.mask_camera)}.json'), summary_dict(

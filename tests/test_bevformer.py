@@ -340,7 +340,9 @@ def test_sca_rebatch_equals_per_sample_loop_and_dense():
     bev_mask = torch.rand(N, B, Q, D, generator=g) < 0.25        # differs per sample
     bev_mask[:, :, :5] = False                                    # some queries hit no camera
     out = sca(query, value, ref_cam, bev_mask, shapes)
-    dense = sca(query, value, ref_cam, bev_mask, shapes, rebatch=False)
+    sca.rebatch = False
+    dense = sca(query, value, ref_cam, bev_mask, shapes)
+    sca.rebatch = True
     # explicit loop over samples and cameras with each sample's own hit indices
     slots = torch.zeros(B, Q, C, dtype=torch.float64)
     count = torch.zeros(B, Q, dtype=torch.float64)
