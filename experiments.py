@@ -278,19 +278,6 @@ def read_json(path):
         return json.load(f)
 
 
-def read_losses(path):
-    """losses.jsonl -> list of dicts (an unfinished last line is ignored)."""
-    out = []
-    if os.path.isfile(path):
-        with open(path) as f:
-            for line in f:
-                try:
-                    out.append(json.loads(line))
-                except json.JSONDecodeError:
-                    pass
-    return out
-
-
 def collect(out_dir, seeds):
     """{(variant, seed): dict(summary, metrics, mask (masked metrics or None), losses)} for the runs that
     have a summary.json; runs without one are left out."""
@@ -304,7 +291,7 @@ def collect(out_dir, seeds):
             runs[(variant, seed)] = {
                 'summary': summary, 'metrics': read_json(os.path.join(d, 'metrics_val.json')),
                 'mask': read_json(os.path.join(d, f'metrics_val{MASK_TAG}.json')) if mask_action(d) == 'skip' else None,
-                'losses': read_losses(os.path.join(d, 'losses.jsonl'))}
+                'losses': train.read_losses(os.path.join(d, 'losses.jsonl'))}
     return runs
 
 

@@ -3,7 +3,7 @@ synthetic world as a nuScenes dataroot.
 
     python nuscenes_data.py DATAROOT --version v1.0-mini --split mini_val     # summary of a split
     python nuscenes_data.py DATAROOT --split mini_val --example --index 3     # one sample in full
-    python scenes.py --export-nuscenes DIR --version v1.0-mini                 # the synthetic world as a dataroot
+    python nuscenes_data.py DIR --export-synthetic --version v1.0-mini          # the synthetic world as a dataroot
 
 `NuScenesDataset(dataroot, version, split, scale=0.3)` gives `ds[i]`, `ds.sample(i, normalize=False)`,
 `ds.meta(i)` and `ds.frame_data(i)` with exactly the keys, dtypes, shapes and conventions of
@@ -689,7 +689,7 @@ def _chain(records):
 
 
 def export_synthetic(dataroot, version='v1.0-mini', train_scenes=None, val_scenes=2, frames_per_scene=20, seed=0,
-                     *, scale=scenes.DEFAULT_SCALE, density=1.0, off_street=scenes.P_OFF_STREET, noise_std=6.0,
+                     *, scale=scenes.DEFAULT_SCALE, noise_std=6.0,
                      jpeg_quality=95):
     """Write SyntheticScenes' train and val scenes as a nuScenes dataroot; returns {split name: scene names}.
 
@@ -716,8 +716,8 @@ def export_synthetic(dataroot, version='v1.0-mini', train_scenes=None, val_scene
         raise ValueError(f'export folder {dataroot} exists and is not an empty directory')
     splits = [(synth, names[:n]) for synth, n, names in (('train', train_scenes, train_list),
                                                           ('val', val_scenes, val_list)) if n]
-    datasets = [scenes.SyntheticScenes(synth, len(names), frames_per_scene, seed, scale=scale, density=density,
-                                       off_street=off_street, noise_std=noise_std) for synth, names in splits]
+    datasets = [scenes.SyntheticScenes(synth, len(names), frames_per_scene, seed, scale=scale, noise_std=noise_std)
+                for synth, names in splits]
     parent = os.path.dirname(os.path.abspath(dataroot))
     tmp = os.path.join(parent, f'.{os.path.basename(os.path.abspath(dataroot))}.tmp-{os.getpid()}')
     try:
@@ -848,21 +848,34 @@ def summary(ds):
 
 
 def main(argv=None):
-    p = Parser(prog='nuscenes_data.py', description='Read a nuScenes dataroot: summary of a split or one sample.')
+    p = Parser(prog='nuscenes_data.py', description='Read a nuScenes dataroot (a summary of a split or one sample), '
+               'or write the synthetic world as one (--export-synthetic).')
     p.add_argument('dataroot', help='folder holding VERSION/ and samples/')
     p.add_argument('--version', default='v1.0-mini', help='v1.0-mini or v1.0-trainval')
     p.add_argument('--split', default='mini_train', help=f'one of {", ".join(SPLITS)}')
     p.add_argument('--scale', type=float, default=scenes.DEFAULT_SCALE, help='image scale of 1600x900')
     p.add_argument('--example', action='store_true', help='print sample --index in full')
     p.add_argument('--index', type=int, default=0)
+    p.add_argument('--export-synthetic', action='store_true', help='write the synthetic train and val scenes as '
+                   'a dataroot of --version at DATAROOT (scenes.py)')
+    p.add_argument('--train-scenes', type=int, help="with --export-synthetic: default min(10, the version's list)")
+    p.add_argument('--val-scenes', type=int, default=2, help='with --export-synthetic')
+    p.add_argument('--frames', type=int, default=20, help='with --export-synthetic: keyframes per scene')
+    p.add_argument('--seed', type=int, default=0, help='with --export-synthetic: the scenes\' seed')
     a = p.parse_args(argv)
     try:
+        if a.export_synthetic:
+            written = export_synthetic(a.dataroot, a.version, a.train_scenes, a.val_scenes, a.frames, a.seed,
+                                       scale=a.scale)
+            print(f'{a.dataroot}: {a.version}, ' + ', '.join(f'{len(v)} {k} scenes ({v[0]}...)'
+                                                           for k, v in written.items()))
+            return 0
         ds = NuScenesDataset(a.dataroot, a.version, a.split, scale=a.scale)
         if a.example:
             scenes.print_sample(ds.sample(a.index, normalize=False))
         else:
             print(json.dumps(summary(ds), indent=1))
-    except (ValueError, TypeError, IndexError) as e:
+    except (ValueError, TypeError, IndexError, OSError) as e:
         print(f'nuscenes_data.py: error: {e}', file=sys.stderr)
         return 2
     return 0

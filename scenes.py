@@ -23,11 +23,11 @@ One generated example, walked through (values printed by a real run, rounded):
     s['gt_boxes'][2], s['num_pts'][2]           -> a moving car at (11.6, 44.6): 0 pixels, it is hidden
         behind nearer objects (alone it would cover 168 pixels of CAM_FRONT)
 
-(`python scenes.py --example` prints such a sample in full; `python scenes.py --export-nuscenes DIR` writes
-the train and val scenes as a nuScenes dataroot, which nuscenes_data.py reads back as these samples.) How a sample comes about:
+(`python scenes.py --example` prints such a sample in full; `python nuscenes_data.py DIR --export-synthetic`
+writes the train and val scenes as a nuScenes dataroot, which nuscenes_data.py reads back as these samples.) How a sample comes about:
 
 1. The scene. Its seed is (split, seed, scene index): a scene does not depend on num_scenes (it does on
-   frames_per_scene and density, which set its region and object count). The ego gets a speed
+   frames_per_scene, which sets its region). The ego gets a speed
    (1-12 m/s; in 10 % of the scenes it stands still), a constant acceleration and a path
    curvature (70 % straight, 30 % with a turn). Its pose is integrated at 40 Hz and read at the 2 Hz
    keyframes. Instances are drawn with the classes in the proportions of the paper's Table 2 (instance
@@ -278,7 +278,7 @@ P_SITTING = 0.022 / 0.227  # stationary pedestrians sitting/lying (mini: 2.2 % o
 EGO_LENGTH, EGO_WIDTH, EGO_CENTER_X, EGO_MARGIN = 4.1, 1.75, 1.2, 1.0
 OBJECT_GAP = 0.3  # minimum clearance between two footprints, m
 REGION_MARGIN = 80.0  # objects are spawned within this distance of the ego path (nuScenes annotates to ≈ 80 m)
-GT_PER_FRAME = (10.0, 40.0)  # per-scene target of GT objects in the ±51.2 m square, times `density`
+GT_PER_FRAME = (10.0, 40.0)  # per-scene target of GT objects in the ±51.2 m square
 
 
 def attribute_of(name, moving, rng):
@@ -509,10 +509,10 @@ def street_spot(name, attr, street, rng):
     return xy, float(np.arctan2(np.sin(yaw), np.cos(yaw)))
 
 
-def sample_world(rng, ego, density=1.0, margin=REGION_MARGIN, max_tries=30, off_street=P_OFF_STREET):
+def sample_world(rng, ego, margin=REGION_MARGIN, max_tries=30, off_street=P_OFF_STREET):
     """Draw and place the objects of one scene around the ego track (see the module docstring).
 
-    λ ~ U(GT_PER_FRAME)·density is the mean number of objects in the ±51.2 m square; a share `off_street`
+    λ ~ U(GT_PER_FRAME) is the mean number of objects in the ±51.2 m square; a share `off_street`
     of it stands anywhere within `margin` of a keyframe ego position (area A: Poisson(off_street·λ·A/102.4²)
     objects, uniform, any heading), the rest on the street (length L: Poisson((1 - off_street)·λ·L/102.4)
     objects, placed by `street_spot`). off_street=1 gives the street-less world. Moving objects are placed
@@ -523,7 +523,7 @@ def sample_world(rng, ego, density=1.0, margin=REGION_MARGIN, max_tries=30, off_
         raise ValueError(f'off_street must be in [0, 1], got {off_street!r}')
     F = len(ego.xy)
     times = np.arange(F) * DT
-    lam = rng.uniform(*GT_PER_FRAME) * density
+    lam = rng.uniform(*GT_PER_FRAME)
     side = PC_RANGE[3] - PC_RANGE[0]
     lo, hi = ego.xy.min(0) - margin, ego.xy.max(0) + margin
     gx, gy = np.meshgrid(np.arange(lo[0] + 1, hi[0], 2.0), np.arange(lo[1] + 1, hi[1], 2.0))
@@ -832,26 +832,20 @@ class SyntheticScenes(torch.utils.data.Dataset):
     """num_scenes scenes x frames_per_scene keyframes; sample i = frame i % F of scene i // F.
 
     split 'train' or 'val' (disjoint scenes: the split is part of every scene's seed); seed >= 0;
-    scale: image scale of 1600x900 (0.3 -> 480x270, padded 480x288); density: multiplies the number of
-    objects (1.0 gives ≈ 10-40 GT per sample); off_street: the share of objects placed anywhere instead of
-    on the street (1.0: no street, every position and heading uniform); noise_std: Gaussian pixel noise (0-255 units);
+    scale: image scale of 1600x900 (0.3 -> 480x270, padded 480x288); noise_std: Gaussian pixel noise (0-255 units);
     cache_scenes: how many generated scenes to keep (a scene is ≈ 20 ms to generate).
     The same (split, seed, index) and settings always give bit-identical samples. Cost on one core at
     scale 0.3 (bench.py scenes_sample): ≈ 38 ms per rendered uint8 sample (53 ms normalized), ≈ 21 ms for meta(i).
     """
 
     def __init__(self, split='train', num_scenes=10, frames_per_scene=20, seed=0, *, scale=DEFAULT_SCALE,
-                 density=1.0, off_street=P_OFF_STREET, noise_std=6.0, cache_scenes=64):
+                 noise_std=6.0, cache_scenes=64):
         if split not in SPLITS:
             raise ValueError(f'split must be one of {SPLITS}, got {split!r}')
         self.split = split
         self.num_scenes = _check_int('num_scenes', num_scenes, 1)
         self.frames_per_scene = _check_int('frames_per_scene', frames_per_scene, 1)
         self.seed = _check_int('seed', seed, 0)
-        self.density = _check_float('density', density, 0.0)
-        self.off_street = _check_float('off_street', off_street, 0.0)
-        if self.off_street > 1.0:
-            raise ValueError(f'off_street must be in [0, 1], got {off_street!r}')
         self.noise_std = _check_float('noise_std', noise_std, 0.0)
         self.cache_scenes = _check_int('cache_scenes', cache_scenes, 0)
         self.renderer = Renderer(scale)
@@ -882,7 +876,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
             self._worlds.move_to_end(scene)
             return self._worlds[scene]
         ego = sample_ego(self._seed(scene, 0), self.frames_per_scene)
-        w = sample_world(self._seed(scene, 1), ego, self.density, off_street=self.off_street)
+        w = sample_world(self._seed(scene, 1), ego)
         if self.cache_scenes:
             self._worlds[scene] = w
             while len(self._worlds) > self.cache_scenes:
@@ -1073,35 +1067,21 @@ def print_sample(d):
 
 
 def main(argv=None):
-    p = Parser(prog='scenes.py', description='Synthetic nuScenes-shaped scenes: statistics, previews, GT JSON.')
+    p = Parser(prog='scenes.py', description='Synthetic nuScenes-shaped scenes: statistics, previews, GT JSON '
+               '(python nuscenes_data.py DIR --export-synthetic writes them as a nuScenes dataroot).')
     p.add_argument('--split', default='train', help='train or val')
-    p.add_argument('--num-scenes', type=int, help='scenes of --split (default 10); with --export-nuscenes: '
-                   "train scenes (default min(10, the version's train list))")
+    p.add_argument('--num-scenes', type=int, default=10, help='scenes of --split')
     p.add_argument('--frames', type=int, default=20, help='keyframes per scene')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--scale', type=float, default=DEFAULT_SCALE)
-    p.add_argument('--density', type=float, default=1.0)
-    p.add_argument('--off-street', type=float, default=P_OFF_STREET, help='share of objects off the street')
     p.add_argument('--stats', type=int, default=0, metavar='N', help='print statistics over N samples')
     p.add_argument('--png', metavar='PATH', help='write a 6-camera mosaic of --index as PNG')
     p.add_argument('--index', type=int, default=0)
     p.add_argument('--example', action='store_true', help='print sample --index')
     p.add_argument('--gt-json', metavar='PATH', help="write the split's GT JSON")
-    p.add_argument('--export-nuscenes', metavar='DIR', help='write the train and val scenes as a nuScenes dataroot')
-    p.add_argument('--version', default='v1.0-mini', help='dataroot version of --export-nuscenes (or v1.0-trainval)')
-    p.add_argument('--val-scenes', type=int, default=2, help='val scenes of --export-nuscenes')
     a = p.parse_args(argv)
     try:
-        if a.export_nuscenes:  # nuscenes_data.py holds the tables' schema, for its reader and this writer
-            import nuscenes_data
-            written = nuscenes_data.export_synthetic(
-                a.export_nuscenes, a.version, a.num_scenes, a.val_scenes, a.frames, a.seed, scale=a.scale,
-                density=a.density, off_street=a.off_street)
-            print(f'{a.export_nuscenes}: {a.version}, ' + ', '.join(f'{len(v)} {k} scenes ({v[0]}...)'
-                                                                    for k, v in written.items()))
-            return 0
-        ds = SyntheticScenes(a.split, 10 if a.num_scenes is None else a.num_scenes, a.frames, a.seed,
-                             scale=a.scale, density=a.density, off_street=a.off_street)
+        ds = SyntheticScenes(a.split, a.num_scenes, a.frames, a.seed, scale=a.scale)
         if (a.png or a.example) and not -len(ds) <= a.index < len(ds):
             raise ValueError(f'--index {a.index} out of range for {len(ds)} samples')
         if a.stats:

@@ -20,6 +20,7 @@ Shape legend: B samples per step (per process), T frames of the training queue (
 current one), N cameras, (H, W) the padded image size, Q BEV queries, C width, Nq learned queries,
 G GT queries (padded per batch), Ld decoder layers, K classes.
 """
+import argparse
 import collections
 import glob
 import io
@@ -31,6 +32,7 @@ import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -102,7 +104,34 @@ class TrainConfig:
     threads: int = 0                    # torch threads per process; 0 = cores / local processes
     cache_mb: int = 3000                # rendered training frames kept in memory (uint8)
 
+    def __post_init__(self):
+        def need(ok, name, what):
+            if not ok:
+                raise ValueError(f'--{name} {what}, got {getattr(self, name)!r}')
+        for name in ('train_scenes', 'val_scenes', 'frames_per_scene', 'batch_size', 'schedule_steps', 'log_every',
+                     'ckpt_every', 'gt_pool_grid'):
+            need(getattr(self, name) >= 1, name, 'must be >= 1')
+        for name in ('lr', 'image_scale', 'grad_clip'):
+            need(getattr(self, name) > 0, name, 'must be > 0')
+        for name in ('gt_bev_weight', 'gt_qi_weight', 'cls_weight', 'bbox_weight', 'weight_decay', 'warmup_steps',
+                     'threads', 'cache_mb', 'steps', 'seed', 'data_seed'):
+            need(getattr(self, name) >= 0, name, 'must be >= 0')
+        need(self.history in HISTORIES, 'history', f'must be one of {", ".join(HISTORIES)}')
+        need(self.model in bevformer.PRESETS, 'model', f'must be a model preset ({", ".join(bevformer.PRESETS)})')
+        gap = bevformer.get_config(self.model, **self.model_overrides).history_gap
+        if gap > 1 and self.history != 'last':
+            raise ValueError(f'--history_gap={gap} needs --history=last, got {self.history!r}')
+        need(self.gt_encoder in ('mlp',) + LM_BACKENDS, 'gt_encoder', f'must be mlp or one of {", ".join(LM_BACKENDS)}')
+        need(self.gt_format in FORMATS and (self.gt_encoder != 'mlp' or self.gt_format == 'digit'), 'gt_format',
+             f"must be one of {', '.join(FORMATS)} ('digit' only with --gt_encoder=mlp)")
+        need(not self.gt_encoder_path or self.gt_encoder != 'mlp', 'gt_encoder_path',
+             'is for a language-model --gt_encoder (minilm, clip, gpt2)')
+        need(not self.gt_round or self.gt_encoder == 'mlp', 'gt_round',
+             'is for the MLP GT encoder: the sentences always carry the rounded box')
+        need(self.gt_qi_ref in ('gt', 'learned'), 'gt_qi_ref', "must be 'gt' or 'learned'")
 
+
+HISTORIES = ('random', 'last')  # TrainConfig.history
 BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb')
 
 # What the CPU preset changes from BEVFormer's recipe, and why (measured, see TUNING.md):
@@ -144,22 +173,21 @@ class NonFinite(Exception):
     """The run diverged (a NaN/inf in the model outputs or the loss): stop without writing a checkpoint."""
 
 
-def parse_override(token, cfg, model_overrides):
-    """'--key=value' -> set cfg.key (TrainConfig) or model_overrides[key] (BEVFormerConfig), type-checked."""
+def parse_override(token, values, model_overrides):
+    """'--key=value' -> values[key] (a TrainConfig field) or model_overrides[key] (a BEVFormerConfig field) set,
+    type-checked against the value it replaces (utils.config_value); UsageError for an unknown key or type."""
     key, _, text = token[2:].partition('=')
     if key in TRAIN_FIELDS:
-        old = getattr(cfg, key)
+        where, old = values, values[key]
     elif key in MODEL_FIELDS:
-        old = model_overrides.get(key, getattr(bevformer.PRESETS[cfg.model], key))
+        where, old = model_overrides, model_overrides.get(key, getattr(bevformer.PRESETS[values['model']], key))
     else:
         raise UsageError(f'unknown config key {key!r} (in --{key}=...)')
     try:
-        value = config_value(key, literal(text), old)
+        where[key] = config_value(key, literal(text), old)
     except TypeError:
         raise UsageError(f'--{key} must be {type(old).__name__}, got {text!r}') from None
-    if key in TRAIN_FIELDS:
-        return replace(cfg, **{key: value}), model_overrides
-    return cfg, {**model_overrides, key: value}
+    return key, where[key]
 
 
 def model_config(cfg):
@@ -222,9 +250,6 @@ class CanBusDeltas:
             cb[17] = 0.0
         self.held.append((sample['scene_token'], pos, angle))
         return cb, exists
-
-
-HISTORIES = ('random', 'last')  # TrainConfig.history
 
 
 def queue_indices(i, queue_length, rng, history='random', gap=1):
@@ -576,25 +601,25 @@ class OnnxInference(bevformer.VideoInference):
 
 
 def config_from_checkpoint(ckpt, path):
+    """The TrainConfig a checkpoint was trained with. The model as it was trained, whatever its preset says today
+    (presets change): every field of the saved model config that differs from the preset becomes an override
+    (img_size follows image_scale)."""
     d = dict(ckpt['config']['train'])
     unknown = set(d) - {f.name for f in fields(TrainConfig)}
     if unknown:
         raise UsageError(f'checkpoint {path} has unknown config keys {sorted(unknown)}')
-    for f in fields(TrainConfig):  # JSON-like round trip: tuples inside model_overrides stay tuples
-        if f.name == 'model_overrides':
-            d[f.name] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.get(f.name, {}).items()}
-    cfg = TrainConfig(**d)
-    if cfg.model not in bevformer.PRESETS:
-        raise UsageError(f'checkpoint {path} is of model preset {cfg.model!r}, which this tree does not have')
-    # The model as it was trained, whatever its preset says today (presets change): every field of the saved
-    # model config that differs from the preset becomes an override (img_size follows image_scale).
-    base, pinned = bevformer.PRESETS[cfg.model], {}
+    if d.get('model') not in bevformer.PRESETS:
+        raise UsageError(f'checkpoint {path} is of model preset {d.get("model")!r}, which this tree does not have')
+    base = bevformer.PRESETS[d['model']]
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in d.get('model_overrides', {}).items()}
     for key, value in (ckpt['config'].get('model') or {}).items():
         value = tuple(value) if isinstance(value, list) else value
-        if key in MODEL_FIELDS and key != 'img_size' and key not in cfg.model_overrides \
-                and value != getattr(base, key):
-            pinned[key] = value
-    return replace(cfg, model_overrides={**pinned, **cfg.model_overrides})
+        if key in MODEL_FIELDS and key != 'img_size' and key not in overrides and value != getattr(base, key):
+            overrides[key] = value
+    try:
+        return TrainConfig(**{**d, 'model_overrides': overrides})
+    except (ValueError, TypeError) as e:
+        raise UsageError(f'checkpoint {path}: {e}') from None
 
 
 def rng_state(device):
@@ -784,49 +809,23 @@ def parse_args(argv):
         raise UsageError('--eval-only goes with one of --ckpt and --onnx')
     if args.resume and (args.eval_only or args.overwrite):
         raise UsageError('--resume cannot be combined with --eval-only or --overwrite')
-    cfg, overrides = TRAIN_PRESETS[args.preset], dict(TRAIN_PRESETS[args.preset].model_overrides)
-    explicit = {}
-    for k, v in (('steps', args.steps), ('seed', args.seed), ('dataroot', args.dataroot),
-                 ('nusc_version', args.nusc_version)):
-        if v is not None:
-            explicit[k] = v
+    values = asdict(TRAIN_PRESETS[args.preset])
+    overrides = values.pop('model_overrides')
+    explicit = {k: v for k, v in (('steps', args.steps), ('seed', args.seed), ('dataroot', args.dataroot),
+                                  ('nusc_version', args.nusc_version)) if v is not None}
     if args.baseline or args.no_gt_bev:
         explicit['gt_bev_weight'] = 0.0
     if args.baseline or args.no_gt_qi:
         explicit['gt_qi_weight'] = 0.0
-    cfg = replace(cfg, **explicit)
+    values.update(explicit)
     for token in rest:
-        cfg, overrides = parse_override(token, cfg, overrides)
-        key = token[2:].partition('=')[0]
-        explicit[key] = overrides[key] if key in MODEL_FIELDS else getattr(cfg, key)
-    cfg = replace(cfg, model_overrides=overrides)  # steps > schedule_steps is allowed: the lr then stays flat (logged)
-    for name in ('train_scenes', 'val_scenes', 'frames_per_scene', 'batch_size', 'schedule_steps', 'log_every',
-                 'ckpt_every', 'gt_pool_grid'):
-        if getattr(cfg, name) < 1:
-            raise UsageError(f'--{name} must be >= 1, got {getattr(cfg, name)}')
-    for name in ('lr', 'image_scale', 'grad_clip'):
-        if not getattr(cfg, name) > 0:
-            raise UsageError(f'--{name} must be > 0, got {getattr(cfg, name)}')
-    for name in ('gt_bev_weight', 'gt_qi_weight', 'cls_weight', 'bbox_weight', 'weight_decay', 'warmup_steps',
-                 'threads', 'cache_mb', 'steps', 'seed', 'data_seed'):
-        if getattr(cfg, name) < 0:
-            raise UsageError(f'--{name} must be >= 0, got {getattr(cfg, name)}')
-    if cfg.history not in HISTORIES:
-        raise UsageError(f"--history must be one of {', '.join(HISTORIES)}, got {cfg.history!r}")
-    mcfg = model_config(cfg)
-    if mcfg.history_gap > 1 and cfg.history != 'last':
-        raise UsageError(f'--history_gap={mcfg.history_gap} needs --history=last, got {cfg.history!r}')
-    if cfg.gt_encoder not in ('mlp',) + LM_BACKENDS:
-        raise UsageError(f"--gt_encoder must be one of mlp, {', '.join(LM_BACKENDS)}, got {cfg.gt_encoder!r}")
-    if cfg.gt_format not in FORMATS or (cfg.gt_encoder == 'mlp' and cfg.gt_format != 'digit'):
-        raise UsageError(f"--gt_format must be one of {', '.join(FORMATS)} ('digit' only with --gt_encoder=mlp), "
-                         f"got {cfg.gt_format!r}")
-    if cfg.gt_encoder_path and cfg.gt_encoder == 'mlp':
-        raise UsageError('--gt_encoder_path is for a language-model --gt_encoder (minilm, clip, gpt2)')
-    if cfg.gt_qi_ref not in ('gt', 'learned'):
-        raise UsageError(f"--gt_qi_ref must be 'gt' or 'learned', got {cfg.gt_qi_ref!r}")
-    if cfg.gt_round and cfg.gt_encoder != 'mlp':
-        raise UsageError('--gt_round is for the MLP GT encoder: the sentences always carry the rounded box')
+        key, value = parse_override(token, values, overrides)
+        explicit[key] = value
+    try:  # steps > schedule_steps is allowed: the lr then stays flat (logged)
+        cfg = TrainConfig(**values, model_overrides=overrides)
+        model_config(cfg)
+    except (ValueError, TypeError) as e:
+        raise UsageError(str(e)) from None
     return args, cfg, explicit
 
 
@@ -913,102 +912,129 @@ def resolve_run(args, cfg, explicit):
     return cfg, ckpt, out_dir
 
 
-def run(argv):
-    t_start = time.time()
-    args, cfg, explicit = parse_args(argv)
-    cfg, ckpt, out_dir = resolve_run(args, cfg, explicit)
+class Session(NamedTuple):
+    """One invocation of train.py, resolved (start_session): its command line, config, output folder and
+    processes; log writes to stdout and OUT/log.txt on rank 0."""
+    args: argparse.Namespace
+    cfg: TrainConfig
+    mcfg: bevformer.BEVFormerConfig
+    out_dir: str
+    rank: int
+    world: int
+    device: torch.device
+    log: object
+    command: str
+    t_start: float
+
+    @property
+    def master(self):
+        return self.rank == 0
+
+    @property
+    def ckpt_path(self):
+        return os.path.join(self.out_dir, 'checkpoint.pt')
+
+
+def start_session(args, cfg, out_dir, argv, t_start):
+    """Check the data, join the processes (torchrun), set the threads, open the log -> Session."""
     if cfg.dataroot:  # a bad dataroot is reported before anything is written (the tables are read once)
         for split in ('val',) if args.eval_only else ('train', 'val'):
             synthetic_split(cfg, split)
-    mcfg = model_config(cfg)
-    name = args.preset
-    ckpt_path = os.path.join(out_dir, 'checkpoint.pt')
-
     rank, world, local, device = setup_distributed(args.device)
     local_world = int(os.environ.get('LOCAL_WORLD_SIZE', str(world)))
     torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // local_world))
     torch.set_flush_denormal(True)  # CPU: denormal optimizer moments otherwise slow AdamW's sqrt by ~100x
-    master = rank == 0
-    if master:
-        os.makedirs(out_dir, exist_ok=True)
+    if rank == 0:
+        try:
+            os.makedirs(out_dir, exist_ok=True)
+        except OSError as e:
+            raise UsageError(f'--out {out_dir} cannot be created ({e.strerror or e})') from None
     log_file = os.path.join(out_dir, 'log.txt')
 
     def log(msg):
-        if master:
+        if rank == 0:
             print(msg, flush=True)
             with open(log_file, 'a') as f:
                 f.write(msg + '\n')
-
     command = ' '.join(['python', 'train.py'] + list(argv)) if world == 1 else \
         ' '.join([f'torchrun --nproc_per_node={world}', 'train.py'] + list(argv))
+    return Session(args, cfg, model_config(cfg), out_dir, rank, world, device, log, command, t_start)
 
-    # ---- model ----
-    torch.manual_seed(cfg.seed)           # same seed -> same BEVFormer init for every variant
-    model = build_model(cfg).to(device)
-    inference_params = sum(p.numel() for p in model.parameters())
 
-    if args.eval_only:
-        if args.onnx:
-            model, inference_params = OnnxInference(args.onnx, mcfg, cfg.threads), ckpt['inference_parameters']
-        else:
-            missing = model.load_state_dict(ckpt['model'], strict=False)
-            if missing.missing_keys or missing.unexpected_keys:
-                raise UsageError(f'checkpoint {args.ckpt} does not fit the {cfg.model} model (missing '
-                                 f'{len(missing.missing_keys)}, unexpected {len(missing.unexpected_keys)} keys)')
-        log(f'eval-only: {args.ckpt or args.onnx} (step {ckpt["step"]}, {variant_name(cfg)}), '
-            f'mask-camera {args.mask_camera}')
-        if master:
-            metrics, moving = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
-            write_json(os.path.join(out_dir, f'summary_eval{mask_tag(args.mask_camera)}.json'), summary_dict(
-                ckpt['step'], time.time() - t_start, None, inference_params, metrics, moving, command, cfg))
-        if world > 1:
-            dist.barrier()
-            dist.destroy_process_group()
-        return 0
+def end_session(s):
+    if s.world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
 
+
+def evaluate_only(s, ckpt, model):
+    """--eval-only: the checkpoint's weights (or the ONNX graph) on the val split -> OUT/summary_eval*.json."""
+    args, cfg = s.args, s.cfg
+    params = sum(p.numel() for p in model.parameters())
+    if args.onnx:
+        model, params = OnnxInference(args.onnx, s.mcfg, cfg.threads), ckpt['inference_parameters']
+    else:
+        missing = model.load_state_dict(ckpt['model'], strict=False)
+        if missing.missing_keys or missing.unexpected_keys:
+            raise UsageError(f'checkpoint {args.ckpt} does not fit the {cfg.model} model (missing '
+                             f'{len(missing.missing_keys)}, unexpected {len(missing.unexpected_keys)} keys)')
+    s.log(f'eval-only: {args.ckpt or args.onnx} (step {ckpt["step"]}, {variant_name(cfg)}), '
+          f'mask-camera {args.mask_camera}')
+    if s.master:
+        metrics, moving = run_eval(model, cfg, s.out_dir, s.device, args.mask_camera, s.log)
+        write_json(os.path.join(s.out_dir, f'summary_eval{mask_tag(args.mask_camera)}.json'), summary_dict(
+            ckpt['step'], time.time() - s.t_start, None, params, metrics, moving, s.command, cfg))
+    end_session(s)
+    return 0
+
+
+def build_training(s, model, ckpt):
+    """The trainer (CLIPBEVFormer around the model), AdamW and the schedule, at the checkpoint's state when one is
+    continued -> (trainer, its DDP wrapper or itself, optimizer, scheduler, start step)."""
+    cfg, device = s.cfg, s.device
     try:  # an LM GT encoder: a missing package, folder or file is one line naming what to install or pass
-        lm_cache = os.path.join(os.path.dirname(os.path.abspath(out_dir)), 'gt_lm_cache')  # shared by runs beside
+        lm_cache = os.path.join(os.path.dirname(os.path.abspath(s.out_dir)), 'gt_lm_cache')  # shared by runs beside
         trainer = CLIPBEVFormer(model, cfg, lm_cache).to(device)
     except (ImportError, ValueError) as e:
         raise UsageError(str(e).splitlines()[0]) from None
     optimizer = make_optimizer(trainer, cfg)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, cfg))
     start = 0
     if ckpt is not None:
         try:
             model.load_state_dict(ckpt['model'])
             mods = trainer.gt_modules()
             if set(mods) != set(ckpt['gt_modules']):
-                raise UsageError(f'checkpoint {ckpt_path} holds GT modules {sorted(ckpt["gt_modules"])}, '
+                raise UsageError(f'checkpoint {s.ckpt_path} holds GT modules {sorted(ckpt["gt_modules"])}, '
                                  f'this run builds {sorted(mods)}')
             for k, m in mods.items():
                 m.load_state_dict(ckpt['gt_modules'][k])
             optimizer.load_state_dict(ckpt['optimizer'])
             scheduler.load_state_dict(ckpt['scheduler'])
         except (RuntimeError, KeyError, ValueError) as e:
-            raise UsageError(f'checkpoint {ckpt_path} does not fit this run ({str(e).splitlines()[0][:200]})') from None
+            raise UsageError(f'checkpoint {s.ckpt_path} does not fit this run ({str(e).splitlines()[0][:200]})') \
+                from None
         start = int(ckpt['step'])
-    if world > 1:  # every rank read the checkpoint before the process group formed, so before any new write:
-        starts = [None] * world  # the same file; checked, since a silent mismatch would train on diverged weights
+    if s.world > 1:  # every rank read the checkpoint before the process group formed, so before any new write:
+        starts = [None] * s.world  # the same file; checked, since a silent mismatch would train on diverged weights
         dist.all_gather_object(starts, start if ckpt is not None else None)
         if len(set(starts)) > 1:
-            raise UsageError(f'the processes started from different states of {ckpt_path} (steps {starts})')
-    torch.manual_seed(cfg.seed * 1000 + 1 + rank)   # dropout stream, the same for every variant
-    if ckpt is not None and len(ckpt['rng']) == world:
-        set_rng_state(ckpt['rng'][rank], device)
-    ddp = trainer if world == 1 else nn.parallel.DistributedDataParallel(
+            raise UsageError(f'the processes started from different states of {s.ckpt_path} (steps {starts})')
+    torch.manual_seed(cfg.seed * 1000 + 1 + s.rank)   # dropout stream, the same for every variant
+    if ckpt is not None and len(ckpt['rng']) == s.world:
+        set_rng_state(ckpt['rng'][s.rank], device)
+    ddp = trainer if s.world == 1 else nn.parallel.DistributedDataParallel(
         trainer, device_ids=[device.index] if device.type == 'cuda' else None)
+    return trainer, ddp, optimizer, scheduler, start
 
-    train_ds = synthetic_split(cfg, 'train')
-    frames = FrameCache(train_ds, cfg.cache_mb)
-    if trainer.gt_bev is not None and isinstance(trainer.gt_bev.encoder, LMGTEncoder):
-        trainer.gt_bev.encoder.backend.to(device)  # the frozen LM is no submodule: trainer.to() leaves it
-        precompute_lm_features(trainer.gt_bev.encoder, train_ds, master, world, log)
 
-    log(f'{command}\nconfig: {json.dumps(asdict(cfg))}\nmodel: {json.dumps(asdict(mcfg))}')
-    log(f'{variant_name(cfg)} | inference parameters {inference_params:,} | training-only parameters '
-        f'{sum(p.numel() for m in trainer.gt_modules().values() for p in m.parameters()):,} | '
-        f'{len(train_ds)} train samples | {world} process(es) x batch {cfg.batch_size} | device {device}')
+def log_start(s, trainer, train_ds, ckpt, start):
+    """The run's header lines (command, configs, sizes, data) and where it starts; stale temp files removed."""
+    cfg, log = s.cfg, s.log
+    log(f'{s.command}\nconfig: {json.dumps(asdict(cfg))}\nmodel: {json.dumps(asdict(s.mcfg))}')
+    log(f'{variant_name(cfg)} | inference parameters {sum(p.numel() for p in trainer.model.parameters()):,} | '
+        f'training-only parameters {sum(p.numel() for m in trainer.gt_modules().values() for p in m.parameters()):,}'
+        f' | {len(train_ds)} train samples | {s.world} process(es) x batch {cfg.batch_size} | device {s.device}')
     if cfg.dataroot:
         log(f'train data: {train_ds.describe()}')
     if cfg.steps > cfg.schedule_steps:
@@ -1016,70 +1042,123 @@ def run(argv):
     attempt = int(os.environ.get('TORCHELASTIC_RESTART_COUNT', '0'))  # set by torchrun: 0, then 1, 2, ... per restart
     restarted = f' (torchrun restart {attempt})' if attempt else ''
     if ckpt is not None:
-        log(f'resumed from {ckpt_path} at step {start}{restarted}')
-    elif args.resume == 'auto':
-        log(f'--resume=auto: no checkpoint at {ckpt_path}, starting fresh{restarted}')
-    if master:  # a writer killed mid-save leaves its temp file behind (the checkpoint is whole: os.replace is atomic)
-        for tmp in glob.glob(os.path.join(glob.escape(out_dir), '.tmp-*')):
+        log(f'resumed from {s.ckpt_path} at step {start}{restarted}')
+    elif s.args.resume == 'auto':
+        log(f'--resume=auto: no checkpoint at {s.ckpt_path}, starting fresh{restarted}')
+    if s.master:  # a writer killed mid-write leaves its temp file behind (the file itself is whole: os.replace)
+        for tmp in glob.glob(os.path.join(glob.escape(s.out_dir), '.tmp-*')):
             os.remove(tmp)
             log(f'removed {tmp}: a write cut off by a kill')
+        keep_losses(os.path.join(s.out_dir, 'losses.jsonl'), start)
 
-    # ---- training loop ----
+
+def keep_losses(path, step):
+    """losses.jsonl keeps the rows up to `step` (the checkpoint a run continues; 0: a fresh start), so that rows
+    logged after a run's last checkpoint are not there twice once it continues."""
+    rows = [r for r in read_losses(path) if r['step'] <= step]
+    if os.path.isfile(path):
+        write_atomic(path, ''.join(json.dumps(r) + '\n' for r in rows))
+
+
+def read_losses(path):
+    """losses.jsonl -> list of dicts (an unfinished last line is ignored)."""
+    out = []
+    if os.path.isfile(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:
+                    pass
+    return out
+
+
+def log_step(s, step, start, t_loop, losses, loss, scheduler):
+    """The progress line (the last layer's terms by name) and a losses.jsonl row with every term."""
+    rate = (step - start) / (time.time() - t_loop)
+    terms = {k: v.item() for k, v in losses.items() if '.d' not in k and not k.startswith('d')}
+    eta = (s.cfg.steps - step) / rate
+    s.log(f'step {step}/{s.cfg.steps} | loss {loss.item():.4f} | ' + ' '.join(f'{k} {v:.4f}' for k, v in terms.items())
+          + f' | lr {scheduler.get_last_lr()[0]:.2e} | {rate:.2f} it/s | ETA {int(eta // 60)}:{int(eta % 60):02d}')
+    if s.master:
+        with open(os.path.join(s.out_dir, 'losses.jsonl'), 'a') as f:
+            f.write(json.dumps({'step': step, 'loss': loss.item(), **{k: v.item() for k, v in losses.items()}}) + '\n')
+
+
+def train_loop(s, trainer, ddp, optimizer, scheduler, start, train_ds):
+    """Steps start..cfg.steps: batch, train_step, progress, checkpoints -> (the last step, the step times in s), or
+    None when the run diverged (NonFinite: stopped without writing a checkpoint)."""
+    cfg = s.cfg
+    frames = FrameCache(train_ds, cfg.cache_mb)
     step_times, t_loop, step = [], time.time(), start
     trainer.train()
     while step < cfg.steps:
-        sigkill_hook(rank, step)
+        sigkill_hook(s.rank, step)
         t0 = time.time()
-        epoch, items = step_items(step, rank, world, cfg, len(train_ds))
-        batch = make_batch([[frames[j] for j in training_queue(i, epoch, cfg, mcfg)] for i in items], device)
+        epoch, items = step_items(step, s.rank, s.world, cfg, len(train_ds))
+        batch = make_batch([[frames[j] for j in training_queue(i, epoch, cfg, s.mcfg)] for i in items], s.device)
         try:
-            losses, loss = train_step(ddp, optimizer, scheduler, batch, cfg, world)
+            losses, loss = train_step(ddp, optimizer, scheduler, batch, cfg, s.world)
         except NonFinite as e:
-            log(f'error: {e} at step {step}; stopping without writing a checkpoint (the last good one is kept)')
-            return 1
+            s.log(f'error: {e} at step {step}; stopping without writing a checkpoint (the last good one is kept)')
+            return None
         step += 1
         step_times.append(time.time() - t0)
-
         if step % cfg.log_every == 0 or step == cfg.steps:
-            done = step - start
-            rate = done / (time.time() - t_loop)
-            terms = {k: v.item() for k, v in losses.items() if '.d' not in k and not k.startswith('d')}
-            eta = (cfg.steps - step) / rate
-            log(f'step {step}/{cfg.steps} | loss {loss.item():.4f} | '
-                + ' '.join(f'{k} {v:.4f}' for k, v in terms.items())
-                + f' | lr {scheduler.get_last_lr()[0]:.2e} | {rate:.2f} it/s | ETA {int(eta // 60)}:{int(eta % 60):02d}')
-            if master:
-                with open(os.path.join(out_dir, 'losses.jsonl'), 'a') as f:
-                    f.write(json.dumps({'step': step, 'loss': loss.item(), **{k: v.item() for k, v in losses.items()}}) + '\n')
+            log_step(s, step, start, t_loop, losses, loss, scheduler)
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
-            states = [rng_state(device)]  # this process's RNG, every process's in the checkpoint
-            if world > 1:
-                states = [None] * world
-                dist.all_gather_object(states, rng_state(device))
-            if master:
-                save_checkpoint(ckpt_path, trainer, optimizer, scheduler, step, cfg, name, states)
+            states = [rng_state(s.device)]  # this process's RNG, every process's in the checkpoint
+            if s.world > 1:
+                states = [None] * s.world
+                dist.all_gather_object(states, rng_state(s.device))
+            if s.master:
+                save_checkpoint(s.ckpt_path, trainer, optimizer, scheduler, step, cfg, s.args.preset, states)
+    s.log(f'trained {step - start} steps in {time.time() - t_loop:.0f} s; evaluating the val split')
+    return step, step_times
 
-    # ---- evaluation (rank 0) and summary ----
-    train_seconds = time.time() - t_start
-    if master:
-        log(f'trained {step - start} steps in {time.time() - t_loop:.0f} s; evaluating the val split')
-        metrics, moving = run_eval(model, cfg, out_dir, device, args.mask_camera, log)
-        summary = summary_dict(step, time.time() - t_start, float(np.median(step_times)) if step_times else None,
-                               inference_params, metrics, moving, command, cfg)
-        summary['train_seconds'] = train_seconds
-        write_json(os.path.join(out_dir, 'summary.json' if args.mask_camera == 'none'
-                                else f'summary{mask_tag(args.mask_camera)}.json'), summary)
-        if not args.no_viz:  # seconds: the loss curves and the figures of a few fixed val samples
-            try:
-                import viz  # matplotlib is imported only here
-                viz.write_run_figures(out_dir, model, trainer.gt_bev, cfg, synthetic_split(cfg, 'val'), device, log)
-            except Exception as e:  # the run itself is complete: report, do not fail it
-                log(f'viz: failed ({type(e).__name__}: {e}); the checkpoint and metrics are written')
-        log(f'done in {time.time() - t_start:.0f} s: NDS {metrics["nd_score"]:.4f} mAP {metrics["mean_ap"]:.4f} '
-            f'-> {out_dir}')
-    if world > 1:
-        dist.barrier()
-        dist.destroy_process_group()
+
+def finish(s, model, step, step_times, train_seconds):
+    """Rank 0: evaluate the val split, write summary.json and the run's figures (viz.py, a process of its own)."""
+    if not s.master:
+        return
+    args, cfg = s.args, s.cfg
+    metrics, moving = run_eval(model, cfg, s.out_dir, s.device, args.mask_camera, s.log)
+    summary = summary_dict(step, time.time() - s.t_start, float(np.median(step_times)) if step_times else None,
+                           sum(p.numel() for p in model.parameters()), metrics, moving, s.command, cfg)
+    summary['train_seconds'] = train_seconds
+    write_json(os.path.join(s.out_dir, 'summary.json' if args.mask_camera == 'none'
+                            else f'summary{mask_tag(args.mask_camera)}.json'), summary)
+    if not args.no_viz:  # seconds: the loss curves and the figures of a few fixed val samples
+        viz = subprocess.run([sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), 'viz.py'),
+                              '--ckpt', s.ckpt_path, '--run-figures', f'--threads={torch.get_num_threads()}',
+                              '--device', args.device], capture_output=True, text=True)
+        lines = (viz.stdout.strip() or viz.stderr.strip() or 'no output').splitlines()
+        s.log(lines[-1] if viz.returncode == 0 else
+              f'viz: failed ({lines[-1][:200]}); the checkpoint and metrics are written')
+    s.log(f'done in {time.time() - s.t_start:.0f} s: NDS {metrics["nd_score"]:.4f} mAP {metrics["mean_ap"]:.4f} '
+          f'-> {s.out_dir}')
+
+
+def run(argv):
+    t_start = time.time()
+    args, cfg, explicit = parse_args(argv)
+    cfg, ckpt, out_dir = resolve_run(args, cfg, explicit)
+    s = start_session(args, cfg, out_dir, argv, t_start)
+    torch.manual_seed(cfg.seed)           # same seed -> same BEVFormer init for every variant
+    model = build_model(cfg).to(s.device)
+    if args.eval_only:
+        return evaluate_only(s, ckpt, model)
+    trainer, ddp, optimizer, scheduler, start = build_training(s, model, ckpt)
+    train_ds = synthetic_split(cfg, 'train')
+    if trainer.gt_bev is not None and isinstance(trainer.gt_bev.encoder, LMGTEncoder):
+        trainer.gt_bev.encoder.backend.to(s.device)  # the frozen LM is no submodule: trainer.to() leaves it
+        precompute_lm_features(trainer.gt_bev.encoder, train_ds, s.master, s.world, s.log)
+    log_start(s, trainer, train_ds, ckpt, start)
+    done = train_loop(s, trainer, ddp, optimizer, scheduler, start, train_ds)
+    if done is None:
+        return 1
+    finish(s, model, *done, time.time() - t_start)
+    end_session(s)
     return 0
 
 

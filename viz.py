@@ -708,8 +708,7 @@ def comparison_pngs(runs, ds, indices, out_dir, name='sample{:04d}_compare.png',
 
 def losses_png(run_dir, out_path, cfg=None):
     """The training-curves figure of a run directory (its losses.jsonl) -> out_path, or None without a log."""
-    import experiments
-    records = experiments.read_losses(os.path.join(run_dir, 'losses.jsonl'))
+    records = train.read_losses(os.path.join(run_dir, 'losses.jsonl'))
     if not records:
         return None
     evaluations = run_evaluations(run_dir)
@@ -742,8 +741,7 @@ def write_run_figures(out_dir, model, gt_bev, cfg, val, device='cpu', log=print)
     t0 = time.time()
     viz_dir = os.path.join(out_dir, 'viz')
     os.makedirs(viz_dir, exist_ok=True)
-    run = Run(os.path.join(out_dir, 'checkpoint.pt'), cfg, model, gt_bev if cfg.gt_bev_weight > 0 else None, 0,
-              train.variant_name(cfg))
+    run = Run(os.path.join(out_dir, 'checkpoint.pt'), cfg, model, gt_bev, 0, train.variant_name(cfg))
     paths = [p for p in [losses_png(out_dir, os.path.join(viz_dir, 'losses.png'), cfg)] if p]
     paths += sample_figures(run, val, fixed_val_samples(val), viz_dir, device=device)
     log(f'viz: {len(paths)} figures in {time.time() - t0:.1f} s -> {viz_dir}')
@@ -767,6 +765,8 @@ def build_parser():
     p.add_argument('--no-losses', action='store_true', help='skip the training-curves figure')
     p.add_argument('--device', choices=('cpu', 'cuda'), default='cpu')
     p.add_argument('--threads', type=int, default=0, help='torch threads (0: torch default)')
+    p.add_argument('--run-figures', action='store_true', help="the run's own figures into CHECKPOINT_DIR/viz: the "
+                   'curves and the fixed val samples (what train.py writes at the end of a run)')
     return p
 
 
@@ -780,6 +780,13 @@ def main(argv=None):
 
 
 def _run(args):
+    if args.run_figures:
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        run = load_run(args.ckpt, args.device)
+        write_run_figures(os.path.dirname(os.path.abspath(args.ckpt)), run.model, run.gt_bev, run.cfg,
+                          train.synthetic_split(run.cfg, 'val'), args.device)
+        return 0
     if not args.sample and args.scene is None and args.no_losses:
         raise ValueError('nothing to draw: give --sample, --scene, or leave out --no-losses')
     if not 0 <= args.score_thr <= 1:

@@ -621,9 +621,9 @@ def test_bad_paths_splits_and_files(hand_root, tmp_path, call_main):
     assert rc == 2 and not out and err.count('\n') == 1 and 'does not exist' in err
     rc, out, err = call_main(train.main, '--smoke', '--dataroot', str(root), '--out', str(tmp_path / 'run'))
     assert rc == 2 and err.count('\n') == 1 and 'none of the 8 scenes' in err and not (tmp_path / 'run').exists()
-    rc, _, err = call_main(scenes.main, '--export-nuscenes', hand_root)
+    rc, _, err = call_main(nd.main, hand_root, '--export-synthetic')
     assert rc == 2 and 'not an empty directory' in err
-    rc, _, err = call_main(scenes.main, '--export-nuscenes', str(tmp_path / 'exp'), '--num-scenes', '9')
+    rc, _, err = call_main(nd.main, str(tmp_path / 'exp'), '--export-synthetic', '--train-scenes', '9')
     assert rc == 2 and 'train_scenes must be an int in [0, 8]' in err and not (tmp_path / 'exp').exists()
 
 

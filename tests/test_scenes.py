@@ -536,10 +536,6 @@ def test_bad_arguments():
     for bad in (0.0, -1.0, 1e-4):
         with pytest.raises(ValueError, match='scale'):
             scenes.SyntheticScenes('train', 2, 2, scale=bad)
-    with pytest.raises(ValueError, match='density'):
-        scenes.SyntheticScenes('train', 2, 2, density=-1.0)
-    with pytest.raises(ValueError, match='off_street'):
-        scenes.SyntheticScenes('train', 2, 2, off_street=1.2)
     ds = scenes.SyntheticScenes('train', 1, 2)
     with pytest.raises(IndexError):
         ds[2]
