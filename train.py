@@ -59,7 +59,7 @@ class TrainConfig:
 
     Optimization defaults are BEVFormer's (DESIGN.md O22); the presets below say where they depart.
     """
-    model: str = 'tiny'                 # preset name in bevformer.PRESETS
+    model: str = 'bevformer-tiny'       # preset name in bevformer.PRESETS
     model_overrides: dict = field(default_factory=dict)  # BEVFormerConfig fields set by this train preset
     velocity_head: bool = False         # the CPU preset's motion head on BEVFormer's (velocity.py, the one seam)
     # data: scenes.SyntheticScenes
@@ -143,10 +143,10 @@ TRAIN_PRESETS = {
     # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 10 min on 2 cores.
     # BEVFormer's head + velocity.py's motion head; history='last': the history frame is always the one
     # history_gap keyframes back, as at inference (DESIGN.md H).
-    'tiny': TrainConfig(**CPU_RECIPE, history='last', velocity_head=True),
+    'tiny': TrainConfig(model='tiny', **CPU_RECIPE, history='last', velocity_head=True),
     # Seconds, for tests: the tiny preset narrowed to 160x96 images and a handful of frames.
     'smoke': TrainConfig(
-        model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,
+        model='tiny', model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,
                              num_query=20, max_num=20, tiny_cnn_channels=(8, 16, 32, 32)),
         train_scenes=2, val_scenes=1, frames_per_scene=3, image_scale=0.1, steps=4, schedule_steps=8,
         log_every=1, ckpt_every=2, history='last', velocity_head=True, **{**CPU_RECIPE, 'warmup_steps': 2}),
