@@ -3,13 +3,10 @@
 CLIP-BEVFormer's baseline detector, Eq. (1): z_bev = BEVEnc(X_views), q'_dec = Dec(z_bev, q_dec),
 q_pred = Match(Head(q'_dec), y). This file is BEVEnc, Dec and Head (Match and L_perc are matcher.py).
 It follows fundamentalvision/BEVFormer (BF; P/ = projects/mmdet3d_plugin/) number by number: DESIGN.md lists
-the official behaviours reproduced here (O1-O24) and the project decisions (A-I) where the code departs from
-them; both are cited where they act, e.g. "(DESIGN.md O12)". No compiled ops, no mm* packages: the
-deformable attention is the grid_sample form of mmcv's multi_scale_deformable_attn_pytorch, on CPU and GPU.
-Read top to bottom, each piece defined before its use: config and presets; primitives (input check, box coder,
-deformable attention, init, temporal alignment); TSA, SCA and the decoder's cross-attention; encoder,
-decoder, head; backbone and neck; the model (BEVFormer, VideoInference); command line. The official checkpoint's
-format lives in official.py; velocity.py's motion head plugs into the one seam (BEVFormer, extension).
+the official behaviours reproduced (O1-O24) and the project's decisions (A-I), cited where they act, e.g.
+"(DESIGN.md O12)". No compiled ops, no mm* packages: the deformable attention is the grid_sample form of
+mmcv's multi_scale_deformable_attn_pytorch, on CPU and GPU. Read top to bottom, each piece defined before its
+use. The official checkpoint's format is official.py's; velocity.py's head plugs into the one seam (BEVFormer).
 
 Shape legend
   B   batch size                        N   cameras (6: FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT)
@@ -17,22 +14,18 @@ Shape legend
   H, W  BEV rows (<-> lidar y), BEV columns (<-> lidar x); Q = H·W BEV queries, q = i·W + j
   D   Z anchors per pillar              h, w  image feature map of one level; S = Σ h·w over L levels
   L   feature levels                    P   sampling points per head and level
-  Nq  learned object queries            G   GT queries; Nt queries of one decoder pass (Nq, G or Nq + G)
-  Ld  decoder layers                    K   classes
-  T   frames of a training queue        T'  = T - 1 history frames
-  M   rebatched (sample, camera) pairs = B·N
-Boxes (..., 9) = (cx, cy, cz, w, l, h, yaw, vx, vy) in the LIDAR_TOP frame (devkit convention: cz the centre,
-l along the heading, yaw of the length axis from lidar +x, counter-clockwise); box code (..., 10) =
-(cx, cy, log w, log l, cz, log h, sin yaw, cos yaw, vx, vy) with centres in metres.
-The BEV map is (B, C, H, W); the centre of cell (i, j) is (x_min + (j + .5)·Δx, y_min + (i + .5)·Δy).
-Images enter normalized and zero-padded at the bottom/right to img_size = (H_pad, W_pad), a multiple of the
-backbone stride; projected pixels are normalized by that padded size (DESIGN.md O10, I).
+  Nq  learned object queries            Nt  queries of one decoder pass (Nq, or Nq + G GT queries)
+  Ld  decoder layers                    K   classes;  T' history frames of a training queue;  M = B·N
+Boxes (..., 9) = (cx, cy, cz, w, l, h, yaw, vx, vy) in the LIDAR_TOP frame (devkit convention, DESIGN.md:
+Conventions); box code (..., 10) = (cx, cy, log w, log l, cz, log h, sin yaw, cos yaw, vx, vy), centres in m.
+The BEV map is (B, C, H, W), cell (i, j) centred at (x_min + (j + .5)·Δx, y_min + (i + .5)·Δy). Images enter
+normalized, zero-padded at the bottom/right to img_size = (H_pad, W_pad), a multiple of the backbone stride
+(projected pixels are normalized by that padded size: DESIGN.md O10, I).
 """
 import collections
 import math
 import sys
 from dataclasses import dataclass, fields, replace
-from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -79,14 +72,10 @@ class BEVFormerConfig:
     queue_length: int = 3                # frames per training sample: queue_length - 1 history frames
     history_gap: int = 1                 # keyframes from a frame back to its history frame (BF: 1 = 0.5 s; DESIGN.md H)
     prev_bev_interp: str = 'nearest'     # resampling of the rotated previous BEV: 'nearest' (BF) | 'bilinear' (DESIGN.md A)
-    # True: the temporal behaviours the official checkpoints were trained with, for evaluating them
-    # (official.py), undoing DESIGN.md A, B, E: the previous BEV rotates about BF's rotate_center pixel
-    # (100, 100), both TSA queue halves sample at ref + shift, Δyaw unwrapped (train.CanBusDeltas)
+    # True: the temporal behaviours the official checkpoints were trained with (DESIGN.md: Official weights)
     official_quirks: bool = False
-    # NMS-free decoding (BF NMSFreeCoder)
-    max_num: int = 300
-    # loss side (train.py / matcher.py); not a parameter of the model (the official head keeps it as a frozen
-    # nn.Parameter, 10 more values in its state dict)
+    max_num: int = 300                   # boxes kept by the NMS-free decoding (BF NMSFreeCoder)
+    # the box loss's weights per code entry (matcher.py), not a parameter (the official head keeps a frozen copy)
     code_weights: tuple = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
 
     def __post_init__(self):
@@ -126,19 +115,16 @@ NUM_LEVEL_EMBEDS = 4  # level_embeds rows: the official 4 even with one level (D
 POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)  # decoded centres kept inside (BF NMSFreeCoder, O19)
 
 PRESETS = {
-    # The BEVFormer of the CPU run (DESIGN.md H): the paper's BEV geometry (50×50 over ±51.2 m, 4 Z anchors,
-    # TSA 4 / SCA 8 / decoder 4 points), narrow widths (64-d, 4 heads, FFN 2×C), 1 encoder and 3 decoder
-    # layers, 100 queries (≤ 40 objects per frame), no dropout, 480×288 images (scenes.py renders 1600×900 ×
-    # 0.3 = 480×270, padded to 288) through a stride-16 CNN; one history frame 1 s back (TUNING.md V7),
-    # rotated bilinearly, and the velocity weighed 1 in the box loss. train.py's tiny preset adds velocity.py.
+    # The CPU run's BEVFormer (DESIGN.md H): the paper's BEV geometry at 64-d, 1 encoder / 3 decoder layers, 100
+    # queries, 480×288 images through a stride-16 CNN, one history frame 1 s back rotated bilinearly, the
+    # velocity weighed 1 in the box loss (TUNING.md). train.py's tiny preset adds velocity.py's head.
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
                             num_query=100, dropout=0.0, queue_length=2, history_gap=2, prev_bev_interp='bilinear',
                             img_size=(288, 480), backbone='tiny_cnn', frozen_stages=0, frozen_bn=False,
                             code_weights=(1.0,) * 10),
     # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).
     'bevformer-tiny': BEVFormerConfig(),
-    # BF bevformer_base.py without DCN (the official R101 has DCNv2 in stages 3-4 and caffe style; here plain
-    # pytorch-style bottlenecks): 200×200 BEV, 6 encoder layers, FPN C3-C5 + 1 extra = 4 levels, 1600×928.
+    # BF bevformer_base.py without DCN (DESIGN.md G): 200×200 BEV, 6 encoder layers, FPN C3-C5 + 1 = 4 levels.
     'bevformer-base': BEVFormerConfig(bev_h=200, bev_w=200, num_encoder_layers=6, backbone='resnet101',
                                       out_indices=(1, 2, 3), num_fpn_levels=4, img_size=(928, 1600), queue_length=4),
 }
@@ -198,13 +184,11 @@ MSDA_CHUNK_BYTES = 24 << 20  # bytes of sampled values per chunk of queries (bel
 def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights):
     """mmcv multi_scale_deformable_attn_pytorch, the grid_sample form (used on CPU and GPU alike).
 
-    value (bs, S = Σ H_l·W_l, heads, C_h), levels concatenated; spatial_shapes (L, 2) as (H, W) (tensor or
-    sequence); sampling_locations (bs, Q, heads, L, P, 2) as (x, y) in [0, 1] of each level; attention_weights
-    (bs, Q, heads, L, P) -> (bs, Q, heads·C_h), channels head-major:
+    value (bs, S = Σ H_l·W_l, heads, C_h), levels concatenated; spatial_shapes L rows (H, W); sampling_locations
+    (bs, Q, heads, L, P, 2) as (x, y) in [0, 1] of each level; attention_weights (bs, Q, heads, L, P) ->
         out[b, q, m·C_h + c] = Σ_l Σ_p A[b, q, m, l, p] · bilinear(V_l[b, :, m, c], x·W_l - 0.5, y·H_l - 0.5)
-    with pixel centres at integers, corners outside the map counted as 0 (align_corners=False, zero padding).
-    Levels are accumulated one at a time (the official code stacks them first: same sum, less memory).
-    """
+    (bs, Q, heads·C_h), pixel centres at integers, outside corners 0 (align_corners=False, zero padding); the
+    levels summed one at a time (the official code stacks them first: the same sum, less memory)."""
     _check_tensor('value', value, 4)
     bs, S, nH, Ch = value.shape
     shapes = [tuple(int(n) for n in hw) for hw in spatial_shapes]                                 # [(h, w)] * L
@@ -217,8 +201,7 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
     _check_tensor('attention_weights', attention_weights, 5, (bs, Q, nH, L, P))
     maps = [v.flatten(2).transpose(1, 2).reshape(bs * nH, Ch, h, w)                           # (bs·nH, Ch, h, w)
             for v, (h, w) in zip(value.split([h * w for h, w in shapes], dim=1), shapes)]
-    # Queries are independent: chunks bound the (bs·nH, Ch, Q, P) samples to MSDA_CHUNK_BYTES. Larger blocks are
-    # fresh pages from the OS on every call (glibc mmap above 32 MiB), several times slower on the CPU.
+    # chunks of independent queries bound the (bs·nH, Ch, Q, P) samples: larger blocks are fresh pages each call
     step = max(1, MSDA_CHUNK_BYTES // (bs * nH * Ch * P * value.element_size()))
     outs = []
     for q0 in range(0, max(Q, 1), step):  # Q = 0 (no GT queries) runs one empty chunk
@@ -236,17 +219,14 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
 
 
 def project_value(linear, value, num_heads):
-    """linear(value) for ms_deform_attn: (bs, S, C) -> (bs, S, nH, Ch), stored channel-planar (bs, C, S).
-
-    Same values as linear(value).view(bs, S, nH, Ch), but ms_deform_attn's per-level (bs·nH, Ch, h, w) maps
-    are then views instead of a transposing copy (faster sampling on the CPU).
-    """
+    """linear(value) (bs, S, C) -> (bs, S, nH, Ch) stored channel-planar (bs, C, S): the values of
+    linear(value).view(bs, S, nH, Ch), with ms_deform_attn's per-level maps views, not a transposing copy."""
     bs, S, C = value.shape
     v = torch.baddbmm(linear.bias[None, :, None], linear.weight[None].expand(bs, C, C), value.transpose(1, 2))
     return v.view(bs, num_heads, C // num_heads, S).permute(0, 3, 1, 2)                      # (bs, S, nH, Ch)
 
 
-#### Initialization (DESIGN.md O21) ####
+#### Deformable attention modules: their common layers and initialization (DESIGN.md O21) ####
 
 
 def init_deformable_(m, groups):
@@ -269,16 +249,37 @@ def init_deformable_(m, groups):
                 nn.init.zeros_(getattr(m, name).bias)
 
 
+class DeformableAttention(nn.Module):
+    """The layers of BF's deformable attentions, in their official order and names: sampling_offsets and
+    attention_weights (from a query of in_dims, for `queue` value sets), value_proj, and with output an
+    output_proj and dropout; initialized by init_deformable_. offsets_in_cells maps raw offsets to the
+    normalized units of each level (offset / (W_l, H_l)), as every one of them does."""
+
+    def __init__(self, in_dims, C, num_heads, num_levels, num_points, queue=1, output=True, dropout=0.1):
+        super().__init__()
+        self.nH, self.L, self.P = num_heads, num_levels, num_points
+        self.sampling_offsets = nn.Linear(in_dims, queue * num_heads * num_levels * num_points * 2)
+        self.attention_weights = nn.Linear(in_dims, queue * num_heads * num_levels * num_points)
+        self.value_proj = nn.Linear(C, C)
+        if output:
+            self.output_proj = nn.Linear(C, C)
+            self.dropout = nn.Dropout(dropout)
+        init_deformable_(self, groups=num_levels * queue)
+
+    @staticmethod
+    def offsets_in_cells(off, spatial_shapes):
+        """off (..., L, P, 2) in feature cells -> normalized: / (W_l, H_l) of each level."""
+        return off / off.new_tensor([[w, h] for h, w in spatial_shapes])[:, None, :]
+
+
 #### can_bus and temporal alignment (DESIGN.md O5-O8, A) ####
 
 OFFICIAL_ROTATE_CENTER = (100, 100)  # BF PerceptionTransformer rotate_center default, (column, row) pixels
 
 
 class LearnedPositionalEncoding(nn.Module):
-    """mmdet LearnedPositionalEncoding: pos[:, :, i, j] = [col_embed[j] ‖ row_embed[i]] -> (B, Q, 2·F), U(0, 1) init.
-
-    Channels [0, F) encode x (column), [F, 2F) encode y (row); flattened row-major (q = i·W + j).
-    """
+    """mmdet LearnedPositionalEncoding: pos[:, :, i, j] = [col_embed[j] ‖ row_embed[i]] -> (B, Q, 2·F), U(0, 1)
+    init: channels [0, F) encode x (column), [F, 2F) y (row); flattened row-major (q = i·W + j)."""
 
     def __init__(self, num_feats, row_num_embed, col_num_embed):
         super().__init__()
@@ -296,12 +297,8 @@ class LearnedPositionalEncoding(nn.Module):
 
 def bev_shift(can_bus, bev_h, bev_w, pc_range):
     """Ego-motion shift of the previous BEV's reference points, (B, 18) -> (B, 2) = (shift_x, shift_y) in
-    normalized BEV units (BF PerceptionTransformer.get_bev_features; DESIGN.md O7).
-
-    θ = yaw_cur - atan2(Δy, Δx): shift_y = ℓ·cos θ / 102.4 (forward displacement), shift_x = ℓ·sin θ / 102.4
-    (minus the leftward one), i.e. the ego displacement in the current lidar axes: a static point at current
-    lidar p was at R(Δyaw)·(p + shift·extent) in the previous frame.
-    """
+    normalized BEV units (BF PerceptionTransformer.get_bev_features; DESIGN.md O7): with θ = yaw - atan2(Δy, Δx),
+    shift_y = ℓ·cos θ / 102.4, shift_x = ℓ·sin θ / 102.4, the ego displacement in the current lidar axes."""
     cb = can_bus.to(torch.promote_types(can_bus.dtype, torch.float32))
     dx, dy = cb[:, 0], cb[:, 1]
     grid_y = (pc_range[4] - pc_range[1]) / bev_h
@@ -316,14 +313,10 @@ def bev_shift(can_bus, bev_h, bev_w, pc_range):
 def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range, center=None, mode='nearest'):
     """Rotate each sample's previous BEV (B, Q, C) by Δyaw (B,) degrees -> (B, Q, C) (BF rotate_prev_bev).
 
-    Official sign (DESIGN.md O8): rotated(x, y) = prev(x·cos Δ - y·sin Δ, x·sin Δ + y·cos Δ) about the centre,
-    the right alignment for the row <-> y layout (ego turns left: static content turns clockwise).
-    DESIGN.md A: about the true grid centre (lidar (0, 0) for a symmetric range), not BF's rotate_center
-    [100, 100]. Nearest interpolation, zero fill, as torchvision's rotate (mode='bilinear': DESIGN.md A). The
-    rotation is metric (cells of unequal size along x and y are handled), which equals torchvision's pixel
-    rotation for square cells.
-    center (official_quirks): BF's rotate_center (x = column, y = row) in pixels from the grid's top-left
-    corner, e.g. OFFICIAL_ROTATE_CENTER; then a pixel rotation about it: rotated(q) = prev(c + R·(q - c)).
+    rotated(x, y) = prev(x·cos Δ - y·sin Δ, x·sin Δ + y·cos Δ), the official sign (DESIGN.md O8), metric (it
+    equals torchvision's pixel rotation for square cells) and about the grid centre (DESIGN.md A); zero fill,
+    `mode` nearest (BF) or bilinear. center (official_quirks): BF's rotate_center (column, row) in pixels from
+    the top-left corner, e.g. OFFICIAL_ROTATE_CENTER, and a pixel rotation about it: prev(c + R·(q - c)).
     """
     B, Q, C = bev.shape
     ang = torch.deg2rad(angle_deg.to(torch.promote_types(angle_deg.dtype, torch.float32)))
@@ -346,22 +339,14 @@ def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range, center=None, mode='neares
 #### Temporal self-attention (DESIGN.md O12) ####
 
 
-class TemporalSelfAttention(nn.Module):
-    """BF TemporalSelfAttention: deformable attention over the 2-entry queue [previous BEV ‖ current query].
+class TemporalSelfAttention(DeformableAttention):
+    """BF TemporalSelfAttention: deformable attention over the 2-entry queue [previous BEV ‖ current query], its
+    offsets and weights from [previous BEV (no pos) ‖ query + pos] (2C), softmax over L·P per head and entry;
+    the two results averaged, then output_proj, dropout, + identity."""
+    num_bev_queue = 2
 
-    Offsets and weights of both entries come from [previous BEV (no pos) ‖ query + pos] (2C); softmax over
-    L·P per head and entry; the two sampled results are averaged, then output_proj, dropout, + identity.
-    """
-
-    def __init__(self, C, num_heads, num_levels=1, num_points=4, dropout=0.1, num_bev_queue=2):
-        super().__init__()
-        self.C, self.nH, self.L, self.P, self.num_bev_queue = C, num_heads, num_levels, num_points, num_bev_queue
-        self.sampling_offsets = nn.Linear(C * num_bev_queue, num_bev_queue * num_heads * num_levels * num_points * 2)
-        self.attention_weights = nn.Linear(C * num_bev_queue, num_bev_queue * num_heads * num_levels * num_points)
-        self.value_proj = nn.Linear(C, C)
-        self.output_proj = nn.Linear(C, C)
-        self.dropout = nn.Dropout(dropout)
-        init_deformable_(self, groups=num_levels * num_bev_queue)
+    def __init__(self, C, num_heads, num_levels=1, num_points=4, dropout=0.1):
+        super().__init__(2 * C, C, num_heads, num_levels, num_points, queue=2, dropout=dropout)
 
     def forward(self, query, query_pos, prev, exists, ref, spatial_shapes):
         """query (B, Q, C) running layer query; query_pos (B, Q, C); prev (B, 2, Q, C) = [aligned previous BEV
@@ -378,8 +363,7 @@ class TemporalSelfAttention(nn.Module):
         off = off.permute(0, 3, 1, 2, 4, 5, 6).reshape(2 * B, Q, nH, L, P, 2)                    # (2B, Q, nH, L, P, 2)
         aw = self.attention_weights(q).view(B, Q, nH, 2, L * P).softmax(-1)
         aw = aw.view(B, Q, nH, 2, L, P).permute(0, 3, 1, 2, 4, 5).reshape(2 * B, Q, nH, L, P)   # (2B, Q, nH, L, P)
-        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])                              # (L, 2) = (w, h)
-        loc = ref[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]              # offsets in cells
+        loc = ref[:, :, None, :, None, :] + self.offsets_in_cells(off, spatial_shapes)
         out = ms_deform_attn(v, spatial_shapes, loc, aw)                                         # (2B, Q, C)
         out = out.view(B, 2, Q, C).mean(1)                                                       # queue mean
         return self.dropout(self.output_proj(out)) + identity
@@ -388,18 +372,14 @@ class TemporalSelfAttention(nn.Module):
 #### Spatial cross-attention (DESIGN.md O13) ####
 
 
-class MSDeformableAttention3D(nn.Module):
+class MSDeformableAttention3D(DeformableAttention):
     """BF MSDeformableAttention3D: offsets in feature pixels around the projected anchors; point p = a·D + z
     samples around anchor z = p mod D; softmax over all L·P points jointly. No output_proj, dropout or
     residual (SCA owns them)."""
 
     def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors):
-        super().__init__()
-        self.nH, self.L, self.P, self.D = num_heads, num_levels, num_points, num_z_anchors
-        self.sampling_offsets = nn.Linear(C, num_heads * num_levels * num_points * 2)
-        self.attention_weights = nn.Linear(C, num_heads * num_levels * num_points)
-        self.value_proj = nn.Linear(C, C)
-        init_deformable_(self, groups=num_levels)
+        super().__init__(C, C, num_heads, num_levels, num_points, output=False)
+        self.D = num_z_anchors
 
     def forward(self, query, value, ref, spatial_shapes):
         """query (M, Lq, C); value (M, S, C); ref (M, Lq, D, 2) normalized (u, v) -> (M, Lq, C)."""
@@ -408,21 +388,16 @@ class MSDeformableAttention3D(nn.Module):
         v = project_value(self.value_proj, value, nH)                                            # (M, S, nH, Ch)
         off = self.sampling_offsets(query).view(M, Lq, nH, L, P, 2)
         aw = self.attention_weights(query).view(M, Lq, nH, L * P).softmax(-1).view(M, Lq, nH, L, P)
-        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])                              # (L, 2) = (w, h)
-        off = (off / norm[None, None, None, :, None, :]).view(M, Lq, nH, L, P // D, D, 2)
+        off = self.offsets_in_cells(off, spatial_shapes).view(M, Lq, nH, L, P // D, D, 2)
         loc = (ref[:, :, None, None, None, :, :] + off).view(M, Lq, nH, L, P, 2)
         return ms_deform_attn(v, spatial_shapes, loc, aw)
 
 
 class SpatialCrossAttention(nn.Module):
-    """BF SpatialCrossAttention: each BEV query attends the cameras its pillar hits, averaged over them.
-
-    A query hits camera n when at least one of its D anchors is visible there. Only the hitting queries are
-    rebatched for a camera, with per-sample indices (DESIGN.md C: BF takes them from sample 0); the
-    outputs are scattered back, divided by the number of hit cameras, projected, dropout, + residual.
-    rebatch = False is the dense form (all queries × all cameras, masked), identical up to rounding and of
-    static shapes: what an ONNX graph needs (export.py sets it).
-    """
+    """BF SpatialCrossAttention: each BEV query attends the cameras its pillar hits (one of its D anchors
+    visible), averaged over them. Only a camera's hitting queries are rebatched for it, with per-sample indices
+    (DESIGN.md C), and scattered back; / hit cameras, projected, dropout, + residual. rebatch = False is the
+    dense form (all queries × all cameras, masked): equal up to rounding, of static shapes (export.py's)."""
     rebatch = True
 
     def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors, dropout=0.1):
@@ -464,19 +439,12 @@ class SpatialCrossAttention(nn.Module):
 #### Decoder cross-attention over the BEV (DESIGN.md O14) ####
 
 
-class CustomMSDeformableAttention(nn.Module):
+class CustomMSDeformableAttention(DeformableAttention):
     """BF CustomMSDeformableAttention: the decoder's cross-attention over the BEV (value without pos),
     offsets in BEV cells around the reference (x, y), softmax over L·P, output_proj, dropout, + identity."""
 
     def __init__(self, C, num_heads, num_levels=1, num_points=4, dropout=0.1):
-        super().__init__()
-        self.nH, self.L, self.P = num_heads, num_levels, num_points
-        self.sampling_offsets = nn.Linear(C, num_heads * num_levels * num_points * 2)
-        self.attention_weights = nn.Linear(C, num_heads * num_levels * num_points)
-        self.value_proj = nn.Linear(C, C)
-        self.output_proj = nn.Linear(C, C)
-        self.dropout = nn.Dropout(dropout)
-        init_deformable_(self, groups=num_levels)
+        super().__init__(C, C, num_heads, num_levels, num_points, dropout=dropout)
 
     def forward(self, query, query_pos, value, ref, spatial_shapes):
         """query, query_pos (B, Nt, C); value (B, Q, C) the BEV; ref (B, Nt, L, 2) -> (B, Nt, C)."""
@@ -486,8 +454,7 @@ class CustomMSDeformableAttention(nn.Module):
         v = project_value(self.value_proj, value, nH)                                            # (B, Q, nH, Ch)
         off = self.sampling_offsets(q).view(B, Nt, nH, L, P, 2)
         aw = self.attention_weights(q).view(B, Nt, nH, L * P).softmax(-1).view(B, Nt, nH, L, P)
-        norm = off.new_tensor([[w, h] for h, w in spatial_shapes])
-        loc = ref[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]
+        loc = ref[:, :, None, :, None, :] + self.offsets_in_cells(off, spatial_shapes)
         out = self.output_proj(ms_deform_attn(v, spatial_shapes, loc, aw))
         return self.dropout(out) + query
 
@@ -496,11 +463,8 @@ class CustomMSDeformableAttention(nn.Module):
 
 
 def reference_points_3d(H, W, D, B, device, dtype, Z=8.0):
-    """Pillar anchors for SCA, normalized (x, y, z) in [0, 1]: (B, D, Q, 3) (BF get_reference_points '3d').
-
-    Cell-centred x, y; z = linspace(0.5, Z - 0.5, D) / Z with Z = z_max - z_min of pc_range (the official
-    formula), i.e. [-4.5, -2.1667, 0.1667, 2.5] m for [-5, 3] and D = 4.
-    """
+    """Pillar anchors for SCA, normalized (x, y, z) in [0, 1]: (B, D, Q, 3) (BF get_reference_points '3d'):
+    cell-centred x, y; z = linspace(0.5, Z - 0.5, D) / Z, Z = z1 - z0 ([-4.5, -2.17, 0.17, 2.5] m for D = 4)."""
     zs = torch.linspace(0.5, Z - 0.5, D, dtype=dtype, device=device) / Z
     xs = (torch.arange(W, dtype=dtype, device=device) + 0.5) / W
     ys = (torch.arange(H, dtype=dtype, device=device) + 0.5) / H
@@ -517,13 +481,9 @@ def reference_points_2d(H, W, B, device, dtype):
 
 
 def point_sampling(ref_3d, pc_range, lidar2img, img_shape, eps=1e-5):
-    """Project the pillar anchors into every camera (BF BEVFormerEncoder.point_sampling; DESIGN.md O10).
-
-    ref_3d (B, D, Q, 3) normalized, lidar2img (B, N, 4, 4), img_shape (H_pad, W_pad) ->
-    reference_points_cam (N, B, Q, D, 2) as (u, v) / padded size, bev_mask (N, B, Q, D) bool:
-    depth > eps and strictly inside (0, 1)² (DESIGN.md O10). At least float32 and without TF32 (explicit
-    multiply-adds, never a matmul), as officially.
-    """
+    """Project the pillar anchors into every camera (BF BEVFormerEncoder.point_sampling; DESIGN.md O10):
+    ref_3d (B, D, Q, 3) normalized, lidar2img (B, N, 4, 4), img_shape (H_pad, W_pad) -> ref_cam (N, B, Q, D, 2)
+    (u, v) / padded size, bev_mask (N, B, Q, D): depth > eps, strictly inside (0, 1)²; float32+, no matmul (TF32)."""
     dt = torch.promote_types(lidar2img.dtype, torch.float32)
     ref = ref_3d.to(dt)
     lo = ref.new_tensor(pc_range[:3])
@@ -536,20 +496,8 @@ def point_sampling(ref_3d, pc_range, lidar2img, img_shape, eps=1e-5):
     uv = cam[..., 0:2] / torch.clamp(depth, min=eps)
     uv = uv / uv.new_tensor([img_shape[1], img_shape[0]])
     mask = mask & (uv > 0).all(-1, keepdim=True) & (uv < 1).all(-1, keepdim=True)
-    # invalid anchors (behind the camera) project to huge (u, v); bounded so grid_sample's pixel indices stay
-    # small integers on every backend. Anything beyond ±1e4 image widths samples zero either way.
-    uv = torch.nan_to_num(uv).clamp(-1e4, 1e4)
+    uv = torch.nan_to_num(uv).clamp(-1e4, 1e4)  # anchors behind a camera: bounded pixel indices, still outside
     return uv.permute(1, 0, 3, 2, 4), mask[..., 0].permute(1, 0, 3, 2)                       # (N, B, Q, D, ·)
-
-
-class CameraProjection(NamedTuple):
-    """What SCA reads from the cameras, built once per frame (BEVFormer._encode_feats) and shared by every
-    encoder layer: value (B·N, S, C) the image features of all levels (+ camera and level embeddings),
-    ref_cam (N, B, Q, D, 2) and bev_mask (N, B, Q, D) from point_sampling, img_shapes the L (h, w) sizes."""
-    value: torch.Tensor
-    ref_cam: torch.Tensor
-    bev_mask: torch.Tensor
-    img_shapes: list
 
 
 class FFN(nn.Module):
@@ -578,21 +526,18 @@ class EncoderLayer(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
 
     def forward(self, query, *, bev_pos, prev, exists, hybrid_ref, bev_shapes, cams):
-        """query, bev_pos (B, Q, C); prev, exists, hybrid_ref, bev_shapes: TSA's; cams a CameraProjection -> (B, Q, C)."""
+        """query, bev_pos (B, Q, C); prev, exists, hybrid_ref, bev_shapes: TSA's; cams: what SCA reads, built once a
+        frame (_encode_feats): (value (B·N, S, C), ref_cam (N, B, Q, D, 2), bev_mask (N, B, Q, D), L (h, w)) -> (B, Q, C)."""
         query = self.norms[0](self.tsa(query, bev_pos, prev=prev, exists=exists, ref=hybrid_ref,
                                        spatial_shapes=bev_shapes))
-        query = self.norms[1](self.sca(query, value=cams.value, ref_cam=cams.ref_cam, bev_mask=cams.bev_mask,
-                                       spatial_shapes=cams.img_shapes))
+        query = self.norms[1](self.sca(query, *cams))
         return self.norms[2](self.ffn(query))
 
 
 def hybrid_reference(ref_2d, shift, exists, shift_both=False):
-    """TSA references (B, Q, 1, 2), shift (B, 2), exists (B,) -> (2B, Q, 1, 2) ordered [b0_prev, b0_cur, b1_prev, ..].
-
-    Queue 0 (previous BEV) samples at ref + shift, queue 1 (current) at ref: DESIGN.md B, BF's fixed code
-    (the released checkpoints shifted both halves). A sample without history gets [ref, ref] (DESIGN.md C).
-    shift_both (official_quirks): [ref + shift, ref + shift], the aliased shift_ref_2d the checkpoints had.
-    """
+    """TSA references (B, Q, 1, 2), shift (B, 2), exists (B,) -> (2B, Q, 1, 2) [b0_prev, b0_cur, b1_prev, ..]:
+    the previous BEV read at ref + shift, the current at ref (DESIGN.md B), [ref, ref] without history (C);
+    shift_both (official_quirks): [ref + shift, ref + shift], as the released checkpoints were trained."""
     B, Q = ref_2d.shape[:2]
     shift = shift * exists[:, None].to(shift.dtype)
     prev = ref_2d + shift[:, None, None, :]
@@ -609,7 +554,7 @@ class Encoder(nn.Module):
 
     def forward(self, bev_query, *, bev_pos, prev, exists, ref_2d, shift, cams):
         """bev_query, bev_pos (B, Q, C); prev (B, 2, Q, C) or None; exists (B,) bool; ref_2d (B, Q, 1, 2);
-        shift (B, 2); cams a CameraProjection (the image features and where each pillar hits them) -> (B, Q, C)."""
+        shift (B, 2); cams EncoderLayer's -> (B, Q, C)."""
         hybrid_ref = hybrid_reference(ref_2d, shift, exists, self.official_quirks)              # (2B, Q, 1, 2)
         bev_shapes = [(self.bev_h, self.bev_w)]
         x = bev_query
@@ -652,13 +597,10 @@ class DecoderLayer(nn.Module):
 
 
 class Decoder(nn.Module):
-    """BF DetectionTransformerDecoder with iterative refinement (DESIGN.md O15) fused with the head (O16).
-
-    Layer lid samples the BEV at its input reference (x, y); t = reg_branches[lid](output) refines x, y
-    (code 0:2) and z (code 4) in logit space; the next reference is sigmoid(.) detached (O15). The head's
-    centre is that same refined reference before the detach, in metres: computed once here (BF evaluates
-    the reg branch twice, in the decoder and in the head, with the same values and gradients).
-    """
+    """BF DetectionTransformerDecoder with iterative refinement (DESIGN.md O15) fused with the head (O16): layer
+    lid samples the BEV at its reference (x, y); t = reg_branches[lid](output) refines x, y (code 0:2) and z
+    (code 4) in logit space, the next reference sigmoid(.) detached; the head's centre is that refined reference
+    in metres, computed once (BF evaluates the reg branch twice, with the same values and gradients)."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -667,12 +609,10 @@ class Decoder(nn.Module):
 
     def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, extension=None, context=None):
         """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None ->
-        dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10)), plus the extension's extras stacked per layer.
-        extension (the seam, BEVFormer.__init__): extension(lid, code, bev_map, context) -> (code, extras dict),
-        bev_map the BEV as a (B, C, H, W) map (one view per pass)."""
-        pc = self.pc_range
-        lo = ref.new_tensor([pc[0], pc[1], pc[2]])
-        size = ref.new_tensor([pc[3] - pc[0], pc[4] - pc[1], pc[5] - pc[2]])
+        dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10), the extension's extras stacked per layer); the
+        seam: extension(lid, code, bev_map (B, C, H, W), context) -> (code, extras dict)."""
+        lo = ref.new_tensor(self.pc_range[:3])
+        size = ref.new_tensor([b - a for a, b in zip(self.pc_range[:3], self.pc_range[3:])])
         bev_shapes = [(self.bev_h, self.bev_w)]
         cls_all, code_all, extras = [], [], {}
         if extension is not None:
@@ -680,8 +620,7 @@ class Decoder(nn.Module):
         for lid, layer in enumerate(self.layers):
             query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask)   # (B, Nt, C)
             t = reg_branches[lid](query)                                                         # (B, Nt, 10)
-            new = torch.cat([t[..., 0:2], t[..., 4:5]], -1) + inverse_sigmoid(ref)               # (B, Nt, 3) logits
-            new = new.sigmoid()
+            new = (torch.cat([t[..., 0:2], t[..., 4:5]], -1) + inverse_sigmoid(ref)).sigmoid()   # (B, Nt, 3)
             xyz = new * size + lo                                                                # metres
             code = torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1)        # (B, Nt, 10)
             if extension is not None:
@@ -713,10 +652,9 @@ def reg_branch(C, code_size):
 
 
 def top_k_decode(cls_logits, box_code, max_num):
-    """BF NMSFreeCoder.decode_single before its range filter, batched and of static shapes (export.py's graph):
-    (B, Nq, K) logits, (B, Nq, 10) code -> boxes (B, k, 9), scores (B, k), labels (B, k), k = min(max_num, Nq·K):
-    the top k sigmoid scores of all (query, class) pairs (a query may appear with several labels), their boxes
-    decoded (the official configs set no score threshold)."""
+    """BF NMSFreeCoder.decode_single before its range filter, batched, of static shapes (export.py's graph): (B, Nq, K)
+    logits, (B, Nq, 10) code -> boxes (B, k, 9), scores (B, k), labels (B, k) of the k = min(max_num, Nq·K) top
+    sigmoid scores of all (query, class) pairs (a query may carry several labels; no score threshold)."""
     B, Nq, K = cls_logits.shape
     scores, idx = cls_logits.sigmoid().flatten(1).topk(min(max_num, Nq * K), dim=1)
     code = torch.gather(box_code, 1, torch.div(idx, K, rounding_mode='floor')[..., None].expand(-1, -1, 10))
@@ -757,14 +695,9 @@ class Bottleneck(nn.Module):
 
 
 class ResNet(nn.Module):
-    """Bottleneck ResNet-50/101 without fc (mmdet ResNet, style pytorch). Returns the stages in out_indices.
-
-    frozen_stages: stem + layer1..layer{k} get requires_grad=False and stay in eval mode (mmdet _freeze_stages).
-    frozen_bn: all BN affine parameters frozen and BN kept in eval mode (norm_cfg requires_grad=False,
-    norm_eval=True). Names match torchvision's, so its weights load with strict=False (fc keys unused).
-    Nothing is downloaded: the weights start from torchvision's random init. No DCN: the official base uses
-    DCNv2 in stages 3-4 (and caffe style); here every 3×3 conv is a plain Conv2d.
-    """
+    """Bottleneck ResNet-50/101 without fc (mmdet ResNet, style pytorch) -> the stages in out_indices. frozen_stages
+    (stem + layer1..k) and, with frozen_bn, every BN: requires_grad=False and eval mode (mmdet _freeze_stages,
+    norm_eval). torchvision's names (its weights load with strict=False) and random init; no DCN (DESIGN.md G)."""
     out_strides = (4, 8, 16, 32)
 
     def __init__(self, depth=50, out_indices=(3,), frozen_stages=1, frozen_bn=True):
@@ -791,26 +724,19 @@ class ResNet(nn.Module):
         for p in self._frozen_params():
             p.requires_grad_(False)
 
-    def _frozen_modules(self):  # frozen_stages = -1: nothing, 0: the stem, k: the stem + layer1..layer{k}
-        if self.frozen_stages < 0:
-            return []
-        return [self.conv1, self.bn1] + [getattr(self, f'layer{i}') for i in range(1, self.frozen_stages + 1)]
+    def _frozen_modules(self):
+        """frozen_stages -1: nothing, 0: the stem, k: the stem + layer1..layer{k}; with frozen_bn every BN too."""
+        stages = [] if self.frozen_stages < 0 else [self.conv1, self.bn1] + [
+            getattr(self, f'layer{i}') for i in range(1, self.frozen_stages + 1)]
+        return stages + ([m for m in self.modules() if isinstance(m, nn.BatchNorm2d)] if self.frozen_bn else [])
 
     def _frozen_params(self):
-        ps = [p for m in self._frozen_modules() for p in m.parameters()]
-        if self.frozen_bn:
-            ps += [p for m in self.modules() if isinstance(m, nn.BatchNorm2d) for p in m.parameters()]
-        return ps
+        return [p for m in self._frozen_modules() for p in m.parameters()]
 
     def train(self, mode=True):
         super().train(mode)
-        if mode:  # frozen parts never leave eval mode (their BN statistics stay fixed)
-            for m in self._frozen_modules():
-                m.eval()
-            if self.frozen_bn:
-                for m in self.modules():
-                    if isinstance(m, nn.BatchNorm2d):
-                        m.eval()
+        for m in self._frozen_modules() if mode else ():  # frozen parts stay in eval mode (BN statistics fixed)
+            m.eval()
         return self
 
     def forward(self, x):
@@ -826,10 +752,8 @@ class ResNet(nn.Module):
 
 
 class TinyCNN(nn.Module):
-    """CPU backbone of the `tiny` preset: per entry of `channels` one stride-2 3×3 conv + BN + ReLU.
-
-    Output stride 2^len(channels); returns [last stage]. BN is trained (there are no pretrained weights).
-    """
+    """CPU backbone of the `tiny` preset: per entry of `channels` one stride-2 3×3 conv + BN + ReLU (trained:
+    no pretrained weights) -> [last stage] at stride 2^len(channels)."""
 
     def __init__(self, channels=(16, 32, 64, 128)):
         super().__init__()
@@ -878,12 +802,9 @@ class FPN(nn.Module):
 
 
 def init_bevformer_(model):
-    """BF PerceptionTransformer.init_weights then BEVFormerHead.init_weights, in their order:
-    1. Xavier-uniform on every transformer parameter with dim > 1 (encoder, decoder, reference_points,
-       can_bus_mlp, level/cams embeds); 2. each deformable module's own init (and SCA output_proj Xavier);
-    3. normal_ on level_embeds and cams_embeds; 4. reference_points Xavier with bias 0;
-    head: branches keep torch's Linear default, the last cls bias = -log(0.99/0.01) ≈ -4.595 (prior 0.01).
-    bev_embedding / query_embedding stay N(0, 1); the positional tables U(0, 1) (set in their module)."""
+    """BF PerceptionTransformer.init_weights then BEVFormerHead.init_weights, in their order (DESIGN.md O21):
+    Xavier on every transformer weight, each deformable module's own init, normal level / camera embeddings,
+    reference_points Xavier with bias 0; the last cls bias -log(99) (prior 0.01), other head layers torch's."""
     transformer = [model.encoder, model.decoder, model.reference_points, model.can_bus_mlp]
     with torch.no_grad():
         for part in transformer:
@@ -893,7 +814,7 @@ def init_bevformer_(model):
         nn.init.xavier_uniform_(model.level_embeds)
         nn.init.xavier_uniform_(model.cams_embeds)
         for m in model.modules():
-            if isinstance(m, (TemporalSelfAttention, MSDeformableAttention3D, CustomMSDeformableAttention)):
+            if isinstance(m, DeformableAttention):
                 init_deformable_(m, groups=m.L * getattr(m, 'num_bev_queue', 1))
             elif isinstance(m, SpatialCrossAttention):
                 nn.init.xavier_uniform_(m.output_proj.weight)
@@ -910,16 +831,13 @@ def init_bevformer_(model):
 
 
 class BEVFormer(nn.Module):
-    """BEVFormer (BF P/bevformer/detectors/bevformer.py + PerceptionTransformer + BEVFormerHead), flat.
-
-    No GridMask (DESIGN.md D). Nothing is placed on a device in __init__; float32 and float64 both work.
+    """BEVFormer (BF P/bevformer/detectors/bevformer.py + PerceptionTransformer + BEVFormerHead), flat. No
+    GridMask (DESIGN.md D); nothing is placed on a device in __init__; float32 and float64 both work.
 
     The one seam (DESIGN.md: The seam): `extension`, a module class built as extension(cfg) after the head's
-    branches, adds to each decoder layer's box code. The decoder calls extension(lid, code, bev_map, context)
-    per layer -> (code, extras dict), the extras stacked into the outputs; forward builds the context once per
-    frame with extension.context(model, bev, can_bus, prev_bev, prev_exists). velocity.py's motion head is the one user;
-    the paper presets and the official weights have none (extension=None: exactly BEVFormer).
-    """
+    branches, adds to each decoder layer's box code (Decoder.forward); forward builds its context once per
+    frame, extension.context(model, bev, can_bus, prev_bev, prev_exists). velocity.py's head is the one user;
+    the paper presets and the official weights have none (extension=None: exactly BEVFormer)."""
 
     def __init__(self, cfg: BEVFormerConfig, extension=None):
         super().__init__()
@@ -953,15 +871,12 @@ class BEVFormer(nn.Module):
         self.reg_branches = nn.ModuleList(reg_branch(C, 10) for _ in range(cfg.num_decoder_layers))
         self.extension = None if extension is None else extension(cfg)  # the seam (built here: the same init)
         init_bevformer_(self)
-        # convolutions run channels-last (NHWC), oneDNN's preferred layout on the CPU and cuDNN's on tensor cores
-        # (faster, bench.py train_step); the same values up to rounding
+        # convolutions run channels-last (NHWC), oneDNN's and cuDNN's faster layout: the same values up to rounding
         self.img_backbone.to(memory_format=torch.channels_last)
         self.img_neck.to(memory_format=torch.channels_last)
 
-    # ---- images ----
-
-    def extract_feats(self, img):
-        """img (B, N, 3, H, W) -> list over L levels of (B, N, C, h, w) (BF extract_img_feat, no GridMask)."""
+    def extract_feats(self, img):  # BF extract_img_feat, no GridMask
+        """img (B, N, 3, H, W) -> list over L levels of (B, N, C, h, w)."""
         _check_tensor('img', img, 5)
         B, N, c, H, W = img.shape
         if N != self.cfg.num_cams or c != 3 or H % self.stride or W % self.stride:
@@ -974,15 +889,10 @@ class BEVFormer(nn.Module):
     # ---- BEV encoder, Eq. (1) z_bev = BEVEnc(X_views) ----
 
     def encode(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None):
-        """BEV features of one frame: (B, N, 3, H, W) -> bev (B, Q, C), q = i·W + j.
-
-        lidar2img (B, N, 4, 4) maps lidar points to padded-image pixels; can_bus (B, 18) in BEVFormer's delta
-        form ([0:3] Δ translation in the global frame, [16] absolute yaw in rad, [17] Δyaw in degrees);
-        prev_bev (B, Q, C) the previous frame's BEV in that frame, or None; prev_exists (B,) bool, per sample
-        (DESIGN.md C): a sample with False (or any sample when prev_bev is None) uses the official
-        no-history rule for itself (TSA over [running query, running query], zero shift, no rotation).
-        prev_exists=None with a prev_bev means every sample has history.
-        """
+        """BEV features of one frame: (B, N, 3, H, W) -> bev (B, Q, C), q = i·W + j. lidar2img (B, N, 4, 4) maps
+        lidar points to padded-image pixels; can_bus (B, 18) in BEVFormer's delta form (DESIGN.md O5); prev_bev
+        (B, Q, C) the previous frame's BEV, or None; prev_exists (B,) bool (None: all True): a sample without
+        history uses the official no-history rule for itself (DESIGN.md C, O12)."""
         return self._encode_feats(self.extract_feats(img), lidar2img, can_bus, img.shape[-2:], prev_bev=prev_bev,
                                   prev_exists=prev_exists)
 
@@ -1025,7 +935,7 @@ class BEVFormer(nn.Module):
                                      cfg.pc_range[5] - cfg.pc_range[2])                         # (B, D, Q, 3)
         ref_2d = reference_points_2d(H, W, B, device, dtype)                                   # (B, Q, 1, 2)
         ref_cam, bev_mask = point_sampling(ref_3d, cfg.pc_range, lidar2img.to(device), img_shape)
-        cams = CameraProjection(value=value, ref_cam=ref_cam.to(dtype), bev_mask=bev_mask, img_shapes=img_shapes)
+        cams = (value, ref_cam.to(dtype), bev_mask, img_shapes)
         return self.encoder(bev_query, bev_pos=bev_pos, prev=prev, exists=exists, ref_2d=ref_2d, shift=shift,
                             cams=cams)
 
@@ -1048,9 +958,7 @@ class BEVFormer(nn.Module):
 
     def frame_context(self, bev, can_bus, prev_bev=None, prev_exists=None):
         """What the extension (the seam) reads of a frame besides each layer's box code, or None without one."""
-        if self.extension is None:
-            return None
-        return self.extension.context(self, bev, can_bus, prev_bev, prev_exists)
+        return None if self.extension is None else self.extension.context(self, bev, can_bus, prev_bev, prev_exists)
 
     # ---- decoder + head, Eq. (1) q'_dec = Dec(z_bev, q_dec); Head ----
 
@@ -1063,25 +971,16 @@ class BEVFormer(nn.Module):
         return query, query_pos, self.reference_points(query_pos).sigmoid()                    # ref (B, Nq, 3)
 
     def decode(self, bev, context=None):
-        """Decoder + head over the BEV (B, Q, C) -> dict(cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10)).
-
-        Exactly official BEVFormer: the Nq learned queries through the decoder with iterative refinement.
-        Per-layer outputs; box_code (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy) with
-        cx, cy, cz = sigmoid(t + inverse_sigmoid(ref)) in metres (DESIGN.md O16). context: frame_context's.
-        """
+        """Decoder + head over the BEV (B, Q, C) -> dict(cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10)):
+        official BEVFormer's Nq learned queries with iterative refinement, per layer; box centres in metres
+        (DESIGN.md O16). context: frame_context's (the extension's input)."""
         return self.decode_queries(bev, *self.learned_queries(bev.shape[0]), context=context)
 
     def decode_queries(self, bev, query, query_pos, reference_points, self_attn_mask=None, context=None):
-        """A given query set through the same decoder layers, refinement and head as decode(bev).
-
-        bev (B, Q, C); query, query_pos (B, G, C); reference_points (B, G, 3) in (0, 1); self_attn_mask
-        (B, G, G) bool, True = blocked (repeated per head inside), or None -> dict(cls_logits (Ld, B, G, K),
-        box_code (Ld, B, G, 10), and the extension's extras). GT-QI (CLIP-BEVFormer Eq. (5)) decodes its GT
-        queries here, a pass of their own beside decode(bev) (train.CLIPBEVFormer.forward): the paper's
-        "parallel manner" without leakage, as every decoder op other than self-attention acts per query. A row
-        blocked everywhere would give NaN: let padded rows attend themselves (gt_qi.build_gt_self_attn_mask).
-        An all-False mask is no mask.
-        """
+        """A given query set through decode's layers, refinement and head: bev (B, Q, C); query, query_pos
+        (B, Nt, C); reference_points (B, Nt, 3) in (0, 1); self_attn_mask (B, Nt, Nt) bool, True = blocked, or
+        None (an all-False mask is no mask) -> decode's outputs over the Nt queries. GT-QI (Eq. 5) decodes
+        [learned ‖ GT] here under gt_qi.build_self_attn_mask (train.CLIPBEVFormer.forward)."""
         cfg = self.cfg
         C, dtype = cfg.embed_dims, self.query_embedding.weight.dtype
         _check_tensor('bev', bev, 3, (None, cfg.bev_h * cfg.bev_w, C))
@@ -1102,19 +1001,12 @@ class BEVFormer(nn.Module):
         bev = self.encode(img, lidar2img, can_bus, prev_bev, prev_exists)
         return dict(bev=bev, **self.decode(bev, self.frame_context(bev, can_bus, prev_bev, prev_exists)))
 
-    # ---- history (BF obtain_history_bev) ----
-
     @torch.no_grad()
     def history_bev(self, imgs, lidar2imgs, can_buses, exists):
-        """The training queue's history: BEV of the last history frame, (B, Q, C), or None if T' = 0.
-
-        imgs (B, T', N, 3, H, W), lidar2imgs (B, T', N, 4, 4), can_buses (B, T', 18) (delta form per frame),
-        exists (B, T') bool = prev_bev_exists of each history frame. In eval mode (dropout off) without grad,
-        the previous mode restored after. Frame 0 has no previous BEV; frame i > 0 is aligned to frame i-1 for
-        the samples with exists[:, i] and starts afresh (official no-history rule) for the others.
-        The current frame then runs forward(..., prev_bev=history_bev(...), prev_exists=<its own
-        prev_bev_exists>), as BF forward_train does with img_metas[-1]['prev_bev_exists'].
-        """
+        """The training queue's history (BF obtain_history_bev): the BEV of its last frame (B, Q, C), or None if
+        T' = 0. imgs (B, T', N, 3, H, W), lidar2imgs (B, T', N, 4, 4), can_buses (B, T', 18), exists (B, T') bool
+        (each frame's prev_bev_exists). Eval mode (dropout off), no grad, the mode restored after; frame i > 0 is
+        aligned to frame i-1 where exists[:, i], else starts afresh."""
         _check_tensor('imgs', imgs, 6)
         B, Tp = imgs.shape[:2]
         _check_tensor('lidar2imgs', lidar2imgs, 5, (B, Tp, imgs.shape[2], 4, 4))
@@ -1141,9 +1033,7 @@ class BEVFormer(nn.Module):
     @torch.no_grad()
     def get_bboxes(self, cls_logits, box_code):
         """Decoder outputs (Ld, B, Nt, K), (Ld, B, Nt, 10), Nt >= Nq -> list over B of dict(boxes (n, 9), scores (n,),
-        labels (n,)): the last layer's first Nq queries (the learned ones; GT queries never are decoded), top-k
-        (cfg.max_num) over the sigmoid scores of all (query, class) pairs, decode_boxes, centres inside
-        POST_CENTER_RANGE (inclusive)."""
+        labels (n,)): the last layer's first Nq (learned) queries through top_k_decode and results_in_range."""
         cfg, Nq = self.cfg, self.cfg.num_query
         _check_tensor('cls_logits', cls_logits, 4, (None, None, None, cfg.num_classes))
         _check_tensor('box_code', box_code, 4, tuple(cls_logits.shape[:3]) + (10,))
@@ -1153,22 +1043,14 @@ class BEVFormer(nn.Module):
 
 
 class VideoInference:
-    """Test-time temporal inference (BF BEVFormer.forward_test, video_test_mode=True), per sample of a batch.
-
-    Carries the previous BEV across consecutive frames of a scene and resets it at a scene change.
-    Each call: img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18) in delta form against the
-    history frame (the previous frame of the stream; cfg.history_gap = k: the frame k calls back),
-    scene_tokens (B hashable ids) -> (list of B result dicts, bev (B, Q, C)). The history of a call is the BEV
-    of the call k back; a sample whose token differs from that call's (or without one) gets no history and its
-    can_bus [0:3] and [17] zeroed, as forward_test does. `frame` runs the model on one frame (eval mode, no
-    grad, the mode restored); train.OnnxInference runs an exported graph there instead.
-    """
+    """Test-time temporal inference (BF BEVFormer.forward_test, video_test_mode=True), per sample of a batch:
+    each call (img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18) in delta form, scene_tokens) ->
+    (list of B result dicts, bev (B, Q, C)). The history of a call is the BEV of the call cfg.history_gap back;
+    a sample whose scene token differs from that call's gets none and its can_bus [0:3] and [17] zeroed, as
+    forward_test does. `frame` runs the model (eval mode, no grad); train.OnnxInference runs a graph there."""
 
     def __init__(self, model, cfg=None):
         self.model, self.cfg = model, cfg or model.cfg
-        self.reset()
-
-    def reset(self):
         self.held = collections.deque(maxlen=self.cfg.history_gap)  # (bev, scene_tokens) of the last k calls
 
     def __call__(self, img, lidar2img, can_bus, scene_tokens):
@@ -1203,35 +1085,17 @@ class VideoInference:
 #### Parameter count (DESIGN.md O24) and command line ####
 
 
-def parameter_breakdown(model):
-    """{top-level part: parameter count} in definition order (frozen parameters included)."""
-    parts = {}
-    for name, p in model.named_parameters():
-        parts[name.split('.')[0]] = parts.get(name.split('.')[0], 0) + p.numel()
-    return parts
-
-
 def random_inputs(cfg, batch_size=1, img_size=None, dtype=torch.float32, generator=None):
-    """Random (img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18)) of a config's shapes.
-
-    lidar2img: a ring of N cameras 1.5 m up, looking outward at yaws 2πn/N, focal = W/2 (about 90° HFOV);
-    can_bus: 1 m forward motion, yaw 0.3 rad, Δyaw 2°. For shapes and timing, not for learning.
-    """
+    """Random (img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18)) of a config's shapes, for shapes and
+    timing: a ring of N cameras 1.5 m up looking outward (focal W/2, ≈ 90°), 1 m forward motion, Δyaw 2°."""
     H, W = img_size or cfg.img_size
     N = cfg.num_cams
     img = torch.randn(batch_size, N, 3, H, W, generator=generator, dtype=dtype)
+    K = torch.tensor([[W / 2, 0, W / 2, 0], [0, W / 2, H / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=torch.float64)
     mats = []
-    for n in range(N):
-        yaw = 2 * math.pi * n / N
-        fwd = torch.tensor([math.cos(yaw + math.pi / 2), math.sin(yaw + math.pi / 2), 0.0], dtype=torch.float64)
-        right = torch.tensor([fwd[1].item(), -fwd[0].item(), 0.0], dtype=torch.float64)
-        down = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
-        R = torch.stack([right, down, fwd])                         # lidar -> camera axes (x right, y down, z fwd)
-        l2c = torch.eye(4, dtype=torch.float64)
-        l2c[:3, :3], l2c[:3, 3] = R, -R @ torch.tensor([0.0, 0.0, 1.5], dtype=torch.float64)
-        K = torch.eye(4, dtype=torch.float64)
-        K[0, 0] = K[1, 1] = W / 2
-        K[0, 2], K[1, 2] = W / 2, H / 2
+    for n in range(N):  # camera axes (x right, y down, z forward) in the lidar frame: forward at yaw 2πn/N + π/2
+        c, s = math.cos(2 * math.pi * n / N + math.pi / 2), math.sin(2 * math.pi * n / N + math.pi / 2)
+        l2c = torch.tensor([[s, -c, 0, 0], [0, 0, -1, 1.5], [c, s, 0, 0], [0, 0, 0, 1]], dtype=torch.float64)
         mats.append(K @ l2c)
     lidar2img = torch.stack(mats)[None].expand(batch_size, N, 4, 4).to(dtype).clone()
     can_bus = torch.zeros(batch_size, 18, dtype=dtype)
@@ -1261,22 +1125,20 @@ def main(argv=None):
     torch.manual_seed(0)
     model = BEVFormer(cfg).eval()
     print(f'preset {args.preset}: {cfg}')
-    for part, n in parameter_breakdown(model).items():
+    parts = collections.Counter()  # top-level part -> parameters, in definition order (frozen ones included)
+    for name, p in model.named_parameters():
+        parts[name.split('.')[0]] += p.numel()
+    for part, n in parts.items():
         print(f'  {part:<22s} {n:>12,d}')
     print(f'trainable parameters: {sum(p.numel() for p in model.parameters() if p.requires_grad):,d}')
     img, lidar2img, can_bus = random_inputs(cfg)
     with torch.no_grad():
-        feats = model.extract_feats(img)
-        bev = model.encode(img, lidar2img, can_bus)
-        out = model.decode(bev)
+        feats, out = model.extract_feats(img), model(img, lidar2img, can_bus)
         dets = model.get_bboxes(out['cls_logits'], out['box_code'])
-    print(f'img {tuple(img.shape)}  lidar2img {tuple(lidar2img.shape)}  can_bus {tuple(can_bus.shape)}')
-    for lvl, f in enumerate(feats):
-        print(f'feature level {lvl}: {tuple(f.shape)}')
-    print(f'bev {tuple(bev.shape)}  bev_map {tuple(model.bev_map(bev).shape)}')
-    print(f'cls_logits {tuple(out["cls_logits"].shape)}  box_code {tuple(out["box_code"].shape)}')
-    print(f'decoded: boxes {tuple(dets[0]["boxes"].shape)} scores {tuple(dets[0]["scores"].shape)} '
-          f'labels {tuple(dets[0]["labels"].shape)}')
+    shapes = {'img': img, 'lidar2img': lidar2img, 'can_bus': can_bus, **{f'feature level {k}': f for k, f in
+              enumerate(feats)}, 'bev': out['bev'], 'cls_logits': out['cls_logits'], 'box_code': out['box_code'],
+              **{f'decoded {k}': v for k, v in dets[0].items()}}
+    print('  '.join(f'{k} {tuple(v.shape)}' for k, v in shapes.items()))
     print(f'total parameters: {sum(p.numel() for p in model.parameters())}')
     return 0
 
