@@ -92,16 +92,14 @@ def step0_batch(cfg):
 
 def val_frames(cfg):
     """Val frames 0 and 1 of scene 0 as inference inputs (img, lidar2img, can_bus in delta form)."""
+    import torch
     import train
     if cfg.frames_per_scene < 2:
         raise train.UsageError('the efficiency measurement needs frames_per_scene >= 2 (a frame with history)')
     ds = train.synthetic_split(cfg, 'val')
-    deltas, frames = train.CanBusDeltas(), []
-    for i in (0, 1):
-        s = ds[i]
-        cb, _ = deltas(s)
-        frames.append((s['img'][None], s['lidar2img'].float()[None], cb.float()[None]))  # (1, N, 3, H, W) ...
-    return frames
+    cb = torch.stack([torch.as_tensor(ds[i]['can_bus'], dtype=torch.float64) for i in (0, 1)])
+    cb = train.bevformer.can_bus_deltas(cb, cb.roll(1, 0), torch.tensor([False, True])).float()
+    return [(ds[i]['img'][None], ds[i]['lidar2img'].float()[None], cb[i:i + 1]) for i in (0, 1)]
 
 
 def _rss_mb(key):

@@ -295,6 +295,22 @@ class LearnedPositionalEncoding(nn.Module):
         return torch.cat([x, y], -1).reshape(1, H * W, -1).expand(B, -1, -1)                    # (B, Q, 2F)
 
 
+def can_bus_deltas(can_bus, prev, exists, wrap=True):
+    """BEVFormer's can_bus deltas (union2one in training, forward_test at inference; DESIGN.md O5, E): can_bus,
+    prev (B, 18) absolute (prev: the history frame's), exists (B,) bool -> (B, 18): [0:3] minus prev's and [17] =
+    the yaw change in degrees, wrapped to (-180, 180] (wrap=False, official_quirks: unwrapped), where exists;
+    both 0 elsewhere (no history). The other entries stay absolute."""
+    d = can_bus[:, 17] - prev[:, 17]
+    if wrap:  # Python's float (d + 180) % 360 - 180: an exact fmod, then the sign of the divisor
+        m = torch.fmod(d + 180.0, 360.0)
+        d = torch.where(m < 0, m + 360.0, m) - 180.0
+        d = torch.where(d == -180.0, torch.full_like(d, 180.0), d)
+    out = can_bus.clone()
+    out[:, :3] = torch.where(exists[:, None], can_bus[:, :3] - prev[:, :3], out.new_zeros(()))
+    out[:, 17] = torch.where(exists, d, out.new_zeros(()))
+    return out
+
+
 def bev_shift(can_bus, bev_h, bev_w, pc_range):
     """Ego-motion shift of the previous BEV's reference points, (B, 18) -> (B, 2) = (shift_x, shift_y) in
     normalized BEV units (BF PerceptionTransformer.get_bev_features; DESIGN.md O7): with θ = yaw - atan2(Δy, Δx),
@@ -1044,30 +1060,29 @@ class BEVFormer(nn.Module):
 
 class VideoInference:
     """Test-time temporal inference (BF BEVFormer.forward_test, video_test_mode=True), per sample of a batch:
-    each call (img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18) in delta form, scene_tokens) ->
-    (list of B result dicts, bev (B, Q, C)). The history of a call is the BEV of the call cfg.history_gap back;
-    a sample whose scene token differs from that call's gets none and its can_bus [0:3] and [17] zeroed, as
-    forward_test does. `frame` runs the model (eval mode, no grad); train.OnnxInference runs a graph there."""
+    each call (img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18) absolute, scene_tokens) -> (list of
+    B result dicts, bev (B, Q, C)). A call's history is the call cfg.history_gap back: its BEV and can_bus
+    (can_bus_deltas), or none where the scene token differs. `frame` runs the model on the delta form (eval
+    mode, no grad); train.OnnxInference runs a graph there."""
 
     def __init__(self, model, cfg=None):
         self.model, self.cfg = model, cfg or model.cfg
-        self.held = collections.deque(maxlen=self.cfg.history_gap)  # (bev, scene_tokens) of the last k calls
+        self.held = collections.deque(maxlen=self.cfg.history_gap)  # (bev, can_bus, tokens) of the last k calls
 
     def __call__(self, img, lidar2img, can_bus, scene_tokens):
         scene_tokens = list(scene_tokens)
         B = img.shape[0]
         if len(scene_tokens) != B:
             raise ValueError(f'scene_tokens must have one token per sample ({B}), got {len(scene_tokens)}')
+        can_bus = can_bus.to(img.device)
         if len(self.held) < self.held.maxlen or self.held[0][0].shape[0] != B:
-            prev_bev, exists = None, torch.zeros(B, dtype=torch.bool, device=img.device)
+            prev_bev, prev_cb, exists = None, can_bus, torch.zeros(B, dtype=torch.bool, device=img.device)
         else:
-            prev_bev, prev_tokens = self.held[0]
+            prev_bev, prev_cb, prev_tokens = self.held[0]
             exists = torch.tensor([a == b for a, b in zip(scene_tokens, prev_tokens)], device=img.device)
-        can_bus = can_bus.clone().to(img.device)
-        can_bus[~exists, 0:3] = 0
-        can_bus[~exists, 17] = 0
-        dets, bev = self.frame(img, lidar2img, can_bus, prev_bev, exists)  # a sample without history: its own rule
-        self.held.append((bev, scene_tokens))
+        deltas = can_bus_deltas(can_bus, prev_cb, exists, wrap=not self.cfg.official_quirks)
+        dets, bev = self.frame(img, lidar2img, deltas.to(img.dtype), prev_bev, exists)  # no history: its own rule
+        self.held.append((bev, can_bus, scene_tokens))
         return dets, bev
 
     @torch.no_grad()

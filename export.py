@@ -9,7 +9,7 @@ Needs the ONNX extra: pip install -r requirements-onnx.txt (onnx, onnxruntime, o
 
 The graph (GRAPH_INPUTS -> GRAPH_OUTPUTS), batch and image size fixed at export (the config's img_size):
   img (B, N, 3, H, W) float32, normalized and zero-padded; lidar2img (B, N, 4, 4) float32; can_bus (B, 18)
-  float32 in the model's delta form (train.CanBusDeltas); prev_bev (B, Q, C) float32 (anything where
+  float32 in the model's delta form (bevformer.can_bus_deltas); prev_bev (B, Q, C) float32 (anything where
   prev_exists is False); prev_exists (B,) bool
   -> bev (B, Q, C) (the next frame's prev_bev); cls_logits (B, Nq, K) and box_code (B, Nq, 10) of the last
   decoder layer; boxes (B, k, 9), scores (B, k), labels (B, k) int64: bevformer.top_k_decode, k = min(max_num,

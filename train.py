@@ -218,40 +218,6 @@ def lr_factor(step, cfg):
 #### Data: the training queue (BF CustomNuScenesDataset.prepare_train_data + union2one) ####
 
 
-class CanBusDeltas:
-    """BEVFormer's can_bus deltas over a stream of frames in time order (union2one / forward_test).
-
-    The delta is taken against the history frame: the previous frame of the stream, or with gap k the frame k
-    calls back (BEVFormerConfig.history_gap). A frame of another scene than that one (or without one) has no
-    history: [0:3] and [17] are zeroed. Otherwise [0:3] -= the history frame's ego translation and [17] = Δyaw
-    in degrees, wrapped to (-180, 180] (DESIGN.md E: the official Δ jumps by ±360 across north; the rotation is
-    periodic either way, only the MLP input differs). The other entries stay absolute.
-    wrap=False (official_quirks): Δyaw = current - previous angle unwrapped, as BF's union2one / forward_test.
-    """
-
-    def __init__(self, wrap=True, gap=1):
-        if not isinstance(gap, int) or gap < 1:
-            raise ValueError(f'gap must be an int >= 1, got {gap!r}')
-        self.wrap, self.held = wrap, collections.deque(maxlen=gap)  # (scene, pos, angle) of the last gap frames
-
-    def __call__(self, sample):
-        """sample (scenes dict) -> (can_bus (18,) float64 tensor in delta form, prev_bev_exists bool)."""
-        cb = torch.as_tensor(sample['can_bus'], dtype=torch.float64).clone()
-        pos, angle = cb[:3].clone(), float(cb[17])
-        exists = len(self.held) == self.held.maxlen and sample['scene_token'] == self.held[0][0]
-        if exists:
-            _, prev_pos, prev_angle = self.held[0]
-            cb[:3] -= prev_pos
-            cb[17] = (angle - prev_angle + 180.0) % 360.0 - 180.0 if self.wrap else angle - prev_angle
-            if cb[17] == -180.0 and self.wrap:
-                cb[17] = 180.0
-        else:
-            cb[:3] = 0.0
-            cb[17] = 0.0
-        self.held.append((sample['scene_token'], pos, angle))
-        return cb, exists
-
-
 def queue_indices(i, queue_length, rng, history='random', gap=1):
     """The frames of sample i's training queue, clamped >= 0. history 'random' (BF prepare_train_data):
     queue_length - 1 random frames of the queue_length previous ones, sorted, then i; 'last': i - gap·(queue_length
@@ -309,13 +275,13 @@ def make_batch(queues, device):
     l2i, cbs, exists, gt_boxes, gt_labels = [], [], [], [], []
     img = torch.empty((len(queues), len(queues[0])) + tuple(queues[0][0]['img'].shape), dtype=torch.float32)
     for b, frames in enumerate(queues):
-        deltas = CanBusDeltas()
-        cb_ex = [deltas(f) for f in frames]
         for t, f in enumerate(frames):
             scenes.normalize_images(f['img'], f['valid_shape'], out=img[b, t])
         l2i.append(torch.stack([torch.as_tensor(f['lidar2img']) for f in frames]).float())
-        cbs.append(torch.stack([c for c, _ in cb_ex]).float())
-        exists.append(torch.tensor([e for _, e in cb_ex]))
+        cb = torch.stack([torch.as_tensor(f['can_bus'], dtype=torch.float64) for f in frames])       # (T, 18)
+        ex = torch.tensor([t > 0 and f['scene_token'] == frames[t - 1]['scene_token'] for t, f in enumerate(frames)])
+        cbs.append(bevformer.can_bus_deltas(cb, cb.roll(1, 0), ex).float())  # union2one: each against the one before
+        exists.append(ex)
         b, lab = training_gt(frames[-1], device)
         gt_boxes.append(b)
         gt_labels.append(lab)
@@ -662,16 +628,14 @@ def infer_video(model, ds, indices, device, mask_camera='none', seed=0):
     camera's image is blanked (zero after normalization, the mean colour), the paper's Table 3 protocol.
     """
     infer = model if isinstance(model, bevformer.VideoInference) else bevformer.VideoInference(model)
-    deltas = CanBusDeltas(wrap=not infer.cfg.official_quirks, gap=infer.cfg.history_gap)
     for i in indices:
         s = ds[i]
-        cb, _ = deltas(s)
         img = torch.as_tensor(s['img'])[None].to(device)                                        # (1, N, 3, H, W)
         if mask_camera != 'none':
             k = int(np.random.default_rng([seed, i]).integers(6)) if mask_camera == 'random' else int(mask_camera)
             img[:, k] = 0
         l2i = torch.as_tensor(s['lidar2img'], dtype=torch.float32)[None].to(device)
-        dets, bev = infer(img, l2i, cb.float()[None].to(device), [s['scene_token']])
+        dets, bev = infer(img, l2i, torch.as_tensor(s['can_bus'], dtype=torch.float64)[None], [s['scene_token']])
         yield i, s, dets[0], bev
 
 

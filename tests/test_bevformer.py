@@ -445,47 +445,60 @@ def test_history_bev_per_sample_reset_and_mode(small_model):
     assert m.history_bev(imgs[:, :0], l2is[:, :0], cbs[:, :0], exists[:, :0]) is None
 
 
+def moved(cb, step, turn=3.0):
+    """can_bus (B, 18) absolute, the ego `step` m further along x and `turn` degrees more to the left."""
+    out = cb.clone()
+    out[:, 0] += step
+    out[:, 17] += turn
+    return out
+
+
 def test_video_inference_carries_and_resets(small_model):
+    """Absolute can_bus in: each call gets its deltas against the held call (bevformer.can_bus_deltas), the
+    previous BEV within a scene, neither across a scene change."""
     m, cfg = small_model, small_model.cfg
     img, l2i, cb, _ = batch_inputs(cfg, seed=6)
     img, l2i, cb = img[:1], l2i[:1], cb[:1]
+    yes, no = torch.tensor([True]), torch.tensor([False])
     video = bf.VideoInference(m)
     _, bev_a = video(img, l2i, cb, ['scene-1'])
-    res_b, bev_b = video(img * 0.5, l2i, cb, ['scene-1'])
+    res_b, bev_b = video(img * 0.5, l2i, moved(cb, 2.0), ['scene-1'])
     with torch.no_grad():
-        z = cb.clone()
-        z[:, :3], z[:, 17] = 0, 0
-        first = m(img, l2i, z)
-        second = m(img * 0.5, l2i, cb, first['bev'], torch.tensor([True]))
+        first = m(img, l2i, bf.can_bus_deltas(cb, cb, no))
+        second = m(img * 0.5, l2i, bf.can_bus_deltas(moved(cb, 2.0), cb, yes), first['bev'], yes)
+    assert bf.can_bus_deltas(moved(cb, 2.0), cb, yes)[0, [0, 17]].tolist() == pytest.approx([2.0, 3.0])
     assert torch.allclose(bev_a, first['bev'], atol=1e-12) and torch.allclose(bev_b, second['bev'], atol=1e-12)
     assert torch.allclose(res_b[0]['scores'], m.get_bboxes(second['cls_logits'], second['box_code'])[0]['scores'])
     _, bev_c = video(img * 0.5, l2i, cb, ['scene-2'])            # scene change: no history, can_bus deltas zeroed
     with torch.no_grad():
-        assert torch.allclose(bev_c, m(img * 0.5, l2i, z)['bev'], atol=1e-12)
+        assert torch.allclose(bev_c, m(img * 0.5, l2i, bf.can_bus_deltas(cb, cb, no))['bev'], atol=1e-12)
 
 
 def test_video_inference_over_a_gap_reads_the_bev_k_calls_back(small_model):
     m, cfg = small_model, small_model.cfg
     img, l2i, cb, _ = batch_inputs(cfg, seed=7)
     img, l2i, cb = img[:1], l2i[:1], cb[:1]
-    z = cb.clone()
-    z[:, :3], z[:, 17] = 0, 0
+    yes, no = torch.tensor([True]), torch.tensor([False])
+    cbs = [moved(cb, 1.5 * k, 3.0 * k) for k in range(4)]
+    z = [bf.can_bus_deltas(c, c, no) for c in cbs]
     m.cfg = replace(cfg, history_gap=2)
     try:
         video = bf.VideoInference(m)
         frames = [img * s for s in (1.0, 0.5, -0.7, 0.3)]
-        bevs = [video(f, l2i, cb, ['scene-1'])[1] for f in frames[:3]]
-        _, bev_d = video(frames[3], l2i, cb, ['scene-2'])
+        bevs = [video(f, l2i, c, ['scene-1'])[1] for f, c in zip(frames[:3], cbs)]
+        _, bev_d = video(frames[3], l2i, cbs[3], ['scene-2'])
     finally:
         m.cfg = cfg
     with torch.no_grad():
-        first, second = m(frames[0], l2i, z)['bev'], m(frames[1], l2i, z)['bev']  # nothing 2 calls back: afresh
-        third = m(frames[2], l2i, cb, first, torch.tensor([True]))['bev']          # the BEV of call 1, not call 2
-        fourth = m(frames[3], l2i, z)['bev']                      # the call 2 back is of another scene
+        first, second = m(frames[0], l2i, z[0])['bev'], m(frames[1], l2i, z[1])['bev']  # nothing 2 calls back
+        d = bf.can_bus_deltas(cbs[2], cbs[0], yes)                         # against call 1, 3 m and 6° back
+        third = m(frames[2], l2i, d, first, yes)['bev']                    # the BEV of call 1, not call 2
+        fourth = m(frames[3], l2i, z[3])['bev']                            # the call 2 back is of another scene
+    assert d[0, [0, 17]].tolist() == pytest.approx([3.0, 6.0])
     assert torch.allclose(bevs[0], first, atol=1e-12) and torch.allclose(bevs[1], second, atol=1e-12)
     assert torch.allclose(bevs[2], third, atol=1e-12) and torch.allclose(bev_d, fourth, atol=1e-12)
     with torch.no_grad():
-        assert not torch.allclose(third, m(frames[2], l2i, cb, second, torch.tensor([True]))['bev'], atol=1e-6)
+        assert not torch.allclose(third, m(frames[2], l2i, d, second, yes)['bev'], atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------------

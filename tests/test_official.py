@@ -189,11 +189,9 @@ def test_quirks_reproduce_the_official_formulas():
     xy1 = xy0 + 3.0 * np.array([math.cos(yaw0), math.sin(yaw0)])
     frames = [{'can_bus': scenes.can_bus_vector(xy, yaw, 6.0, 0.1, 0.0), 'scene_token': 's'}
               for xy, yaw in ((xy0, yaw0), (xy1, yaw1))]
-    deltas, fixed = train.CanBusDeltas(wrap=False), train.CanBusDeltas()
-    for f in frames:
-        cb, exists = deltas(f)
-        cb_fixed, _ = fixed(f)
-    assert exists
+    now, before = (torch.as_tensor(f['can_bus'], dtype=torch.float64)[None] for f in frames[::-1])
+    cb = bf.can_bus_deltas(now, before, torch.tensor([True]), wrap=False)[0]
+    cb_fixed = bf.can_bus_deltas(now, before, torch.tensor([True]))[0]
     # union2one / forward_test: can_bus[:3] -= previous pose, can_bus[-1] -= previous angle
     assert np.allclose(cb[:2].numpy(), xy1 - xy0)
     official_dyaw = official_patch_angle(yaw1) - official_patch_angle(yaw0)

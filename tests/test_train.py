@@ -234,47 +234,63 @@ def test_a_checkpoint_rebuilds_its_own_model_after_the_preset_changes(smoke, tmp
 
 
 def test_can_bus_deltas_follow_union2one():
-    def frame(scene, xyz, yaw_deg):
-        cb = torch.zeros(18, dtype=torch.float64)
-        cb[:3] = torch.tensor(xyz, dtype=torch.float64)
-        cb[17] = yaw_deg
-        return {'can_bus': cb, 'scene_token': scene}
-    d = train.CanBusDeltas()
-    cb, ex = d(frame('a', (10, 5, 0), 359.0))
-    assert not ex and cb[:3].abs().sum() == 0 and cb[17] == 0
-    cb, ex = d(frame('a', (12, 4, 0), 1.0))
-    assert ex and cb[:3].tolist() == [2, -1, 0] and cb[17] == pytest.approx(2.0)  # wrapped: not -358
-    cb, ex = d(frame('a', (12, 4, 0), 300.0))
-    assert cb[17] == pytest.approx(-61.0)
-    cb, ex = d(frame('b', (100, 100, 0), 10.0))  # a scene change resets
-    assert not ex and cb[:3].abs().sum() == 0 and cb[17] == 0
+    """bevformer.can_bus_deltas: [0:3] minus the history frame's, Δyaw wrapped to (-180, 180] (unwrapped under
+    the quirks), both 0 without history; make_batch gives each queue frame its delta against the frame before."""
+    def cb(xyz, yaw_deg):
+        v = torch.zeros(1, 18, dtype=torch.float64)
+        v[0, :3], v[0, 17] = torch.tensor(xyz, dtype=torch.float64), yaw_deg
+        return v
+    yes, no = torch.tensor([True]), torch.tensor([False])
+    d = bevformer.can_bus_deltas(cb((12, 4, 0), 1.0), cb((10, 5, 0), 359.0), yes)[0]
+    assert d[:3].tolist() == [2, -1, 0] and d[17] == pytest.approx(2.0)       # wrapped: not -358
+    assert bevformer.can_bus_deltas(cb((12, 4, 0), 1.0), cb((10, 5, 0), 359.0), yes, wrap=False)[0, 17] == -358.0
+    assert bevformer.can_bus_deltas(cb((0, 0, 0), 300.0), cb((0, 0, 0), 1.0), yes)[0, 17] == pytest.approx(-61.0)
+    assert bevformer.can_bus_deltas(cb((0, 0, 0), 0.0), cb((0, 0, 0), 180.0), yes)[0, 17] == 180.0   # not -180
+    d = bevformer.can_bus_deltas(cb((100, 100, 0), 10.0), cb((10, 5, 0), 359.0), no)[0]             # no history
+    assert d[:3].abs().sum() == 0 and d[17] == 0
+    frames = [{'can_bus': cb(xyz, yaw)[0].numpy(), 'scene_token': tok, 'img': np.zeros((6, 3, 32, 32), np.uint8),
+               'valid_shape': (32, 32), 'lidar2img': np.eye(4)[None].repeat(6, 0), 'num_pts': np.zeros(0),
+               'gt_boxes': np.zeros((0, 9)), 'gt_labels': np.zeros(0, np.int64)}
+              for xyz, yaw, tok in (((10, 5, 0), 359.0, 'a'), ((12, 4, 0), 1.0, 'a'), ((7, 7, 0), 5.0, 'b'))]
+    batch = train.make_batch([frames], 'cpu')
+    assert batch['exists'][0].tolist() == [False, True, False]
+    assert batch['can_bus'][0, 1, :3].tolist() == [2, -1, 0] and batch['can_bus'][0, 1, 17] == pytest.approx(2.0)
+    assert (batch['can_bus'][0, [0, 2]][:, [0, 1, 2, 17]] == 0).all()
 
 
-def test_can_bus_deltas_over_a_gap_match_the_training_pairs():
-    # inference with history_gap k: each frame's delta against the frame k back of the same scene, which is what
-    # training's queue [i - k, i] (make_batch: CanBusDeltas over the queue) gives the current frame
+def test_video_inference_takes_the_history_gap_back_as_training_does():
+    """At inference with history_gap k, a frame's history is the frame k back of the same scene: its BEV and its
+    can_bus deltas against it, which is what training's queue [i - k, i] (make_batch) gives the current frame."""
     rng = np.random.default_rng(3)
     stream = [{'can_bus': np.r_[rng.uniform(-50, 50, 3), rng.normal(size=14), rng.uniform(0, 360)],
                'scene_token': 'ab'[i // 6]} for i in range(12)]
     for k in (1, 2, 3):
-        d = train.CanBusDeltas(gap=k)
-        for i, s in enumerate(stream):
-            cb, ex = d(s)
+        seen = []
+
+        class Probe(bevformer.VideoInference):
+            def frame(self, img, lidar2img, can_bus, prev_bev, exists):
+                seen.append((can_bus[0].double(), bool(exists[0])))
+                return [None], torch.zeros(1, 4, 2)
+        video = Probe(None, bevformer.replace(bevformer.PRESETS['tiny'], history_gap=k))
+        for s in stream:
+            video(torch.zeros(1, 6, 3, 32, 32), None, torch.as_tensor(s['can_bus'])[None], [s['scene_token']])
+        for i, (s, (got, ex)) in enumerate(zip(stream, seen)):
             back = stream[i - k] if i >= k else None
             assert ex == (back is not None and back['scene_token'] == s['scene_token'])
+            pair = [train.queue_indices(i, 2, None, 'last', k)] if i >= k else None
             if ex:
-                pair = train.CanBusDeltas()
-                pair(back)
-                ref, _ = pair(s)
-                assert torch.equal(cb, ref)
+                want = train.make_batch([[dict(stream[j], **FRAME) for j in pair[0]]], 'cpu')['can_bus'][0, -1]
+                assert torch.equal(got.float(), want)
                 dyaw = (s['can_bus'][17] - back['can_bus'][17] + 180) % 360 - 180  # by hand
-                assert cb[:3].numpy() == pytest.approx(s['can_bus'][:3] - back['can_bus'][:3], abs=1e-12)
-                assert float(cb[17]) == pytest.approx(dyaw, abs=1e-9)
+                assert got[:3].numpy() == pytest.approx(s['can_bus'][:3] - back['can_bus'][:3], abs=1e-5)
+                assert float(got[17]) == pytest.approx(dyaw, abs=1e-4)
             else:
-                assert cb[:3].abs().sum() == 0 and cb[17] == 0
-            assert torch.equal(cb[3:17], torch.as_tensor(s['can_bus'][3:17]))
-    with pytest.raises(ValueError, match='gap'):
-        train.CanBusDeltas(gap=0)
+                assert got[:3].abs().sum() == 0 and got[17] == 0
+            assert torch.equal(got[3:17].float(), torch.as_tensor(s['can_bus'][3:17]).float())
+
+
+FRAME = {'img': np.zeros((6, 3, 32, 32), np.uint8), 'valid_shape': (32, 32), 'lidar2img': np.eye(4)[None].repeat(6, 0),
+         'num_pts': np.zeros(0), 'gt_boxes': np.zeros((0, 9)), 'gt_labels': np.zeros(0, np.int64)}
 
 
 def test_queue_and_lr_schedule():
