@@ -68,19 +68,21 @@ def machine_info():
 
 def build_trainer(cfg):
     """train.py's model construction: the seeded BEVFormer, the CLIP-BEVFormer wrapper, AdamW."""
+    import config
     import torch
     import train
     torch.manual_seed(cfg.seed)
-    model = train.build_model(cfg)
+    model = config.build_model(cfg)
     trainer = train.CLIPBEVFormer(model, cfg)
     return trainer, train.make_optimizer(trainer, cfg)
 
 
 def step0_batch(cfg):
     """train.py's first training batch (step 0, rank 0, one process), rendered -> (batch, num_norm)."""
+    import config
     import torch
     import train
-    mcfg = train.model_config(cfg)
+    mcfg = config.model_config(cfg)
     ds = train.synthetic_split(cfg, 'train')
     epoch, items = train.step_items(0, 0, 1, cfg, len(ds))
     queues = [[ds.sample(j, normalize=False) for j in train.training_queue(i, epoch, cfg, mcfg)]
@@ -92,13 +94,15 @@ def step0_batch(cfg):
 
 def val_frames(cfg):
     """Val frames 0 and 1 of scene 0 as inference inputs (img, lidar2img, can_bus in delta form)."""
+    import bevformer as bf
+    import config
     import torch
     import train
     if cfg.frames_per_scene < 2:
-        raise train.UsageError('the efficiency measurement needs frames_per_scene >= 2 (a frame with history)')
+        raise config.UsageError('the efficiency measurement needs frames_per_scene >= 2 (a frame with history)')
     ds = train.synthetic_split(cfg, 'val')
     cb = torch.stack([torch.as_tensor(ds[i]['can_bus'], dtype=torch.float64) for i in (0, 1)])
-    cb = train.bevformer.can_bus_deltas(cb, cb.roll(1, 0), torch.tensor([False, True])).float()
+    cb = bf.can_bus_deltas(cb, cb.roll(1, 0), torch.tensor([False, True])).float()
     return [(ds[i]['img'][None], ds[i]['lidar2img'].float()[None], cb[i:i + 1]) for i in (0, 1)]
 
 
@@ -150,6 +154,7 @@ def measure_efficiency(argvs, threads, repeats, warmup=2, log=print):
 
     argvs: {'baseline': train.py argv, 'clip': train.py argv}, the two command lines (same preset, seed and
     overrides) whose configs are measured; threads: torch threads here and in the probes."""
+    import config
     import json
     import os
     import subprocess
@@ -199,7 +204,7 @@ def measure_efficiency(argvs, threads, repeats, warmup=2, log=print):
             raise RuntimeError(f'memory probe of {v} failed (exit {proc.returncode}): {tail}')
         res[v]['memory'] = json.loads(proc.stdout.strip().splitlines()[-1])
     res.update({'threads': threads, 'repeats': repeats, 'warmup': warmup,
-                'history_frames': train.model_config(cfgs['clip']).queue_length - 1,
+                'history_frames': config.model_config(cfgs['clip']).queue_length - 1,
                 'gt_boxes': int(sum(len(b) for b in batch['gt_labels'])), 'probe_steps': PROBE_STEPS,
                 'equal_inference_params': res['baseline']['inference_params'] == res['clip']['inference_params'],
                 'machine': machine_info(), 'when': time.strftime('%Y-%m-%d %H:%M')})
@@ -528,6 +533,7 @@ def lm_gt_encoders():
     BPE, so its cost is GPT-2's, its vocabulary CLIP's), the precompute over a 1-scene x 20-frame train split
     (meta, no rendering), and the `tiny` train.py step (train.train_step on the rendered step-0 batch)
     with the MLP vs the cached MiniLM encoder, alternated."""
+    import config
     from dataclasses import replace
 
     import torch
@@ -560,7 +566,7 @@ def lm_gt_encoders():
     for name, b in backends.items():
         t = median_time(lambda: b.encode(sentences), repeats=1, warmup=0)  # one batch of n: seconds on a CPU
         print(f'  {name:7s} D = {b.dim:4d}: {len(sentences) / t:7.1f} sentences/s')
-    tiny = train.TRAIN_PRESETS['tiny']
+    tiny = config.TRAIN_PRESETS['tiny']
     ds = train.synthetic_split(replace(tiny, train_scenes=1), 'train')
     enc = gt_bev.build_gt_encoder('minilm', 'semantic', embed_dims=256)
     n, sec = enc.precompute(train.training_gt_texts(ds), total=len(ds), progress=False)
@@ -593,21 +599,21 @@ def onnx_inference(presets=('tiny', 'bevformer-tiny'), repeats=10, threads=2):
     import os
     import tempfile
     import torch
+    import bevformer as bf
+    import config
     import export
-    import train
     torch.set_num_threads(threads)
     with tempfile.TemporaryDirectory() as tmp:
         for preset in presets:
-            _, cfg, _ = train.parse_args(['--preset', preset])
             torch.manual_seed(0)
-            model = train.build_model(cfg).eval()
+            model = config.build_model(config.TRAIN_PRESETS[preset]).eval()
             path = os.path.join(tmp, f'{preset}.onnx')
             export.export(model, path, {'preset': preset}, log=lambda m: None)
             for m in model.modules():  # export left SCA dense: eager evaluates with the rebatching
-                if isinstance(m, train.bevformer.SpatialCrossAttention):
+                if isinstance(m, bf.SpatialCrossAttention):
                     m.rebatch = True
             first, second = export.frames(model.cfg)
-            step = export.ort_step(train.onnx_session(path, threads))
+            step = export.ort_step(export.onnx_session(path, threads))
             prev = step(*first)[0]
             inputs = (*second[:3], prev, second[4])
             with torch.no_grad():

@@ -1063,7 +1063,7 @@ class VideoInference:
     each call (img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18) absolute, scene_tokens) -> (list of
     B result dicts, bev (B, Q, C)). A call's history is the call cfg.history_gap back: its BEV and can_bus
     (can_bus_deltas), or none where the scene token differs. `frame` runs the model on the delta form (eval
-    mode, no grad); train.OnnxInference runs a graph there."""
+    mode, no grad); export.OnnxInference runs a graph there."""
 
     def __init__(self, model, cfg=None):
         self.model, self.cfg = model, cfg or model.cfg

@@ -63,6 +63,7 @@ import numpy as np
 
 import nuscenes_metrics as nm
 import scenes
+import config
 import train
 from velocity import MOVING_SPEED
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
@@ -304,7 +305,7 @@ def resolved_config(command):
     TrainConfig field, 'model': every BEVFormerConfig field} (JSON types, bookkeeping left out)."""
     argv = shlex.split(command)
     cfg = train.parse_args(argv[next(i for i, a in enumerate(argv) if a.endswith('train.py')) + 1:])[1]
-    return comparable({'train': asdict(cfg), 'model': asdict(train.model_config(cfg))})
+    return comparable({'train': asdict(cfg), 'model': asdict(config.model_config(cfg))})
 
 
 def comparable(config):
@@ -320,7 +321,7 @@ def stale_runs(runs):
         summary = r['summary']
         try:
             same = 'config' in summary and comparable(summary['config']) == resolved_config(summary['command'])
-        except (train.UsageError, KeyError, StopIteration, ValueError):
+        except (config.UsageError, KeyError, StopIteration, ValueError):
             same = False
         if not same:
             bad.append(run_name(v, s))
@@ -700,7 +701,7 @@ def probe_samples(ds, cfg, n):
             boxes, _ = train.training_gt(ds.meta(i), 'cpu')
             picks.append((-int((boxes[:, 7:9].norm(dim=1) >= MOVING_SPEED).sum()), i))
     if len(picks) < n:
-        raise train.UsageError(f'the time-reversal probe needs {n} standing-ego frames, the train split has '
+        raise config.UsageError(f'the time-reversal probe needs {n} standing-ego frames, the train split has '
                                f'{len(picks)}')
     chosen, per_scene = [], {}
     for _, i in sorted(picks):  # at most 2 frames per scene, at least 2 frames apart
@@ -949,7 +950,7 @@ def build_parser():
                epilog='Any other --key=value (a TrainConfig or BEVFormerConfig field) is passed to every train.py '
                       'run unchanged; seed, gt_bev_weight, gt_qi_weight and threads are set by the set itself.')
     # * What to run
-    p.add_argument('--preset', choices=sorted(train.TRAIN_PRESETS), default='tiny', help='train.py preset (tiny)')
+    p.add_argument('--preset', choices=sorted(config.TRAIN_PRESETS), default='tiny', help='train.py preset (tiny)')
     p.add_argument('--seeds', type=train.nonneg_int, nargs='+', default=[0, 1, 2], help='run seeds (0 1 2)')
     p.add_argument('--only', nargs='+', metavar='NAME',
                    help='stages (train, mask, efficiency, probe) and/or variants (baseline, clip, gtbev, '
@@ -977,20 +978,20 @@ def parse_args(argv):
     args, rest = build_parser().parse_known_args(argv)
     for token in rest:
         if not (token.startswith('--') and '=' in token):
-            raise train.UsageError(f'unrecognized argument {token!r}')
+            raise config.UsageError(f'unrecognized argument {token!r}')
         key = token[2:].partition('=')[0]
-        if key not in train.TRAIN_FIELDS | train.MODEL_FIELDS:
-            raise train.UsageError(f'unknown config key {key!r} (in {token})')
+        if key not in config.TRAIN_FIELDS | config.MODEL_FIELDS:
+            raise config.UsageError(f'unknown config key {key!r} (in {token})')
         if key in RESERVED_KEYS:
-            raise train.UsageError(f'--{key}=... is set by {RESERVED_KEYS[key]}, not as a pass-through override')
+            raise config.UsageError(f'--{key}=... is set by {RESERVED_KEYS[key]}, not as a pass-through override')
     if args.repeats < 1:
-        raise train.UsageError(f'--repeats must be >= 1, got {args.repeats}')
+        raise config.UsageError(f'--repeats must be >= 1, got {args.repeats}')
     if len(set(args.seeds)) != len(args.seeds):
-        raise train.UsageError(f'--seeds must be distinct, got {args.seeds}')
+        raise config.UsageError(f'--seeds must be distinct, got {args.seeds}')
     names = set(args.only or ())
     unknown = names - set(STAGES) - set(ALL_VARIANTS)
     if unknown:
-        raise train.UsageError(f'--only: unknown name {sorted(unknown)[0]!r} (choose from '
+        raise config.UsageError(f'--only: unknown name {sorted(unknown)[0]!r} (choose from '
                                f'{", ".join(STAGES + tuple(ALL_VARIANTS))})')
     for variant in VARIANTS:  # resolve every config now: a bad override fails before anything runs
         variant_config(args.preset, variant, args.seeds[0], rest)
@@ -1021,14 +1022,14 @@ def check_plan(out_dir, preset, overrides, seed, write):
     old = read_json(path)
     if old is not None:
         # a TrainConfig field newer than the plan matches it at its default (new fields keep the old behaviour)
-        default = json.loads(json.dumps(asdict(train.TrainConfig())))
+        default = json.loads(json.dumps(asdict(config.TrainConfig())))
         old_cfg = old.get('config', {})
         old['config'] = old_cfg = {**{k: v for k, v in fp['config'].items() if k not in old_cfg
                                       and v == default.get(k)}, **old_cfg}
         if {k: old.get(k) for k in fp} != fp:
             diff = sorted(k for k in set(fp['config']) | set(old_cfg) if fp['config'].get(k) != old_cfg.get(k))
             what = 'preset' if old.get('preset') != preset else ', '.join(diff)
-            raise train.UsageError(f'{out_dir} holds runs of another config (differs in: {what}); '
+            raise config.UsageError(f'{out_dir} holds runs of another config (differs in: {what}); '
                                    f'use another --out')
         return old
     plan = {**fp, 'overrides': list(overrides), 'machine': machine_info(), 'created': time.strftime('%Y-%m-%d %H:%M')}
@@ -1055,7 +1056,7 @@ def commands(args, overrides, default_out):
 
 def setup_lines(args, overrides, plan, runs):
     cfg = variant_config(args.preset, 'clip', args.seeds[0], overrides)
-    mcfg = train.model_config(cfg)
+    mcfg = config.model_config(cfg)
     n_train, n_val = cfg.train_scenes * cfg.frames_per_scene, cfg.val_scenes * cfg.frames_per_scene
     epochs = cfg.steps * cfg.batch_size / n_train
     example = {}
@@ -1093,7 +1094,7 @@ def report_context(args, overrides, plan, default_out):
     runs = collect(args.out, args.seeds)
     stale = stale_runs(runs)
     if stale:
-        raise train.UsageError(f'{len(stale)} run(s) in {args.out} were made with another configuration than their '
+        raise config.UsageError(f'{len(stale)} run(s) in {args.out} were made with another configuration than their '
                                f'command resolves to now: {", ".join(stale)}; delete them and rerun to train them anew')
     val = train.synthetic_split(cfg, 'val')
     missing = [run_name(v, s) for s in args.seeds for v in DEFAULT_VARIANTS if (v, s) not in runs]
@@ -1109,7 +1110,7 @@ def report_context(args, overrides, plan, default_out):
 def main(argv=None):
     try:
         return run(sys.argv[1:] if argv is None else argv)
-    except train.UsageError as e:
+    except config.UsageError as e:
         print(f'experiments.py: error: {e}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -1129,7 +1130,7 @@ def run(argv):
             try:
                 extract_analysis(f.read())
             except ValueError as e:
-                raise train.UsageError(f'{report}: {e}') from None
+                raise config.UsageError(f'{report}: {e}') from None
     stages, variants = selection(args.only)
     threads = args.threads if args.threads is not None else (1 if args.jobs == 2 else 0)
     plan = check_plan(args.out, args.preset, overrides, args.seeds[0], write=not args.dry_run)
@@ -1167,7 +1168,7 @@ def run(argv):
             argvs = {v: variant_args(args.preset, v, args.seeds[0], overrides) for v in ('baseline', 'clip')}
             eff = {**measure_efficiency(argvs, eff_threads, args.repeats, log=lambda m: print(m, flush=True)),
                    'preset': args.preset, 'seed': args.seeds[0]}
-        except (RuntimeError, train.UsageError) as e:
+        except (RuntimeError, config.UsageError) as e:
             print(f'efficiency FAILED: {e}', flush=True)
             failed += 1
         else:
@@ -1193,12 +1194,12 @@ def run(argv):
     ctx = report_context(args, overrides, plan, default_out)
     try:
         ctx['figures'] = comparison_figures(args.out, os.path.dirname(os.path.abspath(report)), args.seeds[0])
-    except (train.UsageError, ValueError, OSError) as e:  # the tables do not depend on the figure
+    except (config.UsageError, ValueError, OSError) as e:  # the tables do not depend on the figure
         print(f'figures FAILED: {e}', flush=True)
     try:
         write_report(report, ctx)
     except ValueError as e:
-        raise train.UsageError(f'{report}: {e}') from None
+        raise config.UsageError(f'{report}: {e}') from None
     print(f'report -> {report}' + (f' ({failed} task(s) failed)' if failed else ''), flush=True)
     return 1 if failed else 0
 

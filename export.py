@@ -19,7 +19,7 @@ rebatching's data-dependent lengths would break), by torch's dynamo exporter at 
 graph runs in onnxruntime on two frames (the first without history, the second with the first's BEV) and each
 output must equal PyTorch's within TOLERANCE of that output's scale (max |PyTorch|, at least 1), or the export
 fails with one line. The run's config travels in the graph's metadata: train.py --onnx reads it and runs the
-graph through train.OnnxInference, bevformer.VideoInference's history with the graph for the model.
+graph through OnnxInference, bevformer.VideoInference's history with the graph for the model.
 """
 import contextlib
 import io
@@ -28,11 +28,12 @@ import os
 import sys
 import time
 import warnings
+from dataclasses import asdict
 
 import torch
 
 import bevformer
-import train
+import config
 from utils import Parser, write_atomic
 
 GRAPH_INPUTS = ('img', 'lidar2img', 'can_bus', 'prev_bev', 'prev_exists')
@@ -97,13 +98,65 @@ def ort_step(sess):
     return step
 
 
+def onnx_session(path, threads=0):
+    """An onnxruntime CPU session of the graph at `path` (threads 0: onnxruntime's default); UsageError (one line)
+    naming the ONNX extra when onnxruntime is missing, or the file when it cannot be read."""
+    try:
+        import onnxruntime
+    except ImportError:
+        raise config.UsageError(f'evaluating an ONNX graph needs the ONNX extra: {EXTRA}') from None
+    opts = onnxruntime.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+    if not os.path.isfile(path):
+        raise config.UsageError(f'ONNX graph {path} does not exist')
+    try:
+        return onnxruntime.InferenceSession(path, opts, providers=['CPUExecutionProvider'])
+    except Exception as e:  # onnxruntime's own errors: not a graph, a truncated file
+        raise config.UsageError(f'ONNX graph {path} cannot be read ({type(e).__name__}: {str(e).splitlines()[0][:200]})') \
+            from None
+
+
+def onnx_checkpoint(path):
+    """A graph of export.py -> the checkpoint-like dict resolve_run checks (its config and step, from the graph's
+    metadata); config.UsageError (one line) for a graph export.py did not write."""
+    meta = onnx_session(path).get_modelmeta().custom_metadata_map
+    try:
+        saved = json.loads(meta['clip_bevformer'])
+        return {'config': {k: saved[k] for k in ('preset', 'train', 'model')}, 'step': saved['step'], 'onnx': True,
+                'inference_parameters': saved.get('inference_parameters')}
+    except (KeyError, ValueError, TypeError):
+        raise config.UsageError(f'ONNX graph {path} holds no export.py config (metadata clip_bevformer)') from None
+
+
+class OnnxInference(bevformer.VideoInference):
+    """bevformer.VideoInference through a graph of export.py in onnxruntime: the same history and can_bus rules,
+    the graph's positional inputs (img, lidar2img, can_bus, prev_bev, prev_exists) and outputs (bev, cls_logits,
+    box_code, boxes, scores, labels), the centre-range filter of get_bboxes applied here."""
+
+    def __init__(self, path, cfg, threads=0):
+        super().__init__(None, cfg)
+        self.session = onnx_session(path, threads)
+        self.names = [i.name for i in self.session.get_inputs()]
+        self.img_shape = tuple(self.session.get_inputs()[0].shape)
+
+    def frame(self, img, lidar2img, can_bus, prev_bev, exists):
+        if tuple(img.shape) != self.img_shape:
+            raise config.UsageError(f'the ONNX graph takes img {self.img_shape}, this split gives {tuple(img.shape)}')
+        if prev_bev is None:
+            prev_bev = torch.zeros(img.shape[0], self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims)
+        feed = {n: t.cpu().numpy() for n, t in zip(self.names, (img, lidar2img, can_bus, prev_bev, exists))}
+        bev, _, _, *decoded = (torch.from_numpy(o) for o in self.session.run(None, feed))
+        return bevformer.results_in_range(*decoded), bev
+
+
 def verify(path, model):
     """onnxruntime against PyTorch on two frames -> {output: max |Δ| / max(1, max |PyTorch|)}; ValueError (one
     line) for an output beyond TOLERANCE. Decoded boxes and labels are compared at the ranks whose score stands
     apart from its neighbours' by more than the tolerance (a near-tie may rank either way in either runtime)."""
     with torch.no_grad():
         want = run_pair(OneFrame(model), model.cfg)
-    got = run_pair(ort_step(train.onnx_session(path)), model.cfg)
+    got = run_pair(ort_step(onnx_session(path)), model.cfg)
     worst = {}
     for f, (w, g) in enumerate(zip(want, got)):
         scores = w[GRAPH_OUTPUTS.index('scores')].double()
@@ -129,8 +182,8 @@ def op_types(path):
     return sorted({(n.domain, n.op_type) for n in onnx.load(path).graph.node})
 
 
-def export(model, path, config, log=print):
-    """Write `model` (a BEVFormer, any extension) as the one-frame graph to `path` atomically, with `config` (a
+def export(model, path, meta, log=print):
+    """Write `model` (a BEVFormer, any extension) as the one-frame graph to `path` atomically, with `meta` (a
     train.py checkpoint's 'config' dict, step and source) in its metadata; verify it -> verify's figures."""
     need_extra()
     import onnx
@@ -144,8 +197,8 @@ def export(model, path, config, log=print):
         program = torch.onnx.export(OneFrame(model), first, dynamo=True, opset_version=OPSET,
                                     input_names=list(GRAPH_INPUTS), output_names=list(GRAPH_OUTPUTS), verbose=False)
     proto = program.model_proto
-    config = {**config, 'inference_parameters': sum(p.numel() for p in model.parameters())}
-    onnx.helper.set_model_props(proto, {'clip_bevformer': json.dumps(config)})
+    meta = {**meta, 'inference_parameters': sum(p.numel() for p in model.parameters())}
+    onnx.helper.set_model_props(proto, {'clip_bevformer': json.dumps(meta)})
     onnx.save(proto, buf)
     write_atomic(path, buf.getvalue())
     log(f'wrote {path} ({len(buf.getvalue()) / 2 ** 20:.1f} MiB, opset {OPSET}) in {time.time() - t0:.0f} s')
@@ -163,16 +216,16 @@ def export(model, path, config, log=print):
 def source(args):
     """(model, config dict for the metadata) of --ckpt, --official or --preset."""
     if args.preset:
-        _, cfg, _ = train.parse_args(['--preset', args.preset])
+        cfg = config.TRAIN_PRESETS[args.preset]
         torch.manual_seed(0)
-        model = train.build_model(cfg)
-        return model, {'preset': args.preset, 'train': train.asdict(cfg), 'model': train.asdict(model.cfg), 'step': 0,
+        model = config.build_model(cfg)
+        return model, {'preset': args.preset, 'train': asdict(cfg), 'model': asdict(model.cfg), 'step': 0,
                        'source': f'--preset {args.preset} (random weights)'}
-    ckpt = train.load_checkpoint(args.ckpt or args.official)
+    ckpt = config.load_checkpoint(args.ckpt or args.official)
     if args.official and not ckpt.get('official'):
-        raise train.UsageError(f'{args.official} is not an official BEVFormer checkpoint (give it with --ckpt)')
-    cfg = train.config_from_checkpoint(ckpt, args.ckpt or args.official)
-    model = train.build_model(cfg)
+        raise config.UsageError(f'{args.official} is not an official BEVFormer checkpoint (give it with --ckpt)')
+    cfg = config.config_from_checkpoint(ckpt, args.ckpt or args.official)
+    model = config.build_model(cfg)
     model.load_state_dict(ckpt['model'])
     return model, {**ckpt['config'], 'step': ckpt['step'], 'source': os.path.abspath(args.ckpt or args.official)}
 
@@ -184,7 +237,7 @@ def main(argv=None):
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument('--ckpt', help='a train.py checkpoint (e.g. runs/tiny-clip/checkpoint.pt)')
     what.add_argument('--official', help='the official BEVFormer-tiny checkpoint (official.py)')
-    what.add_argument('--preset', choices=sorted(train.TRAIN_PRESETS), help='a train preset with random weights')
+    what.add_argument('--preset', choices=sorted(config.TRAIN_PRESETS), help='a train preset with random weights')
     p.add_argument('--out', required=True, help='the .onnx file to write')
     p.add_argument('--threads', type=int, default=0, help='torch threads (0: all cores)')
     args = p.parse_args(argv)
@@ -192,10 +245,10 @@ def main(argv=None):
         need_extra()
         if args.threads:
             torch.set_num_threads(args.threads)
-        model, config = source(args)
-        export(model, args.out, config)
+        model, meta = source(args)
+        export(model, args.out, meta)
         print('operators: ' + ' '.join(op for _, op in op_types(args.out)))
-    except (ImportError, ValueError, TypeError, train.UsageError) as e:
+    except (ImportError, ValueError, TypeError, config.UsageError) as e:
         print(f'export.py: error: {e}', file=sys.stderr)
         return 2
     except OSError as e:

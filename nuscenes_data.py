@@ -545,7 +545,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
                     if im.size != self._image_size(sd):
                         raise ValueError(f'image {path} is {im.size[0]}x{im.size[1]}, but sample_data '
                                          f'{sd["token"]} says {sd["width"]}x{sd["height"]}')
-                    x = torch.from_numpy(np.asarray(im.convert('RGB'))).permute(2, 0, 1).float()   # (3, h0, w0)
+                    x = torch.from_numpy(np.array(im.convert('RGB'))).permute(2, 0, 1).float()   # (3, h0, w0)
             except OSError as e:
                 raise ValueError(f'image {path} cannot be read ({type(e).__name__}: {str(e)[:100]})') from None
             if normalize:

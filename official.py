@@ -81,7 +81,7 @@ def is_official_checkpoint(obj):
 
 def read_checkpoint(path):
     """torch.load(path, weights_only=True) -> the loaded object; ValueError (one line) if it cannot be read.
-    The one checked reader of a checkpoint file (train.load_checkpoint reads through it too)."""
+    The one checked reader of a checkpoint file (config.load_checkpoint reads through it too)."""
     if not os.path.isfile(path):
         raise ValueError(f'{path}: no such file')
     try:
@@ -169,7 +169,7 @@ def load_official(path, cfg, model=None):
 
 
 def as_train_checkpoint(obj, path, train_cfg, model_cfg):
-    """An official checkpoint -> a checkpoint dict of train.py's layout for --eval-only (train.load_checkpoint):
+    """An official checkpoint -> a checkpoint dict of train.py's layout for --eval-only (config.load_checkpoint):
     the weights mapped onto BEVFormer(model_cfg) (official_quirks set by the caller), no GT modules, no optimizer,
     the preset 'bevformer-tiny' and the meta's iteration as its step."""
     state, _ = official_state_dict(obj, model_cfg, f'checkpoint {path}')

@@ -61,6 +61,7 @@ import torch.nn.functional as F  # noqa: E402
 import bevformer  # noqa: E402
 import nuscenes_metrics as nm  # noqa: E402
 import scenes  # noqa: E402
+import config  # noqa: E402
 import train  # noqa: E402
 from gt_bev import box_pool  # noqa: E402
 from utils import Parser, write_atomic  # noqa: E402
@@ -609,21 +610,21 @@ class Run:
 
 
 def load_run(path, device='cpu'):
-    """A train.py checkpoint -> Run (train.UsageError, one line, when it is missing, unreadable or does not fit)."""
-    ckpt = train.load_checkpoint(path)
-    cfg = train.config_from_checkpoint(ckpt, path)
-    model = train.build_model(cfg)
+    """A train.py checkpoint -> Run (config.UsageError, one line, when it is missing, unreadable or does not fit)."""
+    ckpt = config.load_checkpoint(path)
+    cfg = config.config_from_checkpoint(ckpt, path)
+    model = config.build_model(cfg)
     trainer = train.CLIPBEVFormer(model, cfg)
     try:
         model.load_state_dict(ckpt['model'])
         for k, m in trainer.gt_modules().items():
             m.load_state_dict(ckpt['gt_modules'][k])
     except (RuntimeError, KeyError) as e:
-        raise train.UsageError(f'checkpoint {path} does not fit its own config ({str(e).splitlines()[0][:200]})') \
+        raise config.UsageError(f'checkpoint {path} does not fit its own config ({str(e).splitlines()[0][:200]})') \
             from None
     trainer.to(device).eval()
     return Run(path, cfg, model, trainer.gt_bev if cfg.gt_bev_weight > 0 else None, int(ckpt['step']),
-               f'{train.variant_name(cfg)} (step {ckpt["step"]})')
+               f'{config.variant_name(cfg)} (step {ckpt["step"]})')
 
 
 @torch.no_grad()
@@ -741,7 +742,7 @@ def write_run_figures(out_dir, model, gt_bev, cfg, val, device='cpu', log=print)
     t0 = time.time()
     viz_dir = os.path.join(out_dir, 'viz')
     os.makedirs(viz_dir, exist_ok=True)
-    run = Run(os.path.join(out_dir, 'checkpoint.pt'), cfg, model, gt_bev, 0, train.variant_name(cfg))
+    run = Run(os.path.join(out_dir, 'checkpoint.pt'), cfg, model, gt_bev, 0, config.variant_name(cfg))
     paths = [p for p in [losses_png(out_dir, os.path.join(viz_dir, 'losses.png'), cfg)] if p]
     paths += sample_figures(run, val, fixed_val_samples(val), viz_dir, device=device)
     log(f'viz: {len(paths)} figures in {time.time() - t0:.1f} s -> {viz_dir}')
@@ -774,7 +775,7 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
         return _run(args)
-    except (train.UsageError, ValueError, OSError) as e:
+    except (config.UsageError, ValueError, OSError) as e:
         print(f'viz.py: error: {e}', file=sys.stderr)
         return 2
 

@@ -279,16 +279,16 @@ def test_plan_refuses_another_config_in_the_same_out(tmp_path):
     out = str(tmp_path / 'set')
     ex.check_plan(out, 'smoke', ['--steps=3'], 0, write=True)
     assert ex.check_plan(out, 'smoke', ['--steps=3', '--log_every=2'], 1, write=True)['preset'] == 'smoke'
-    with pytest.raises(ex.train.UsageError, match='steps'):
+    with pytest.raises(ex.config.UsageError, match='steps'):
         ex.check_plan(out, 'smoke', ['--steps=4'], 0, write=True)
-    with pytest.raises(ex.train.UsageError, match='preset'):
+    with pytest.raises(ex.config.UsageError, match='preset'):
         ex.check_plan(out, 'tiny', [], 0, write=True)
     # a plan written before a TrainConfig field existed: that field matches at its default only
     plan = json.load(open(os.path.join(out, 'plan.json')))
     del plan['config']['gt_pool_grid']
     ex.train.write_json(os.path.join(out, 'plan.json'), plan)
     assert ex.check_plan(out, 'smoke', ['--steps=3'], 0, write=True)['preset'] == 'smoke'
-    with pytest.raises(ex.train.UsageError, match='gt_pool_grid'):
+    with pytest.raises(ex.config.UsageError, match='gt_pool_grid'):
         ex.check_plan(out, 'smoke', ['--steps=3', '--gt_pool_grid=3'], 0, write=True)
 
 
@@ -346,6 +346,7 @@ def test_dry_run_shows_the_plan_and_writes_nothing(tmp_path, call_main):
 def test_time_reversal_probe_end_to_end_on_smoke_frames():
     """The probe picks standing-ego frames (at most 2 per scene, 2 frames apart), trains on both histories and
     reads finite flip / cosines over the moving GT (a smoke model, one step: the values themselves mean nothing)."""
+    import config
     import train
     argv = ['--smoke', '--train_scenes=30', '--frames_per_scene=3']  # scenes 22 and 29: a standing ego
     _, cfg, _ = train.parse_args(argv)
@@ -355,7 +356,7 @@ def test_time_reversal_probe_end_to_end_on_smoke_frames():
         ego = [np.array(ds.meta(j)['can_bus'][:3].tolist()) for j in (i - 1, i + 1)]
         assert i % 3 == 1 and np.linalg.norm(ego[1] - ego[0]) <= 0.1
     assert len({i // 3 for i in picks}) == 2 and picks[1] - picks[0] > 2
-    with pytest.raises(train.UsageError, match='standing-ego frames'):
+    with pytest.raises(config.UsageError, match='standing-ego frames'):
         ex.probe_samples(ds, cfg, 1000)
     r = ex.time_reversal_probe(argv, steps=1, n_samples=1)
     assert len(r['samples']) == 1 and r['samples'][0] in picks and r['steps'] == 1 and r['moving_gt'] > 0

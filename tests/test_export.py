@@ -11,6 +11,7 @@ onnx = pytest.importorskip('onnx')  # the ONNX extra (requirements-onnx.txt; CI 
 pytest.importorskip('onnxruntime')
 
 import bevformer  # noqa: E402
+import config  # noqa: E402
 import export  # noqa: E402
 import train  # noqa: E402
 
@@ -34,7 +35,7 @@ def test_graph_has_standard_operators_fixed_inputs_and_the_run_config(graph):
     assert [i.name for i in model.graph.input] == list(export.GRAPH_INPUTS)
     assert [o.name for o in model.graph.output] == list(export.GRAPH_OUTPUTS)
     shape = [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim]
-    saved = train.load_checkpoint(ckpt)
+    saved = config.load_checkpoint(ckpt)
     assert shape == [1, 6, 3, *saved['config']['model']['img_size']]
     meta = json.loads({p.key: p.value for p in model.metadata_props}['clip_bevformer'])
     assert meta['train'] == json.loads(json.dumps(saved['config']['train'])) and meta['step'] == saved['step']
@@ -44,13 +45,13 @@ def test_onnxruntime_follows_pytorch_over_a_video_with_history(graph):
     """OnnxInference against bevformer.VideoInference on the smoke val split's frames in order: the same
     boxes, scores and labels, and the BEV carried from frame to frame (history from the second frame on)."""
     path, ckpt, _ = graph
-    saved = train.load_checkpoint(ckpt)
-    cfg = train.config_from_checkpoint(saved, ckpt)
-    model = train.build_model(cfg)
+    saved = config.load_checkpoint(ckpt)
+    cfg = config.config_from_checkpoint(saved, ckpt)
+    model = config.build_model(cfg)
     model.load_state_dict(saved['model'])
     ds = train.synthetic_split(cfg, 'val')
     assert ds[1]['prev_token'] == ds[0]['sample_token']
-    ort = list(train.infer_video(train.OnnxInference(path, model.cfg), ds, range(3), 'cpu'))
+    ort = list(train.infer_video(export.OnnxInference(path, model.cfg), ds, range(3), 'cpu'))
     pt = list(train.infer_video(model, ds, range(3), 'cpu'))
     for (_, _, a, bev_a), (_, _, b, bev_b) in zip(ort, pt):
         assert torch.equal(a['labels'], b['labels'])
@@ -81,8 +82,8 @@ def test_eval_only_onnx_gives_the_checkpoints_metrics(graph, tmp_path, call_main
 
 def test_verification_fails_with_one_line_when_the_graph_differs(graph, monkeypatch):
     path, ckpt, _ = graph
-    saved = train.load_checkpoint(ckpt)
-    model = train.build_model(train.config_from_checkpoint(saved, ckpt))
+    saved = config.load_checkpoint(ckpt)
+    model = config.build_model(config.config_from_checkpoint(saved, ckpt))
     model.load_state_dict(saved['model'])
     assert max(export.verify(path, export.dense(model)).values()) <= export.TOLERANCE
     with torch.no_grad():

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 import bevformer as bf
+import config
 import official
 import scenes
 import train
@@ -331,10 +332,10 @@ def test_train_eval_only_reads_an_official_file(official_file, tmp_path, call_ma
     """train.py --eval-only --ckpt: the mmcv layout is detected and mapped, official_quirks set; it is not a
     run to --resume and not of another preset."""
     path, ckpt, cfg, sd, model = official_file
-    mine = train.load_checkpoint(path)
+    mine = config.load_checkpoint(path)
     assert mine['official'] and mine['config']['preset'] == 'bevformer-tiny' and mine['step'] == 84384
-    run = train.config_from_checkpoint(mine, path)
-    assert train.model_config(run) == cfg and run.gt_bev_weight == run.gt_qi_weight == 0.0
+    run = config.config_from_checkpoint(mine, path)
+    assert config.model_config(run) == cfg and run.gt_bev_weight == run.gt_qi_weight == 0.0
     assert mine['model'].keys() == sd.keys() and all(torch.equal(mine['model'][k], v) for k, v in sd.items())
     rc, out, err = call_main(train.main, '--eval-only', '--ckpt', path, '--tiny')
     assert rc == 2 and "is of preset 'bevformer-tiny', not 'tiny'" in err and err.count('\n') == 1, err
@@ -353,9 +354,9 @@ def test_eval_only_runs_an_official_file_end_to_end_on_a_dataroot(tmp_path, call
                  max_num=20, bev_h=10, bev_w=10)
     root = str(tmp_path / 'nuscenes')
     nd.export_synthetic(root, 'v1.0-mini', 1, 1, 2, 0, scale=0.1)
-    run = train.replace(train.TRAIN_PRESETS['bevformer-tiny'], image_scale=0.1, dataroot=root, gt_bev_weight=0.0,
+    run = train.replace(config.TRAIN_PRESETS['bevformer-tiny'], image_scale=0.1, dataroot=root, gt_bev_weight=0.0,
                         gt_qi_weight=0.0, model_overrides={**small, 'official_quirks': True})
-    cfg = train.model_config(run)
+    cfg = config.model_config(run)
     torch.manual_seed(3)
     model = bf.BEVFormer(cfg).eval()
     state = {official.official_name(k): official.official_yaw_rows(v) if k.startswith('reg_branches.') and '.4.' in k

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import bevformer
+import config
 import train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -211,16 +212,16 @@ def test_a_checkpoint_rebuilds_its_own_model_after_the_preset_changes(smoke, tmp
     """Presets change: a checkpoint keeps the model it was trained with, its saved model config pinned as
     overrides where the preset now differs (resume and --eval-only alike)."""
     clip, _ = smoke
-    ckpt = train.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))
+    ckpt = config.load_checkpoint(os.path.join(clip, 'checkpoint.pt'))
     trained = ckpt['config']['model']
     assert trained['history_gap'] == 2 and trained['prev_bev_interp'] == 'bilinear'
     changed = bevformer.replace(bevformer.PRESETS['tiny'], history_gap=1, prev_bev_interp='nearest', num_heads=1)
     monkeypatch.setitem(bevformer.PRESETS, 'tiny', changed)
-    cfg = train.config_from_checkpoint(ckpt, 'x')
+    cfg = config.config_from_checkpoint(ckpt, 'x')
     keys = ('history_gap', 'prev_bev_interp', 'num_heads')
     assert {k: cfg.model_overrides[k] for k in keys} == \
         {'history_gap': 2, 'prev_bev_interp': 'bilinear', 'num_heads': trained['num_heads']}
-    mcfg = train.model_config(cfg)
+    mcfg = config.model_config(cfg)
     assert {k: v for k, v in vars(mcfg).items() if k != 'img_size'} == \
         {k: tuple(v) if isinstance(v, list) else v for k, v in trained.items() if k != 'img_size'}
     out = tmp_path / 'again'
@@ -229,8 +230,8 @@ def test_a_checkpoint_rebuilds_its_own_model_after_the_preset_changes(smoke, tmp
     a, b = (json.load(open(p)) for p in (out / 'metrics_val.json', os.path.join(clip, 'metrics_val.json')))
     assert a['nd_score'] == b['nd_score'] and a['mean_ap'] == b['mean_ap']
     ckpt['config']['train']['model'] = 'gone'
-    with pytest.raises(train.UsageError, match="model preset 'gone'"):
-        train.config_from_checkpoint(ckpt, 'x')
+    with pytest.raises(config.UsageError, match="model preset 'gone'"):
+        config.config_from_checkpoint(ckpt, 'x')
 
 
 def test_can_bus_deltas_follow_union2one():
@@ -313,7 +314,7 @@ def test_queue_and_lr_schedule():
             train.queue_indices(7, 2, rng, history, gap)
     with pytest.raises(ValueError, match='history'):
         train.queue_indices(7, 2, rng, 'first')
-    cfg = train.TRAIN_PRESETS['tiny']
+    cfg = config.TRAIN_PRESETS['tiny']
     f = [train.lr_factor(s, cfg) for s in range(0, cfg.schedule_steps + 10)]
     assert f[0] == pytest.approx(1 / 3, rel=1e-3) and max(f) <= 1.0
     assert f[cfg.schedule_steps] == pytest.approx(cfg.min_lr_ratio) and f[-1] == f[cfg.schedule_steps]
@@ -348,14 +349,14 @@ def test_tiny_preset_is_the_measured_one():
     _, cfg, _ = train.parse_args(['--tiny'])
     assert cfg.velocity_head and cfg.history == 'last' and cfg.model == 'tiny' and not cfg.model_overrides
     assert (cfg.lr, cfg.backbone_lr_mult, cfg.warmup_steps, cfg.steps) == (1e-3, 1.0, 150, 2400)
-    m = train.model_config(cfg)
+    m = config.model_config(cfg)
     assert (m.embed_dims, m.num_heads, m.ffn_dims, m.num_encoder_layers, m.num_decoder_layers, m.num_query) == \
         (64, 4, 128, 1, 3, 100)
     assert (m.queue_length, m.history_gap, m.prev_bev_interp, m.code_weights) == (2, 2, 'bilinear', (1.0,) * 10)
     assert (m.img_size, m.backbone, m.dropout, m.frozen_stages, m.frozen_bn) == ((288, 480), 'tiny_cnn', 0.0, 0, False)
-    assert isinstance(train.build_model(cfg).extension, train.velocity.VelocityHead)
+    assert isinstance(config.build_model(cfg).extension, train.velocity.VelocityHead)
     for name in ('bevformer-tiny', 'bevformer-base'):
         _, paper, _ = train.parse_args(['--preset', name])
-        assert not paper.velocity_head and paper.history == 'random' and train.build_model(paper).extension is None \
+        assert not paper.velocity_head and paper.history == 'random' and config.build_model(paper).extension is None \
             if name == 'bevformer-tiny' else not paper.velocity_head
 

@@ -197,7 +197,7 @@ def test_loss_history_and_every_term_plotted():
     hist = viz.loss_history(resumed)
     assert [r['step'] for r in hist] == [1, 2, 3] and hist[-1]['loss'] == 9.0
     assert [r['step'] for r in viz.loss_history(rec + rec[:2])] == [1, 2]  # an --overwrite restarts
-    cfg = viz.train.TRAIN_PRESETS['smoke']
+    cfg = viz.config.TRAIN_PRESETS['smoke']
     fig = viz.losses_figure(rec + [{**rec[-1], 'step': 5, 'gt_qi.d0.loss_bbox': 2.0, 'gt_qi.loss_bbox': 1.0}], cfg)
     labels = {line.get_label() for ax in fig.axes for line in ax.get_lines()}
     assert {'loss', 'loss_cls', 'd0.loss_cls', 'gt_qi.loss_bbox', 'gt_qi.d0.loss_bbox', 'lr'} <= labels
@@ -270,7 +270,7 @@ def test_cli_gif_has_one_frame_per_keyframe(smoke, tmp_path, call_main):
     assert [os.path.basename(p) for p in paths] == ['scene000_bev.gif']
     assert all(os.path.isfile(p) for p in paths) and not [n for n in os.listdir(out) if n.startswith('.tmp')]
     gif = Image.open(out / 'scene000_bev.gif')
-    assert gif.n_frames == viz.train.TRAIN_PRESETS['smoke'].frames_per_scene
+    assert gif.n_frames == viz.config.TRAIN_PRESETS['smoke'].frames_per_scene
     frames = []
     for k in range(gif.n_frames):
         gif.seek(k)
