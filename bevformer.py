@@ -115,9 +115,8 @@ NUM_LEVEL_EMBEDS = 4  # level_embeds rows: the official 4 even with one level (D
 POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)  # decoded centres kept inside (BF NMSFreeCoder, O19)
 
 PRESETS = {
-    # The CPU run's BEVFormer (DESIGN.md H): the paper's BEV geometry at 64-d, 1 encoder / 3 decoder layers, 100
-    # queries, 480×288 images through a stride-16 CNN, one history frame 1 s back rotated bilinearly, the
-    # velocity weighed 1 in the box loss (TUNING.md). train.py's tiny preset adds velocity.py's head.
+    # The CPU run's BEVFormer (DESIGN.md H, TUNING.md): the paper's BEV geometry at 64-d, 1 + 3 layers, 100 queries,
+    # 480×288 images, a stride-16 CNN, one history frame 1 s back rotated bilinearly, velocity weight 1 in the loss.
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
                             num_query=100, dropout=0.0, queue_length=2, history_gap=2, prev_bev_interp='bilinear',
                             img_size=(288, 480), backbone='tiny_cnn', frozen_stages=0, frozen_bn=False,
@@ -134,11 +133,9 @@ def get_config(name, **overrides):
     """A copy of preset `name` with keyword overrides, each type-checked against the preset's value."""
     if name not in PRESETS:
         raise ValueError(f'unknown preset {name!r}; choose from {", ".join(PRESETS)}')
-    base = PRESETS[name]
-    known = {f.name for f in fields(BEVFormerConfig)}
-    for key in overrides:
-        if key not in known:
-            raise ValueError(f'unknown config key {key!r}')
+    base, unknown = PRESETS[name], set(overrides) - {f.name for f in fields(BEVFormerConfig)}
+    if unknown:
+        raise ValueError(f'unknown config key {sorted(unknown)[0]!r}')
     return replace(base, **{k: config_value(k, v, getattr(base, k)) for k, v in overrides.items()})
 
 
@@ -178,7 +175,6 @@ def decode_boxes(code):
 #### Multi-scale deformable attention (DESIGN.md O20) ####
 
 MSDA_CHUNK_BYTES = 24 << 20  # bytes of sampled values per chunk of queries (below glibc's 32 MiB mmap limit)
-
 
 
 def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights):
@@ -372,7 +368,6 @@ class TemporalSelfAttention(DeformableAttention):
         cur = query[:, None].expand(B, 2, Q, C)
         # no history: both queue entries are the running query (official value=None rule), per sample (DESIGN.md C)
         value = cur if prev is None else torch.where(exists[:, None, None, None], prev, cur)    # (B, 2, Q, C)
-        identity = query
         q = torch.cat([value[:, 0], query + query_pos], -1)   # (B, Q, 2C); DESIGN.md C: not BF's value[:B]
         v = project_value(self.value_proj, value.reshape(2 * B, Q, C), nH)                      # (2B, Q, nH, Ch)
         off = self.sampling_offsets(q).view(B, Q, nH, 2, L, P, 2)
@@ -382,7 +377,7 @@ class TemporalSelfAttention(DeformableAttention):
         loc = ref[:, :, None, :, None, :] + self.offsets_in_cells(off, spatial_shapes)
         out = ms_deform_attn(v, spatial_shapes, loc, aw)                                         # (2B, Q, C)
         out = out.view(B, 2, Q, C).mean(1)                                                       # queue mean
-        return self.dropout(self.output_proj(out)) + identity
+        return self.dropout(self.output_proj(out)) + query
 
 
 #### Spatial cross-attention (DESIGN.md O13) ####
@@ -447,8 +442,7 @@ class SpatialCrossAttention(nn.Module):
             out = self.deformable_attention(query[:, None].expand(B, N, Q, C).reshape(B * N, Q, C), value,
                                             ref_cam.transpose(0, 1).reshape(B * N, Q, D, 2), spatial_shapes)
             slots = (out.view(B, N, Q, C) * hit[..., None].to(out.dtype)).sum(1)                # (B, Q, C)
-        count = hit.sum(1).clamp(min=1).to(slots.dtype)                                         # (B, Q) hit cameras
-        slots = slots / count[..., None]
+        slots = slots / hit.sum(1).clamp(min=1).to(slots.dtype)[..., None]                      # / hit cameras
         return self.dropout(self.output_proj(slots)) + query
 
 
@@ -737,17 +731,14 @@ class ResNet(nn.Module):
         for m in self.modules():  # torchvision init
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode='fan_out', nonlinearity='relu')
-        for p in self._frozen_params():
-            p.requires_grad_(False)
+        for m in self._frozen_modules():
+            m.requires_grad_(False)
 
     def _frozen_modules(self):
         """frozen_stages -1: nothing, 0: the stem, k: the stem + layer1..layer{k}; with frozen_bn every BN too."""
         stages = [] if self.frozen_stages < 0 else [self.conv1, self.bn1] + [
             getattr(self, f'layer{i}') for i in range(1, self.frozen_stages + 1)]
         return stages + ([m for m in self.modules() if isinstance(m, nn.BatchNorm2d)] if self.frozen_bn else [])
-
-    def _frozen_params(self):
-        return [p for m in self._frozen_modules() for p in m.parameters()]
 
     def train(self, mode=True):
         super().train(mode)
@@ -957,8 +948,7 @@ class BEVFormer(nn.Module):
 
     def ego_shift(self, can_bus):
         """(B, 18) -> (B, 2): where TSA reads the previous BEV, + shift of each reference (DESIGN.md O7)."""
-        cfg = self.cfg
-        return bev_shift(can_bus, cfg.bev_h, cfg.bev_w, cfg.pc_range)
+        return bev_shift(can_bus, self.cfg.bev_h, self.cfg.bev_w, self.cfg.pc_range)
 
     def rotate_prev(self, prev_bev, can_bus):
         """The previous BEV (B, Q, C) rotated by the ego's Δyaw (can_bus[:, 17]) (DESIGN.md O8, A)."""
@@ -1127,13 +1117,10 @@ def main(argv=None):
     p.add_argument('--preset', default='tiny', choices=sorted(PRESETS), help='model preset (default tiny)')
     args, rest = p.parse_known_args(argv)
     try:
-        overrides = {}
-        for token in rest:
-            key, eq, text = token[2:].partition('=')
-            if not token.startswith('--') or not eq:
-                raise ValueError(f'unexpected argument {token!r}')
-            overrides[key] = literal(text)
-        cfg = get_config(args.preset, **overrides)
+        bad = [t for t in rest if not t.startswith('--') or '=' not in t]
+        if bad:
+            raise ValueError(f'unexpected argument {bad[0]!r}')
+        cfg = get_config(args.preset, **{k: literal(v) for k, _, v in (t[2:].partition('=') for t in rest)})
     except (ValueError, TypeError) as e:
         print(f'bevformer.py: error: {e}', file=sys.stderr)
         return 2
@@ -1143,8 +1130,7 @@ def main(argv=None):
     parts = collections.Counter()  # top-level part -> parameters, in definition order (frozen ones included)
     for name, p in model.named_parameters():
         parts[name.split('.')[0]] += p.numel()
-    for part, n in parts.items():
-        print(f'  {part:<22s} {n:>12,d}')
+    print('\n'.join(f'  {part:<22s} {n:>12,d}' for part, n in parts.items()))
     print(f'trainable parameters: {sum(p.numel() for p in model.parameters() if p.requires_grad):,d}')
     img, lidar2img, can_bus = random_inputs(cfg)
     with torch.no_grad():

@@ -4,16 +4,19 @@ What CLIP-BEVFormer buys, measured the way the paper measures it, on the synthet
 scenes.py (not on nuScenes: the numbers are not comparable to the paper's, only the comparisons are).
 
 Protocol
-  1. Training. For every seed s, three runs of `train.py --preset P --seed s` that differ only in the GT flow:
-       baseline  `--baseline`   plain BEVFormer (gt_bev_weight = gt_qi_weight = 0)
-       clip      (default)      CLIP-BEVFormer, MLP GT encoder, GT-BEV + GT-QI, Eq. (6)
-       gtbev     `--no-gt-qi`   GT-BEV only (paper Table 5, "BEV" guidance)
-     and the temporal ablation, clip-single `--queue_length=1` (CLIP-BEVFormer without its history frame).
-     Same data (the scenes depend on data_seed only), same steps, same hyperparameters, and the seed gives
-     the same BEVFormer initialization, data order and dropout stream to all three (train.py). No variant
-     is tuned: every `--key=value` given here goes to every run unchanged.
-  2. Robustness (Table 3). `train.py --eval-only --mask-camera random` on the baseline and clip checkpoint
-     of every seed: one camera per val sample, drawn from (seed, sample index), is blanked at inference.
+  1. Training. For every seed s, runs of `train.py --preset P --seed s` that differ only in the GT flow
+     (tables.py: VARIANTS and the rows they fill):
+       baseline      `--baseline`          plain BEVFormer (gt_bev_weight = gt_qi_weight = 0)
+       clip          (default)             CLIP-BEVFormer, MLP GT encoder, GT-BEV + GT-QI, Eq. (6)
+       gtbev         `--no-gt-qi`          GT-BEV only (paper Table 5, "BEV" guidance)
+       clip-single   `--queue_length=1`    CLIP-BEVFormer without its history frame (the temporal ablation)
+       clip-rounded  `--gt_round=True`     the MLP on the box at the sentences' precision (Table 4)
+     and, when named, the MiniLM rows (lm-digit, lm-semantic, lm-scene, lm-gtbev). Same data (the scenes
+     depend on data_seed only), same steps, same hyperparameters, and the seed gives the same BEVFormer
+     initialization, data order and dropout stream to every variant (train.py). No variant is tuned: every
+     `--key=value` given here goes to every run unchanged.
+  2. Robustness (Table 3). `train.py --eval-only --mask-camera random` on the baseline, clip and lm-semantic
+     checkpoints of every seed: one camera per val sample, drawn from (seed, sample index), is blanked.
   3. Efficiency. In this process, one baseline and one CLIP training model built from the same config and
      seed: parameter counts; inference ms per sample (model.eval() forward with the previous BEV + get_bboxes
      on rendered val frames) and training ms per step (history + forward + loss + backward + clipping +
@@ -24,22 +27,24 @@ Protocol
   4. The time-reversal probe (`--only probe`, minutes): does the history reach the velocity output? A fresh
      model trains on standing-ego frames seen with their past and with their future as history (GT +v / -v),
      once with the set's config and once with BEVFormer's own head instead of velocity.py's (time_reversal_probe).
-  5. The report (EXPERIMENTS.md): the setup, Tables 1 to 5 (Table 4 and the LM rows of Tables 1 and 5 once the
-     LM variants below have run), the temporal ablation, the probe and the efficiency table, each with the command
-     that reproduces it, and an Analysis section of computed facts (differences, paired per seed, against the
-     seed spread). Text between `<!-- analysis:begin -->` and `<!-- analysis:end -->` is written by hand and
-     kept when the file is regenerated.
+  5. The report (EXPERIMENTS.md, tables.py): what is not reproduced, the setup, Tables 1 to 5, the temporal
+     ablation, the probe and the efficiency table, each with the command that reproduces it, and an Analysis
+     section of computed facts (differences, paired per seed, against the seed spread). Text between
+     `<!-- analysis:begin -->` and `<!-- analysis:end -->` is written by hand and kept when the file is
+     regenerated. Runs whose recorded configuration differs from what their command resolves to now are
+     refused by name (stale_runs): a table never mixes code or presets.
 
 Resumable: a run with summary.json is skipped, a run with checkpoint.pt but no summary.json is resumed with
 `--resume`, any other run starts fresh; a masked evaluation with its metrics file is skipped; efficiency.json
-and time_reversal.json are kept unless `--only efficiency` / `--only probe` asks anew. Rerun the same command after an interruption.
+and time_reversal.json are kept unless `--only efficiency` / `--only probe` asks anew. Rerun the same command
+after an interruption.
 The set's small result files (plan.json, efficiency.json, time_reversal.json and each run's summary.json,
 metrics_val*.json, losses.jsonl; no checkpoints) are committed in runs/experiments, so the report regenerates
 without training and an unfinished set resumes where it stopped: delete runs/experiments to train it anew.
 OUT/plan.json records the resolved config of the set; another preset or other overrides with the same --out
 are refused, so tables never mix runs of different configs.
 
-    python experiments.py                                  # the tiny set: 12 trainings, 6 masked evaluations
+    python experiments.py                                  # the tiny set: 15 trainings, 6 masked evaluations
     python experiments.py --jobs 2                         # two trainings at a time, 1 thread each
     python experiments.py --only efficiency                # re-measure the efficiency table only
     python experiments.py --only probe                     # the time-reversal probe only (minutes)
@@ -61,50 +66,25 @@ from dataclasses import asdict
 
 import numpy as np
 
-import nuscenes_metrics as nm
-import scenes
 import config
+import scenes
+import tables
 import train
+from tables import ALL_VARIANTS, DEFAULT_VARIANTS, LM_VARIANTS, MASK_VARIANTS, TEMPORAL_VARIANTS, VARIANTS
 from velocity import MOVING_SPEED
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
 # (tests/test_train.py)
 from bench import build_trainer, machine_info, measure_efficiency, step0_batch  # noqa: F401
-from utils import Parser, write_atomic
+from utils import Parser
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 TRAIN_PY = os.path.join(ROOT, 'train.py')
 
 #### The set: variants, runs and what each run directory needs ####
 
-# variant -> (train.py flags, table label, GT encoder, GT guidance) (paper Tables 1 and 5)
-VARIANTS = {
-    'baseline': (['--baseline'], 'BEVFormer (baseline)', '-', '-'),
-    'clip': ([], 'CLIP-BEVFormer', 'MLP', 'BEV & Dec'),
-    'gtbev': (['--no-gt-qi'], 'CLIP-BEVFormer, GT-BEV only', 'MLP', 'BEV'),
-}
-# The language-model GT encoder rows, MiniLM (gt_bev.py) standing in for CLIP-LM: Table 4 (MLP digit is 'clip'
-# above; LM digit, LM semantic, LM scene) and the LM rows of Tables 1 and 5 (LM semantic = the paper's "LM",
-# and GT-BEV only). Not in the default set (they need requirements-lm.txt and as many hours again): name them,
-# e.g. `python experiments.py --only lm-digit lm-semantic lm-scene lm-gtbev`.
-LM_VARIANTS = {
-    'lm-digit': (['--gt_encoder=minilm', '--gt_format=digit'], 'CLIP-BEVFormer, LM digit', 'LM (MiniLM)', 'BEV & Dec'),
-    'lm-semantic': (['--gt_encoder=minilm', '--gt_format=semantic'], 'CLIP-BEVFormer, LM', 'LM (MiniLM)',
-                    'BEV & Dec'),
-    'lm-scene': (['--gt_encoder=minilm', '--gt_format=scene'], 'CLIP-BEVFormer, LM scene', 'LM (MiniLM)', 'BEV & Dec'),
-    'lm-gtbev': (['--gt_encoder=minilm', '--gt_format=semantic', '--no-gt-qi'], 'CLIP-BEVFormer, LM, GT-BEV only',
-                 'LM (MiniLM)', 'BEV'),
-}
-# The temporal ablation (BEVFormer's own paper has one): CLIP-BEVFormer without its history frame, vs 'clip';
-# and Table 4's precision row: the MLP on the box rounded as the sentences carry it (0.1 m, 1°), vs 'clip'.
-TEMPORAL_VARIANTS = {
-    'clip-single': (['--queue_length=1'], 'CLIP-BEVFormer, no history (queue 1)', 'MLP', 'BEV & Dec'),
-    'clip-rounded': (['--gt_round=True'], 'CLIP-BEVFormer, MLP on the rounded box', 'MLP', 'BEV & Dec'),
-}
-DEFAULT_VARIANTS = {**VARIANTS, **TEMPORAL_VARIANTS}  # the default set
-ALL_VARIANTS = {**DEFAULT_VARIANTS, **LM_VARIANTS}
-MASK_VARIANTS = ('baseline', 'clip', 'lm-semantic')       # Table 3 (its LM row once lm-semantic has run)
 STAGES = ('train', 'mask', 'efficiency', 'probe')
 PROBE_FILE = 'time_reversal.json'
+STAGE_FILES = {'efficiency': 'efficiency.json', 'probe': PROBE_FILE}  # kept unless --only names the stage
 MASK_TAG = train.mask_tag('random')        # '_maskrandom'
 # Keys that the set itself sets per run: a pass-through override of them would break the comparison.
 RESERVED_KEYS = {'seed': '--seeds', 'gt_bev_weight': 'the variant', 'gt_qi_weight': 'the variant',
@@ -112,8 +92,6 @@ RESERVED_KEYS = {'seed': '--seeds', 'gt_bev_weight': 'the variant', 'gt_qi_weigh
                  'threads': '--threads'}
 # TrainConfig fields that do not change results (left out of the plan.json fingerprint).
 NOT_FINGERPRINTED = ('seed', 'threads', 'cache_mb', 'log_every', 'ckpt_every')
-ANALYSIS_BEGIN, ANALYSIS_END = '<!-- analysis:begin -->', '<!-- analysis:end -->'
-NO_INTERPRETATION = '\n_(No interpretation written yet: write it here by hand; it is kept on regeneration.)_\n'
 
 
 def run_name(variant, seed):
@@ -174,100 +152,6 @@ def mask_argv(run_dir, threads):
     return argv + ([f'--threads={threads}'] if threads else [])
 
 
-#### Statistics ####
-
-
-def mean_std(values):
-    """-> (mean, sample standard deviation (ddof 1) or None when n < 2, n). Empty -> (None, None, 0)."""
-    v = [float(x) for x in values]
-    if not v:
-        return None, None, 0
-    mean = sum(v) / len(v)
-    std = math.sqrt(sum((x - mean) ** 2 for x in v) / (len(v) - 1)) if len(v) > 1 else None
-    return mean, std, len(v)
-
-
-def fmt_mean_std(values, digits=3, signed=False):
-    """'0.123 ± 0.004' (sample std), '0.123' for one value, '–' for none."""
-    mean, std, n = mean_std(values)
-    if n == 0:
-        return '–'
-    spec = f'{"+" if signed else ""}.{digits}f'
-    return format(mean, spec) + ('' if std is None else f' ± {std:.{digits}f}')
-
-
-def paired_difference(a, b, higher_is_better=True):
-    """Differences a − b over the seeds both dicts {seed: value} hold.
-
-    -> dict(mean, std (sample, None if n < 2), n, better (seeds where a is better than b), p (two-sided
-    paired t-test, None if n < 2 or all differences are equal), seeds).
-    """
-    seeds = sorted(set(a) & set(b))
-    d = [float(a[s]) - float(b[s]) for s in seeds]
-    mean, std, n = mean_std(d)
-    better = sum(1 for x in d if (x > 0 if higher_is_better else x < 0))
-    p = None
-    if n >= 2 and std is not None and std > 0:
-        from scipy import stats
-        t = mean / (std / math.sqrt(n))
-        p = float(2 * stats.t.sf(abs(t), n - 1))
-    elif n >= 2 and std == 0 and mean != 0:
-        p = 0.0  # identical non-zero differences in every seed
-    return {'mean': mean, 'std': std, 'n': n, 'better': better, 'p': p, 'seeds': seeds}
-
-
-def spread_verdict(d):
-    """The plain-fact wording of a paired difference: within / beyond the seed spread (|mean| vs its std)."""
-    if d['n'] == 0:
-        return 'no paired seeds'
-    if d['n'] == 1:
-        return 'one seed: no spread to compare with'
-    if d['std'] == 0:
-        return 'the same difference in every seed' if d['mean'] != 0 else 'no difference in any seed'
-    return 'beyond the seed spread' if abs(d['mean']) > d['std'] else 'within the seed spread'
-
-
-def fmt_difference(d, digits=3):
-    """'+0.012 ± 0.020 (n=3, paired)'."""
-    if d['n'] == 0:
-        return '–'
-    s = f'{d["mean"]:+.{digits}f}'
-    if d['std'] is not None:
-        s += f' ± {d["std"]:.{digits}f}'
-    return s + f' (n={d["n"]}, paired)'
-
-
-def long_tail_map(metrics):
-    """Mean AP (over the 4 distance thresholds, then the classes) of the long-tail classes (paper Table 3)."""
-    return float(np.mean([metrics['mean_dist_aps'][c] for c in nm.LONG_TAIL]))
-
-
-def metric(metrics, key):
-    """A table value of a metrics_summary dict: 'NDS', 'mAP', 'mATE' ... 'mAAE', 'LT mAP' or a class AP."""
-    if key == 'NDS':
-        return metrics['nd_score']
-    if key == 'mAP':
-        return metrics['mean_ap']
-    if key == 'LT mAP':
-        return long_tail_map(metrics)
-    for m, short in nm.TP_SHORT.items():
-        if key == short:
-            return metrics['tp_errors'][m]
-    return metrics['mean_dist_aps'][key]
-
-
-TABLE1_KEYS = ('NDS', 'mAP') + tuple(nm.TP_SHORT[m] for m in nm.TP_METRICS)
-HIGHER_IS_BETTER = {'NDS': True, 'mAP': True, 'LT mAP': True, **{nm.TP_SHORT[m]: False for m in nm.TP_METRICS}}
-
-
-def class_order(instances):
-    """Classes for Table 2: the long-tail classes first, then the others, each group by ascending instance
-    count (the paper's order on nuScenes), ties in CLASS_NAMES order."""
-    def by_count(names):
-        return sorted(names, key=lambda c: (instances.get(c, 0), nm.CLASS_NAMES.index(c)))
-    return by_count(nm.LONG_TAIL) + by_count([c for c in nm.CLASS_NAMES if c not in nm.LONG_TAIL])
-
-
 #### Collecting the results of a set ####
 
 
@@ -326,364 +210,6 @@ def stale_runs(runs):
         if not same:
             bad.append(run_name(v, s))
     return bad
-
-
-def by_seed(runs, variant, key, which='metrics'):
-    """{seed: value} of one variant's metric over the runs that have it."""
-    return {s: metric(r[which], key) for (v, s), r in sorted(runs.items())
-            if v == variant and r.get(which) is not None}
-
-
-def evaluated(runs):
-    """The variants with at least one evaluated run: the report shows an LM row only then."""
-    return {v for (v, _), r in runs.items() if r.get('metrics') is not None}
-
-
-def loss_groups(entry):
-    """One losses.jsonl entry -> (L_base, L_GT-BEV, L_GT-QI), unweighted sums over decoder layers (None if off)."""
-    base = sum(v for k, v in entry.items() if k not in ('step', 'loss', 'loss_gt_bev') and not k.startswith('gt_qi.'))
-    qi = [v for k, v in entry.items() if k.startswith('gt_qi.')]
-    return base, entry.get('loss_gt_bev'), (sum(qi) if qi else None)
-
-
-def final_losses(losses):
-    """Means of (L_base, L_GT-BEV, L_GT-QI) over the logged steps of the last quarter of training."""
-    if not losses:
-        return None
-    last = max(e['step'] for e in losses)
-    tail = [loss_groups(e) for e in losses if e['step'] > 0.75 * last] or [loss_groups(losses[-1])]
-    return tuple(None if col[0] is None else float(np.mean(col)) for col in zip(*tail))
-
-
-#### The report (EXPERIMENTS.md) ####
-
-
-def extract_analysis(text):
-    """The hand-written text between the analysis markers of an existing report, or None if it has none.
-    Raises ValueError if the markers are not exactly one begin followed by one end (nothing is overwritten)."""
-    nb, ne = text.count(ANALYSIS_BEGIN), text.count(ANALYSIS_END)
-    if nb == 0 and ne == 0:
-        return None
-    if nb != 1 or ne != 1 or text.index(ANALYSIS_BEGIN) > text.index(ANALYSIS_END):
-        raise ValueError(f'the report has {nb} {ANALYSIS_BEGIN} and {ne} {ANALYSIS_END} markers (need one pair, '
-                         f'begin first); fix them by hand so the hand-written analysis is not lost')
-    return text[text.index(ANALYSIS_BEGIN) + len(ANALYSIS_BEGIN):text.index(ANALYSIS_END)]
-
-
-def md_table(header, rows):
-    lines = ['| ' + ' | '.join(header) + ' |', '|' + '|'.join('---' for _ in header) + '|']
-    return '\n'.join(lines + ['| ' + ' | '.join(str(c) for c in r) + ' |' for r in rows])
-
-
-def command_block(cmd):
-    return f'```\n{cmd}\n```'
-
-
-def fmt_p(p):
-    if p is None:
-        return 'p n/a'
-    return f'paired t-test p = {p:.3f}' + (' (< 0.05)' if p < 0.05 else '')
-
-
-def fact(label, d, higher_is_better=True, digits=3):
-    """One line of the analysis: the difference, its spread verdict, the seed wins and the t-test."""
-    if d['n'] == 0:
-        return f'- {label}: no paired seeds yet.'
-    wins = f'better in {d["better"]}/{d["n"]} seeds' + ('' if higher_is_better else ' (lower is better)')
-    return f'- {label} = {fmt_difference(d, digits)}: {spread_verdict(d)}; {wins}; {fmt_p(d["p"])}.'
-
-
-def render_report(ctx, analysis=None):
-    """The whole EXPERIMENTS.md from the collected set (pure: ctx holds everything, see `report_context`).
-
-    ctx keys: runs ({(variant, seed): dict(summary, metrics, mask, losses)}), seeds, setup (dict of strings),
-    commands (dict: all, table1, table2, table3, table5, efficiency), counts (scenes.class_counts of the val
-    split), efficiency (dict or None), missing (list of run / evaluation names not done), figures (optional:
-    markdown lines of `comparison_figures`). analysis: the hand-written text kept between the markers (None: the
-    default line).
-    """
-    runs, setup, cmds = ctx['runs'], ctx['setup'], ctx['commands']
-    counts, eff = ctx['counts'], ctx['efficiency']
-    lab = {v: ALL_VARIANTS[v][1] for v in ALL_VARIANTS}
-    shown = evaluated(runs)
-    out = ['# Experiments: CLIP-BEVFormer vs BEVFormer on synthetic scenes', '',
-           'The paper\'s Tables 1 to 5 and its efficiency table, reproduced on the synthetic nuScenes-shaped '
-           'scenes of `scenes.py` (not nuScenes: compare the variants with each other, not with the paper\'s '
-           'numbers). Generated by `experiments.py` (protocol in its docstring); every value below is read from '
-           'the run directories. Metrics are the devkit\'s (nuscenes_metrics.py), as fractions; ± is the sample '
-           'standard deviation over seeds; "n" is the number of seeds.', '',
-           'The whole set, resumable (rerun the same command after an interruption):', '',
-           command_block(cmds['all']), '',
-           'The language-model rows (Table 4, the LM rows of Tables 1 and 5) need the LM extra '
-           '(requirements-lm.txt, README) and are run by name:', '', command_block(cmds['lm']), '']
-
-    # ---- setup ----
-    out += ['## Setup', '']
-    out += [f'- {k}: {v}' for k, v in setup.items()]
-    if ctx['missing']:
-        out += [f'- Not done yet (left out of the tables): {", ".join(ctx["missing"])}']
-    out.append('')
-
-    # ---- Table 1 ----
-    table1 = ('baseline', 'clip') + (('lm-semantic',) if 'lm-semantic' in shown else ())  # + the LM row once run
-    out += ['## Table 1: BEVFormer vs CLIP-BEVFormer (MLP GT encoder' + (', and the LM row' if len(table1) > 2
-                                                                          else '') + ')', '',
-            command_block(cmds['table1']), '']
-    head = ['Method', 'GT Enc', 'n'] + [f'{k} {"↑" if HIGHER_IS_BETTER[k] else "↓"}' for k in TABLE1_KEYS]
-    rows = []
-    for v in table1:
-        vals = [by_seed(runs, v, k) for k in TABLE1_KEYS]
-        rows.append([lab[v], ALL_VARIANTS[v][2], len(vals[0])] + [fmt_mean_std(x.values()) for x in vals])
-    out += [md_table(head, rows), '', 'Per seed:', '']
-    rows = []
-    for (v, s), r in sorted(runs.items(), key=lambda kv: (kv[0][1], list(ALL_VARIANTS).index(kv[0][0]))):
-        if v not in table1 or r['metrics'] is None:
-            continue
-        sm = r['summary']
-        rows.append([s, lab[v]] + [f'{metric(r["metrics"], k):.3f}' for k in TABLE1_KEYS]
-                    + [sm.get('steps', '–'), f'{sm["wall_seconds"]:.0f}' if sm.get('wall_seconds') else '–'])
-    out += [md_table(['Seed', 'Method'] + list(TABLE1_KEYS) + ['Steps', 'Wall s'], rows), '']
-    out += ctx.get('figures', [])  # the qualitative figure (comparison_figures), when its runs exist
-
-    # ---- Table 2 ----
-    out += ['## Table 2: per-class AP, long-tail classes first', '', command_block(cmds['table2']), '',
-            'Counts of the synthetic val split: instances = distinct objects seen (num_pts > 0) in some frame; '
-            'boxes = GT boxes with num_pts > 0; evaluated = those within the class range, the boxes the AP '
-            'is computed on. AP = mean over the 0.5/1/2/4 m thresholds, mean ± std over seeds. '
-            '* = long-tail class (the paper\'s rare classes).', '']
-    total = sum(c['instances'] for c in counts.values()) or 1
-    rows = []
-    for c in class_order({k: v['instances'] for k, v in counts.items()}):
-        a, b = by_seed(runs, 'clip', c), by_seed(runs, 'baseline', c)
-        d = paired_difference(a, b)
-        rows.append([c + (' *' if c in nm.LONG_TAIL else ''), counts[c]['instances'],
-                     f'{100 * counts[c]["instances"] / total:.1f} %', counts[c]['boxes'], counts[c]['evaluated'],
-                     fmt_mean_std(b.values()), fmt_mean_std(a.values()), fmt_difference(d)])
-    a, b = by_seed(runs, 'clip', 'LT mAP'), by_seed(runs, 'baseline', 'LT mAP')
-    rows.append(['long-tail mAP', '', '', '', '', fmt_mean_std(b.values()), fmt_mean_std(a.values()),
-                 fmt_difference(paired_difference(a, b))])
-    out += [md_table(['Class', 'Instances', 'Share', 'Boxes', 'Evaluated', f'{lab["baseline"]} AP',
-                      f'{lab["clip"]} AP', 'Δ (CLIP − baseline)'], rows), '']
-
-    # ---- Table 3 ----
-    keys3 = TABLE1_KEYS + ('LT mAP',)
-    out += ['## Table 3: robustness, one random camera masked at inference', '', command_block(cmds['table3']),
-            '', 'Each val sample has one camera, drawn from (seed, sample index), blanked (zero after '
-            'normalization) at inference; the same draws for both methods. Drop = masked − all cameras, paired '
-            'per seed.', '']
-    rows = []
-    for v in MASK_VARIANTS:
-        full = [by_seed(runs, v, k) for k in keys3]
-        masked = [by_seed(runs, v, k, 'mask') for k in keys3]
-        rows.append([lab[v], 'all 6', len(full[0])] + [fmt_mean_std(x.values()) for x in full])
-        rows.append([lab[v], 'one masked', len(masked[0])] + [fmt_mean_std(x.values()) for x in masked])
-        drops = [paired_difference(m, f) for m, f in zip(masked, full)]
-        rows.append([lab[v], 'drop', drops[0]['n']] + [fmt_mean_std(
-            [float(m[s]) - float(f[s]) for s in d['seeds']], signed=True) for m, f, d in zip(masked, full, drops)])
-    out += [md_table(['Method', 'Cameras', 'n'] + [f'{k} {"↑" if HIGHER_IS_BETTER[k] else "↓"}' for k in keys3],
-                     rows), '']
-
-    # ---- Table 4 ----
-    out += ['## Table 4: GT encoder and GT input format (MiniLM as the LM)', '', command_block(cmds['table4']), '',
-            'MLP digit is CLIP-BEVFormer of Table 1. The LM rows encode each GT with all-MiniLM-L6-v2 (a 22 M-'
-            'parameter sentence encoder, frozen; only its last projection to C trains), the LM that ships for '
-            'offline use, standing in for the paper\'s CLIP-LM. Formats: digit = the MLP\'s numbers written as '
-            'text; semantic = "This is a {class}. Its 3D bounding box is {box}."; scene = semantic + " Its scene '
-            'description is {scene}." (gt_bev.py). Δ = row − MLP digit, paired by seed.', '']
-    table4 = (('baseline', '-'), ('clip', 'digit'), ('lm-digit', 'digit'), ('lm-semantic', 'semantic'),
-              ('lm-scene', 'scene'))
-    rows = []
-    for v, fmt in table4:
-        nds, ap = by_seed(runs, v, 'NDS'), by_seed(runs, v, 'mAP')
-        deltas = ['–', '–'] if v in ('baseline', 'clip') else [
-            fmt_difference(paired_difference(x, by_seed(runs, 'clip', k))) for x, k in ((nds, 'NDS'), (ap, 'mAP'))]
-        rows.append([ALL_VARIANTS[v][2], fmt, len(nds), fmt_mean_std(nds.values()), fmt_mean_std(ap.values()),
-                     fmt_mean_std(by_seed(runs, v, 'LT mAP').values())] + deltas)
-    out += [md_table(['GT Enc', 'GT Format', 'n', 'NDS ↑', 'mAP ↑', 'LT mAP ↑', 'Δ NDS', 'Δ mAP'], rows), '']
-    lm_missing = [run_name(v, s) for s in ctx['seeds'] for v in LM_VARIANTS if (v, s) not in runs]
-    if lm_missing:
-        out += [f'Not run yet: {", ".join(lm_missing)}.', '']
-
-    # ---- Table 5 ----
-    out += ['## Table 5: ablation, GT-BEV only vs GT-BEV + GT-QI', '', command_block(cmds['table5']), '']
-    table5 = [v for v in ('baseline', 'gtbev', 'lm-gtbev', 'clip', 'lm-semantic') if v not in LM_VARIANTS or v in shown]
-    rows = [[ALL_VARIANTS[v][2], ALL_VARIANTS[v][3], len(by_seed(runs, v, 'NDS'))]
-            + [fmt_mean_std(by_seed(runs, v, k).values()) for k in ('NDS', 'mAP', 'LT mAP')]
-            for v in table5]
-    out += [md_table(['GT Enc', 'GT guidance', 'n', 'NDS ↑', 'mAP ↑', 'LT mAP ↑'], rows), '']
-
-    # ---- Temporal ablation and the time-reversal probe ----
-    out += ['## Temporal ablation: with and without the history frame', '', command_block(cmds['temporal']), '',
-            'CLIP-BEVFormer as trained by `python train.py --tiny` (one history frame, queue 2) and the same run '
-            'with `--queue_length=1` (no history: TSA attends the current BEV queries only, as at a scene\'s '
-            'first frame). Δ = with history − without, paired by seed.', '']
-    keys_t = ('NDS', 'mAP', 'mAVE', 'mATE')
-    rows = [[f'{lab[v]}', len(by_seed(runs, v, 'NDS'))] + [fmt_mean_std(by_seed(runs, v, k).values()) for k in keys_t]
-            for v in ('clip', 'clip-single')]
-    rows.append(['Δ (history − none)', paired_difference(by_seed(runs, 'clip', 'NDS'),
-                                                         by_seed(runs, 'clip-single', 'NDS'))['n']]
-                + [fmt_difference(paired_difference(by_seed(runs, 'clip', k), by_seed(runs, 'clip-single', k),
-                                                    HIGHER_IS_BETTER[k])) for k in keys_t])
-    out += [md_table(['Run', 'n'] + [f'{k} {"↑" if HIGHER_IS_BETTER[k] else "↓"}' for k in keys_t], rows), '']
-    out += ['### Time-reversal probe', '', command_block(cmds['probe']), '',
-            'A fresh model of the set\'s config trains on 6 standing-ego train frames, each seen twice: with its '
-            'past frame as history (GT velocity +v) and with its future frame as history (GT −v); only the '
-            'history tells the two apart. Then, for the queries matched to moving GT (>= 1 m/s): flip = '
-            'Σ ((v_past − v_future)/2 · û) / Σ |u| (1: the velocity follows the history, 0: it ignores it) and the '
-            'cosine of each output to its target. Beside it the same probe with BEVFormer\'s own head and loss '
-            '(`--velocity_head=False`) instead of velocity.py\'s.', '']
-    probe = ctx.get('probe')
-    if not probe:
-        out += ['Not measured yet.', '']
-    else:
-        out += [md_table(['Velocity head and loss', 'Steps', 'Moving GT', 'Flip', 'cos (past)', 'cos (future)'],
-                         [[name, r['steps'], r['moving_gt'], f'{r["flip"]:.3f}', f'{r["cos_forward"]:.3f}',
-                           f'{r["cos_reversed"]:.3f}']
-                          for name, r in (('BEVFormer\'s', probe['bevformer']),
-                                          ('the preset\'s (velocity.py)', probe['preset']))]), '']
-
-    # ---- Efficiency ----
-    out += ['## Efficiency: baseline vs CLIP-BEVFormer, measured in one run', '', command_block(cmds['efficiency']),
-            '']
-    if eff is None:
-        out += ['Not measured yet.', '']
-    else:
-        b, c = eff['baseline'], eff['clip']
-
-        def ratio(x, y):
-            return f'{y / x:.3f}' if x else '–'
-        rows = [['Inference parameters', f'{b["inference_params"]:,}', f'{c["inference_params"]:,}',
-                 ratio(b['inference_params'], c['inference_params'])],
-                ['Training-only parameters (GT flow)', f'{b["training_only_params"]:,}',
-                 f'{c["training_only_params"]:,}', '–'],
-                ['Inference ms / sample', f'{b["infer_ms"]:.1f}', f'{c["infer_ms"]:.1f}',
-                 ratio(b['infer_ms'], c['infer_ms'])],
-                ['Training ms / step', f'{b["train_ms"]:.1f}', f'{c["train_ms"]:.1f}',
-                 ratio(b['train_ms'], c['train_ms'])],
-                *[[what, f'{b["memory"][k]:.0f}', f'{c["memory"][k]:.0f}', ratio(b['memory'][k], c['memory'][k])]
-                  for what, k in (('Peak RSS during the training steps, MB', 'step_peak_mb'),
-                                  ('RSS growth during the training steps, MB', 'step_growth_mb'),
-                                  ('Peak RSS while building the model and batch, MB', 'setup_peak_mb'))]]
-        reset = b['memory']['peak_reset'] and c['memory']['peak_reset']
-        out += [md_table(['', lab['baseline'], lab['clip'], 'CLIP / baseline'], rows), '',
-                f'Measured {eff["when"]} on {eff["machine"]}, {eff["threads"]} torch thread(s), preset '
-                f'`{eff["preset"]}`, seed {eff["seed"]}. Times: median of {eff["repeats"]} repeats after '
-                f'{eff["warmup"]} warm-up, the two models alternating (ABBA). Inference: model.eval() forward of '
-                f'val frame 1 with the BEV of frame 0 as history + get_bboxes, batch 1. Training: the real step '
-                f'of train.py (history of {eff["history_frames"]} frames + forward + loss + backward + gradient '
-                f'clipping + AdamW) on its rendered step-0 batch ({eff["gt_boxes"]} GT boxes). Memory: '
-                f'one subprocess per variant builds the model and the batch (peak: resource.getrusage ru_maxrss) '
-                f'and runs {eff["probe_steps"]} training steps, '
-                + ('with the peak reset just before the steps (/proc/self/clear_refs) and read as VmHWM after '
-                   'them; growth = step peak − RSS before the steps' if reset
-                   else 'without a peak reset (not available here): the step peak '
-                   'is the whole-process peak and the growth a lower bound')
-                + f'; no tracemalloc. Inference parameters equal: {"yes" if eff["equal_inference_params"] else "NO"}.',
-                '']
-
-    # ---- Analysis ----
-    out += ['## Analysis', '', '### Computed facts (generated)', '',
-            'Δ = CLIP-BEVFormer − baseline unless stated, paired by seed (same initialization and data order), '
-            'as mean ± sample std of the per-seed differences. "Beyond the seed spread" means |mean Δ| > std of '
-            'the per-seed differences; the two-sided paired t-test p-value is given beside it.', '']
-    out += analysis_facts(ctx)
-    out += ['', '### Interpretation (hand-written, kept when this file is regenerated)', '', ANALYSIS_BEGIN
-            + (NO_INTERPRETATION if analysis is None else analysis) + ANALYSIS_END, '']
-    return '\n'.join(out)
-
-
-def analysis_facts(ctx):
-    """The generated facts: differences for Tables 1 to 5, efficiency ratios, training length, loss scale."""
-    runs, counts, eff, setup = ctx['runs'], ctx['counts'], ctx['efficiency'], ctx['setup']
-    lines = ['Table 1 (CLIP − baseline):']
-    for k in TABLE1_KEYS:
-        lines.append(fact(k, paired_difference(by_seed(runs, 'clip', k), by_seed(runs, 'baseline', k),
-                                               HIGHER_IS_BETTER[k]), HIGHER_IS_BETTER[k]))
-    lines += ['', 'Table 2 (CLIP − baseline AP):']
-    for c in nm.LONG_TAIL + ('LT mAP',):
-        d = paired_difference(by_seed(runs, 'clip', c), by_seed(runs, 'baseline', c))
-        note = '' if c == 'LT mAP' else f' [{counts[c]["evaluated"]} evaluated val boxes, ' \
-                                          f'{counts[c]["instances"]} instances]'
-        lines.append(fact(c + note, d))
-    zero = [c for c in nm.CLASS_NAMES if counts[c]['evaluated'] == 0]
-    if zero:
-        lines.append(f'- Classes without any evaluated val box (AP 0 by definition, also in the mAP): '
-                     f'{", ".join(zero)}.')
-    both0 = []
-    for c in nm.CLASS_NAMES:
-        aps = list(by_seed(runs, 'clip', c).values()) + list(by_seed(runs, 'baseline', c).values())
-        if aps and counts[c]['evaluated'] > 0 and all(ap == 0 for ap in aps):
-            both0.append(c)
-    if both0:
-        lines.append(f'- Classes with AP 0 in every run of both methods: {", ".join(both0)}.')
-    lines += ['', 'Table 3 (one camera masked):']
-    for k in ('NDS', 'mAP', 'LT mAP'):
-        lines.append(fact(f'masked {k}, CLIP − baseline', paired_difference(
-            by_seed(runs, 'clip', k, 'mask'), by_seed(runs, 'baseline', k, 'mask'))))
-        drops = {}
-        for v in MASK_VARIANTS:
-            m, f = by_seed(runs, v, k, 'mask'), by_seed(runs, v, k)
-            drops[v] = {s: m[s] - f[s] for s in set(m) & set(f)}
-        lines.append(fact(f'{k} drop when masked, CLIP drop − baseline drop (> 0: CLIP loses less)',
-                          paired_difference(drops['clip'], drops['baseline'])))
-    shown = evaluated(runs)
-    table4 = [(a, b, what) for a, b, what in (
-        ('lm-digit', 'clip', 'LM digit − MLP digit'), ('lm-semantic', 'clip', 'LM semantic − MLP digit'),
-        ('lm-scene', 'clip', 'LM scene − MLP digit'), ('lm-semantic', 'lm-digit', 'LM semantic − LM digit'),
-        ('lm-scene', 'lm-semantic', 'LM scene − LM semantic'), ('lm-digit', 'baseline', 'LM digit − baseline'),
-        ('lm-semantic', 'baseline', 'LM semantic − baseline'), ('lm-scene', 'baseline', 'LM scene − baseline'))
-        if {a, b} <= shown]
-    if table4:
-        lines += ['', 'Table 4 (GT encoder and input format):']
-        for a, b, what in table4:
-            for k in ('NDS', 'mAP'):
-                lines.append(fact(f'{what}, {k}', paired_difference(by_seed(runs, a, k), by_seed(runs, b, k))))
-    lines += ['', 'Table 5 (ablation):']
-    for a, b, what in (('gtbev', 'baseline', 'GT-BEV only − baseline'),
-                       ('clip', 'gtbev', 'GT-BEV + GT-QI − GT-BEV only'),
-                       ('clip', 'baseline', 'GT-BEV + GT-QI − baseline'),
-                       ('lm-gtbev', 'baseline', 'LM, GT-BEV only − baseline'),
-                       ('lm-semantic', 'lm-gtbev', 'LM, GT-BEV + GT-QI − LM, GT-BEV only')):
-        if a in LM_VARIANTS and not {a, b} <= shown:
-            continue
-        for k in ('NDS', 'mAP'):
-            lines.append(fact(f'{what}, {k}', paired_difference(by_seed(runs, a, k), by_seed(runs, b, k))))
-    if eff is not None:
-        b, c = eff['baseline'], eff['clip']
-        lines += ['', 'Efficiency:',
-                  f'- Inference parameters: {b["inference_params"]:,} vs {c["inference_params"]:,} '
-                  f'({"equal" if eff["equal_inference_params"] else "DIFFERENT"}); the GT flow adds '
-                  f'{c["training_only_params"]:,} training-only parameters.',
-                  f'- CLIP / baseline: inference time {c["infer_ms"] / b["infer_ms"]:.3f}, training step time '
-                  f'{c["train_ms"] / b["train_ms"]:.3f}, peak RSS during the training steps '
-                  f'{c["memory"]["step_peak_mb"] / b["memory"]["step_peak_mb"]:.3f}.']
-    lines += ['', 'Training length, data and loss scale:']
-    lines += [f'- {setup[k]}.' for k in ('Training', 'Data') if k in setup]
-    lt = ', '.join(f'{c} {counts[c]["instances"]}' for c in nm.LONG_TAIL)
-    lines.append(f'- Long-tail instances in the val split: {lt}.')
-    for v in (*VARIANTS, *LM_VARIANTS):
-        fl = [final_losses(r['losses']) for (vv, _), r in runs.items() if vv == v and r['losses']]
-        if not fl:
-            continue
-        parts = [f'L_base {np.mean([x[0] for x in fl]):.3f}']
-        if fl[0][1] is not None:
-            parts.append(f'L_GT-BEV {np.mean([x[1] for x in fl]):.3f}')
-        if fl[0][2] is not None:
-            parts.append(f'L_GT-QI {np.mean([x[2] for x in fl]):.3f}')
-        lines.append(f'- {ALL_VARIANTS[v][1]}: last-quarter mean of the logged, unweighted loss terms (sums over '
-                     f'decoder layers, mean over {len(fl)} seed(s)): {", ".join(parts)}.')
-    return lines
-
-
-def write_report(path, ctx):
-    """Render and write the report, keeping the hand-written analysis of an existing file (ValueError, and the
-    file untouched, if its markers are broken)."""
-    kept = None
-    if os.path.isfile(path):
-        with open(path) as f:
-            kept = extract_analysis(f.read())
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    write_atomic(path, render_report(ctx, kept))
 
 
 #### The time-reversal probe: does the history frame reach the velocity output? ####
@@ -779,9 +305,6 @@ def format_probe(r):
 
 #### The qualitative figure (the paper's "visualization results") ####
 
-FIGURE_SCORE_THRESHOLD = 0.3  # predictions drawn at or above it
-
-
 def comparison_figures(out_dir, report_dir, seed, log=print):
     """GT vs baseline vs CLIP-BEVFormer on the same val samples, cameras and BEV (viz.py), from the seed-`seed`
     runs of the set -> the report's markdown lines. PNGs go to REPORT_DIR/figures/compare_s<seed>_sample<i>.png.
@@ -798,33 +321,16 @@ def comparison_figures(out_dir, report_dir, seed, log=print):
             return []
         log(f'figures              {len(kept)} comparison figure(s) kept in {fig_dir} (no checkpoints to redraw)')
         samples, pngs = zip(*kept)
-        return figure_lines(samples, pngs, report_dir, seed)
+        return tables.figure_lines(samples, pngs, report_dir, seed)
     import viz  # matplotlib is imported only here
     runs = [viz.load_run(paths[v]) for v in ('baseline', 'clip')]
     for r, v in zip(runs, ('baseline', 'clip')):
         r.name = VARIANTS[v][1]
     val = train.synthetic_split(runs[1].cfg, 'val')
     samples = viz.fixed_val_samples(val)
-    pngs = viz.comparison_pngs(runs, val, samples, fig_dir, prefix + '{:04d}.png', FIGURE_SCORE_THRESHOLD)
+    pngs = viz.comparison_pngs(runs, val, samples, fig_dir, prefix + '{:04d}.png', tables.FIGURE_SCORE_THRESHOLD)
     log(f'figures              {len(pngs)} comparison figure(s) -> {fig_dir}')
-    return figure_lines(samples, pngs, report_dir, seed)
-
-
-def figure_lines(samples, pngs, report_dir, seed):
-    """The report's markdown for the comparison figures of `samples` drawn to `pngs`."""
-    lines = ['## Figure: ground truth vs BEVFormer vs CLIP-BEVFormer', '']
-    lines += [f'![val sample {i}: ground truth, {VARIANTS["baseline"][1]}, {VARIANTS["clip"][1]}]'
-              f'({os.path.relpath(p, report_dir)})' for i, p in zip(samples, pngs)]
-    lines += ['', f'Val samples {", ".join(map(str, samples))}: the middle keyframe (frame frames_per_scene // 2, so '
-              f'the BEV carries the history of the frames before it) of the first {len(samples)} val scene(s), a rule '
-              f'fixed before any result was seen. Rows: ground truth, then the seed-{seed} {VARIANTS["baseline"][1]} '
-              f'and {VARIANTS["clip"][1]} runs of the tables above, each the six cameras (3D boxes projected, front '
-              f'face crossed) and the BEV (lidar frame, x right, y forward; heading lines, velocity arrows of 1 s); '
-              f'predictions with score ≥ {FIGURE_SCORE_THRESHOLD:g}. It shows where each model puts boxes on these '
-              f'frames, of which class and heading. It does not show which model is better: two frames of one seed '
-              f'are anecdotes (the tables measure that), and the threshold hides the low-scored detections that the '
-              f'mAP still counts.', '']
-    return lines
+    return tables.figure_lines(samples, pngs, report_dir, seed)
 
 
 #### Running the set: train.py subprocesses in a thread pool ####
@@ -1089,6 +595,14 @@ def setup_lines(args, overrides, plan, runs):
     return lines
 
 
+def missing_runs(runs, seeds):
+    """-> (the default set's runs and masked evaluations not done, the LM runs not done)."""
+    missing = [run_name(v, s) for s in seeds for v in DEFAULT_VARIANTS if (v, s) not in runs]
+    missing += [f'{run_name(v, s)} masked' for s in seeds for v in MASK_VARIANTS
+                if (v, s) in runs and runs[(v, s)]['mask'] is None]
+    return missing, [run_name(v, s) for s in seeds for v in LM_VARIANTS if (v, s) not in runs]
+
+
 def report_context(args, overrides, plan, default_out):
     cfg = variant_config(args.preset, 'clip', args.seeds[0], overrides)
     runs = collect(args.out, args.seeds)
@@ -1097,13 +611,12 @@ def report_context(args, overrides, plan, default_out):
         raise config.UsageError(f'{len(stale)} run(s) in {args.out} were made with another configuration than their '
                                f'command resolves to now: {", ".join(stale)}; delete them and rerun to train them anew')
     val = train.synthetic_split(cfg, 'val')
-    missing = [run_name(v, s) for s in args.seeds for v in DEFAULT_VARIANTS if (v, s) not in runs]
-    missing += [f'{run_name(v, s)} masked' for s in args.seeds for v in MASK_VARIANTS
-                if (v, s) in runs and runs[(v, s)]['mask'] is None]
+    missing, lm_missing = missing_runs(runs, args.seeds)
     counts = scenes.class_counts(val.frame_data(i) for i in range(len(val)))
     return {'runs': runs, 'seeds': list(args.seeds), 'setup': setup_lines(args, overrides, plan, runs),
             'commands': commands(args, overrides, default_out), 'counts': counts,
             'efficiency': read_json(os.path.join(args.out, 'efficiency.json')), 'missing': missing,
+            'lm_missing': lm_missing,
             'probe': read_json(os.path.join(args.out, PROBE_FILE))}
 
 
@@ -1128,80 +641,94 @@ def run(argv):
     if os.path.isfile(report):  # broken analysis markers: stop before hours of training, not after
         with open(report) as f:
             try:
-                extract_analysis(f.read())
+                tables.extract_analysis(f.read())
             except ValueError as e:
                 raise config.UsageError(f'{report}: {e}') from None
     stages, variants = selection(args.only)
     threads = args.threads if args.threads is not None else (1 if args.jobs == 2 else 0)
     plan = check_plan(args.out, args.preset, overrides, args.seeds[0], write=not args.dry_run)
     tasks = plan_tasks(args.out, args.seeds, stages, variants)
-    eff_path = os.path.join(args.out, 'efficiency.json')
-    measure = 'efficiency' in stages and (not os.path.isfile(eff_path) or 'efficiency' in (args.only or ()))
-
+    again = {stage: stage in stages and (not os.path.isfile(os.path.join(args.out, STAGE_FILES[stage]))
+                                         or stage in (args.only or ())) for stage in STAGE_FILES}
     if args.dry_run:
-        for t in tasks:
-            state = task_state(t)
-            if state == 'blocked':  # what it will do once its training task has run
-                state = 'skip' if mask_action(t.run_dir) == 'skip' and train_action(t.run_dir) == 'skip' \
-                    else 'run (after its training)'
-            argv = (train_argv(args.preset, t.variant, t.seed, t.run_dir, threads, overrides, state == 'resume')
-                    if t.kind == 'train' else mask_argv(t.run_dir, threads))
-            shown = shlex.join(['python', 'train.py'] + argv[2:]) if state not in ('skip', 'wait') else ''
-            print(f'{t.name:<20} {state:<24} {shown}'.rstrip())
-        if 'efficiency' in stages:
-            print(f'efficiency           {"measure" if measure else "skip (efficiency.json exists)"}')
-        if 'probe' in stages:
-            again = not os.path.isfile(os.path.join(args.out, PROBE_FILE)) or 'probe' in (args.only or ())
-            print(f'probe                {"measure (two trainings in this process)" if again else "skip (" + PROBE_FILE + " exists)"}')
-        print(f'report               {report} (dry run: nothing written)')
-        return 0
-
-    print(f'experiments: preset {args.preset}, seeds {" ".join(map(str, args.seeds))}, {len(tasks)} task(s), '
-          f'{args.jobs} at a time -> {args.out} (each run logs to its log.txt)', flush=True)
-    failed = run_tasks(tasks, args.preset, threads, overrides, args.jobs, log=lambda m: print(m, flush=True))
-    if 'efficiency' in stages and not measure:
-        print('efficiency           skipped (efficiency.json exists; --only efficiency measures again)', flush=True)
-    if measure:
-        eff_threads = threads or len(os.sched_getaffinity(0))
-        t0 = time.time()
-        try:
-            argvs = {v: variant_args(args.preset, v, args.seeds[0], overrides) for v in ('baseline', 'clip')}
-            eff = {**measure_efficiency(argvs, eff_threads, args.repeats, log=lambda m: print(m, flush=True)),
-                   'preset': args.preset, 'seed': args.seeds[0]}
-        except (RuntimeError, config.UsageError) as e:
-            print(f'efficiency FAILED: {e}', flush=True)
-            failed += 1
-        else:
-            train.write_json(eff_path, eff)
-            b, c = eff['baseline'], eff['clip']
-            print(f'efficiency           done {time.time() - t0:8.0f} s  CLIP/baseline: inference '
-                  f'{c["infer_ms"] / b["infer_ms"]:.3f}, training step {c["train_ms"] / b["train_ms"]:.3f}, '
-                  f'step peak RSS {c["memory"]["step_peak_mb"] / b["memory"]["step_peak_mb"]:.3f}; '
-                  f'inference parameters '
-                  f'{"equal" if eff["equal_inference_params"] else "DIFFERENT"}', flush=True)
-    probe_path = os.path.join(args.out, PROBE_FILE)
-    if 'probe' in stages and (not os.path.isfile(probe_path) or 'probe' in (args.only or ())):
-        t0 = time.time()
-        base = variant_args(args.preset, 'clip', args.seeds[0], overrides)
-        if args.threads:
-            base.append(f'--threads={args.threads}')
-        probe = {'bevformer': time_reversal_probe(base + ['--velocity_head=False'], log=lambda m: print(m, flush=True)),
-                 'preset': time_reversal_probe(base, log=lambda m: print(m, flush=True))}
-        train.write_json(probe_path, probe)
-        for name, r in probe.items():
-            print(f'probe ({name}) {format_probe(r)}', flush=True)
-        print(f'probe                done {time.time() - t0:8.0f} s', flush=True)
+        return dry_run(args, tasks, stages, again, threads, overrides, report)
+    log(f'experiments: preset {args.preset}, seeds {" ".join(map(str, args.seeds))}, {len(tasks)} task(s), '
+        f'{args.jobs} at a time -> {args.out} (each run logs to its log.txt)')
+    failed = run_tasks(tasks, args.preset, threads, overrides, args.jobs, log=log)
+    if 'efficiency' in stages and not again['efficiency']:
+        log('efficiency           skipped (efficiency.json exists; --only efficiency measures again)')
+    if again['efficiency']:
+        failed += efficiency_stage(args, overrides, threads or len(os.sched_getaffinity(0)), log)
+    if again['probe']:
+        probe_stage(args, overrides, log)
     ctx = report_context(args, overrides, plan, default_out)
     try:
         ctx['figures'] = comparison_figures(args.out, os.path.dirname(os.path.abspath(report)), args.seeds[0])
     except (config.UsageError, ValueError, OSError) as e:  # the tables do not depend on the figure
-        print(f'figures FAILED: {e}', flush=True)
+        log(f'figures FAILED: {e}')
     try:
-        write_report(report, ctx)
+        tables.write_report(report, ctx)
     except ValueError as e:
         raise config.UsageError(f'{report}: {e}') from None
-    print(f'report -> {report}' + (f' ({failed} task(s) failed)' if failed else ''), flush=True)
+    log(f'report -> {report}' + (f' ({failed} task(s) failed)' if failed else ''))
     return 1 if failed else 0
+
+
+def log(message):
+    print(message, flush=True)
+
+
+def dry_run(args, tasks, stages, again, threads, overrides, report):
+    """Print what `run` would do, one line per task and stage; write nothing."""
+    for t in tasks:
+        state = task_state(t)
+        if state == 'blocked':  # what it will do once its training task has run
+            state = 'skip' if mask_action(t.run_dir) == 'skip' and train_action(t.run_dir) == 'skip' \
+                else 'run (after its training)'
+        argv = (train_argv(args.preset, t.variant, t.seed, t.run_dir, threads, overrides, state == 'resume')
+                if t.kind == 'train' else mask_argv(t.run_dir, threads))
+        shown = shlex.join(['python', 'train.py'] + argv[2:]) if state not in ('skip', 'wait') else ''
+        print(f'{t.name:<20} {state:<24} {shown}'.rstrip())
+    if 'efficiency' in stages:
+        print(f'efficiency           {"measure" if again["efficiency"] else "skip (efficiency.json exists)"}')
+    if 'probe' in stages:
+        print('probe                ' + ('measure (two trainings in this process)' if again['probe']
+                                      else f'skip ({PROBE_FILE} exists)'))
+    print(f'report               {report} (dry run: nothing written)')
+    return 0
+
+
+def efficiency_stage(args, overrides, threads, log):
+    """Measure the efficiency table (bench.measure_efficiency) into OUT/efficiency.json -> failed tasks (0 or 1)."""
+    t0 = time.time()
+    try:
+        argvs = {v: variant_args(args.preset, v, args.seeds[0], overrides) for v in ('baseline', 'clip')}
+        eff = {**measure_efficiency(argvs, threads, args.repeats, log=log), 'preset': args.preset,
+               'seed': args.seeds[0]}
+    except (RuntimeError, config.UsageError) as e:
+        log(f'efficiency FAILED: {e}')
+        return 1
+    train.write_json(os.path.join(args.out, STAGE_FILES['efficiency']), eff)
+    b, c = eff['baseline'], eff['clip']
+    log(f'efficiency           done {time.time() - t0:8.0f} s  CLIP/baseline: inference '
+        f'{c["infer_ms"] / b["infer_ms"]:.3f}, training step {c["train_ms"] / b["train_ms"]:.3f}, step peak RSS '
+        f'{c["memory"]["step_peak_mb"] / b["memory"]["step_peak_mb"]:.3f}; inference parameters '
+        f'{"equal" if eff["equal_inference_params"] else "DIFFERENT"}')
+    return 0
+
+
+def probe_stage(args, overrides, log):
+    """The time-reversal probe with BEVFormer's head and with the preset's, into OUT/time_reversal.json."""
+    t0 = time.time()
+    base = variant_args(args.preset, 'clip', args.seeds[0], overrides)
+    if args.threads:
+        base.append(f'--threads={args.threads}')
+    probe = {'bevformer': time_reversal_probe(base + ['--velocity_head=False'], log=log),
+             'preset': time_reversal_probe(base, log=log)}
+    train.write_json(os.path.join(args.out, PROBE_FILE), probe)
+    for name, r in probe.items():
+        log(f'probe ({name}) {format_probe(r)}')
+    log(f'probe                done {time.time() - t0:8.0f} s')
 
 
 if __name__ == '__main__':

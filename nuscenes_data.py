@@ -748,80 +748,8 @@ def _write_synthetic(root, version, splits, datasets, jpeg_quality):
     for c, cam in enumerate(scenes.CAMERAS):
         rig.append((cam.name, scenes.CAM2EGO[c], scenes.intrinsics(datasets[0].scale)[c, :3, :3].tolist()))
     for (synth, names), ds in zip(splits, datasets):
-        h, w = ds.valid_shape
-        F = ds.frames_per_scene
         for k, scene_name in enumerate(names):
-            world = ds.world(k)
-            log_tok = token('log', synth, ds.seed, k)
-            logfile = f'n015-synthetic-{synth}-s{ds.seed}-{k:04d}'
-            T['log'].append(_record('log', token=log_tok, logfile=logfile, vehicle='n015', date_captured='2018-07-24',
-                                    location='singapore-onenorth'))
-            cs_tok = {}
-            for ch, s2e, K in rig:
-                cs_tok[ch] = token('calibrated_sensor', log_tok, ch)
-                T['calibrated_sensor'].append(_record(
-                    'calibrated_sensor', token=cs_tok[ch], sensor_token=token('sensor', ch),
-                    translation=s2e[:3, 3].tolist(), rotation=matrix_to_quat(s2e[:3, :3]).tolist(),
-                    camera_intrinsic=K))
-            scene_tok = token('scene', synth, ds.seed, k)
-            samples, sds, anns, msgs = [], {ch: [] for ch, _, _ in rig}, [[] for _ in world.labels], []
-            for f in range(F):
-                i = k * F + f
-                d = ds.frame_data(i, render=True)
-                pixels = ds.pixel_counts(i)
-                us = int(round(d['timestamp'] * 1e6))
-                s_tok = token('sample', synth, ds.seed, k, f)
-                samples.append(_record('sample', token=s_tok, timestamp=us, scene_token=scene_tok, prev='', next=''))
-                xy, yaw = world.ego.xy[f], float(world.ego.yaw[f])
-                for c, (ch, _, _) in enumerate(rig):
-                    sd_tok = token('sample_data', s_tok, ch)
-                    T['ego_pose'].append(_record('ego_pose', token=sd_tok, timestamp=us,
-                                                 translation=[float(xy[0]), float(xy[1]), 0.0],
-                                                 rotation=yaw_to_quat(yaw).tolist()))
-                    if ch == LIDAR:
-                        fname, fmt, size = f'samples/{ch}/{logfile}__{ch}__{us}.pcd.bin', 'pcd', (0, 0)
-                    else:
-                        fname, fmt, size = f'samples/{ch}/{logfile}__{ch}__{us}.jpg', 'jpg', (w, h)
-                        os.makedirs(os.path.join(root, 'samples', ch), exist_ok=True)
-                        Image.fromarray(np.ascontiguousarray(d['img'][c - 1, :, :h, :w].transpose(1, 2, 0))).save(
-                            os.path.join(root, fname), quality=jpeg_quality, subsampling=0)
-                    sds[ch].append(_record('sample_data', token=sd_tok, sample_token=s_tok, ego_pose_token=sd_tok,
-                                           calibrated_sensor_token=cs_tok[ch], timestamp=us, filename=fname,
-                                           fileformat=fmt, width=size[0], height=size[1], is_key_frame=True,
-                                           prev='', next=''))
-                centres, q = world.centres(f), yaw_to_quat(world.yaw)
-                for m in range(len(world.labels)):
-                    attr = world.attrs[m]
-                    anns[m].append(_record(
-                        'sample_annotation', token=token('sample_annotation', s_tok, m), sample_token=s_tok,
-                        instance_token=token('instance', scene_tok, m),
-                        attribute_tokens=[token('attribute', attr)] if attr else [],
-                        visibility_token='4' if pixels[m] > 0 else '1', translation=centres[m].tolist(),
-                        size=world.size[m].tolist(), rotation=q[m].tolist(), num_lidar_pts=int(pixels[m]),
-                        num_radar_pts=0, prev='', next=''))
-                cb = d['can_bus']
-                msgs.append({'utime': us, 'pos': cb[0:3].tolist(), 'orientation': cb[3:7].tolist(),
-                             'accel': cb[7:10].tolist(), 'rotation_rate': cb[10:13].tolist(),
-                             'vel': cb[13:16].tolist()})
-            _chain(samples)
-            T['sample'] += samples
-            for recs in sds.values():
-                _chain(recs)
-                T['sample_data'] += recs
-            for m, recs in enumerate(anns):
-                _chain(recs)
-                T['sample_annotation'] += recs
-                T['instance'].append(_record(
-                    'instance', token=token('instance', scene_tok, m),
-                    category_token=token('category', EXPORT_CATEGORY[CLASS_NAMES[world.labels[m]]]),
-                    nbr_annotations=len(recs), first_annotation_token=recs[0]['token'],
-                    last_annotation_token=recs[-1]['token']))
-            T['scene'].append(_record('scene', token=scene_tok, name=scene_name,
-                                      description=scenes.describe_scene(world), log_token=log_tok,
-                                      nbr_samples=F, first_sample_token=samples[0]['token'],
-                                      last_sample_token=samples[-1]['token']))
-            os.makedirs(os.path.join(root, 'can_bus'), exist_ok=True)
-            write_atomic(os.path.join(root, 'can_bus', f'{scene_name}_pose.json'), json.dumps(msgs))
+            _write_scene(root, T, rig, synth, ds, k, scene_name, jpeg_quality)
     map_tok = token('map', version)
     T['map'].append(_record('map', token=map_tok, log_tokens=[r['token'] for r in T['log']],
                             category='semantic_prior', filename=f'maps/{map_tok}.png'))
@@ -829,6 +757,90 @@ def _write_synthetic(root, version, splits, datasets, jpeg_quality):
     write_atomic(os.path.join(root, 'maps', f'{map_tok}.png'), scenes.png_bytes(np.zeros((1, 1, 3), np.uint8)))
     os.makedirs(os.path.join(root, version), exist_ok=True)
     return T
+
+
+def _write_scene(root, T, rig, synth, ds, k, scene_name, jpeg_quality):
+    """Scene k of ds into the tables T: its log and calibrated sensors, each keyframe (_write_keyframe), the
+    chained samples, sample_data and annotations, its instances and the scene; its CAN-bus file written."""
+    world = ds.world(k)
+    log_tok = token('log', synth, ds.seed, k)
+    logfile = f'n015-synthetic-{synth}-s{ds.seed}-{k:04d}'
+    T['log'].append(_record('log', token=log_tok, logfile=logfile, vehicle='n015', date_captured='2018-07-24',
+                            location='singapore-onenorth'))
+    cs_tok = {}
+    for ch, s2e, K in rig:
+        cs_tok[ch] = token('calibrated_sensor', log_tok, ch)
+        T['calibrated_sensor'].append(_record(
+            'calibrated_sensor', token=cs_tok[ch], sensor_token=token('sensor', ch),
+            translation=s2e[:3, 3].tolist(), rotation=matrix_to_quat(s2e[:3, :3]).tolist(), camera_intrinsic=K))
+    scene_tok = token('scene', synth, ds.seed, k)
+    samples, sds, anns, msgs = [], {ch: [] for ch, _, _ in rig}, [[] for _ in world.labels], []
+    for f in range(ds.frames_per_scene):
+        sample, sd, ann, msg = _write_keyframe(root, T, rig, cs_tok, ds, k, f, (synth, logfile, scene_tok),
+                                               jpeg_quality)
+        samples.append(sample)
+        for ch in sds:
+            sds[ch].append(sd[ch])
+        for m, a in enumerate(ann):
+            anns[m].append(a)
+        msgs.append(msg)
+    _chain(samples)
+    T['sample'] += samples
+    for recs in sds.values():
+        _chain(recs)
+        T['sample_data'] += recs
+    for m, recs in enumerate(anns):
+        _chain(recs)
+        T['sample_annotation'] += recs
+        T['instance'].append(_record(
+            'instance', token=token('instance', scene_tok, m),
+            category_token=token('category', EXPORT_CATEGORY[CLASS_NAMES[world.labels[m]]]),
+            nbr_annotations=len(recs), first_annotation_token=recs[0]['token'],
+            last_annotation_token=recs[-1]['token']))
+    T['scene'].append(_record('scene', token=scene_tok, name=scene_name, description=scenes.describe_scene(world),
+                              log_token=log_tok, nbr_samples=ds.frames_per_scene,
+                              first_sample_token=samples[0]['token'], last_sample_token=samples[-1]['token']))
+    os.makedirs(os.path.join(root, 'can_bus'), exist_ok=True)
+    write_atomic(os.path.join(root, 'can_bus', f'{scene_name}_pose.json'), json.dumps(msgs))
+
+
+def _write_keyframe(root, T, rig, cs_tok, ds, k, f, names, jpeg_quality):
+    """Keyframe f of scene k: its ego poses into T, its JPEG images written -> (sample record, {channel:
+    sample_data record}, [annotation record per object], CAN-bus message); names = (split, logfile, scene token)."""
+    synth, logfile, scene_tok = names
+    world, i, (h, w) = ds.world(k), k * ds.frames_per_scene + f, ds.valid_shape
+    d = ds.frame_data(i, render=True)
+    pixels = ds.pixel_counts(i)
+    us = int(round(d['timestamp'] * 1e6))
+    s_tok = token('sample', synth, ds.seed, k, f)
+    sample = _record('sample', token=s_tok, timestamp=us, scene_token=scene_tok, prev='', next='')
+    xy, yaw = world.ego.xy[f], float(world.ego.yaw[f])
+    sds = {}
+    for c, (ch, _, _) in enumerate(rig):
+        sd_tok = token('sample_data', s_tok, ch)
+        T['ego_pose'].append(_record('ego_pose', token=sd_tok, timestamp=us,
+                                     translation=[float(xy[0]), float(xy[1]), 0.0], rotation=yaw_to_quat(yaw).tolist()))
+        if ch == LIDAR:
+            fname, fmt, size = f'samples/{ch}/{logfile}__{ch}__{us}.pcd.bin', 'pcd', (0, 0)
+        else:
+            fname, fmt, size = f'samples/{ch}/{logfile}__{ch}__{us}.jpg', 'jpg', (w, h)
+            os.makedirs(os.path.join(root, 'samples', ch), exist_ok=True)
+            Image.fromarray(np.ascontiguousarray(d['img'][c - 1, :, :h, :w].transpose(1, 2, 0))).save(
+                os.path.join(root, fname), quality=jpeg_quality, subsampling=0)
+        sds[ch] = _record('sample_data', token=sd_tok, sample_token=s_tok, ego_pose_token=sd_tok,
+                          calibrated_sensor_token=cs_tok[ch], timestamp=us, filename=fname, fileformat=fmt,
+                          width=size[0], height=size[1], is_key_frame=True, prev='', next='')
+    centres, q = world.centres(f), yaw_to_quat(world.yaw)
+    anns = [_record('sample_annotation', token=token('sample_annotation', s_tok, m), sample_token=s_tok,
+                    instance_token=token('instance', scene_tok, m),
+                    attribute_tokens=[token('attribute', world.attrs[m])] if world.attrs[m] else [],
+                    visibility_token='4' if pixels[m] > 0 else '1', translation=centres[m].tolist(),
+                    size=world.size[m].tolist(), rotation=q[m].tolist(), num_lidar_pts=int(pixels[m]),
+                    num_radar_pts=0, prev='', next='') for m in range(len(world.labels))]
+    cb = d['can_bus']
+    msg = {'utime': us, 'pos': cb[0:3].tolist(), 'orientation': cb[3:7].tolist(), 'accel': cb[7:10].tolist(),
+           'rotation_rate': cb[10:13].tolist(), 'vel': cb[13:16].tolist()}
+    return sample, sds, anns, msg
 
 
 #### Command line ####

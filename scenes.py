@@ -24,29 +24,27 @@ One generated example, walked through (values printed by a real run, rounded):
         behind nearer objects (alone it would cover 168 pixels of CAM_FRONT)
 
 (`python scenes.py --example` prints such a sample in full; `python nuscenes_data.py DIR --export-synthetic`
-writes the train and val scenes as a nuScenes dataroot, which nuscenes_data.py reads back as these samples.) How a sample comes about:
+writes the scenes as a nuScenes dataroot, which nuscenes_data.py reads back as these samples.) How a sample
+comes about:
 
 1. The scene. Its seed is (split, seed, scene index): a scene does not depend on num_scenes (it does on
-   frames_per_scene, which sets its region). The ego gets a speed
-   (1-12 m/s; in 10 % of the scenes it stands still), a constant acceleration and a path
-   curvature (70 % straight, 30 % with a turn). Its pose is integrated at 40 Hz and read at the 2 Hz
-   keyframes. Instances are drawn with the classes in the proportions of the paper's Table 2 (instance
-   counts), sizes of nuScenes trainval, and a motion state (parked / stopped / moving ...). Three
-   quarters of them stand on the scene's street (`Street`): the ego path, extended straight 80 m at both
-   ends, with two lanes each way (right-hand traffic, the ego in the inner lane), a parking strip and a
-   sidewalk on each side. Moving and stopped vehicles keep to a lane and head its way, parked ones stand
-   in a parking strip, pedestrians walk or stand on a sidewalk or cross, barriers and cones line kerbs
-   and lane lines (`street_spot`). The other quarter stands anywhere within 80 m of the ego path with
-   any heading (lots, side streets). Where a thing stands thus hints at its heading and motion, as on a
-   real street. A placement is kept only if its footprint, at every keyframe, touches neither the ego
-   nor another object.
+   frames_per_scene, which sets its region). The ego gets a speed (1-12 m/s; in 10 % of the scenes it stands
+   still), a constant acceleration and a path curvature (70 % straight, 30 % with a turn). Its pose is
+   integrated at 40 Hz and read at the 2 Hz keyframes. Instances are drawn with the classes in the proportions
+   of the paper's Table 2 (instance counts), sizes of nuScenes trainval, and a motion state (parked / stopped /
+   moving ...). Three quarters of them stand on the scene's street (`Street`): the ego path, extended straight
+   80 m at both ends, with two lanes each way (right-hand traffic, the ego in the inner lane), a parking strip
+   and a sidewalk on each side. Moving and stopped vehicles keep to a lane and head its way, parked ones stand
+   in a parking strip, pedestrians walk or stand on a sidewalk or cross, barriers and cones line kerbs and lane
+   lines (`street_spot`). The other quarter stands anywhere within 80 m of the ego path with any heading (lots,
+   side streets). Where a thing stands thus hints at its heading and motion, as on a real street. A placement
+   is kept only if its footprint, at every keyframe, touches neither the ego nor another object.
 2. The keyframe. Each object's global centre moves as c(t) = c(0) + v·t (constant velocity, along the
    heading), with z = h/2 on the ground. The GT is every object whose lidar-frame centre lies strictly
    inside the pc_range square |x|, |y| < 51.2 m, as BEVFormer's ObjectRangeFilter keeps it.
-3. The images. Each pixel centre casts a ray, and the nearest box it hits (slab test) colours it by
-   class and face; otherwise it shows ground or sky. Per box, `num_pts` = the number of pixels that show
-   it. It plays the role of nuScenes' lidar point count: 0 means no camera sees the box. A pixel seen
-   by two overlapping cameras counts twice; the count is for the rendered size (it scales with s²).
+3. The images (render.py): each pixel shows the nearest box its ray hits, or ground or sky. Per box,
+   `num_pts` = the pixels that show it, nuScenes' lidar point count here: 0 = no camera sees the box (a
+   pixel of two overlapping cameras counts twice; the count scales with s²).
 
 Simplifications (project decisions): collisions between objects are excluded at the keyframes only
 (moving objects may cross between two keyframes); objects move straight, so on a curved street a moving
@@ -81,14 +79,15 @@ Sample keys (`ds[i]`; `ds.sample(i, normalize=False)` gives uint8 images, `ds.me
 import collections
 import dataclasses
 import json
+import io
 import math
-import struct
 import sys
-import zlib
 
 import numpy as np
 import torch
+from PIL import Image
 
+from render import Renderer
 from nuscenes_metrics import (CLASS_NAMES, CLASS_RANGE, STATIC_SPEED, VEHICLES, boxes_from_global, boxes_to_global,
                               gt_entry, quaternion_yaw, transform_matrix, yaw_to_quat)
 from utils import PC_RANGE, Parser, write_atomic
@@ -141,12 +140,9 @@ def image_sizes(scale=DEFAULT_SCALE):
     """Rendered (h, w) = 1600x900 scaled by `scale` (BEVFormer's int(900·s), int(1600·s)), and (H, W) padded to a
     multiple of 32.
 
-    Default 0.3 gives (270, 480) -> (288, 480). Why 0.3: the CPU cost grows with the pixel count (777,600
-    per sample at 0.3), while the smallest objects must stay visible at their eval range: at 0.3, f ≈ 380 px,
-    a traffic cone (0.41 x 1.07 m) at 30 m covers ≈ 5 x 14 px and a pedestrian (0.67 x 1.77 m) at 40 m
-    ≈ 6 x 17 px. Measured in the 10-minute tiny run (TUNING.md): 0.2 (cone ≈ 3.5 x 9 px) rendered 2x faster but
-    reached half the mAP at the same wall time; 0.4 gave fewer steps and a lower mAP. At 0.1 a cone at 30 m
-    would be < 2 px wide.
+    Default 0.3 gives (270, 480) -> (288, 480): the CPU cost grows with the pixel count, while the smallest
+    objects must stay visible at their eval range (at 0.3, f ≈ 380 px: a traffic cone at 30 m covers ≈ 5 x 14
+    px, a pedestrian at 40 m ≈ 6 x 17 px; 0.2 and 0.4 measured: TUNING.md).
     """
     if isinstance(scale, bool) or not isinstance(scale, (int, float)):
         raise TypeError(f'scale must be a number, got {type(scale).__name__}')
@@ -403,6 +399,10 @@ class World:
     brightness: np.ndarray
     num_dropped: int = 0  # drawn instances that found no free spot
 
+    def ego2global(self, frame):
+        """(4, 4) the ego pose at keyframe `frame` (ego2global_matrix)."""
+        return ego2global_matrix(self.ego.xy[frame], self.ego.yaw[frame])
+
     def centres(self, frame):
         """(M, 3) global centres at keyframe `frame`: c(0) + v·t, z = h/2."""
         xy = self.xy0 + self.velocity * (frame * DT)
@@ -608,224 +608,24 @@ def describe_scene(world):
     return text[0].upper() + text[1:]
 
 
-#### Rendering: per-pixel ray-box intersection with screen-space culling ####
-
-NEAR = 0.05  # near plane of the cameras, m (objects are always > 1 m away: EGO_MARGIN)
-# One distinct hue per class (RGB), far from the grey ground and the blue-white sky.
-CLASS_COLORS = np.array([
-    (30, 70, 255),    # car: blue
-    (255, 130, 0),    # truck: orange
-    (250, 220, 0),    # construction_vehicle: yellow
-    (220, 20, 30),    # bus: red
-    (140, 80, 30),    # trailer: brown
-    (245, 245, 245),  # barrier: white
-    (0, 210, 210),    # motorcycle: cyan
-    (0, 140, 60),     # bicycle: dark green
-    (230, 40, 220),   # pedestrian: magenta
-    (160, 255, 40),   # traffic_cone: lime
-], np.float32)
-# Faces 0..5 = +x front (heading), -x back, +y left, -y right, +z top, -z bottom, as (mix with white,
-# brightness): the front face is whitened so the heading shows; the others shade by face normal.
-FACE_SHADING = ((0.6, 1.0), (0.0, 0.55), (0.0, 0.85), (0.0, 0.7), (0.0, 1.0), (0.0, 0.4))
-GROUND_RGB = np.array((85, 85, 90), np.float32)
-SKY_HORIZON_RGB, SKY_ZENITH_RGB = np.array((175, 200, 230), np.float32), np.array((95, 145, 220), np.float32)
-TEXTURE_AMP, TEXTURE_RANGE, TEXTURE_PERIOD = 10.0, 20.0, 4.0  # faint ground tiles fixed in the global frame
-NOISE_BANK_EXTRA = 1 << 16
-_NOISE_BANKS = {}
-# The 12 edges of a box as corner index pairs (corners in the order of _LOCAL_CORNERS).
-_LOCAL_CORNERS = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
-_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8)
-                   if np.abs(_LOCAL_CORNERS[a] - _LOCAL_CORNERS[b]).sum() == 1])
-
-
-def object_palette(labels, brightness):
-    """(M, 6, 3) float32 RGB of each object's six faces (class colour, brightness jitter, FACE_SHADING)."""
-    base = CLASS_COLORS[labels] * np.asarray(brightness, np.float32)[:, None]
-    faces = [(1 - mix) * base * gain + mix * 255.0 for mix, gain in FACE_SHADING]
-    return np.clip(np.stack(faces, 1), 0, 255).astype(np.float32)
-
-
-def ray_box(dirs, origin, half):
-    """Slab test of rays o + t·d against an axis-aligned box |x_i| <= half_i (the box's own frame).
-
-    dirs (P, 3), origin (3,), half (3,) -> hit (P,) bool, t (P,) entry parameter, face (P,) int8 (the entry
-    face, numbered as FACE_SHADING). A hit needs t_in <= t_out and t_in > NEAR (in front of the camera).
-    """
-    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
-        inv = 1.0 / dirs
-        t1, t2 = (-half - origin) * inv, (half - origin) * inv
-    t_near, t_far = np.fmin(t1, t2), np.fmax(t1, t2)
-    axis = t_near.argmax(1)
-    t_in = t_near.max(1)
-    hit = (t_far.min(1) >= t_in) & (t_in > NEAR)
-    face = (2 * axis + (dirs[np.arange(len(dirs)), axis] > 0)).astype(np.int8)
-    return hit, t_in, face
-
-
-class Renderer:
-    """The six cameras at one scale: pixel rays, the static ground/sky background, the ray caster.
-
-    Pixel (u, v) (integers, (0, 0) the centre of the top-left pixel) has the camera-frame ray
-    d = ((u - s·cx)/(s·f), (v - s·cy)/(s·f), 1), the inverse of lidar2img at that scale. The ray
-    parameter t is therefore the camera depth z.
-    """
-
-    def __init__(self, scale=DEFAULT_SCALE):
-        (self.h, self.w), (self.H, self.W) = image_sizes(scale)
-        self.scale = scale
-        K = intrinsics(scale)
-        self.fx, self.fy, self.cx, self.cy = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
-        u, v = np.meshgrid(np.arange(self.w, dtype=np.float64), np.arange(self.h, dtype=np.float64))
-        self.dirs = np.stack([np.stack([(u - self.cx[i]) / self.fx[i], (v - self.cy[i]) / self.fy[i],
-                                        np.ones_like(u)], -1) for i in range(len(CAMERAS))])  # (N, h, w, 3)
-        # Static background: the ego is always on the ground, yaw-only, so the ground z_ego = 0 is fixed
-        # per camera. Rays going down hit it; the others show a sky gradient by elevation.
-        d_ego = np.einsum('nij,nhwj->nhwi', CAM2EGO[:, :3, :3], self.dirs)
-        o_ego = CAM2EGO[:, :3, 3][:, None, None, :]
-        down = d_ego[..., 2] < 0
-        with np.errstate(divide='ignore'):
-            t_ground = np.where(down, -o_ego[..., 2] / np.where(down, d_ego[..., 2], -1.0), np.inf)
-        hit_xy = o_ego[..., :2] + t_ground[..., None] * d_ego[..., :2]
-        dist = np.linalg.norm(hit_xy - o_ego[..., :2], axis=-1)
-        elev = np.arctan2(d_ego[..., 2], np.linalg.norm(d_ego[..., :2], axis=-1))
-        sky_t = np.clip(elev / 0.6, 0, 1)[..., None]
-        sky = (1 - sky_t) * SKY_HORIZON_RGB + sky_t * SKY_ZENITH_RGB
-        haze = np.clip(dist / 300.0, 0, 0.6)[..., None]  # the ground fades into the horizon colour
-        ground = (1 - haze) * GROUND_RGB + haze * SKY_HORIZON_RGB
-        self.background = np.where(down[..., None], ground, sky).astype(np.float32)  # (N, h, w, 3)
-        # Ground texture: per camera, the band of rows that holds ground within TEXTURE_RANGE.
-        amp = np.where(down & (dist < TEXTURE_RANGE), TEXTURE_AMP * (1 - dist / TEXTURE_RANGE), 0.0)
-        self.tex_bands = []  # (camera, first row, ego-frame ground xy (rows, w, 2) f32, amplitude (rows, w) f32)
-        for c in range(len(CAMERAS)):
-            rows = np.nonzero((amp[c] > 0).any(1))[0]
-            if len(rows):
-                r0 = rows[0]
-                xy = np.where(amp[c, r0:, :, None] > 0, hit_xy[c, r0:], 0.0)
-                self.tex_bands.append((c, r0, xy.astype(np.float32), amp[c, r0:].astype(np.float32)))
-        self.dirs = self.dirs.astype(np.float32)
-
-    def box_frames(self, world, frame):
-        """Per camera and object: rotation box->camera (N, M, 3, 3), translation (N, M, 3) (float64)."""
-        e2g = ego2global_matrix(world.ego.xy[frame], world.ego.yaw[frame])
-        g2c = np.linalg.inv(e2g @ CAM2EGO)  # (N, 4, 4)
-        c, s = np.cos(world.yaw), np.sin(world.yaw)
-        R_b = np.zeros((len(world.yaw), 3, 3))
-        R_b[:, 0, 0], R_b[:, 0, 1], R_b[:, 1, 0], R_b[:, 1, 1], R_b[:, 2, 2] = c, -s, s, c, 1.0
-        R = np.einsum('nij,mjk->nmik', g2c[:, :3, :3], R_b)
-        t = np.einsum('nij,mj->nmi', g2c[:, :3, :3], world.centres(frame)) + g2c[:, None, :3, 3]
-        return R, t
-
-    def screen_rects(self, R, t, size):
-        """Pixel rectangles (N, M, 4) = (u0, u1, v0, v1), end-exclusive, covering each box's projection.
-
-        The box is clipped at the near plane: the silhouette of the clipped (convex) box is the convex
-        hull of its projected corners in front of the plane and of its edges' crossings of the plane.
-        The rectangle is widened by one pixel each side (float safety) and clipped to the image.
-        """
-        ext = size[:, [1, 0, 2]]  # (l, w, h) along the box's local x, y, z
-        corners = np.einsum('nmij,mkj->nmki', R, _LOCAL_CORNERS[None] * ext[:, None]) + t[:, :, None]
-        a, b = corners[:, :, _EDGES[:, 0]], corners[:, :, _EDGES[:, 1]]  # (N, M, 12, 3)
-        za, zb = a[..., 2], b[..., 2]
-        cross = (za > NEAR) != (zb > NEAR)
-        with np.errstate(divide='ignore', invalid='ignore'):
-            s = np.where(cross, (NEAR - za) / (zb - za), 0.0)
-        pts = np.concatenate([corners, a + s[..., None] * (b - a)], 2)  # (N, M, 20, 3)
-        valid = np.concatenate([corners[..., 2] > NEAR, cross], 2)
-        z = np.where(valid, np.maximum(pts[..., 2], NEAR), 1.0)
-        u = self.fx[:, None, None] * pts[..., 0] / z + self.cx[:, None, None]
-        v = self.fy[:, None, None] * pts[..., 1] / z + self.cy[:, None, None]
-        big = 1e9
-        u0 = np.floor(np.clip(np.where(valid, u, big).min(-1), -big, big)) - 1
-        u1 = np.floor(np.clip(np.where(valid, u, -big).max(-1), -big, big)) + 2
-        v0 = np.floor(np.clip(np.where(valid, v, big).min(-1), -big, big)) - 1
-        v1 = np.floor(np.clip(np.where(valid, v, -big).max(-1), -big, big)) + 2
-        rect = np.stack([np.clip(u0, 0, self.w), np.clip(u1, 0, self.w),
-                         np.clip(v0, 0, self.h), np.clip(v1, 0, self.h)], -1).astype(np.int64)
-        empty = ~valid.any(-1) | (rect[..., 0] >= rect[..., 1]) | (rect[..., 2] >= rect[..., 3])
-        rect[empty] = 0
-        return rect
-
-    def raycast(self, world, frame, cull=True):
-        """Nearest box per pixel: ids (N, h, w) int32 (object index, -1 = none), faces (N, h, w) int8,
-        depth (N, h, w) float32 (camera z of the hit, inf = none).
-
-        cull=False tests every pixel against every box (the slow reference the tests compare with).
-        """
-        ncam = len(CAMERAS)
-        ids = np.full((ncam, self.h, self.w), -1, np.int32)
-        faces = np.zeros((ncam, self.h, self.w), np.int8)
-        depth = np.full((ncam, self.h, self.w), np.inf, np.float32)
-        if len(world.yaw) == 0:
-            return ids, faces, depth
-        R, t = self.box_frames(world, frame)
-        half = (world.size[:, [1, 0, 2]] / 2).astype(np.float32)
-        rects = self.screen_rects(R, t, world.size) if cull else None
-        for c in range(ncam):
-            for m in range(len(world.yaw)):
-                u0, u1, v0, v1 = rects[c, m] if cull else (0, self.w, 0, self.h)
-                if u0 >= u1:
-                    continue
-                # The camera origin and the pixel rays in the box's frame: o' = -Rᵀt, d' = Rᵀd.
-                origin = -(R[c, m].T @ t[c, m]).astype(np.float32)
-                d = self.dirs[c, v0:v1, u0:u1].reshape(-1, 3) @ R[c, m].astype(np.float32)  # (P, 3)
-                hit, t_in, face = ray_box(d, origin, half[m])
-                shape = (v1 - v0, u1 - u0)
-                hit, t_in, face = hit.reshape(shape), t_in.reshape(shape), face.reshape(shape)
-                zb = depth[c, v0:v1, u0:u1]
-                upd = hit & (t_in < zb)  # z-buffer: the nearest surface wins
-                zb[upd] = t_in[upd]
-                ids[c, v0:v1, u0:u1][upd] = m
-                faces[c, v0:v1, u0:u1][upd] = face[upd]
-        return ids, faces, depth
-
-    def shade(self, world, frame, ids, faces, rng, noise_std):
-        """uint8 RGB images (N, 3, H, W): background + ground texture, box faces, noise, mean-colour padding."""
-        img = self.background.copy()
-        ego_yaw, ego_xy = world.ego.yaw[frame], world.ego.xy[frame]
-        cos, sin = np.float32(math.cos(ego_yaw)), np.float32(math.sin(ego_yaw))
-        k = np.float32(2 * np.pi / TEXTURE_PERIOD)
-        ox, oy = (np.float32(v % TEXTURE_PERIOD) for v in ego_xy)  # the tiles are periodic: keep float32 exact enough
-        for c, r0, xy, amp in self.tex_bands:
-            gx = cos * xy[..., 0] - sin * xy[..., 1] + ox
-            gy = sin * xy[..., 0] + cos * xy[..., 1] + oy
-            img[c, r0:] += (amp * np.cos(k * gx) * np.cos(k * gy))[..., None]
-        seen = ids >= 0
-        if seen.any():
-            img[seen] = object_palette(world.labels, world.brightness)[ids[seen], faces[seen]]
-        if noise_std > 0:
-            n = img.size
-            bank = _NOISE_BANKS.get(n)
-            if bank is None:  # fixed Gaussian noise; each sample reads it at its own random offset
-                bank = _NOISE_BANKS[n] = np.random.default_rng(20240617).standard_normal(
-                    n + NOISE_BANK_EXTRA).astype(np.float32)
-            off = int(rng.integers(0, NOISE_BANK_EXTRA))
-            img += noise_std * bank[off:off + n].reshape(img.shape)
-        np.clip(img + 0.5, 0, 255, out=img)
-        out = np.empty((len(CAMERAS), 3, self.H, self.W), np.uint8)
-        out[:] = PAD_U8[None, :, None, None]
-        out[:, :, :self.h, :self.w] = img.astype(np.uint8).transpose(0, 3, 1, 2)
-        return out
-
-
 #### Dataset ####
+
+
+def renderer(scale=DEFAULT_SCALE):
+    """render.Renderer of the rig at `scale`: the camera matrices scaled by s, the rendered and padded sizes."""
+    return Renderer(intrinsics(scale), CAM2EGO, *image_sizes(scale), PAD_U8)
+
 
 SPLITS = ('train', 'val')
 
 
-def _check_int(name, value, minimum):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f'{name} must be an int, got {type(value).__name__}')
-    if value < minimum:
-        raise ValueError(f'{name} must be >= {minimum}, got {value}')
-    return int(value)
-
-
-def _check_float(name, value, minimum):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise TypeError(f'{name} must be a number, got {type(value).__name__}')
+def _check(name, value, minimum, kind=int):
+    """value (an int; with kind=float, a finite number) >= minimum, as kind; TypeError / ValueError naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer) if kind is int else (int, float)):
+        raise TypeError(f'{name} must be {"an int" if kind is int else "a number"}, got {type(value).__name__}')
     if not math.isfinite(value) or value < minimum:
-        raise ValueError(f'{name} must be a finite number >= {minimum}, got {value!r}')
-    return float(value)
+        raise ValueError(f'{name} must be {"" if kind is int else "a finite number "}>= {minimum}, got {value}')
+    return kind(value)
 
 
 class SyntheticScenes(torch.utils.data.Dataset):
@@ -834,8 +634,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
     split 'train' or 'val' (disjoint scenes: the split is part of every scene's seed); seed >= 0;
     scale: image scale of 1600x900 (0.3 -> 480x270, padded 480x288); noise_std: Gaussian pixel noise (0-255 units);
     cache_scenes: how many generated scenes to keep (a scene is ≈ 20 ms to generate).
-    The same (split, seed, index) and settings always give bit-identical samples. Cost on one core at
-    scale 0.3 (bench.py scenes_sample): ≈ 38 ms per rendered uint8 sample (53 ms normalized), ≈ 21 ms for meta(i).
+    The same (split, seed, index) and settings always give bit-identical samples (cost: bench.py scenes_sample).
     """
 
     def __init__(self, split='train', num_scenes=10, frames_per_scene=20, seed=0, *, scale=DEFAULT_SCALE,
@@ -843,12 +642,12 @@ class SyntheticScenes(torch.utils.data.Dataset):
         if split not in SPLITS:
             raise ValueError(f'split must be one of {SPLITS}, got {split!r}')
         self.split = split
-        self.num_scenes = _check_int('num_scenes', num_scenes, 1)
-        self.frames_per_scene = _check_int('frames_per_scene', frames_per_scene, 1)
-        self.seed = _check_int('seed', seed, 0)
-        self.noise_std = _check_float('noise_std', noise_std, 0.0)
-        self.cache_scenes = _check_int('cache_scenes', cache_scenes, 0)
-        self.renderer = Renderer(scale)
+        self.num_scenes = _check('num_scenes', num_scenes, 1)
+        self.frames_per_scene = _check('frames_per_scene', frames_per_scene, 1)
+        self.seed = _check('seed', seed, 0)
+        self.noise_std = _check('noise_std', noise_std, 0.0, float)
+        self.cache_scenes = _check('cache_scenes', cache_scenes, 0)
+        self.renderer = renderer(scale)
         self.scale = scale
         self.img_shape = (self.renderer.H, self.renderer.W)
         self.valid_shape = (self.renderer.h, self.renderer.w)
@@ -891,8 +690,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
         scene, frame = self._index(i)
         idx = scene * self.frames_per_scene + frame
         world = self.world(scene)
-        ego = world.ego
-        e2g = ego2global_matrix(ego.xy[frame], ego.yaw[frame])
+        ego, e2g = world.ego, world.ego2global(frame)
         M = len(world.yaw)
         boxes = boxes_from_global(world.centres(frame), world.size, yaw_to_quat(world.yaw),
                                   world.velocity, LIDAR2EGO, e2g)  # (M, 9)
@@ -1041,14 +839,10 @@ def dataset_stats(ds, num_samples):
 
 
 def png_bytes(rgb):
-    """A minimal PNG (8-bit RGB, no filtering) of an (h, w, 3) uint8 array."""
-    rgb = np.ascontiguousarray(rgb, np.uint8)
-    h, w, _ = rgb.shape
-    raw = b''.join(b'\x00' + rgb[y].tobytes() for y in range(h))
-    chunk = lambda tag, data: (struct.pack('>I', len(data)) + tag + data
-                               + struct.pack('>I', zlib.crc32(tag + data) & 0xffffffff))
-    return (b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', struct.pack('>IIBBBBB', w, h, 8, 2, 0, 0, 0))
-            + chunk(b'IDAT', zlib.compress(raw, 6)) + chunk(b'IEND', b''))
+    """An (h, w, 3) uint8 array as the bytes of a PNG file."""
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgb, np.uint8)).save(buf, format='PNG')
+    return buf.getvalue()
 
 
 def preview(img_u8, valid_shape):

@@ -17,9 +17,9 @@ of `fixed_val_samples`; off with --no-viz); experiments.py puts the comparison f
 
 Figures (one PNG each):
   cameras       FRONT_LEFT FRONT FRONT_RIGHT over BACK_LEFT BACK BACK_RIGHT; each box as its projected
-                wireframe (12 edges, the front face crossed), clipped at the camera's near plane (scenes.NEAR),
+                wireframe (12 edges, the front face crossed), clipped at the camera's near plane (render.NEAR),
                 so a box across the image plane shows only its part in front and a box behind shows nothing.
-                GT solid, predictions dashed, in the class colours of scenes.CLASS_COLORS.
+                GT solid, predictions dashed, in the class colours of render.CLASS_COLORS.
   bev           top view in the LIDAR_TOP frame (x right, y forward): ego car, range rings, the pc_range
                 square, GT footprints (filled; dotted outline = seen by no camera, num_pts = 0), predictions
                 above the score threshold (dashed outline), heading lines and velocity arrows (1 s of motion).
@@ -59,14 +59,15 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 import bevformer  # noqa: E402
-import nuscenes_metrics as nm  # noqa: E402
-import scenes  # noqa: E402
 import config  # noqa: E402
+import nuscenes_metrics as nm  # noqa: E402
+import render  # noqa: E402
+import scenes  # noqa: E402
 import train  # noqa: E402
 from gt_bev import box_pool  # noqa: E402
 from utils import Parser, write_atomic  # noqa: E402
 
-CLASS_RGB = scenes.CLASS_COLORS / 255.0                                # (K, 3) in [0, 1]
+CLASS_RGB = render.CLASS_COLORS / 255.0                                # (K, 3) in [0, 1]
 # The surround layout, by camera name (scenes.CAMERA_NAMES gives the index of each).
 LAYOUT = (('CAM_FRONT_LEFT', 'CAM_FRONT', 'CAM_FRONT_RIGHT'), ('CAM_BACK_LEFT', 'CAM_BACK', 'CAM_BACK_RIGHT'))
 SCORE_THRESHOLD = 0.3
@@ -81,11 +82,11 @@ MIN_SPEED = 0.2                       # m/s: slower boxes get no arrow
 
 #### Geometry: box corners, wireframes, clipping at the near plane ####
 
-_CORNERS = scenes._LOCAL_CORNERS      # (8, 3) unit box, local x along l (heading), y along w, z up
+_CORNERS = render.LOCAL_CORNERS      # (8, 3) unit box, local x along l (heading), y along w, z up
 _FRONT = _CORNERS[:, 0] > 0           # the front face (+x, the heading)
 _DIAGONALS = [(a, b) for a in range(8) for b in range(a + 1, 8)
               if _FRONT[a] and _FRONT[b] and (np.abs(_CORNERS[a] - _CORNERS[b]) > 0).sum() == 2]
-WIRE = np.concatenate([scenes._EDGES, np.array(_DIAGONALS)])  # (E, 2) corner pairs: 12 edges, 2 diagonals
+WIRE = np.concatenate([render.EDGES, np.array(_DIAGONALS)])  # (E, 2) corner pairs: 12 edges, 2 diagonals
 WIRE_FRONT = _FRONT[WIRE[:, 0]] & _FRONT[WIRE[:, 1]]          # (E,) the segments that mark the front face
 
 
@@ -105,7 +106,7 @@ def box_corners(boxes):
     return np.stack([x, y, local[..., 2]], -1) + b[:, None, :3]
 
 
-def project_wireframes(boxes, lidar2img, near=scenes.NEAR):
+def project_wireframes(boxes, lidar2img, near=render.NEAR):
     """The wireframes of the boxes in every camera: -> list over N of (segments (S, 2, 2) pixels, box (S,),
     front (S,) bool).
 

@@ -12,6 +12,7 @@ import pytest
 
 import experiments as ex
 import nuscenes_metrics as nm
+import tables
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -35,7 +36,7 @@ def fake_ctx(runs, seeds=(0, 1, 2)):
             'commands': {k: f'python experiments.py #{k}' for k in
                          ('all', 'lm', 'table1', 'table2', 'table3', 'table4', 'table5', 'temporal', 'probe',
                           'efficiency')},
-            'counts': counts, 'efficiency': None, 'missing': []}
+            'counts': counts, 'efficiency': None, 'missing': [], 'lm_missing': ex.missing_runs(runs, seeds)[1]}
 
 
 def three_seed_runs():
@@ -52,40 +53,40 @@ def three_seed_runs():
 
 
 def test_mean_std_against_hand_values():
-    mean, std, n = ex.mean_std([0.1, 0.2, 0.3])
+    mean, std, n = tables.mean_std([0.1, 0.2, 0.3])
     assert (n, mean) == (3, pytest.approx(0.2)) and std == pytest.approx(0.1)  # sqrt(((.1)² + 0 + (.1)²) / 2)
-    assert ex.mean_std([0.5]) == (0.5, None, 1) and ex.mean_std([]) == (None, None, 0)
-    assert ex.fmt_mean_std([0.1, 0.2, 0.3]) == '0.200 ± 0.100'
-    assert ex.fmt_mean_std([0.5]) == '0.500' and ex.fmt_mean_std([]) == '–'
-    assert ex.fmt_mean_std([-0.01, -0.03], signed=True) == '-0.020 ± 0.014'
+    assert tables.mean_std([0.5]) == (0.5, None, 1) and tables.mean_std([]) == (None, None, 0)
+    assert tables.fmt_mean_std([0.1, 0.2, 0.3]) == '0.200 ± 0.100'
+    assert tables.fmt_mean_std([0.5]) == '0.500' and tables.fmt_mean_std([]) == '–'
+    assert tables.fmt_mean_std([-0.01, -0.03], signed=True) == '-0.020 ± 0.014'
 
 
 def test_paired_difference_and_t_test_against_hand_values():
     a, b = {0: 0.30, 1: 0.50, 2: 0.40, 7: 9.0}, {0: 0.29, 1: 0.48, 2: 0.37}  # seed 7 unpaired: ignored
-    d = ex.paired_difference(a, b)
+    d = tables.paired_difference(a, b)
     assert d['seeds'] == [0, 1, 2] and d['n'] == 3 and d['better'] == 3
     assert d['mean'] == pytest.approx(0.02) and d['std'] == pytest.approx(0.01)
     t = 0.02 / (0.01 / math.sqrt(3))
     assert d['p'] == pytest.approx(1 - t / math.sqrt(t * t + 2), rel=1e-6)  # Student t, 2 dof: closed form
-    assert ex.spread_verdict(d) == 'beyond the seed spread'
-    assert ex.fmt_difference(d) == '+0.020 ± 0.010 (n=3, paired)'
+    assert tables.spread_verdict(d) == 'beyond the seed spread'
+    assert tables.fmt_difference(d) == '+0.020 ± 0.010 (n=3, paired)'
     # lower is better (TP errors): a − b > 0 is worse
-    assert ex.paired_difference(a, b, higher_is_better=False)['better'] == 0
-    wide = ex.paired_difference({0: 0.1, 1: 0.3}, {0: 0.2, 1: 0.1})  # Δ = -0.1, +0.2: mean 0.05, std 0.212
-    assert ex.spread_verdict(wide) == 'within the seed spread' and wide['better'] == 1
-    assert ex.spread_verdict(ex.paired_difference({0: 1.0}, {0: 0.5})) == 'one seed: no spread to compare with'
-    assert ex.spread_verdict(ex.paired_difference({}, {0: 0.5})) == 'no paired seeds'
+    assert tables.paired_difference(a, b, higher_is_better=False)['better'] == 0
+    wide = tables.paired_difference({0: 0.1, 1: 0.3}, {0: 0.2, 1: 0.1})  # Δ = -0.1, +0.2: mean 0.05, std 0.212
+    assert tables.spread_verdict(wide) == 'within the seed spread' and wide['better'] == 1
+    assert tables.spread_verdict(tables.paired_difference({0: 1.0}, {0: 0.5})) == 'one seed: no spread to compare with'
+    assert tables.spread_verdict(tables.paired_difference({}, {0: 0.5})) == 'no paired seeds'
 
 
 def test_long_tail_map_and_class_order():
     m = fake_metrics(0.3, 0.2, aps={'construction_vehicle': 0.1, 'bus': 0.2, 'motorcycle': 0.3, 'bicycle': 0.4,
                                     'trailer': 0.5, 'car': 0.9})
-    assert ex.long_tail_map(m) == pytest.approx(0.3)
-    assert ex.metric(m, 'LT mAP') == pytest.approx(0.3) and ex.metric(m, 'mATE') == 0.5 and ex.metric(m, 'car') == 0.9
+    assert tables.long_tail_map(m) == pytest.approx(0.3)
+    assert tables.metric(m, 'LT mAP') == pytest.approx(0.3) and tables.metric(m, 'mATE') == 0.5 and tables.metric(m, 'car') == 0.9
     counts = {'car': 50, 'truck': 9, 'construction_vehicle': 3, 'bus': 1, 'trailer': 3, 'barrier': 20,
               'motorcycle': 2, 'bicycle': 0, 'pedestrian': 30, 'traffic_cone': 9}
     # long-tail first by ascending count (ties: CLASS_NAMES order, construction_vehicle before trailer)
-    assert ex.class_order(counts) == ['bicycle', 'bus', 'motorcycle', 'construction_vehicle', 'trailer',
+    assert tables.class_order(counts) == ['bicycle', 'bus', 'motorcycle', 'construction_vehicle', 'trailer',
                                       'truck', 'traffic_cone', 'barrier', 'pedestrian', 'car']
 
 
@@ -95,7 +96,7 @@ def test_report_temporal_ablation_and_probe_sections():
     for s, nds in enumerate((0.11, 0.20, 0.30)):  # clip 0.13/0.22/0.31: Δ NDS 0.02/0.02/0.01
         runs[('clip-single', s)] = fake_run(fake_metrics(nds, nds / 2, tp=0.9))
     ctx = fake_ctx(runs)
-    text = ex.render_report(ctx)
+    text = tables.render_report(ctx)
     assert '## Temporal ablation' in text and 'Not measured yet.' in text.split('### Time-reversal probe')[1][:1200]
     row = next(line for line in text.splitlines() if line.startswith('| Δ (history − none)'))
     assert '+0.017 ± 0.006 (n=3, paired)' in row          # NDS: mean of 0.02, 0.02, 0.01; std 0.00577
@@ -103,7 +104,7 @@ def test_report_temporal_ablation_and_probe_sections():
     probe = {'steps': 450, 'moving_gt': 17, 'flip': 0.912, 'cos_forward': 0.99, 'cos_reversed': 0.98,
              'mean_speed': 4.86}
     ctx['probe'] = {'preset': probe, 'bevformer': {**probe, 'flip': 0.0, 'cos_forward': 0.1, 'cos_reversed': -0.1}}
-    text = ex.render_report(ctx)
+    text = tables.render_report(ctx)
     assert "| the preset's (velocity.py) | 450 | 17 | 0.912 | 0.990 | 0.980 |" in text
     assert "| BEVFormer's | 450 | 17 | 0.000 | 0.100 | -0.100 |" in text
     assert 'flip 0.912 of the target (4.43 of 4.86 m/s over 17 moving GT)' in ex.format_probe(probe)
@@ -113,13 +114,13 @@ def test_report_temporal_ablation_and_probe_sections():
 
 
 def test_report_tables_hold_the_hand_computed_values():
-    text = ex.render_report(fake_ctx(three_seed_runs()))
+    text = tables.render_report(fake_ctx(three_seed_runs()))
     t1 = text[text.index('## Table 1'):text.index('## Table 2')]
     assert '| BEVFormer (baseline) | - | 3 | 0.200 ± 0.100 | 0.100 ± 0.050 | 0.500 ± 0.000 |' in t1
     assert '| CLIP-BEVFormer | MLP | 3 | 0.220 ± 0.090 |' in t1
     t2 = text[text.index('## Table 2'):text.index('## Table 3')]
     rows = [r.split(' | ')[0].lstrip('| ') for r in t2.splitlines() if r.startswith('| ') and 'Class' not in r]
-    assert rows[:5] == [c + ' *' for c in ex.class_order({c: i + 1 for i, c in enumerate(nm.CLASS_NAMES)})[:5]]
+    assert rows[:5] == [c + ' *' for c in tables.class_order({c: i + 1 for i, c in enumerate(nm.CLASS_NAMES)})[:5]]
     assert '| bus * | 4 | 7.3 % | 12 | 8 | 0.200 ± 0.100 | 0.220 ± 0.090 | +0.020 ± 0.010 (n=3, paired) |' in t2
     t3 = text[text.index('## Table 3'):text.index('## Table 4')]
     assert '| BEVFormer (baseline) | drop | 3 | -0.050 ± 0.000 |' in t3
@@ -133,7 +134,36 @@ def test_report_tables_hold_the_hand_computed_values():
     assert '- NDS = +0.020 ± 0.010 (n=3, paired): beyond the seed spread; better in 3/3 seeds;' in facts
     assert 'NDS drop when masked, CLIP drop − baseline drop (> 0: CLIP loses less) = +0.030 ± 0.000' in facts
     assert 'L_base 3.000' in facts  # loss_cls + d0.loss_cls of the last quarter
-    assert ex.ANALYSIS_BEGIN + ex.NO_INTERPRETATION + ex.ANALYSIS_END in text
+    assert tables.ANALYSIS_BEGIN + tables.NO_INTERPRETATION + tables.ANALYSIS_END in text
+    assert 'CLIP-BEVFormer, LM' not in t2 + t3  # no LM run: no LM column or row
+
+
+def test_report_lm_column_of_table_2_lm_row_of_table_3_and_the_rounded_box_row():
+    """The paper's LM rows of Tables 2 and 3 once lm-semantic has run, Table 4's rounded-box row paired against
+    MLP digit, their facts, and the section on what is not reproduced before the setup; hand values."""
+    runs = three_seed_runs()  # baseline NDS / bus AP 0.1 / 0.2 / 0.3, clip 0.13 / 0.22 / 0.31
+    for s, m in enumerate((0.15, 0.22, 0.32)):
+        runs[('lm-semantic', s)] = fake_run(fake_metrics(m, m / 2, aps={'bus': m + 0.01}),
+                                            mask=fake_metrics(m - 0.01, m / 4))
+        c = runs[('clip', s)]['metrics']['nd_score']
+        runs[('clip-rounded', s)] = fake_run(fake_metrics(c - 0.01, c / 2))
+    text = tables.render_report(fake_ctx(runs))
+    assert text.index('## What is not reproduced, and why') < text.index('## Setup')
+    assert all(w in text.split('## Setup')[0] for w in ('Base columns', 'Table 6', 'GPT-2', 'CLIP-LM', 'nuScenes'))
+    t2 = text[text.index('## Table 2'):text.index('## Table 3')]
+    # LM bus AP 0.16 / 0.23 / 0.33: mean 0.24, std 0.0854; Δ vs baseline 0.06 / 0.03 / 0.03: 0.04 ± 0.0173
+    assert ('| bus * | 4 | 7.3 % | 12 | 8 | 0.200 ± 0.100 | 0.220 ± 0.090 | +0.020 ± 0.010 (n=3, paired) | '
+            '0.240 ± 0.085 | +0.040 ± 0.017 (n=3, paired) |') in t2
+    assert '| CLIP-BEVFormer, LM AP | Δ |' in t2
+    t3 = text[text.index('## Table 3'):text.index('## Table 4')]
+    assert '| CLIP-BEVFormer, LM | all 6 | 3 | 0.230 ± 0.085 |' in t3
+    assert '| CLIP-BEVFormer, LM | drop | 3 | -0.010 ± 0.000 |' in t3
+    t4 = text[text.index('## Table 4'):text.index('## Table 5')]
+    assert '| MLP | digit, rounded box | 3 | 0.210 ± 0.090 | 0.110 ± 0.045 | 0.000 ± 0.000 | -0.010 ± 0.000 (n=3' in t4
+    facts = text[text.index('### Computed facts'):]
+    assert 'NDS drop when masked, LM drop − baseline drop (> 0: LM loses less) = +0.040 ± 0.000' in facts
+    assert '- MLP rounded box − MLP exact box, NDS = -0.010 ± 0.000 (n=3, paired)' in facts
+    assert '- LT mAP, LM − baseline = ' in facts
 
 
 def test_report_lm_rows_of_tables_1_4_5_hold_the_hand_computed_values():
@@ -145,7 +175,7 @@ def test_report_lm_rows_of_tables_1_4_5_hold_the_hand_computed_values():
         runs[('lm-semantic', s)] = fake_run(fake_metrics(m, m / 2))
         runs[('lm-gtbev', s)] = fake_run(fake_metrics(g, g / 2))
     runs[('lm-scene', 0)] = fake_run(fake_metrics(0.14, 0.07))
-    text = ex.render_report(fake_ctx(runs))
+    text = tables.render_report(fake_ctx(runs))
     t1 = text[text.index('## Table 1'):text.index('## Table 2')]
     assert '| CLIP-BEVFormer, LM | LM (MiniLM) | 3 | 0.230 ± 0.085 | 0.115 ± 0.043 |' in t1  # std of .15 .22 .32
     assert sum(line.startswith('| 1 | ') for line in t1.splitlines()) == 3  # per seed: baseline, MLP, LM
@@ -172,20 +202,20 @@ def test_report_lm_rows_of_tables_1_4_5_hold_the_hand_computed_values():
 def test_hand_written_analysis_survives_regeneration(tmp_path):
     path = str(tmp_path / 'EXPERIMENTS.md')
     ctx = fake_ctx(three_seed_runs())
-    ex.write_report(path, ctx)
+    tables.write_report(path, ctx)
     text = open(path).read()
     mine = '\nCLIP wins here because ... (hand-written)\n\n| a | b |\n'
-    open(path, 'w').write(text.replace(ex.NO_INTERPRETATION, mine))
+    open(path, 'w').write(text.replace(tables.NO_INTERPRETATION, mine))
     ctx['runs'][('clip', 0)]['metrics']['nd_score'] = 0.5  # new numbers, same hand-written text
-    ex.write_report(path, ctx)
+    tables.write_report(path, ctx)
     new = open(path).read()
-    assert ex.ANALYSIS_BEGIN + mine + ex.ANALYSIS_END in new and '0.500' in new
-    assert ex.extract_analysis(new) == mine and ex.extract_analysis('no markers') is None
-    for broken in (ex.ANALYSIS_BEGIN + 'x', ex.ANALYSIS_END + 'x' + ex.ANALYSIS_BEGIN,
-                   ex.ANALYSIS_BEGIN * 2 + ex.ANALYSIS_END):
+    assert tables.ANALYSIS_BEGIN + mine + tables.ANALYSIS_END in new and '0.500' in new
+    assert tables.extract_analysis(new) == mine and tables.extract_analysis('no markers') is None
+    for broken in (tables.ANALYSIS_BEGIN + 'x', tables.ANALYSIS_END + 'x' + tables.ANALYSIS_BEGIN,
+                   tables.ANALYSIS_BEGIN * 2 + tables.ANALYSIS_END):
         open(path, 'w').write(broken)
         with pytest.raises(ValueError, match='markers'):
-            ex.write_report(path, ctx)
+            tables.write_report(path, ctx)
         assert open(path).read() == broken  # untouched
     assert [p for p in os.listdir(tmp_path) if p.startswith('.tmp')] == []
 
@@ -217,10 +247,10 @@ def test_resume_decisions_from_the_directory_state(tmp_path):
     os.remove(os.path.join(masked, 'checkpoint.pt'))
     assert ex.mask_action(masked) == 'skip'  # no checkpoint (committed results, clone times): nothing to redo
     os.utime(os.path.join(masked, 'metrics_val_maskrandom.json'), (t, t))
-    assert [t.name for t in ex.plan_tasks(root, [0, 1], ['train'], list(ex.DEFAULT_VARIANTS))][4:] == [
+    assert [t.name for t in ex.plan_tasks(root, [0, 1], ['train'], list(tables.DEFAULT_VARIANTS))][4:] == [
         'train gtbev-s0', 'train clip-single-s0', 'train clip-rounded-s0', 'train gtbev-s1', 'train clip-single-s1',
         'train clip-rounded-s1']  # after Table 1's
-    tasks = ex.plan_tasks(root, [0, 1], ['train', 'mask'], list(ex.VARIANTS))
+    tasks = ex.plan_tasks(root, [0, 1], ['train', 'mask'], list(tables.VARIANTS))
     assert [t.name for t in tasks] == [
         'train baseline-s0', 'train clip-s0', 'train baseline-s1', 'train clip-s1', 'train gtbev-s0',
         'train gtbev-s1', 'mask baseline-s0', 'mask clip-s0', 'mask baseline-s1', 'mask clip-s1']
@@ -232,9 +262,9 @@ def test_resume_decisions_from_the_directory_state(tmp_path):
     cmd = ex.train_argv('smoke', 'gtbev', 3, fresh, 1, ['--steps=5'], resume=True)
     assert cmd[2:] == ['--preset', 'smoke', '--no-gt-qi', '--seed', '3', '--out', fresh, '--steps=5',
                        '--threads=1', '--resume']
-    assert ex.selection(None) == (list(ex.STAGES), list(ex.DEFAULT_VARIANTS))
+    assert ex.selection(None) == (list(ex.STAGES), list(tables.DEFAULT_VARIANTS))
     assert ex.selection(['clip']) == (['train', 'mask'], ['clip'])
-    assert ex.selection(['efficiency']) == (['efficiency'], list(ex.DEFAULT_VARIANTS))
+    assert ex.selection(['efficiency']) == (['efficiency'], list(tables.DEFAULT_VARIANTS))
 
 
 def test_scheduler_runs_skips_resumes_and_reports_failures(tmp_path, monkeypatch):
@@ -258,7 +288,7 @@ def test_scheduler_runs_skips_resumes_and_reports_failures(tmp_path, monkeypatch
     monkeypatch.setattr(ex, 'train_argv', fake_train)
     monkeypatch.setattr(ex, 'mask_argv', fake_mask)
     lines = []
-    tasks = ex.plan_tasks(root, [0], ['train', 'mask'], list(ex.VARIANTS))
+    tasks = ex.plan_tasks(root, [0], ['train', 'mask'], list(tables.VARIANTS))
     failed = ex.run_tasks(tasks, 'smoke', 1, [], jobs=2, log=lines.append)
     assert failed == 1 and calls == [('clip', 0, True), ('gtbev', 0, False)]  # baseline-s0 skipped
     by_name = {t.name: t.result for t in tasks}
@@ -270,7 +300,7 @@ def test_scheduler_runs_skips_resumes_and_reports_failures(tmp_path, monkeypatch
     # second pass: everything done is skipped; the failed run is started again
     calls.clear()
     lines.clear()
-    ex.run_tasks(ex.plan_tasks(root, [0], ['train', 'mask'], list(ex.VARIANTS)), 'smoke', 1, [], jobs=1,
+    ex.run_tasks(ex.plan_tasks(root, [0], ['train', 'mask'], list(tables.VARIANTS)), 'smoke', 1, [], jobs=1,
                  log=lines.append)
     assert calls == [('gtbev', 0, False)] and sum('skipped' in x for x in lines) == 4
 
@@ -319,11 +349,11 @@ def test_command_line_exit_status_and_broken_report_markers(tmp_path, call_main)
     proc = cli('--preset', 'smoke', '--jobs', '3')  # the real command line, once
     assert proc.returncode == 2 and proc.stderr.count('\n') == 1 and '--jobs' in proc.stderr
     report = tmp_path / 'r.md'
-    report.write_text(ex.ANALYSIS_BEGIN + ' unfinished')
+    report.write_text(tables.ANALYSIS_BEGIN + ' unfinished')
     rc, _, err = call_main(ex.main, '--preset', 'smoke', '--out', str(tmp_path / 'o'), '--report', str(report),
                            '--only', 'mask')
     assert rc == 2 and err.count('\n') == 1 and 'markers' in err
-    assert report.read_text() == ex.ANALYSIS_BEGIN + ' unfinished' and not os.path.exists(tmp_path / 'o')
+    assert report.read_text() == tables.ANALYSIS_BEGIN + ' unfinished' and not os.path.exists(tmp_path / 'o')
 
 
 def test_dry_run_shows_the_plan_and_writes_nothing(tmp_path, call_main):

@@ -8,6 +8,7 @@ import pytest
 import torch
 from scipy.spatial import ConvexHull
 
+import render
 import scenes
 from nuscenes_metrics import (CLASS_ATTRIBUTES, CLASS_NAMES, boxes_from_global, matrix_to_quat,
                               quat_to_matrix, quaternion_yaw)
@@ -121,7 +122,7 @@ def test_point_ahead_inside_front_behind_not():
 
 def test_box_pixels_fill_the_projected_corners():
     """The rendered silhouette = the convex hull of the projected corners (independent projection)."""
-    r = scenes.Renderer(0.2)
+    r = scenes.renderer(0.2)
     centre, size, yaw = (12.0, 6.0), (1.95, 4.62, 1.73), 0.7  # seen by CAM_FRONT and CAM_FRONT_LEFT
     world = one_frame_world([0], [centre], [size], [yaw])
     ids, _, _ = r.raycast(world, 0)
@@ -146,7 +147,7 @@ def test_box_pixels_fill_the_projected_corners():
 
 def test_hit_points_reproject_through_lidar2img():
     """Each box pixel's 3D hit point lies on the box surface and projects back onto that pixel."""
-    r = scenes.Renderer(0.2)
+    r = scenes.renderer(0.2)
     centre, size, yaw = (-3.0, 9.0), (2.51, 6.93, 2.84), -2.2
     world = one_frame_world([1], [centre], [size], [yaw], ego_xy=(-10.0, 4.0), ego_yaw=0.4)
     ids, _, depth = r.raycast(world, 0)
@@ -206,7 +207,7 @@ def test_culling_equals_brute_force_and_num_pts():
 
 def test_hidden_box_has_zero_num_pts():
     """A cone right behind a broadside truck is seen by no camera: num_pts = 0 exactly; the truck's > 0."""
-    r = scenes.Renderer(0.2)
+    r = scenes.renderer(0.2)
     world = one_frame_world([1, 9], [(20.0, 0.0), (25.0, 0.0)], [(2.5, 10.0, 3.5), (0.41, 0.41, 1.07)],
                             [math.pi / 2, 0.0])
     ids, _, _ = r.raycast(world, 0)
@@ -218,14 +219,14 @@ def test_hidden_box_has_zero_num_pts():
 
 def test_front_face_shows_heading():
     """A car driving towards the camera shows its front face (face 0), one driving away its back (face 1)."""
-    r = scenes.Renderer(0.2)
+    r = scenes.renderer(0.2)
     for yaw, face in ((math.pi, 0), (0.0, 1)):
         world = one_frame_world([0], [(15.0, 0.0)], [(1.95, 4.62, 1.73)], [yaw])
         ids, faces, _ = r.raycast(world, 0)
         seen = faces[0][ids[0] == 0]
         assert np.bincount(seen, minlength=6).argmax() == face
     # Colours: every class differs from the others and its front face differs from its back face.
-    pal = scenes.object_palette(np.arange(10), np.ones(10))
+    pal = render.object_palette(np.arange(10), np.ones(10))
     sides = pal[:, 2]
     dist = np.abs(sides[:, None] - sides[None]).sum(-1) + np.eye(10) * 1e9
     assert dist.min() > 60

@@ -13,6 +13,7 @@ import pytest
 import torch
 from PIL import Image
 
+import render
 import scenes
 import viz
 
@@ -153,14 +154,14 @@ def test_box_across_the_image_plane_is_clipped_not_mirrored():
     t = np.linspace(0, 1, 2001)[:, None]
     pts = np.concatenate([corners[a] + t * (corners[b] - corners[a]) for a, b in pairs])
     uv, depth, inimg = scenes.project_points(pts, L2I[:1], (h, w))
-    front = (depth[0] > scenes.NEAR) & inimg[0]
+    front = (depth[0] > render.NEAR) & inimg[0]
     assert front.any() and (depth[0] < 0).any()  # it does cross the plane
     ref = uv[0][front]
     cx = scenes.intrinsics(SCALE)[0, 0, 2]  # CAM_FRONT's principal point u
     assert (ref[:, 0] < cx).all()  # the visible part is left of the centre (the box is left of the camera)
     # what a naive projection of the points behind would draw: mirrored to the right half, inside the image
     X = np.einsum('ij,pj->pi', L2I[0], np.concatenate([pts, np.ones((len(pts), 1))], 1))
-    behind = X[:, 2] < -scenes.NEAR
+    behind = X[:, 2] < -render.NEAR
     mirrored = X[behind, :2] / X[behind, 2:3]
     mirrored = mirrored[(mirrored[:, 0] > 0) & (mirrored[:, 0] < w) & (mirrored[:, 1] > 0) & (mirrored[:, 1] < h)]
     assert len(mirrored) and (mirrored[:, 0] > cx).all()
