@@ -212,8 +212,6 @@ class CLIPBEVFormer(nn.Module):
             outs = [out]
         else:  # Eq. (5): [learned ‖ GT] queries in one pass; the mask keeps them apart (DESIGN.md U)
             gtq = self.gt_qi(beta, batch_index, boxes_cat, B)
-            if self.cfg.gt_qi_ref == 'learned':  # as the learned queries' (BEVFormer.learned_queries)
-                gtq['reference_points'] = m.reference_points(gtq['query_pos']).sigmoid()
             queries = [torch.cat(pair, 1) for pair in zip(m.learned_queries(B), (gtq['query'], gtq['query_pos'],
                                                                                   gtq['reference_points']))]
             Nq = m.cfg.num_query
