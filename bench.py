@@ -274,19 +274,19 @@ def metrics_bench_input(folder, n_samples=500, n_gt=40, n_pred=100, seed=0):
 
 
 @bench
-def metrics_eval():
+def metrics_eval(sizes=(125, 250, 500), repeats=5):
     """Whole process `python nuscenes_metrics.py RESULTS --gt GT --no-filter` (imports + load + evaluate)
-    on metrics_bench_input at 125/250/500 samples (cost should be linear), against the devkit's whole process
-    on the 500-sample input when DEVKIT_PYTHON names a python with nuscenes-devkit 1.2.0."""
+    on metrics_bench_input at `sizes` samples (cost should be linear), against the devkit's whole process
+    on the largest input when DEVKIT_PYTHON names a python with nuscenes-devkit 1.2.0."""
     import os
     import subprocess
     import tempfile
     script = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'nuscenes_metrics.py')
     with tempfile.TemporaryDirectory() as tmp:
-        for n in (125, 250, 500):
+        for n in sizes:
             res, gt = metrics_bench_input(os.path.join(tmp, str(n)), n_samples=n)
             cmd = [sys.executable, script, res, '--gt', gt, '--no-filter', '--out', os.path.join(tmp, 'm.json')]
-            t = median_time(lambda: subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL), repeats=5)
+            t = median_time(lambda: subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL), repeats=repeats)
             print(f'nuscenes_metrics.py, {n} samples × 40 GT × 100 predictions: {t:.3f} s '
                   f'({t / n * 1e3:.2f} ms/sample)')
         devkit = os.environ.get('DEVKIT_PYTHON')
@@ -295,35 +295,36 @@ def metrics_eval():
             return
         from tests.test_metrics import DEVKIT_ADAPTER
         cmd = [devkit, '-c', DEVKIT_ADAPTER, res, gt, '--no-filter']
-        t_dev = median_time(lambda: subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL), repeats=3)
-        print(f'nuscenes-devkit 1.2.0 whole process, 500 samples: {t_dev:.3f} s; ratio {t_dev / t:.1f}x')
+        t_dev = median_time(lambda: subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL), repeats=repeats)
+        print(f'nuscenes-devkit 1.2.0 whole process, {sizes[-1]} samples: {t_dev:.3f} s; ratio {t_dev / t:.1f}x')
 
 
 #### Synthetic scenes (scenes.py) ####
 
 
 @bench
-def scenes_sample():
+def scenes_sample(num_scenes=10, frames=20, every=5, repeats=3):
     """ms per sample of scenes.SyntheticScenes at the default scale (0.3: 480x270 x 6 cameras), one thread
-    (as a data-loading worker): ds[i] (ray casting + shading + normalization), the uint8 render, the GT path
-    (ray casting for num_pts, no shading), the GT path with num_pts cached, and the world generation per scene.
-    The thread count is restored after, so the benchmarks that follow run with torch's default."""
+    (as a data-loading worker), over every `every`-th sample: ds[i] (ray casting + shading + normalization), the
+    uint8 render, the GT path (ray casting for num_pts, no shading), the GT path with num_pts cached, and the world
+    generation per scene. The thread count is restored after, so the benchmarks that follow run with torch's
+    default."""
     import torch
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        _scenes_sample()
+        _scenes_sample(num_scenes, frames, every, repeats)
     finally:
         torch.set_num_threads(threads)
 
 
-def _scenes_sample():
+def _scenes_sample(num_scenes, frames, every, repeats):
     import scenes
-    ds = scenes.SyntheticScenes('train', num_scenes=10, frames_per_scene=20, seed=0)
-    idx = list(range(0, len(ds), 5))  # 40 samples over the 10 scenes
-    fresh = scenes.SyntheticScenes('train', num_scenes=10, frames_per_scene=20, seed=0, cache_scenes=0)
-    world = median_time(lambda: [fresh.world(s) for s in range(10)], repeats=3, warmup=0) / 10
-    for s in range(10):
+    ds = scenes.SyntheticScenes('train', num_scenes=num_scenes, frames_per_scene=frames, seed=0)
+    idx = list(range(0, len(ds), every))
+    fresh = scenes.SyntheticScenes('train', num_scenes=num_scenes, frames_per_scene=frames, seed=0, cache_scenes=0)
+    world = median_time(lambda: [fresh.world(s) for s in range(num_scenes)], repeats=repeats, warmup=0) / num_scenes
+    for s in range(num_scenes):
         ds.world(s)
 
     def meta_uncached():
@@ -336,15 +337,15 @@ def _scenes_sample():
             ('meta(i), num_pts computed', meta_uncached),
             ('meta(i), num_pts cached', lambda: [ds.meta(i) for i in idx])]
     for name, fn in rows:
-        print(f'  {name:38s} {median_time(fn, repeats=3) / len(idx) * 1e3:7.2f} ms/sample')
-    print(f'  {"world generation":38s} {world * 1e3:7.2f} ms/scene (20 keyframes)')
+        print(f'  {name:38s} {median_time(fn, repeats=repeats) / len(idx) * 1e3:7.2f} ms/sample')
+    print(f'  {"world generation":38s} {world * 1e3:7.2f} ms/scene ({frames} keyframes)')
 
 
 @bench
-def nuscenes_sample():
+def nuscenes_sample(frames=4, export_scale=1.0, repeats=3):
     """ms per sample of nuscenes_data.NuScenesDataset on one thread, on a dataroot of nuScenes-sized images: the
-    synthetic world exported at scale 1.0 (6 x 1600x900 JPEG per sample, 1 scene x 4 keyframes), read at the
-    default scale 0.3 (decode + resize + pad + normalize), as uint8, and meta(i) (tables only, no image)."""
+    synthetic world exported at export_scale (1.0: 6 x 1600x900 JPEG per sample; 1 scene x `frames` keyframes),
+    read at the default scale 0.3 (decode + resize + pad + normalize), as uint8, and meta(i) (tables only)."""
     import os
     import tempfile
     import torch
@@ -354,17 +355,18 @@ def nuscenes_sample():
     try:
         with tempfile.TemporaryDirectory() as tmp:
             root = os.path.join(tmp, 'nuscenes')
-            nuscenes_data.export_synthetic(root, 'v1.0-mini', 1, 1, 4, scale=1.0)
+            nuscenes_data.export_synthetic(root, 'v1.0-mini', 1, 1, frames, scale=export_scale)
             ds = nuscenes_data.NuScenesDataset(root, 'v1.0-mini', 'mini_train')
             idx = range(len(ds))
             jpgs = [os.path.join(root, sd['filename']) for s in ds.samples for sd in s['cams']]
-            print(f'  {len(jpgs)} JPEGs of 1600x900, mean {sum(map(os.path.getsize, jpgs)) / len(jpgs) / 1e3:.0f} kB '
+            w, h = ds.samples[0]['cams'][0]['width'], ds.samples[0]['cams'][0]['height']
+            print(f'  {len(jpgs)} JPEGs of {w}x{h}, mean {sum(map(os.path.getsize, jpgs)) / len(jpgs) / 1e3:.0f} kB '
                   f'(decoding time grows with the file size)')
-            rows = [('ds[i] (1600x900 JPEG -> 480x270, normalized)', lambda: [ds[i] for i in idx]),
+            rows = [(f'ds[i] ({w}x{h} JPEG -> 480x270, normalized)', lambda: [ds[i] for i in idx]),
                     ('sample(i, normalize=False) (uint8)', lambda: [ds.sample(i, normalize=False) for i in idx]),
                     ('meta(i) (no image)', lambda: [ds.meta(i) for i in idx])]
             for name, fn in rows:
-                print(f'  {name:46s} {median_time(fn, repeats=3) / len(idx) * 1e3:7.2f} ms/sample')
+                print(f'  {name:46s} {median_time(fn, repeats=repeats) / len(idx) * 1e3:7.2f} ms/sample')
     finally:
         torch.set_num_threads(threads)
 
@@ -386,10 +388,10 @@ def _model_bench_geometry(side, scale=0.5, img_shape=(480, 800)):
 
 
 @bench
-def sca_tsa_scaling():
+def sca_tsa_scaling(sides=(25, 50, 100), repeats=15):
     """Forward time of one TSA and one SCA layer (bevformer-tiny widths: C = 256, 8 heads, TSA 4 / SCA 8
-    points, B = 1, eval, no grad; SCA on the nuScenes rig at 800×480 with a 15×25 feature map) at 25², 50²
-    and 100² BEV queries, and the least-squares log-log exponent of time against Q (target <= 1.1)."""
+    points, B = 1, eval, no grad; SCA on the nuScenes rig at 800×480 with a 15×25 feature map) at side² BEV
+    queries (25², 50², 100²), and the least-squares log-log exponent of time against Q (target <= 1.1)."""
     import numpy as np
     import torch
     import bevformer as bf
@@ -399,15 +401,15 @@ def sca_tsa_scaling():
     sca = bf.SpatialCrossAttention(C, 8, 1, 8, 4).eval()
     value = torch.randn(6, 15 * 25, C)
     qs, t_tsa, t_sca = [], [], []
-    for side in (25, 50, 100):
+    for side in sides:
         Q = side * side
         hyb, ref_cam, mask = _model_bench_geometry(side)
         q, pos, prev = torch.randn(1, Q, C), torch.randn(1, Q, C), torch.randn(1, 2, Q, C)
         exists = torch.tensor([True])
         with torch.no_grad():
             # 15 repeats: the small sizes (~10 ms) decide the fitted exponent, and 5 left it noisy (±0.15)
-            t_tsa.append(median_time(lambda: tsa(q, pos, prev, exists, hyb, [(side, side)]), repeats=15, warmup=2))
-            t_sca.append(median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]), repeats=15, warmup=2))
+            t_tsa.append(median_time(lambda: tsa(q, pos, prev, exists, hyb, [(side, side)]), repeats, warmup=2))
+            t_sca.append(median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]), repeats, warmup=2))
         qs.append(Q)
         hits = mask.any(-1).sum().item()
         print(f'  Q = {side}² = {Q:6d}: TSA {t_tsa[-1] * 1e3:8.2f} ms ({t_tsa[-1] / Q * 1e6:5.2f} µs/query)   '
@@ -418,9 +420,9 @@ def sca_tsa_scaling():
 
 
 @bench
-def sca_rebatch_vs_dense():
-    """One SCA layer at 50×50 (bevformer-tiny widths, nuScenes rig, B = 1): the official rebatching of the
-    queries that hit each camera against all queries × all cameras (masked), forward and forward+backward."""
+def sca_rebatch_vs_dense(side=50, repeats=5):
+    """One SCA layer at side×side (50: bevformer-tiny's; its widths, nuScenes rig, B = 1): the official rebatching
+    of the queries that hit each camera against all queries × all cameras (masked), forward and forward+backward."""
     import torch
     import bevformer as bf
     torch.manual_seed(0)
@@ -430,17 +432,17 @@ def sca_rebatch_vs_dense():
     dense.load_state_dict(sca.state_dict())
     dense.rebatch = False
     value = torch.randn(6, 15 * 25, C, requires_grad=True)
-    q = torch.randn(1, 2500, C, requires_grad=True)
-    _, ref_cam, mask = _model_bench_geometry(50)
+    q = torch.randn(1, side * side, C, requires_grad=True)
+    _, ref_cam, mask = _model_bench_geometry(side)
     with torch.no_grad():
         a = sca(q, value, ref_cam, mask, [(15, 25)])
         b = dense(q, value, ref_cam, mask, [(15, 25)])
-        t_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]))
-        t_dn = median_time(lambda: dense(q, value, ref_cam, mask, [(15, 25)]))
-    fb_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]).sum().backward())
-    fb_dn = median_time(lambda: dense(q, value, ref_cam, mask, [(15, 25)]).sum().backward())
+        t_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]), repeats)
+        t_dn = median_time(lambda: dense(q, value, ref_cam, mask, [(15, 25)]), repeats)
+    fb_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]).sum().backward(), repeats)
+    fb_dn = median_time(lambda: dense(q, value, ref_cam, mask, [(15, 25)]).sum().backward(), repeats)
     max_len = int(mask.any(-1).sum(-1).max())
-    print(f'  rebatched: max_len {max_len} of 2500 queries per camera; '
+    print(f'  rebatched: max_len {max_len} of {side * side} queries per camera; '
           f'max |rebatched - dense| = {(a - b).abs().max():.2e}')
     for name, rb, dn in (('forward', t_rb, t_dn), ('forward+backward', fb_rb, fb_dn)):
         print(f'  {name:17s} rebatched {rb * 1e3:7.2f} ms, dense {dn * 1e3:7.2f} ms, '
@@ -448,17 +450,17 @@ def sca_rebatch_vs_dense():
 
 
 @bench
-def tiny_step():
+def tiny_step(overrides=None, repeats=5):
     """The `tiny` preset on random normalized images with the nuScenes rig at the preset's size (480×288,
     scale 0.3): inference forward (eval, no grad) and training forward+backward (train mode) in ms per sample
     at B = 1 and 2, and a training-like step at B = 1: history_bev over the preset's queue_length - 1 frames
     + forward + backward of the current frame. The loss is a stand-in (mean of the outputs); Hungarian
-    matching is timed in matcher_gt_flow, the whole train.py step in experiments.py's efficiency table."""
+    matching is timed in matcher_gt_flow, the whole train.py step in train_step. overrides: BEVFormerConfig fields."""
     import torch
     import bevformer as bf
     import scenes
     torch.manual_seed(0)
-    cfg = bf.get_config('tiny')
+    cfg = bf.get_config('tiny', **(overrides or {}))
     model = bf.BEVFormer(cfg)
     scale = cfg.img_size[1] / scenes.FULL_SIZE[1]
     print(f'  torch threads {torch.get_num_threads()}, parameters {sum(p.numel() for p in model.parameters()):,d}, '
@@ -467,16 +469,16 @@ def tiny_step():
     for B in (1, 2):
         img, _, can_bus = bf.random_inputs(cfg, B)
         l2i = rig[None].repeat(B, 1, 1, 1)
-        prev, exists = torch.randn(B, 2500, cfg.embed_dims), torch.ones(B, dtype=torch.bool)
+        prev, exists = torch.randn(B, cfg.bev_h * cfg.bev_w, cfg.embed_dims), torch.ones(B, dtype=torch.bool)
 
         def train_fb():
             out = model(img, l2i, can_bus, prev, exists)
             (out['cls_logits'].sigmoid().mean() + out['box_code'].abs().mean()).backward()
         model.eval()
         with torch.no_grad():
-            t_fwd = median_time(lambda: model(img, l2i, can_bus, prev, exists))
+            t_fwd = median_time(lambda: model(img, l2i, can_bus, prev, exists), repeats)
         model.train()
-        t_fb = median_time(train_fb)
+        t_fb = median_time(train_fb, repeats)
         print(f'  B = {B}: forward {t_fwd / B * 1e3:7.1f} ms/sample, forward+backward {t_fb / B * 1e3:7.1f} ms/sample')
     img, _, can_bus = bf.random_inputs(cfg, 1)
     Th = cfg.queue_length - 1  # history frames (T' = T - 1 in bevformer.py's legend)
@@ -487,30 +489,31 @@ def tiny_step():
         prev = model.history_bev(hist_img, hist_l2i, hist_cb, hist_exists)
         out = model(img, rig[None], can_bus, prev, torch.tensor([True]))
         (out['cls_logits'].sigmoid().mean() + out['box_code'].abs().mean()).backward()
-    print(f'  training-like step ({Th} history frame(s) + current, B = 1): {median_time(step) * 1e3:7.1f} ms')
+    print(f'  training-like step ({Th} history frame(s) + current, B = 1): {median_time(step, repeats) * 1e3:7.1f} ms')
 
 
 #### Matcher and GT flow (matcher.py, gt_bev.py, gt_qi.py) ####
 
 
 @bench
-def matcher_gt_flow():
-    """Tiny sizes: Q = 900 queries, K = 10, 6 decoder layers, B = 2 samples with 40 GT each, C = 256, 50×50 BEV."""
+def matcher_gt_flow(queries=900, gt=40, width=256, repeats=5):
+    """bevformer-tiny's sizes: Q = 900 queries, K = 10, 6 decoder layers, B = 2 samples with 40 GT each, C = 256,
+    a 50×50 BEV."""
     import torch
     import matcher
     import gt_bev
     import gt_qi
     from bevformer import encode_boxes
     torch.manual_seed(0)
-    L, B, Q, K, G, C = 6, 2, 900, 10, 40, 256
+    L, B, Q, K, G, C = 6, 2, queries, 10, gt, width
     cls, box = torch.randn(L, B, Q, K), torch.randn(L, B, Q, 10)
     labels = [torch.randint(0, K, (G,)) for _ in range(B)]
     raw = [torch.cat([torch.rand(G, 3) * 80 - 40, torch.rand(G, 3) * 4 + 0.5, torch.rand(G, 3)], 1) for _ in range(B)]
     codes = [encode_boxes(r) for r in raw]
     m = matcher.HungarianMatcher()
-    t = median_time(lambda: m.match_batch(cls[-1], box[-1], labels, codes))
+    t = median_time(lambda: m.match_batch(cls[-1], box[-1], labels, codes), repeats)
     print(f'match_batch, one layer (B={B}, Q={Q}, G={G}/sample): {t * 1e3:.2f} ms')
-    t = median_time(lambda: matcher.detection_losses(cls, box, labels, codes, matcher=m))
+    t = median_time(lambda: matcher.detection_losses(cls, box, labels, codes, matcher=m), repeats)
     print(f'detection_losses, {L} layers incl. matching: {t * 1e3:.2f} ms')
     gtb = gt_bev.GTBEV(K, C)
     bev = torch.randn(B, C, 50, 50, requires_grad=True)
@@ -518,21 +521,21 @@ def matcher_gt_flow():
 
     def gt_bev_step():
         gtb.loss(bev, bcat, bidx, beta).backward(retain_graph=True)
-    t = median_time(gt_bev_step)
+    t = median_time(gt_bev_step, repeats)
     print(f'GT-BEV loss forward+backward (N={B * G}, grid 4): {t * 1e3:.2f} ms')
     valid = gt_qi.GTQueries(C)(beta, bidx, bcat, B)['valid']
-    t = median_time(lambda: gt_qi.build_gt_self_attn_mask(valid))
-    print(f'GT-QI self-attention mask of the GT queries\' own pass (B={B}, G={G}): {t * 1e3:.2f} ms')
+    t = median_time(lambda: gt_qi.build_self_attn_mask(Q, valid), repeats)
+    print(f'GT-QI self-attention mask of the [learned ‖ GT] pass (B={B}, Q={Q}, G={G}): {t * 1e3:.2f} ms')
 
 
 @bench
-def lm_gt_encoders():
+def lm_gt_encoders(sentences=64, preset='tiny', small=False, rounds=4):
     """The LM GT encoders (gt_bev.py; needs requirements-lm.txt): sentences/s of each frozen backend on
     semantic-format GT sentences (minilm: the real packaged weights; clip: an RN101-sized text tower,
     width 512, 12 layers, random weights, OpenAI's BPE; gpt2: a GPT-2-small-sized random model fed the same
-    BPE, so its cost is GPT-2's, its vocabulary CLIP's), the precompute over a 1-scene x 20-frame train split
-    (meta, no rendering), and the `tiny` train.py step (train.train_step on the rendered step-0 batch)
-    with the MLP vs the cached MiniLM encoder, alternated."""
+    BPE, so its cost is GPT-2's, its vocabulary CLIP's; small: both 2 layers of width 64), the precompute over a
+    1-scene train split of `preset` (meta, no rendering), and its train.py step (train.train_step on the rendered
+    step-0 batch) with the MLP vs the cached MiniLM encoder, alternated over `rounds`."""
     import config
     from dataclasses import replace
 
@@ -543,7 +546,7 @@ def lm_gt_encoders():
     from nuscenes_metrics import CLASS_NAMES
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
-    n = 64
+    n = sentences
     labels = torch.randint(0, 10, (n,), generator=g)
     boxes = torch.cat([torch.rand(n, 2, generator=g) * 80 - 40, torch.rand(n, 1, generator=g) * 2 - 1,
                        torch.rand(n, 3, generator=g) * 4 + 0.5, torch.rand(n, 3, generator=g) * 6 - 3], 1)
@@ -552,21 +555,23 @@ def lm_gt_encoders():
     backends = {'minilm': gt_bev.build_text_backend('minilm')}
     try:
         tok = gt_bev.clip_tokenizer_from_bpe(gt_bev.openclip_bpe_file())
-        clip_cfg = transformers.CLIPTextConfig(vocab_size=49408, hidden_size=512, intermediate_size=2048,
-                                               projection_dim=512, num_hidden_layers=12, num_attention_heads=8,
+        width, layers = (64, 2) if small else (512, 12)
+        clip_cfg = transformers.CLIPTextConfig(vocab_size=49408, hidden_size=width, intermediate_size=4 * width,
+                                               projection_dim=width, num_hidden_layers=layers, num_attention_heads=8,
                                                max_position_embeddings=77, hidden_act='quick_gelu',
                                                bos_token_id=49406, eos_token_id=49407, pad_token_id=49407)
         backends['clip'] = gt_bev.LMTextBackend('clip', transformers.CLIPTextModelWithProjection(clip_cfg),
                                                 tok, 'clip_eos', 77)
         gpt_tok = gt_bev.clip_tokenizer_from_bpe(gt_bev.openclip_bpe_file(), 1024)
+        gpt_size = dict(n_embd=64, n_layer=2, n_head=4) if small else {}
         backends['gpt2'] = gt_bev.LMTextBackend('gpt2', transformers.GPT2Model(transformers.GPT2Config(
-            vocab_size=49408, bos_token_id=49406, eos_token_id=49407)), gpt_tok, 'last', 1024)
+            vocab_size=49408, bos_token_id=49406, eos_token_id=49407, **gpt_size)), gpt_tok, 'last', 1024)
     except ImportError as e:
         print(f'  clip, gpt2 skipped: {e}')
     for name, b in backends.items():
         t = median_time(lambda: b.encode(sentences), repeats=1, warmup=0)  # one batch of n: seconds on a CPU
         print(f'  {name:7s} D = {b.dim:4d}: {len(sentences) / t:7.1f} sentences/s')
-    tiny = config.TRAIN_PRESETS['tiny']
+    tiny = config.TRAIN_PRESETS[preset]
     ds = train.synthetic_split(replace(tiny, train_scenes=1), 'train')
     enc = gt_bev.build_gt_encoder('minilm', 'semantic', embed_dims=256)
     n, sec = enc.precompute(train.training_gt_texts(ds), total=len(ds), progress=False)
@@ -580,11 +585,11 @@ def lm_gt_encoders():
             trainer.gt_bev.encoder.features(batch['gt_labels'][0], batch['gt_boxes'][0])  # the step's GT cached
         steps[name] = (trainer, opt, c, batch)
     times = {k: [] for k in steps}
-    for _ in range(4):  # alternate the two, median of each
+    for _ in range(rounds):  # alternate the two, median of each
         for k, (tr, op, c, bt) in steps.items():
             times[k].append(median_time(lambda: train.train_step(tr, op, None, bt, c), repeats=1, warmup=0))
     med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
-    print(f'  tiny train step: mlp {med["mlp"] * 1e3:.0f} ms, minilm (cached) {med["minilm"] * 1e3:.0f} ms, '
+    print(f'  {preset} train step: mlp {med["mlp"] * 1e3:.0f} ms, minilm (cached) {med["minilm"] * 1e3:.0f} ms, '
           f'ratio {med["minilm"] / med["mlp"]:.3f}')
 
 

@@ -1,9 +1,9 @@
 """gt_bev.py and gt_qi.py: the GT flow of CLIP-BEVFormer (GT-BEV Eq. 2–4, GT-QI Eq. 5).
 
 Pure parts against loop references and hand computations first; then, against the real bevformer.BEVFormer,
-leak-freedom of the masked decode, gradient paths and the strict load into a plain BEVFormer.
+leak-freedom of the masked decode. The training step that uses them (gradient paths, the mask in training, the
+strict load of the trained model) is tests/test_training_step.py's.
 """
-import io
 import math
 
 import pytest
@@ -15,7 +15,6 @@ import gt_bev
 from bevformer import BEVFormer, encode_boxes
 from gt_bev import GTBEV, GTEncoder, box_pool, contrastive_loss, footprint_points
 from gt_qi import GTQueries, build_gt_self_attn_mask, build_self_attn_mask, gt_qi_loss, split_outputs
-from matcher import HungarianMatcher, detection_losses
 
 PC = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 
@@ -313,7 +312,7 @@ def test_gt_qi_loss_equals_loop_over_valid_queries():
         gt_qi_loss(dict(cls_logits=cls, box_code=box), labels, codes, torch.ones(2, 3, dtype=torch.bool))
 
 
-#### Against the real BEVFormer: leak-freedom, gradient paths, strict load ####
+#### Against the real BEVFormer: leak-freedom of the masked decode ####
 
 
 def small_config(**kw):
@@ -344,9 +343,9 @@ def centres_as_fractions(code, pc):
 
 
 def decode_with_gt(model, gtb, gtq, bev, labels, boxes, joint=False):
-    """-> (outputs over [learned ‖ GT], (L, B, Nq + G, ·), valid (B, G)). joint=False: the training flow
-    (train.CLIPBEVFormer.forward), decode(bev) and the GT queries' own pass under build_gt_self_attn_mask;
-    joint=True: the reference, one pass over [learned ‖ GT] under the block mask build_self_attn_mask."""
+    """-> (outputs over [learned ‖ GT], (L, B, Nq + G, ·), valid (B, G)). joint=True: the training flow's one pass
+    over [learned ‖ GT] under the block mask build_self_attn_mask (train.CLIPBEVFormer.forward); joint=False: the
+    reference, decode(bev) beside the GT queries' own pass under build_gt_self_attn_mask."""
     beta, bidx, bcat, _ = gtb.encode(labels, boxes)
     extra = gtq(beta, bidx, bcat, batch_size=bev.shape[0])
     queries = [extra[k] for k in ('query', 'query_pos', 'reference_points')]
@@ -370,8 +369,8 @@ def test_learned_queries_do_not_see_gt_queries(dtype):
     labels, boxes = random_gt([5, 2], seed=1, dtype=dtype)  # sample 1 has 3 padded slots
     with torch.no_grad():
         plain = model.decode(bev)
-        both, valid = decode_with_gt(model, gtb, gtq, bev, labels, boxes, joint=True)  # the reference pass
-        two, _ = decode_with_gt(model, gtb, gtq, bev, labels, boxes)                    # the training flow
+        both, valid = decode_with_gt(model, gtb, gtq, bev, labels, boxes, joint=True)  # the training flow
+        two, _ = decode_with_gt(model, gtb, gtq, bev, labels, boxes)                    # the reference passes
     learned, gt = split_outputs(both, cfg.num_query)
     learned2, gt2 = split_outputs(two, cfg.num_query)
     for k in ('cls_logits', 'box_code'):
@@ -429,82 +428,3 @@ def test_batch_without_any_gt_decodes_and_gives_zero_losses():
     _, gt = split_outputs(out, cfg.num_query)
     losses = gt_qi_loss(gt, labels, [encode_boxes(b) for b in boxes], valid)
     assert all(v.item() == 0.0 for v in losses.values())
-
-
-def clip_bevformer_step(model, gtb, gtq, img, l2i, can_bus, labels, boxes):
-    """Eq. (6): L_base + L_GT-BEV + L_GT-QI as named terms, for one frame (no history)."""
-    bev = model.encode(img, l2i, can_bus)
-    beta, bidx, bcat, _ = gtb.encode(labels, boxes)
-    extra = gtq(beta, bidx, bcat, batch_size=img.shape[0])
-    learned = model.decode(bev)
-    gt = model.decode_queries(bev, extra['query'], extra['query_pos'], extra['reference_points'],
-                              build_gt_self_attn_mask(extra['valid']))
-    codes = [encode_boxes(b) for b in boxes]
-    terms = detection_losses(learned['cls_logits'], learned['box_code'], labels, codes, matcher=HungarianMatcher())
-    terms['loss_gt_bev'] = gtb.loss(model.bev_map(bev), bcat, bidx, beta)
-    terms.update(gt_qi_loss(gt, labels, codes, extra['valid']))
-    return terms
-
-
-def grads_of(loss, modules):
-    for m in modules:
-        m.zero_grad(set_to_none=True)
-    loss.backward(retain_graph=True)
-    return {f'{i}.{n}': p.grad for i, m in enumerate(modules) for n, p in m.named_parameters()}
-
-
-def nonzero(g):
-    return g is not None and bool(g.abs().sum() > 0)
-
-
-def test_gradient_paths_and_strict_load_into_plain_bevformer():
-    torch.manual_seed(3)
-    cfg = small_config(bev_h=20, bev_w=20)  # 5.12 m cells: the encoder dominates the run time
-    model = BEVFormer(cfg).train()
-    keys_before = list(model.state_dict())
-    count = sum(p.numel() for p in model.parameters())
-    gtb, gtq = GTBEV(10, cfg.embed_dims, cfg.pc_range), GTQueries(cfg.embed_dims, cfg.pc_range)
-    img, l2i, can_bus = bevformer.random_inputs(cfg, batch_size=2)
-    labels, boxes = random_gt([6, 3], seed=4)
-    terms = clip_bevformer_step(model, gtb, gtq, img, l2i, can_bus, labels, boxes)
-    assert {'loss_cls', 'd0.loss_bbox', 'loss_gt_bev', 'gt_qi.loss_cls', 'gt_qi.d1.loss_bbox'} <= set(terms)
-    assert all(torch.isfinite(v) for v in terms.values())
-
-    # L_GT-BEV shapes the BEV: it reaches the BEV encoder (and the GT encoder, the logit scale), not the decoder
-    g = grads_of(terms['loss_gt_bev'], [model, gtb, gtq])
-    enc = [n for n in g if n.startswith('0.encoder.') and n.endswith('weight')]
-    assert enc and all(nonzero(g[n]) for n in enc), [n for n in enc if not nonzero(g[n])]
-    assert nonzero(g['0.bev_embedding.weight'])
-    assert all(nonzero(v) for n, v in g.items() if n.startswith(('0.img_backbone.', '0.img_neck.')))
-    assert nonzero(g['1.logit_scale']) and nonzero(g['1.encoder.mlp.0.weight'])
-    assert all(not nonzero(v) for n, v in g.items() if n.startswith('0.decoder.'))
-
-    # L_GT-QI reaches the decoder layers, the branches and the GT-query modules, never the learned queries
-    qi = sum(v for k, v in terms.items() if k.startswith('gt_qi.'))
-    g = grads_of(qi, [model, gtb, gtq])
-    dec = [n for n in g if n.startswith('0.decoder.layers.') and n.endswith('weight')]
-    assert dec and all(nonzero(g[n]) for n in dec), [n for n in dec if not nonzero(g[n])]
-    assert nonzero(g['0.cls_branches.0.0.weight']) and nonzero(g['0.reg_branches.2.4.weight'])
-    assert nonzero(g['2.pos_proj.weight']) and nonzero(g['1.encoder.mlp.2.weight'])
-    assert not nonzero(g['0.query_embedding.weight']) and not nonzero(g['0.reference_points.weight'])
-
-    # one optimizer step on Eq. (6); the inference model keeps its structure and loads strictly
-    params = list(model.parameters()) + list(gtb.parameters()) + list(gtq.parameters())
-    opt = torch.optim.AdamW(params, lr=1e-3)
-    opt.zero_grad(set_to_none=True)
-    sum(terms.values()).backward()
-    opt.step()
-    assert list(model.state_dict()) == keys_before and sum(p.numel() for p in model.parameters()) == count
-    assert not any(k.startswith(('gt', 'pos_proj', 'logit_scale')) for k in keys_before)
-    buf = io.BytesIO()
-    torch.save({'model': model.state_dict(), 'gt_flow': {'gt_bev': gtb.state_dict(), 'gt_qi': gtq.state_dict()}}, buf)
-    buf.seek(0)
-    ckpt = torch.load(buf)
-    plain = BEVFormer(cfg)
-    result = plain.load_state_dict(ckpt['model'], strict=True)
-    assert not result.missing_keys and not result.unexpected_keys
-    assert sum(p.numel() for p in plain.parameters()) == count
-    model.eval(), plain.eval()
-    with torch.no_grad():
-        a, b = model(img, l2i, can_bus), plain(img, l2i, can_bus)
-    assert all(torch.equal(a[k], b[k]) for k in ('bev', 'cls_logits', 'box_code'))

@@ -1,7 +1,9 @@
 """Tests of nuscenes_metrics.py: hand-derived metric values, each rule alone, filtering borders, bad input,
-the frame conversions, and an optional parity run against nuscenes-devkit 1.2.0 (DEVKIT_PYTHON=<python of a
-venv with the devkit>; METRICS_PARITY_CASES=<n> random cases, default 200).
+the frame conversions, the devkit's own figures on 30 random cases (committed in tests/devkit_metrics.json; run
+with --regen-devkit under DEVKIT_PYTHON to remake them) and an optional live parity run against nuscenes-devkit
+1.2.0 (DEVKIT_PYTHON=<python of a venv with the devkit>; METRICS_PARITY_CASES=<n> random cases, default 200).
 """
+import hashlib
 import json
 import math
 import os
@@ -246,6 +248,51 @@ def test_parity_with_devkit(tmp_path):
     worst = int(np.argmax(diffs))
     print(f'parity: {n} cases, max abs diff {max(diffs):.3g} (case {worst})')
     assert max(diffs) <= 1e-9, f'case {worst}: max abs diff {diffs[worst]}'
+
+
+#### The devkit's figures, committed: the comparison every run makes ####
+
+DEVKIT_FIXTURE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'devkit_metrics.json')
+FIXTURE_CASES, FIXTURE_SEED = 30, 2024
+REGEN = ('DEVKIT_PYTHON=<python of a venv with nuscenes-devkit==1.2.0> python -m pytest tests/test_metrics.py '
+         '-k committed --regen-devkit')
+
+
+def fixture_cases():
+    """The fixture's cases, drawn again from its seed -> (cases, their digest: a changed generator changes it)."""
+    rng = np.random.default_rng(FIXTURE_SEED)
+    cases = [random_case(rng) for _ in range(FIXTURE_CASES)]
+    return cases, hashlib.sha256(json.dumps(cases, sort_keys=True).encode()).hexdigest()
+
+
+def test_evaluator_equals_the_committed_devkit_metrics(tmp_path, request):
+    """nuscenes_metrics.evaluate on the fixture's random cases against the metrics nuscenes-devkit 1.2.0 computed
+    for them (tests/devkit_metrics.json, every compared value to 12 significant digits), within 1e-9 each. With
+    --regen-devkit (and DEVKIT_PYTHON) the devkit runs first and the fixture is rewritten."""
+    cases, digest = fixture_cases()
+    if request.config.getoption('--regen-devkit'):
+        if not os.environ.get('DEVKIT_PYTHON'):
+            pytest.fail(f'--regen-devkit needs DEVKIT_PYTHON: {REGEN}')
+        ref = [flat_metrics(m) for m in run_devkit(cases, tmp_path)]
+        keys = sorted(ref[0])
+        fixture = {'devkit': 'nuscenes-devkit 1.2.0', 'seed': FIXTURE_SEED, 'cases': FIXTURE_CASES, 'digest': digest,
+                   'regenerate': REGEN, 'keys': keys, 'metrics': [[float(f'{r[k]:.12g}') for k in keys] for r in ref]}
+        with open(DEVKIT_FIXTURE, 'w') as f:
+            json.dump(fixture, f, separators=(',', ':'))
+            f.write('\n')
+    with open(DEVKIT_FIXTURE) as f:
+        fixture = json.load(f)
+    assert fixture['digest'] == digest, f'the cases changed since the fixture was made; regenerate it: {REGEN}'
+    worst = 0.0
+    for i, (case, want) in enumerate(zip(cases, fixture['metrics'])):
+        got = flat_metrics(nm.evaluate(case['gt'], case['results'], filter=case['filter']))
+        assert sorted(got) == fixture['keys'], i
+        for k, w in zip(fixture['keys'], want):
+            g = got[k]
+            assert (math.isnan(g) and math.isnan(w)) or abs(g - w) <= 1e-9, (i, k, g, w)
+            worst = max(worst, 0.0 if math.isnan(g) else abs(g - w))
+    assert len(fixture['metrics']) == FIXTURE_CASES
+    print(f'{FIXTURE_CASES} cases, {len(fixture["keys"])} values each: max |Δ| {worst:.2g} against the devkit')
 
 
 #### Independent slow reference (explicit loops, written from the devkit's rules, DESIGN.md N1-N11) ####

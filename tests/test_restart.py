@@ -4,13 +4,12 @@ The resume=auto decisions (fresh / continue / refuse) are checked in-process thr
 on runs of one or two steps; the killed worker through the real torchrun, on the smallest run the smoke
 preset allows (two 80x48 frames, a 16x16 BEV, four steps, a checkpoint every two)."""
 import os
-import subprocess
-import sys
 
 import pytest
 import torch
 
 import train
+from conftest import start_torchrun, wait_torchrun
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the smoke preset shrunk further: 1 train scene of 2 frames (one global batch of 2), 1 val scene, 80x48 images,
@@ -94,22 +93,13 @@ def test_torchrun_restarts_a_killed_worker_bit_identically(tmp_path):
     """torchrun --max-restarts: worker 1 SIGKILLs itself after step 3 (train.py's TRAIN_TEST_SIGKILL hook), the
     group restarts with the same command, resumes from the step-2 checkpoint and ends with the weights of an
     uninterrupted 2-process run. Both jobs run at once (--standalone: each on a free port)."""
-    torchrun = [sys.executable, '-m', 'torch.distributed.run', '--standalone', '--nproc_per_node=2',
-                '--max-restarts=3', os.path.join(ROOT, 'train.py'), *TINY, '--resume=auto']
+    argv = ['--nproc_per_node=2', '--max-restarts=3', os.path.join(ROOT, 'train.py'), *TINY, '--resume=auto']
     env = {k: v for k, v in os.environ.items() if k != 'TRAIN_TEST_SIGKILL'}
-    jobs = {}
-    for name, extra in (('whole', {}), ('killed', {'TRAIN_TEST_SIGKILL': '1:3'})):
-        with open(tmp_path / f'{name}.out', 'w') as f:  # torchrun's and the workers' output, for a failure
-            jobs[name] = subprocess.Popen(torchrun + ['--out', str(tmp_path / name)], cwd=ROOT, env={**env, **extra},
-                                          stdout=f, stderr=subprocess.STDOUT)
+    jobs = {name: start_torchrun(argv + ['--out', str(tmp_path / name)], tmp_path / f'{name}.out', {**env, **extra})
+            for name, extra in (('whole', {}), ('killed', {'TRAIN_TEST_SIGKILL': '1:3'}))}
     for name, job in jobs.items():
-        try:
-            job.wait(timeout=240)
-        finally:
-            if job.poll() is None:  # SIGTERM: torchrun then stops its workers (each in a session of its own)
-                job.terminate()
-                job.wait(timeout=60)
-        assert job.returncode == 0, (tmp_path / f'{name}.out').read_text()[-3000:]
+        rc, out = wait_torchrun(job)
+        assert rc == 0, out[-3000:]
     out = (tmp_path / 'killed.out').read_text()
     assert 'exitcode: -9' in out, out[-3000:]  # torchrun saw the SIGKILL
     log = (tmp_path / 'killed' / 'log.txt').read_text()  # a failure below shows both, to tell why

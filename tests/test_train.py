@@ -96,15 +96,16 @@ def test_resume_is_bit_identical(tmp_path):
             assert torch.equal(a['gt_modules'][name][k], b['gt_modules'][name][k]), (name, k)
 
 
-def test_torchrun_two_processes(tmp_path):
+def test_torchrun_two_processes(tmp_path, torchrun):
     out = str(tmp_path / 'ddp')
-    torchrun = [sys.executable, '-m', 'torch.distributed.run', '--nproc_per_node=2', '--master_port=29531']
-    proc = ok(run('--smoke', '--out', out, '--no-viz', cmd=torchrun + [os.path.join(ROOT, 'train.py')]))
+    rc, stdout = torchrun(['--nproc_per_node=2', os.path.join(ROOT, 'train.py'), '--smoke', '--out', out, '--no-viz'],
+                          tmp_path / 'torchrun.out')
+    assert rc == 0, stdout[-3000:]
     summary = json.load(open(os.path.join(out, 'summary.json')))
     assert summary['steps'] == 4 and summary['command'].startswith('torchrun --nproc_per_node=2')
     assert '2 process(es)' in open(os.path.join(out, 'log.txt')).read()
     # rank 0 alone logs: each step line appears once
-    assert proc.stdout.count('step 4/4') == 1
+    assert stdout.count('step 4/4') == 1
     ckpt = load(os.path.join(out, 'checkpoint.pt'))
     assert len(ckpt['rng']) == 2
 
@@ -115,9 +116,11 @@ def test_eval_only_with_a_masked_camera(smoke):
     before = open(os.path.join(clip, 'metrics_val.json')).read()
     ok(run('--eval-only', '--ckpt', ckpt, '--mask-camera', 'random'))
     ok(run('--eval-only', '--ckpt', ckpt, '--mask-camera', 'CAM_FRONT'))
-    for tag in ('random', '0'):
-        metrics = json.load(open(os.path.join(clip, f'metrics_val_mask{tag}.json')))
-        assert 0.0 <= metrics['nd_score'] <= 1.0
+    def scores(tag):  # every detection score of the val split, in file order
+        res = json.load(open(os.path.join(clip, f'results_val{tag}.json')))['results']
+        return [b['detection_score'] for tok in sorted(res) for b in res[tok]]
+    full, masked = scores(''), {tag: scores(f'_mask{tag}') for tag in ('random', '0')}
+    assert masked['random'] != full and masked['0'] != full and masked['random'] != masked['0']  # other images
     assert open(os.path.join(clip, 'metrics_val.json')).read() == before  # unmasked results kept
     # unmasked eval-only reproduces the training run's own evaluation
     ok(run('--eval-only', '--ckpt', ckpt, '--out', os.path.join(clip, 're')))

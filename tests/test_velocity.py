@@ -11,6 +11,7 @@ import nuscenes_metrics as nm
 import velocity as vel
 from gt_bev import box_pool
 from matcher import perception_loss
+from test_bevformer import bilinear_ref
 
 
 def small_cfg(**kw):
@@ -42,20 +43,6 @@ def inputs(B=2, seed=1):
     cb[:, 0:2] = torch.tensor([[0.8, 2.0], [-1.0, 0.5]])[:B]                  # the ego moved: a shift
     cb[:, 16], cb[:, 17] = 0.3, torch.tensor([4.0, -7.0])[:B]                  # and turned: a rotation
     return bev, prev, cb
-
-
-def bilinear_ref(img, x, y):
-    """Explicit bilinear read of img (h, w) at normalized (x, y), align_corners=False, zero outside."""
-    h, w = img.shape
-    px, py = x * w - 0.5, y * h - 0.5
-    x0, y0 = math.floor(px), math.floor(py)
-    out = 0.0
-    for dy in (0, 1):
-        for dx in (0, 1):
-            xi, yi = x0 + dx, y0 + dy
-            if 0 <= xi < w and 0 <= yi < h:
-                out += (1 - abs(px - xi)) * (1 - abs(py - yi)) * float(img[yi, xi])
-    return out
 
 
 def test_head_is_built_through_the_seam_zero_initialized_and_bevformer_has_no_trace_of_it():
