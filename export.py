@@ -113,8 +113,8 @@ def onnx_session(path, threads=0):
     try:
         return onnxruntime.InferenceSession(path, opts, providers=['CPUExecutionProvider'])
     except Exception as e:  # onnxruntime's own errors: not a graph, a truncated file
-        raise config.UsageError(f'ONNX graph {path} cannot be read ({type(e).__name__}: {str(e).splitlines()[0][:200]})') \
-            from None
+        first = str(e).splitlines()[0][:200]
+        raise config.UsageError(f'ONNX graph {path} cannot be read ({type(e).__name__}: {first})') from None
 
 
 def onnx_checkpoint(path):
