@@ -5,7 +5,7 @@ model (the inference BEVFormer + the GT flow of CLIP-BEVFormer, Eq. (6): L = L_b
 -> AdamW with warm-up + cosine, gradient clipping -> checkpoints -> evaluation with nuscenes_metrics.py on
 the val split, frames in order with the previous BEV carried through each scene.
 
-    python train.py --tiny                      # CLIP-BEVFormer (GT-BEV + GT-QI, MLP encoder), CPU, ≈ 10 min
+    python train.py --tiny                      # CLIP-BEVFormer (GT-BEV + GT-QI, MLP encoder), CPU, ≈ 30 min
     python train.py --tiny --baseline           # plain BEVFormer, same data / steps / hyperparameters
     python train.py --tiny --resume             # continue runs/tiny-clip from its checkpoint.pt
     python train.py --eval-only --ckpt runs/tiny-clip/checkpoint.pt --mask-camera random   # paper Table 3
@@ -480,7 +480,7 @@ def build_parser():
     p = Parser(prog='train.py', description='Train and evaluate CLIP-BEVFormer on synthetic nuScenes-shaped scenes.',
                epilog='Any TrainConfig or BEVFormerConfig field can be set with --key=value (type-checked).')
     # * What to run
-    p.add_argument('--tiny', action='store_true', help='the CPU preset (= --preset tiny), ≈ 10 min on 2 cores')
+    p.add_argument('--tiny', action='store_true', help='the CPU preset (= --preset tiny), ≈ 30 min on 2 cores')
     p.add_argument('--smoke', action='store_true', help='tiny shapes, a few steps: seconds (= --preset smoke)')
     p.add_argument('--preset', choices=sorted(TRAIN_PRESETS), help='train preset (default tiny)')
     p.add_argument('--steps', type=nonneg_int, help='train until this step (the lr schedule is the preset\'s)')
