@@ -659,10 +659,11 @@ def train_step(preset='tiny', frames=12, repeats=15):
           f'over {repeats} steps on {frames} cached frames')
     # where the time goes: wall time inside each part, one instrumented pass over the same number of steps
     parts = {}
-    inside_forward = ('history BEV (no grad)', 'encoder, current frame', 'decoder + head', 'matching + perception loss')
+    inside_forward = ('history BEV (no grad)', 'encoder, current frame', 'decoder + head (all queries)',
+                      'matching + perception loss')
     hooks = ((train, 'make_batch', 'batch (normalize frames)'), (trainer, 'forward', 'forward'),
              (model, 'history_bev', inside_forward[0]), (model, 'encode', inside_forward[1]),
-             (model, 'decode', inside_forward[2]), (train, 'detection_losses', inside_forward[3]),
+             (model, 'decode_queries', inside_forward[2]), (train, 'detection_losses', inside_forward[3]),
              (torch.Tensor, 'backward', 'backward'), (torch.nn.utils, 'clip_grad_norm_', 'gradient clipping'),
              (optimizer, 'step', 'AdamW'))
     missing = object()
