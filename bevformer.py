@@ -392,15 +392,22 @@ class MSDeformableAttention3D(DeformableAttention):
         super().__init__(C, C, num_heads, num_levels, num_points, output=False)
         self.D = num_z_anchors
 
-    def forward(self, query, value, ref, spatial_shapes):
-        """query (M, Lq, C); value (M, S, C); ref (M, Lq, D, 2) normalized (u, v) -> (M, Lq, C)."""
-        M, Lq, C = query.shape
-        nH, L, P, D = self.nH, self.L, self.P, self.D
+    def forward(self, query, value, ref, spatial_shapes, hit=None):
+        """query (B, Lq, C), shared by the N = M / B value sets of each sample; value (M, S, C); ref (M, Lq, D, 2)
+        normalized (u, v); hit (B, N, Lq) bool or None: a query's weights in a set it does not hit are 0 (SCA's
+        dense form; the same as masking its output, exactly) -> (M, Lq, C). The offsets and weights come from the
+        B query sets once, for all N value sets."""
+        B, Lq, C = query.shape
+        M = value.shape[0]
+        N, nH, L, P, D = M // B, self.nH, self.L, self.P, self.D
         v = project_value(self.value_proj, value, nH)                                            # (M, S, nH, Ch)
-        off = self.sampling_offsets(query).view(M, Lq, nH, L, P, 2)
-        aw = self.attention_weights(query).view(M, Lq, nH, L * P).softmax(-1).view(M, Lq, nH, L, P)
-        off = self.offsets_in_cells(off, spatial_shapes).view(M, Lq, nH, L, P // D, D, 2)
-        loc = (ref[:, :, None, None, None, :, :] + off).view(M, Lq, nH, L, P, 2)
+        off = self.sampling_offsets(query).view(B, 1, Lq, nH, L, P, 2)
+        aw = self.attention_weights(query).view(B, 1, Lq, nH, L * P).softmax(-1)
+        if hit is not None:
+            aw = aw * hit.to(aw.dtype)[..., None, None]                                          # (B, N, Lq, nH, L·P)
+        aw = aw.expand(B, N, Lq, nH, L * P).reshape(M, Lq, nH, L, P)
+        off = self.offsets_in_cells(off, spatial_shapes).view(B, 1, Lq, nH, L, P // D, D, 2)
+        loc = (ref.view(B, N, Lq, 1, 1, 1, D, 2) + off).view(M, Lq, nH, L, P, 2)
         return ms_deform_attn(v, spatial_shapes, loc, aw)
 
 
@@ -439,9 +446,9 @@ class SpatialCrossAttention(nn.Module):
             out = out.reshape(-1, C) * valid.reshape(-1, 1).to(out.dtype)                       # padding adds 0
             slots = query.new_zeros(B * Q, C).index_add_(0, rows, out).view(B, Q, C)
         else:
-            out = self.deformable_attention(query[:, None].expand(B, N, Q, C).reshape(B * N, Q, C), value,
-                                            ref_cam.transpose(0, 1).reshape(B * N, Q, D, 2), spatial_shapes)
-            slots = (out.view(B, N, Q, C) * hit[..., None].to(out.dtype)).sum(1)                # (B, Q, C)
+            out = self.deformable_attention(query, value, ref_cam.transpose(0, 1).reshape(B * N, Q, D, 2),
+                                            spatial_shapes, hit)                                 # (B·N, Q, C)
+            slots = out.view(B, N, Q, C).sum(1)                                                  # (B, Q, C)
         slots = slots / hit.sum(1).clamp(min=1).to(slots.dtype)[..., None]                      # / hit cameras
         return self.dropout(self.output_proj(slots)) + query
 
