@@ -94,15 +94,12 @@ def step0_batch(cfg):
 
 def val_frames(cfg):
     """Val frames 0 and 1 of scene 0 as inference inputs (img, lidar2img, can_bus in delta form)."""
-    import bevformer as bf
     import config
-    import torch
     import train
     if cfg.frames_per_scene < 2:
         raise config.UsageError('the efficiency measurement needs frames_per_scene >= 2 (a frame with history)')
     ds = train.synthetic_split(cfg, 'val')
-    cb = torch.stack([torch.as_tensor(ds[i]['can_bus'], dtype=torch.float64) for i in (0, 1)])
-    cb = bf.can_bus_deltas(cb, cb.roll(1, 0), torch.tensor([False, True])).float()
+    cb, _ = train.queue_can_bus([ds[0], ds[1]])
     return [(ds[i]['img'][None], ds[i]['lidar2img'].float()[None], cb[i:i + 1]) for i in (0, 1)]
 
 

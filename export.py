@@ -137,8 +137,8 @@ class OnnxInference(bevformer.VideoInference):
     def __init__(self, path, cfg, threads=0):
         super().__init__(None, cfg)
         self.session = onnx_session(path, threads)
-        self.names = [i.name for i in self.session.get_inputs()]
-        self.img_shape = tuple(self.session.get_inputs()[0].shape)
+        inputs = self.session.get_inputs()
+        self.names, self.img_shape = [i.name for i in inputs], tuple(inputs[0].shape)
 
     def frame(self, img, lidar2img, can_bus, prev_bev, exists):
         if tuple(img.shape) != self.img_shape:

@@ -21,7 +21,6 @@ current one), N cameras, (H, W) the padded image size, Q BEV queries, C width, N
 G GT queries (padded per batch), Ld decoder layers, K classes.
 """
 import argparse
-import collections
 import glob
 import io
 import json
@@ -121,6 +120,14 @@ def training_gt(sample, device):
     return boxes.to(device), labels.to(device)
 
 
+def queue_can_bus(frames):
+    """T frames (time order) -> can_bus (T, 18) float32 in the model's delta form, each frame against the one before
+    (BF union2one), and exists (T,) bool: the frame before is of the same scene."""
+    cb = torch.stack([torch.as_tensor(f['can_bus'], dtype=torch.float64) for f in frames])           # (T, 18)
+    ex = torch.tensor([t > 0 and f['scene_token'] == frames[t - 1]['scene_token'] for t, f in enumerate(frames)])
+    return bevformer.can_bus_deltas(cb, cb.roll(1, 0), ex).float(), ex
+
+
 def make_batch(queues, device):
     """queues: B lists of T frames (time order) -> the batch dict of one training step."""
     l2i, cbs, exists, gt_boxes, gt_labels = [], [], [], [], []
@@ -129,9 +136,8 @@ def make_batch(queues, device):
         for t, f in enumerate(frames):
             scenes.normalize_images(f['img'], f['valid_shape'], out=img[b, t])
         l2i.append(torch.stack([torch.as_tensor(f['lidar2img']) for f in frames]).float())
-        cb = torch.stack([torch.as_tensor(f['can_bus'], dtype=torch.float64) for f in frames])       # (T, 18)
-        ex = torch.tensor([t > 0 and f['scene_token'] == frames[t - 1]['scene_token'] for t, f in enumerate(frames)])
-        cbs.append(bevformer.can_bus_deltas(cb, cb.roll(1, 0), ex).float())  # union2one: each against the one before
+        cb, ex = queue_can_bus(frames)
+        cbs.append(cb)
         exists.append(ex)
         b, lab = training_gt(frames[-1], device)
         gt_boxes.append(b)

@@ -89,10 +89,15 @@ def wait_torchrun(job, timeout=240):
             job.wait(timeout=60)
         except subprocess.TimeoutExpired:
             job.kill()
-        tail = open(job.out_path, errors='replace').read()[-3000:]
+        tail = read_text(job.out_path)[-3000:]
         pytest.fail(f'torchrun {shlex.join(job.argv)} still running after {timeout} s; workers alive: '
                     f'{", ".join(hung) or "none (torchrun itself hung)"}\n{tail}')
-    return job.returncode, open(job.out_path, errors='replace').read()
+    return job.returncode, read_text(job.out_path)
+
+
+def read_text(path):
+    with open(path, errors='replace') as f:
+        return f.read()
 
 
 def run_torchrun(argv, out_path, timeout=240, env=None):
