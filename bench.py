@@ -417,36 +417,6 @@ def sca_tsa_scaling(sides=(25, 50, 100), repeats=15):
 
 
 @bench
-def sca_rebatch_vs_dense(side=50, repeats=5):
-    """One SCA layer at side×side (50: bevformer-tiny's; its widths, nuScenes rig, B = 1): the official rebatching
-    of the queries that hit each camera against all queries × all cameras (masked), forward and forward+backward."""
-    import torch
-    import bevformer as bf
-    torch.manual_seed(0)
-    C = 256
-    sca = bf.SpatialCrossAttention(C, 8, 1, 8, 4).eval()
-    dense = bf.SpatialCrossAttention(C, 8, 1, 8, 4).eval()
-    dense.load_state_dict(sca.state_dict())
-    dense.rebatch = False
-    value = torch.randn(6, 15 * 25, C, requires_grad=True)
-    q = torch.randn(1, side * side, C, requires_grad=True)
-    _, ref_cam, mask = _model_bench_geometry(side)
-    with torch.no_grad():
-        a = sca(q, value, ref_cam, mask, [(15, 25)])
-        b = dense(q, value, ref_cam, mask, [(15, 25)])
-        t_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]), repeats)
-        t_dn = median_time(lambda: dense(q, value, ref_cam, mask, [(15, 25)]), repeats)
-    fb_rb = median_time(lambda: sca(q, value, ref_cam, mask, [(15, 25)]).sum().backward(), repeats)
-    fb_dn = median_time(lambda: dense(q, value, ref_cam, mask, [(15, 25)]).sum().backward(), repeats)
-    max_len = int(mask.any(-1).sum(-1).max())
-    print(f'  rebatched: max_len {max_len} of {side * side} queries per camera; '
-          f'max |rebatched - dense| = {(a - b).abs().max():.2e}')
-    for name, rb, dn in (('forward', t_rb, t_dn), ('forward+backward', fb_rb, fb_dn)):
-        print(f'  {name:17s} rebatched {rb * 1e3:7.2f} ms, dense {dn * 1e3:7.2f} ms, '
-              f'ratio dense/rebatched {dn / rb:.2f}')
-
-
-@bench
 def tiny_step(overrides=None, repeats=5):
     """The `tiny` preset on random normalized images with the nuScenes rig at the preset's size (480×288,
     scale 0.3): inference forward (eval, no grad) and training forward+backward (train mode) in ms per sample
@@ -596,12 +566,11 @@ def lm_gt_encoders(sentences=64, preset='tiny', small=False, rounds=4):
 @bench
 def onnx_inference(presets=('tiny', 'bevformer-tiny'), repeats=10, threads=2):
     """One frame (batch 1, with history) of each train preset's model, random weights, in onnxruntime (the graph of
-    export.py, dense SCA) against PyTorch eager (rebatched SCA, as train.py evaluates), both at `threads` threads,
-    alternating: the median ms of each and their ratio. Needs the ONNX extra (requirements-onnx.txt)."""
+    export.py) against PyTorch eager (as train.py evaluates), both at `threads` threads, alternating: the median ms
+    of each and their ratio. Needs the ONNX extra (requirements-onnx.txt)."""
     import os
     import tempfile
     import torch
-    import bevformer as bf
     import config
     import export
     torch.set_num_threads(threads)
@@ -611,9 +580,6 @@ def onnx_inference(presets=('tiny', 'bevformer-tiny'), repeats=10, threads=2):
             model = config.build_model(config.TRAIN_PRESETS[preset]).eval()
             path = os.path.join(tmp, f'{preset}.onnx')
             export.export(model, path, {'preset': preset}, log=lambda m: None)
-            for m in model.modules():  # export left SCA dense: eager evaluates with the rebatching
-                if isinstance(m, bf.SpatialCrossAttention):
-                    m.rebatch = True
             first, second = export.frames(model.cfg)
             step = export.ort_step(export.onnx_session(path, threads))
             prev = step(*first)[0]

@@ -175,6 +175,7 @@ def decode_boxes(code):
 #### Multi-scale deformable attention (DESIGN.md O20) ####
 
 MSDA_CHUNK_BYTES = 24 << 20  # bytes of sampled values per chunk of queries (below glibc's 32 MiB mmap limit)
+is_exporting = getattr(getattr(torch, 'compiler', None), 'is_exporting', lambda: False)  # False where torch lacks it
 
 
 def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights):
@@ -197,12 +198,15 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
     _check_tensor('attention_weights', attention_weights, 5, (bs, Q, nH, L, P))
     maps = [v.flatten(2).transpose(1, 2).reshape(bs * nH, Ch, h, w)                           # (bs·nH, Ch, h, w)
             for v, (h, w) in zip(value.split([h * w for h, w in shapes], dim=1), shapes)]
-    # chunks of independent queries bound the (bs·nH, Ch, Q, P) samples: larger blocks are fresh pages each call
-    step = max(1, MSDA_CHUNK_BYTES // (bs * nH * Ch * P * value.element_size()))
+    if is_exporting():  # a graph samples every query at once (Q may be data there: SCA's rebatched length)
+        chunks = [(sampling_locations, attention_weights)]
+    else:  # chunks of independent queries bound the (bs·nH, Ch, Q, P) samples: larger ones are fresh pages each call
+        step = max(1, MSDA_CHUNK_BYTES // (bs * nH * Ch * P * value.element_size()))
+        chunks = [(sampling_locations[:, q0:q0 + step], attention_weights[:, q0:q0 + step])
+                  for q0 in range(0, max(Q, 1), step)]  # Q = 0 (no GT queries) runs one empty chunk
     outs = []
-    for q0 in range(0, max(Q, 1), step):  # Q = 0 (no GT queries) runs one empty chunk
-        grids = 2 * sampling_locations[:, q0:q0 + step] - 1                                      # (bs, Qc, nH, L, P, 2)
-        aw = attention_weights[:, q0:q0 + step]
+    for loc, aw in chunks:
+        grids = 2 * loc - 1                                                                      # (bs, Qc, nH, L, P, 2)
         out = None
         for lvl, v in enumerate(maps):
             g = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)                                # (bs·nH, Qc, P, 2)
@@ -392,31 +396,23 @@ class MSDeformableAttention3D(DeformableAttention):
         super().__init__(C, C, num_heads, num_levels, num_points, output=False)
         self.D = num_z_anchors
 
-    def forward(self, query, value, ref, spatial_shapes, hit=None):
-        """query (B, Lq, C), shared by the N = M / B value sets of each sample; value (M, S, C); ref (M, Lq, D, 2)
-        normalized (u, v); hit (B, N, Lq) bool or None: a query's weights in a set it does not hit are 0 (SCA's
-        dense form; the same as masking its output, exactly) -> (M, Lq, C). The offsets and weights come from the
-        B query sets once, for all N value sets."""
-        B, Lq, C = query.shape
-        M = value.shape[0]
-        N, nH, L, P, D = M // B, self.nH, self.L, self.P, self.D
+    def forward(self, query, value, ref, spatial_shapes):
+        """query (M, Lq, C); value (M, S, C); ref (M, Lq, D, 2) normalized (u, v) -> (M, Lq, C)."""
+        M, Lq, C = query.shape
+        nH, L, P, D = self.nH, self.L, self.P, self.D
         v = project_value(self.value_proj, value, nH)                                            # (M, S, nH, Ch)
-        off = self.sampling_offsets(query).view(B, 1, Lq, nH, L, P, 2)
-        aw = self.attention_weights(query).view(B, 1, Lq, nH, L * P).softmax(-1)
-        if hit is not None:
-            aw = aw * hit.to(aw.dtype)[..., None, None]                                          # (B, N, Lq, nH, L·P)
-        aw = aw.expand(B, N, Lq, nH, L * P).reshape(M, Lq, nH, L, P)
-        off = self.offsets_in_cells(off, spatial_shapes).view(B, 1, Lq, nH, L, P // D, D, 2)
-        loc = (ref.view(B, N, Lq, 1, 1, 1, D, 2) + off).view(M, Lq, nH, L, P, 2)
+        off = self.sampling_offsets(query).view(M, Lq, nH, L, P, 2)
+        aw = self.attention_weights(query).view(M, Lq, nH, L * P).softmax(-1).view(M, Lq, nH, L, P)
+        off = self.offsets_in_cells(off, spatial_shapes).view(M, Lq, nH, L, P // D, D, 2)
+        loc = (ref[:, :, None, None, None, :, :] + off).view(M, Lq, nH, L, P, 2)
         return ms_deform_attn(v, spatial_shapes, loc, aw)
 
 
 class SpatialCrossAttention(nn.Module):
     """BF SpatialCrossAttention: each BEV query attends the cameras its pillar hits (one of its D anchors
     visible), averaged over them. Only a camera's hitting queries are rebatched for it, with per-sample indices
-    (DESIGN.md C), and scattered back; / hit cameras, projected, dropout, + residual. rebatch = False is the
-    dense form (all queries × all cameras, masked): equal up to rounding, of static shapes (export.py's)."""
-    rebatch = True
+    (DESIGN.md C), and scattered back; / hit cameras, projected, dropout, + residual. The rebatched length is data:
+    an exported graph (export.py) computes it at run time, as here."""
 
     def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors, dropout=0.1):
         super().__init__()
@@ -431,24 +427,25 @@ class SpatialCrossAttention(nn.Module):
         B, Q, C = query.shape
         N, D = ref_cam.shape[0], ref_cam.shape[3]
         hit = bev_mask.any(-1).permute(1, 0, 2)                                                  # (B, N, Q)
-        if self.rebatch:
-            counts = hit.sum(-1)                                                                 # (B, N)
-            max_len = max(int(counts.max()), 1)
-            # per (sample, camera): the hit queries first, in ascending order, then padding
-            order = torch.sort((~hit).to(torch.uint8), dim=-1, stable=True).indices[..., :max_len]  # (B, N, max_len)
-            valid = torch.arange(max_len, device=query.device) < counts[..., None]                # (B, N, max_len)
-            rows = (order + torch.arange(B, device=order.device)[:, None, None] * Q).flatten()    # (B·N·max_len,)
-            q_rb = query.reshape(B * Q, C).index_select(0, rows)                                  # rebatched queries
-            cams = torch.arange(N, device=order.device)[None, :, None].expand(B, N, max_len).flatten()
-            r_rb = ref_cam.reshape(N, B * Q, D, 2)[cams, rows]                                  # (B·N·max_len, D, 2)
-            out = self.deformable_attention(q_rb.view(B * N, max_len, C), value, r_rb.view(B * N, max_len, D, 2),
-                                            spatial_shapes)
-            out = out.reshape(-1, C) * valid.reshape(-1, 1).to(out.dtype)                       # padding adds 0
-            slots = query.new_zeros(B * Q, C).index_add_(0, rows, out).view(B, Q, C)
-        else:
-            out = self.deformable_attention(query, value, ref_cam.transpose(0, 1).reshape(B * N, Q, D, 2),
-                                            spatial_shapes, hit)                                 # (B·N, Q, C)
-            slots = out.view(B, N, Q, C).sum(1)                                                  # (B, Q, C)
+        counts = hit.sum(-1)                                                                     # (B, N)
+        max_len = counts.max().clamp(min=1).item()
+        torch._check(max_len >= 1)  # what torch.export needs to know of the data-dependent length
+        torch._check(max_len <= Q)
+        # per (sample, camera): the hit queries first, in ascending order, then the others (unique keys)
+        key = (~hit).to(torch.int64) * Q + torch.arange(Q, device=query.device)
+        order = torch.topk(key, max_len, dim=-1, largest=False).indices                         # (B, N, max_len)
+        valid = torch.arange(max_len, device=query.device) < counts[..., None]                    # (B, N, max_len)
+        rows = (order + torch.arange(B, device=order.device)[:, None, None] * Q).flatten()        # (B·N·max_len,)
+        q_rb = query.reshape(B * Q, C).index_select(0, rows)                                      # rebatched queries
+        cams = torch.arange(N, device=order.device)[None, :, None].expand(B, N, max_len).flatten()
+        r_rb = ref_cam.reshape(N, B * Q, D, 2)[cams, rows]                                      # (B·N·max_len, D, 2)
+        out = self.deformable_attention(q_rb.view(B * N, max_len, C), value, r_rb.view(B * N, max_len, D, 2),
+                                        spatial_shapes)
+        out = out.view(B, N, max_len, C) * valid[..., None].to(out.dtype)                       # padding adds 0
+        rows, slots = rows.view(B, N, max_len), query.new_zeros(B * Q, C)
+        for n in range(N):  # a camera at a time: no row twice in one scatter (onnxruntime's may race on repeats)
+            slots.index_add_(0, rows[:, n].flatten(), out[:, n].reshape(-1, C))
+        slots = slots.view(B, Q, C)
         slots = slots / hit.sum(1).clamp(min=1).to(slots.dtype)[..., None]                      # / hit cameras
         return self.dropout(self.output_proj(slots)) + query
 

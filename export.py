@@ -14,11 +14,11 @@ The graph (GRAPH_INPUTS -> GRAPH_OUTPUTS), batch and image size fixed at export 
   -> bev (B, Q, C) (the next frame's prev_bev); cls_logits (B, Nq, K) and box_code (B, Nq, 10) of the last
   decoder layer; boxes (B, k, 9), scores (B, k), labels (B, k) int64: bevformer.top_k_decode, k = min(max_num,
   Nq·K), before the centre-range filter (a data-dependent size: bevformer.results_in_range applies it).
-The model is exported as it runs in PyTorch, with SCA's dense form (rebatch = False: the static shapes the
-rebatching's data-dependent lengths would break), by torch's dynamo exporter at opset 18. After writing, the
-graph runs in onnxruntime on two frames (the first without history, the second with the first's BEV) and each
-output must equal PyTorch's within TOLERANCE of that output's scale (max |PyTorch|, at least 1), or the export
-fails with one line. The run's config travels in the graph's metadata: train.py --onnx reads it and runs the
+The model is exported as it runs in PyTorch, SCA's rebatching included (its per-camera length is computed in the
+graph at run time, a data-dependent shape onnxruntime handles), by torch's dynamo exporter at opset 18. After
+writing, the graph runs in onnxruntime on two frames (the first without history, the second with the first's BEV)
+and each output must equal PyTorch's within TOLERANCE of that output's scale (max |PyTorch|, at least 1), or the
+export fails with one line. The run's config travels in the graph's metadata: train.py --onnx reads it and runs the
 graph through OnnxInference, bevformer.VideoInference's history with the graph for the model.
 """
 import contextlib
@@ -54,14 +54,6 @@ class OneFrame(torch.nn.Module):
         out = self.model(img, lidar2img, can_bus, prev_bev, prev_exists)
         cls_logits, box_code = out['cls_logits'][-1], out['box_code'][-1]
         return (out['bev'], cls_logits, box_code, *bevformer.top_k_decode(cls_logits, box_code, self.model.cfg.max_num))
-
-
-def dense(model):
-    """The model with SCA's dense form (static shapes), in eval mode."""
-    for m in model.modules():
-        if isinstance(m, bevformer.SpatialCrossAttention):
-            m.rebatch = False
-    return model.eval()
 
 
 def frames(cfg, batch_size=1, seed=0):
@@ -187,7 +179,7 @@ def export(model, path, meta, log=print):
     train.py checkpoint's 'config' dict, step and source) in its metadata; verify it -> verify's figures."""
     need_extra()
     import onnx
-    model = dense(model)
+    model = model.eval()
     first, _ = frames(model.cfg)
     t0 = time.time()
     buf, chatter = io.BytesIO(), io.StringIO()

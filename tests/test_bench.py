@@ -22,9 +22,6 @@ SMOKE = {
     'sca_tsa_scaling': (dict(sides=(8, 16), repeats=1), [
         rf'Q = 8² = +64: TSA +{NUM} ms', rf'Q = 16² = +256: TSA', rf'TSA fitted exponent \(time ∝ Q\^k\): k = -?{NUM}',
         rf'SCA fitted exponent']),
-    'sca_rebatch_vs_dense': (dict(side=16, repeats=1), [
-        rf'rebatched: max_len [0-9]+ of 256 queries per camera; max \|rebatched - dense\| = {NUM}e[-+][0-9]+',
-        rf'forward +rebatched +{NUM} ms, dense +{NUM} ms, ratio dense/rebatched {NUM}', r'forward\+backward']),
     'tiny_step': (dict(overrides={**config.TRAIN_PRESETS['smoke'].model_overrides, 'img_size': (96, 160)},
                        repeats=1), [
         rf'images 160x96 \(scale 0\.1\)', rf'B = 1: forward +{NUM} ms/sample, forward\+backward +{NUM} ms/sample',

@@ -325,7 +325,7 @@ def test_ego_alignment_lands_world_point(dyaw_deg, d_ego, yaw0, interp):
 # Spatial cross-attention: rebatching (DESIGN.md O13)
 
 
-def test_sca_rebatch_equals_per_sample_loop_and_dense():
+def test_sca_rebatch_equals_per_sample_loop():
     g = torch.Generator().manual_seed(3)
     torch.manual_seed(3)
     B, N, Q, C, D = 2, 3, 40, 8, 4
@@ -340,9 +340,6 @@ def test_sca_rebatch_equals_per_sample_loop_and_dense():
     bev_mask = torch.rand(N, B, Q, D, generator=g) < 0.25        # differs per sample
     bev_mask[:, :, :5] = False                                    # some queries hit no camera
     out = sca(query, value, ref_cam, bev_mask, shapes)
-    sca.rebatch = False
-    dense = sca(query, value, ref_cam, bev_mask, shapes)
-    sca.rebatch = True
     # explicit loop over samples and cameras with each sample's own hit indices
     slots = torch.zeros(B, Q, C, dtype=torch.float64)
     count = torch.zeros(B, Q, dtype=torch.float64)
@@ -355,7 +352,7 @@ def test_sca_rebatch_equals_per_sample_loop_and_dense():
                 slots[b, idx] += o
                 count[b, idx] += 1
     ref = sca.output_proj(slots / count.clamp(min=1)[..., None]) + query
-    assert torch.allclose(out, ref, atol=1e-12) and torch.allclose(dense, ref, atol=1e-12)
+    assert torch.allclose(out, ref, atol=1e-12)
     assert torch.allclose(out[:, :5], sca.output_proj(torch.zeros(1, C, dtype=torch.float64)) + query[:, :5])
 
 

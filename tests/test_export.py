@@ -66,6 +66,39 @@ def test_onnxruntime_follows_pytorch_over_a_video_with_history(graph):
     assert not torch.allclose(plain, pt[1][3], atol=1e-3)
 
 
+def test_the_graph_computes_scas_rebatched_length_at_run_time(tmp_path):
+    """SCA rebatches the queries each camera hits, a length of the data: rigs with other hit counts than the
+    export's frames (focal lengths x 0.5: more hits, x 2: fewer; every point behind the cameras: none, the length
+    clamped to 1) give PyTorch's BEV and head outputs, run after run at two threads (the tiny preset, random
+    weights: at the smoke size onnxruntime's scatter would not race if SCA wrote a row twice in one)."""
+    torch.manual_seed(0)
+    model = config.build_model(config.TRAIN_PRESETS['tiny']).eval()
+    path = str(tmp_path / 'tiny.onnx')
+    export.export(model, path, {'preset': 'tiny'}, log=lambda m: None)
+    cfg = model.cfg
+    (img, lidar2img, *rest), _ = export.frames(cfg)
+    ref = bevformer.reference_points_3d(cfg.bev_h, cfg.bev_w, cfg.num_z_anchors, 1, 'cpu', torch.float32)
+
+    def longest(l2i):  # the rebatched length: the most queries one camera hits
+        return int(bevformer.point_sampling(ref, cfg.pc_range, l2i, img.shape[-2:])[1].any(-1).sum(-1).max())
+
+    wide, narrow, away = lidar2img.clone(), lidar2img.clone(), lidar2img.clone()
+    wide[:, :, :2] *= 0.5                                             # u, v about the image corner
+    narrow[:, :, :2] *= 2
+    away[:, :, 2] = torch.tensor([0.0, 0.0, 0.0, -1.0])              # depth -1 everywhere
+    lengths = [longest(m) for m in (wide, lidar2img, narrow, away)]
+    assert lengths[0] > lengths[1] > lengths[2] > lengths[3] == 0
+    step = export.ort_step(export.onnx_session(path, threads=2))  # SCA's scatter-back must not race
+    for l2i in (wide, lidar2img, narrow, away):
+        with torch.no_grad():
+            want = export.OneFrame(model)(img, l2i, *rest)
+        for _ in range(3):
+            got = step(img, l2i, *rest)
+            for name in ('bev', 'cls_logits', 'box_code'):
+                a, b = (t[export.GRAPH_OUTPUTS.index(name)] for t in (want, got))
+                assert float((a - b).abs().max()) <= export.TOLERANCE * max(1.0, float(a.abs().max())), name
+
+
 def test_eval_only_onnx_gives_the_checkpoints_metrics(graph, tmp_path, call_main):
     path, ckpt, _ = graph
     outs = {}
@@ -85,7 +118,7 @@ def test_verification_fails_with_one_line_when_the_graph_differs(graph, monkeypa
     saved = config.load_checkpoint(ckpt)
     model = config.build_model(config.config_from_checkpoint(saved, ckpt))
     model.load_state_dict(saved['model'])
-    assert max(export.verify(path, export.dense(model)).values()) <= export.TOLERANCE
+    assert max(export.verify(path, model.eval()).values()) <= export.TOLERANCE
     with torch.no_grad():
         model.reg_branches[-1][-1].bias += 1e-2          # PyTorch is now another model than the graph
     with pytest.raises(ValueError, match=r"^.*smoke.onnx: onnxruntime differs from PyTorch on frame 0 output 'box_code'"):
