@@ -428,9 +428,7 @@ class SpatialCrossAttention(nn.Module):
         N, D = ref_cam.shape[0], ref_cam.shape[3]
         hit = bev_mask.any(-1).permute(1, 0, 2)                                                  # (B, N, Q)
         counts = hit.sum(-1)                                                                     # (B, N)
-        max_len = counts.max().clamp(min=1).item()
-        torch._check(max_len >= 1)  # what torch.export needs to know of the data-dependent length
-        torch._check(max_len <= Q)
+        max_len = counts.max().clamp(min=1).item()  # clamped as a tensor: torch.export keeps the length symbolic
         # per (sample, camera): the hit queries first, in ascending order, then the others (unique keys)
         key = (~hit).to(torch.int64) * Q + torch.arange(Q, device=query.device)
         order = torch.topk(key, max_len, dim=-1, largest=False).indices                         # (B, N, max_len)
@@ -445,8 +443,7 @@ class SpatialCrossAttention(nn.Module):
         rows, slots = rows.view(B, N, max_len), query.new_zeros(B * Q, C)
         for n in range(N):  # a camera at a time: no row twice in one scatter (onnxruntime's may race on repeats)
             slots.index_add_(0, rows[:, n].flatten(), out[:, n].reshape(-1, C))
-        slots = slots.view(B, Q, C)
-        slots = slots / hit.sum(1).clamp(min=1).to(slots.dtype)[..., None]                      # / hit cameras
+        slots = slots.view(B, Q, C) / hit.sum(1).clamp(min=1).to(slots.dtype)[..., None]        # / hit cameras
         return self.dropout(self.output_proj(slots)) + query
 
 

@@ -142,6 +142,11 @@ class OnnxInference(bevformer.VideoInference):
         return bevformer.results_in_range(*decoded), bev
 
 
+def scaled_error(want, got):
+    """max |got − want| / max(1, max |want|): an output's error relative to its scale (0 for empty outputs)."""
+    return float((got - want).abs().max()) / max(1.0, float(want.abs().max())) if want.numel() else 0.0
+
+
 def verify(path, model):
     """onnxruntime against PyTorch on two frames -> {output: max |Δ| / max(1, max |PyTorch|)}; ValueError (one
     line) for an output beyond TOLERANCE. Decoded boxes and labels are compared at the ranks whose score stands
@@ -160,7 +165,7 @@ def verify(path, model):
             a, b = a.double(), b.double()
             if name in ('boxes', 'labels'):
                 a, b = a[apart], b[apart]
-            err = float((a - b).abs().max()) / max(1.0, float(a.abs().max())) if a.numel() else 0.0
+            err = scaled_error(a, b)
             worst[name] = max(worst.get(name, 0.0), err)
             if not err <= TOLERANCE:
                 raise ValueError(f'{path}: onnxruntime differs from PyTorch on frame {f} output {name!r} by '

@@ -96,7 +96,7 @@ def test_the_graph_computes_scas_rebatched_length_at_run_time(tmp_path):
             got = step(img, l2i, *rest)
             for name in ('bev', 'cls_logits', 'box_code'):
                 a, b = (t[export.GRAPH_OUTPUTS.index(name)] for t in (want, got))
-                assert float((a - b).abs().max()) <= export.TOLERANCE * max(1.0, float(a.abs().max())), name
+                assert export.scaled_error(a, b) <= export.TOLERANCE, name
 
 
 def test_eval_only_onnx_gives_the_checkpoints_metrics(graph, tmp_path, call_main):
