@@ -130,18 +130,13 @@ def queue_can_bus(frames):
 
 def make_batch(queues, device):
     """queues: B lists of T frames (time order) -> the batch dict of one training step."""
-    l2i, cbs, exists, gt_boxes, gt_labels = [], [], [], [], []
     img = torch.empty((len(queues), len(queues[0])) + tuple(queues[0][0]['img'].shape), dtype=torch.float32)
     for b, frames in enumerate(queues):
         for t, f in enumerate(frames):
             scenes.normalize_images(f['img'], f['valid_shape'], out=img[b, t])
-        l2i.append(torch.stack([torch.as_tensor(f['lidar2img']) for f in frames]).float())
-        cb, ex = queue_can_bus(frames)
-        cbs.append(cb)
-        exists.append(ex)
-        b, lab = training_gt(frames[-1], device)
-        gt_boxes.append(b)
-        gt_labels.append(lab)
+    l2i = [torch.stack([torch.as_tensor(f['lidar2img']) for f in frames]).float() for frames in queues]
+    cbs, exists = zip(*(queue_can_bus(frames) for frames in queues))
+    gt_boxes, gt_labels = map(list, zip(*(training_gt(frames[-1], device) for frames in queues)))
     scene_text = [frames[-1].get('scene_description', '') for frames in queues]  # the LM 'scene' GT format
     return {'img': img.to(device),                            # (B, T, N, 3, H, W)
             'lidar2img': torch.stack(l2i).to(device),         # (B, T, N, 4, 4)
