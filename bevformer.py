@@ -6,7 +6,7 @@ It follows fundamentalvision/BEVFormer (BF; P/ = projects/mmdet3d_plugin/) numbe
 the official behaviours reproduced (O1-O24) and the project's decisions (A-I), cited where they act, e.g.
 "(DESIGN.md O12)". No compiled ops, no mm* packages: the deformable attention is the grid_sample form of
 mmcv's multi_scale_deformable_attn_pytorch, on CPU and GPU. Read top to bottom, each piece defined before its
-use. The official checkpoint's format is official.py's; velocity.py's head plugs into the one seam (BEVFormer).
+use. The official checkpoint and the behaviours its weights were trained with are official.py's.
 
 Shape legend
   B   batch size                        N   cameras (6: FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT)
@@ -34,7 +34,9 @@ import torch.nn.functional as F
 from utils import PC_RANGE, Parser, config_value, literal
 
 
-#### Config and presets (DESIGN.md O1, G, H) ####
+#### Config, presets and the input check (DESIGN.md O1, G, H) ####
+
+CODE_WEIGHTS = (1.0,) * 8 + (0.2, 0.2)  # BF code_weights: the L1 weight of each box code entry, velocity 0.2
 
 
 @dataclass
@@ -72,11 +74,9 @@ class BEVFormerConfig:
     queue_length: int = 3                # frames per training sample: queue_length - 1 history frames
     history_gap: int = 1                 # keyframes from a frame back to its history frame (BF: 1 = 0.5 s; DESIGN.md H)
     prev_bev_interp: str = 'nearest'     # resampling of the rotated previous BEV: 'nearest' (BF) | 'bilinear' (DESIGN.md A)
-    # True: the temporal behaviours the official checkpoints were trained with (DESIGN.md: Official weights)
-    official_quirks: bool = False
     max_num: int = 300                   # boxes kept by the NMS-free decoding (BF NMSFreeCoder)
     # the box loss's weights per code entry (matcher.py), not a parameter (the official head keeps a frozen copy)
-    code_weights: tuple = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+    code_weights: tuple = CODE_WEIGHTS
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -84,23 +84,18 @@ class BEVFormerConfig:
                 raise ValueError(f'BEVFormerConfig.{name} {what}, got {getattr(self, name)!r}')
         for name in ('pc_range', 'img_size', 'out_indices', 'tiny_cnn_channels', 'code_weights'):
             setattr(self, name, tuple(getattr(self, name)))
-        pc = self.pc_range
-        need(len(pc) == 6 and pc[3] > pc[0] and pc[4] > pc[1] and pc[5] > pc[2], 'pc_range',
+        need(len(self.pc_range) == 6 and all(self.pc_range[i + 3] > self.pc_range[i] for i in range(3)), 'pc_range',
              'must be (x0, y0, z0, x1, y1, z1) with x1 > x0, y1 > y0, z1 > z0')
         need(len(self.code_weights) == 10, 'code_weights', 'must have 10 entries')
         need(len(self.img_size) == 2 and min(self.img_size) > 0, 'img_size', 'must be (H_pad, W_pad)')
-        need(self.embed_dims % self.num_heads == 0, 'embed_dims', 'must be divisible by num_heads')
-        need(self.embed_dims % 2 == 0, 'embed_dims', 'must be even (half x, half y positional embedding)')
+        need(self.embed_dims % self.num_heads == 0 and self.embed_dims % 2 == 0, 'embed_dims',
+             'must be divisible by num_heads and by 2 (half x, half y positional embedding)')
         need(self.sca_points % self.num_z_anchors == 0, 'sca_points', 'must be a multiple of num_z_anchors')
-        need(self.backbone in ('tiny_cnn', 'resnet50', 'resnet101'), 'backbone',
-             "must be 'tiny_cnn', 'resnet50' or 'resnet101'")
-        if self.backbone == 'tiny_cnn':
-            need(len(self.out_indices) == 1, 'out_indices', 'must have one entry for tiny_cnn (its last stage)')
-            need(len(self.tiny_cnn_channels) >= 1, 'tiny_cnn_channels', 'must not be empty')
-        else:
-            need(len(self.out_indices) >= 1 and all(0 <= i <= 3 for i in self.out_indices)
-                 and list(self.out_indices) == sorted(set(self.out_indices)), 'out_indices',
-                 'must be increasing stages in 0..3')
+        need(self.backbone in ('tiny_cnn', 'resnet50', 'resnet101'), 'backbone', 'must be tiny_cnn, resnet50, resnet101')
+        need(len(self.tiny_cnn_channels) >= 1, 'tiny_cnn_channels', 'must not be empty')
+        need(len(self.out_indices) == 1 if self.backbone == 'tiny_cnn' else len(self.out_indices) >= 1 and all(
+            0 <= i <= 3 for i in self.out_indices) and list(self.out_indices) == sorted(set(self.out_indices)),
+             'out_indices', 'must be increasing stages in 0..3 (one entry for tiny_cnn: its last stage)')
         need(len(self.out_indices) <= self.num_fpn_levels <= NUM_LEVEL_EMBEDS, 'num_fpn_levels',
              f'must be in [len(out_indices), {NUM_LEVEL_EMBEDS}]')
         for name in ('num_classes', 'bev_h', 'bev_w', 'num_z_anchors', 'num_heads', 'ffn_dims', 'num_encoder_layers',
@@ -108,7 +103,7 @@ class BEVFormerConfig:
                      'queue_length', 'history_gap'):
             need(getattr(self, name) >= 1, name, 'must be >= 1')
         need(0.0 <= self.dropout < 1.0, 'dropout', 'must be in [0, 1)')
-        need(self.prev_bev_interp in ('nearest', 'bilinear'), 'prev_bev_interp', "must be 'nearest' or 'bilinear'")
+        need(self.prev_bev_interp in ('nearest', 'bilinear'), 'prev_bev_interp', 'must be nearest or bilinear')
 
 
 NUM_LEVEL_EMBEDS = 4  # level_embeds rows: the official 4 even with one level (DESIGN.md O6: checkpoint parity)
@@ -139,13 +134,9 @@ def get_config(name, **overrides):
     return replace(base, **{k: config_value(k, v, getattr(base, k)) for k, v in overrides.items()})
 
 
-#### Input checks ####
-
-
 def _check_tensor(name, t, ndim, shape=None, kind=None):
-    """Raise TypeError/ValueError naming `name` unless t is a tensor of ndim dims matching shape (None = any)
-    and, with kind 'float', 'int' or 'bool', of that kind of dtype. The project's one input check: the public
-    entry points (this model's methods, matcher.py, gt_bev.py, gt_qi.py) call it; internal functions trust them."""
+    """TypeError/ValueError naming `name` unless t is a tensor of ndim dims matching shape (None = any) and, with
+    kind 'float', 'int' or 'bool', of that kind of dtype: the one input check of the public entry points."""
     if not isinstance(t, torch.Tensor):
         raise TypeError(f'{name} must be a torch.Tensor, got {type(t).__name__}')
     if t.dim() != ndim or (shape is not None and any(s is not None and s != d for s, d in zip(shape, t.shape))):
@@ -157,7 +148,20 @@ def _check_tensor(name, t, ndim, shape=None, kind=None):
             raise TypeError(f'{name} must be a {kind} tensor, got {t.dtype}')
 
 
-#### Box coder ####
+#### Coordinates and the box coder ####
+
+
+def to_unit(xyz, pc_range):
+    """Lidar-frame points (..., k) in m, k = 2 (x, y) or 3 -> normalized (..., k): 0 at pc_range's (x0, y0, z0), 1
+    at its (x1, y1, z1). The one normalization of the BEV range (anchors, centres, GT-QI's and GT-BEV's inputs)."""
+    lo, hi = xyz.new_tensor(pc_range[:xyz.shape[-1]]), xyz.new_tensor(pc_range[3:3 + xyz.shape[-1]])
+    return (xyz - lo) / (hi - lo)
+
+
+def to_metres(unit, pc_range):
+    """to_unit's inverse: normalized (..., k) -> lidar-frame points (..., k) in m."""
+    lo, hi = unit.new_tensor(pc_range[:unit.shape[-1]]), unit.new_tensor(pc_range[3:3 + unit.shape[-1]])
+    return unit * (hi - lo) + lo
 
 
 def encode_boxes(boxes):
@@ -185,17 +189,10 @@ def ms_deform_attn(value, spatial_shapes, sampling_locations, attention_weights)
     (bs, Q, heads, L, P, 2) as (x, y) in [0, 1] of each level; attention_weights (bs, Q, heads, L, P) ->
         out[b, q, m·C_h + c] = Σ_l Σ_p A[b, q, m, l, p] · bilinear(V_l[b, :, m, c], x·W_l - 0.5, y·H_l - 0.5)
     (bs, Q, heads·C_h), pixel centres at integers, outside corners 0 (align_corners=False, zero padding); the
-    levels summed one at a time (the official code stacks them first: the same sum, less memory)."""
-    _check_tensor('value', value, 4)
+    levels summed one at a time (BF stacks them first: the same sum, less memory)."""
     bs, S, nH, Ch = value.shape
     shapes = [tuple(int(n) for n in hw) for hw in spatial_shapes]                                 # [(h, w)] * L
-    L = len(shapes)
-    if not shapes or any(len(hw) != 2 for hw in shapes) or sum(h * w for h, w in shapes) != S:
-        raise ValueError(f'spatial_shapes must be L >= 1 rows (H, W) covering the S = {S} cells of value, '
-                         f'got {spatial_shapes!r}')
-    _check_tensor('sampling_locations', sampling_locations, 6, (bs, None, nH, L, None, 2))
     Q, P = sampling_locations.shape[1], sampling_locations.shape[4]
-    _check_tensor('attention_weights', attention_weights, 5, (bs, Q, nH, L, P))
     maps = [v.flatten(2).transpose(1, 2).reshape(bs * nH, Ch, h, w)                           # (bs·nH, Ch, h, w)
             for v, (h, w) in zip(value.split([h * w for h, w in shapes], dim=1), shapes)]
     if is_exporting():  # a graph samples every query at once (Q may be data there: SCA's rebatched length)
@@ -226,34 +223,79 @@ def project_value(linear, value, num_heads):
     return v.view(bs, num_heads, C // num_heads, S).permute(0, 3, 1, 2)                      # (bs, S, nH, Ch)
 
 
-#### Deformable attention modules: their common layers and initialization (DESIGN.md O21) ####
+#### can_bus and temporal alignment (DESIGN.md O5-O8, A) ####
+
+class LearnedPositionalEncoding(nn.Module):
+    """mmdet LearnedPositionalEncoding: pos[:, :, i, j] = [col_embed[j] ‖ row_embed[i]] -> (B, Q, 2·F), U(0, 1)
+    init: channels [0, F) encode x (column), [F, 2F) y (row); flattened row-major (q = i·W + j)."""
+
+    def __init__(self, num_feats, row_num_embed, col_num_embed):
+        super().__init__()
+        self.row_embed, self.col_embed = nn.Embedding(row_num_embed, num_feats), nn.Embedding(col_num_embed, num_feats)
+        nn.init.uniform_(self.row_embed.weight)
+        nn.init.uniform_(self.col_embed.weight)
+
+    def forward(self, B):
+        (H, F), W = self.row_embed.weight.shape, self.col_embed.num_embeddings
+        x, y = self.col_embed.weight[None].expand(H, W, F), self.row_embed.weight[:, None].expand(H, W, F)
+        return torch.cat([x, y], -1).reshape(1, H * W, 2 * F).expand(B, -1, -1)                 # (B, Q, 2F)
 
 
-def init_deformable_(m, groups):
-    """Deformable module init (BF TSA / MSDA3D / CustomMSDA init_weights): offsets weight 0 and bias a
-    per-head direction (cos, sin)(2πk/nH) scaled to the unit square, ×(i + 1) for point i, repeated over
-    `groups` (levels × queue); attention weights 0 (uniform start); value/output projections Xavier, bias 0."""
-    nH, P = m.nH, m.P
-    thetas = torch.arange(nH, dtype=torch.float64) * (2 * math.pi / nH)
-    grid = torch.stack([thetas.cos(), thetas.sin()], -1)
-    grid = grid / grid.abs().max(-1, keepdim=True)[0]
-    grid = grid.view(nH, 1, 1, 2).repeat(1, groups, P, 1) * torch.arange(1, P + 1, dtype=torch.float64).view(1, 1, P, 1)
-    with torch.no_grad():
-        nn.init.zeros_(m.sampling_offsets.weight)
-        m.sampling_offsets.bias.copy_(grid.reshape(-1))
-        nn.init.zeros_(m.attention_weights.weight)
-        nn.init.zeros_(m.attention_weights.bias)
-        for name in ('value_proj', 'output_proj'):
-            if hasattr(m, name):
-                nn.init.xavier_uniform_(getattr(m, name).weight)
-                nn.init.zeros_(getattr(m, name).bias)
+def can_bus_deltas(can_bus, prev, exists):
+    """BEVFormer's can_bus deltas (union2one in training, forward_test at inference; DESIGN.md O5, E): can_bus, prev
+    (B, 18) absolute (prev: the history frame's), exists (B,) bool -> (B, 18): [0:3] minus prev's and [17] the yaw
+    change in degrees wrapped to (-180, 180], where exists; both 0 without history; the rest absolute."""
+    d = can_bus[:, 17] - prev[:, 17]
+    m = torch.fmod(d + 180.0, 360.0)  # Python's float (d + 180) % 360 - 180: an exact fmod, the divisor's sign
+    d = torch.where(m < 0, m + 360.0, m) - 180.0
+    d = torch.where(d == -180.0, torch.full_like(d, 180.0), d)
+    out = can_bus.clone()
+    out[:, :3] = torch.where(exists[:, None], can_bus[:, :3] - prev[:, :3], out.new_zeros(()))
+    out[:, 17] = torch.where(exists, d, out.new_zeros(()))
+    return out
+
+
+def bev_shift(can_bus, pc_range):
+    """Ego-motion shift of the previous BEV's reference points, (B, 18) -> (B, 2) = (shift_x, shift_y) in
+    normalized BEV units (BF PerceptionTransformer.get_bev_features; DESIGN.md O7): with θ = yaw - atan2(Δy, Δx)
+    (BF in degrees, here radians), (ℓ·sin θ, ℓ·cos θ) / the range's extent: the ego displacement, lidar axes."""
+    cb = can_bus.to(torch.promote_types(can_bus.dtype, torch.float32))
+    dx, dy = cb[:, 0], cb[:, 1]
+    length, theta = torch.sqrt(dx ** 2 + dy ** 2), cb[:, 16] - torch.atan2(dy, dx)
+    extent = cb.new_tensor([pc_range[3] - pc_range[0], pc_range[4] - pc_range[1]])
+    return torch.stack([length * torch.sin(theta), length * torch.cos(theta)], -1) / extent
+
+
+def rotation_theta(angle_deg, pc_range):
+    """Δyaw (B,) degrees -> the affine_grid matrices (B, 2, 3) of rotate_bev: rotated(x, y) = prev(x·cos Δ -
+    y·sin Δ, x·sin Δ + y·cos Δ), the official sign (DESIGN.md O8), metric (torchvision's pixel rotation for square
+    cells), about the grid centre (DESIGN.md A), in affine_grid's [-1, 1] units of each axis."""
+    ang = torch.deg2rad(angle_deg.to(torch.promote_types(angle_deg.dtype, torch.float32)))
+    cos, sin = torch.cos(ang), torch.sin(ang)
+    ax, ay = (pc_range[3] - pc_range[0]) / 2, (pc_range[4] - pc_range[1]) / 2      # half extents (m)
+    zero = torch.zeros_like(cos)
+    return torch.stack([torch.stack([cos, -sin * ay / ax, zero], -1), torch.stack([sin * ax / ay, cos, zero], -1)], 1)
+
+
+def rotate_bev(bev, theta, bev_h, bev_w, mode='nearest'):
+    """Rotate each sample's previous BEV (B, Q, C) by theta (B, 2, 3) (rotation_theta) -> (B, Q, C) (BF
+    rotate_prev_bev); zero fill, `mode` nearest (BF) or bilinear."""
+    B, Q, C = bev.shape
+    theta = theta.to(bev.dtype)
+    m = bev.view(B, bev_h, bev_w, C).permute(0, 3, 1, 2)                                      # (B, C, H, W)
+    grid = F.affine_grid(theta, (B, C, bev_h, bev_w), align_corners=False)                    # (B, H, W, 2)
+    out = F.grid_sample(m, grid, mode=mode, padding_mode='zeros', align_corners=False)
+    return out.permute(0, 2, 3, 1).reshape(B, Q, C)
+
+
+#### The deformable attentions: their common layers (O21), TSA (O12), SCA (O13), the decoder's (O14) ####
 
 
 class DeformableAttention(nn.Module):
-    """The layers of BF's deformable attentions, in their official order and names: sampling_offsets and
-    attention_weights (from a query of in_dims, for `queue` value sets), value_proj, and with output an
-    output_proj and dropout; initialized by init_deformable_. offsets_in_cells maps raw offsets to the
-    normalized units of each level (offset / (W_l, H_l)), as every one of them does."""
+    """BF's deformable attentions' layers, in their order and names: sampling_offsets and attention_weights (from a
+    query of in_dims, for `queue` value sets), value_proj, and with output an output_proj and dropout. Their init
+    (BF init_weights): offsets weight 0, bias a per-head direction (cos, sin)(2πk/nH) scaled to the unit square,
+    × (i + 1) for point i, over levels × queue; attention weights 0 (uniform); projections Xavier, bias 0."""
 
     def __init__(self, in_dims, C, num_heads, num_levels, num_points, queue=1, output=True, dropout=0.1):
         super().__init__()
@@ -264,7 +306,18 @@ class DeformableAttention(nn.Module):
         if output:
             self.output_proj = nn.Linear(C, C)
             self.dropout = nn.Dropout(dropout)
-        init_deformable_(self, groups=num_levels * queue)
+        theta = torch.arange(num_heads, dtype=torch.float64) * (2 * math.pi / num_heads)
+        grid = torch.stack([theta.cos(), theta.sin()], -1)
+        grid = (grid / grid.abs().max(-1, keepdim=True)[0]).view(num_heads, 1, 1, 2).repeat(
+            1, num_levels * queue, num_points, 1) * torch.arange(1, num_points + 1, dtype=torch.float64).view(-1, 1)
+        with torch.no_grad():
+            nn.init.zeros_(self.sampling_offsets.weight)
+            self.sampling_offsets.bias.copy_(grid.reshape(-1))
+            nn.init.zeros_(self.attention_weights.weight)
+            nn.init.zeros_(self.attention_weights.bias)
+            for proj in (self.value_proj, self.output_proj) if output else (self.value_proj,):
+                nn.init.xavier_uniform_(proj.weight)
+                nn.init.zeros_(proj.bias)
 
     @staticmethod
     def offsets_in_cells(off, spatial_shapes):
@@ -272,101 +325,17 @@ class DeformableAttention(nn.Module):
         return off / off.new_tensor([[w, h] for h, w in spatial_shapes])[:, None, :]
 
 
-#### can_bus and temporal alignment (DESIGN.md O5-O8, A) ####
-
-OFFICIAL_ROTATE_CENTER = (100, 100)  # BF PerceptionTransformer rotate_center default, (column, row) pixels
-
-
-class LearnedPositionalEncoding(nn.Module):
-    """mmdet LearnedPositionalEncoding: pos[:, :, i, j] = [col_embed[j] ‖ row_embed[i]] -> (B, Q, 2·F), U(0, 1)
-    init: channels [0, F) encode x (column), [F, 2F) y (row); flattened row-major (q = i·W + j)."""
-
-    def __init__(self, num_feats, row_num_embed, col_num_embed):
-        super().__init__()
-        self.row_embed = nn.Embedding(row_num_embed, num_feats)
-        self.col_embed = nn.Embedding(col_num_embed, num_feats)
-        nn.init.uniform_(self.row_embed.weight)
-        nn.init.uniform_(self.col_embed.weight)
-
-    def forward(self, B):
-        H, W = self.row_embed.num_embeddings, self.col_embed.num_embeddings
-        x = self.col_embed.weight[None, :, :].expand(H, W, -1)                                  # (H, W, F)
-        y = self.row_embed.weight[:, None, :].expand(H, W, -1)                                  # (H, W, F)
-        return torch.cat([x, y], -1).reshape(1, H * W, -1).expand(B, -1, -1)                    # (B, Q, 2F)
-
-
-def can_bus_deltas(can_bus, prev, exists, wrap=True):
-    """BEVFormer's can_bus deltas (union2one in training, forward_test at inference; DESIGN.md O5, E): can_bus,
-    prev (B, 18) absolute (prev: the history frame's), exists (B,) bool -> (B, 18): [0:3] minus prev's and [17] =
-    the yaw change in degrees, wrapped to (-180, 180] (wrap=False, official_quirks: unwrapped), where exists;
-    both 0 elsewhere (no history). The other entries stay absolute."""
-    d = can_bus[:, 17] - prev[:, 17]
-    if wrap:  # Python's float (d + 180) % 360 - 180: an exact fmod, then the sign of the divisor
-        m = torch.fmod(d + 180.0, 360.0)
-        d = torch.where(m < 0, m + 360.0, m) - 180.0
-        d = torch.where(d == -180.0, torch.full_like(d, 180.0), d)
-    out = can_bus.clone()
-    out[:, :3] = torch.where(exists[:, None], can_bus[:, :3] - prev[:, :3], out.new_zeros(()))
-    out[:, 17] = torch.where(exists, d, out.new_zeros(()))
-    return out
-
-
-def bev_shift(can_bus, bev_h, bev_w, pc_range):
-    """Ego-motion shift of the previous BEV's reference points, (B, 18) -> (B, 2) = (shift_x, shift_y) in
-    normalized BEV units (BF PerceptionTransformer.get_bev_features; DESIGN.md O7): with θ = yaw - atan2(Δy, Δx),
-    shift_y = ℓ·cos θ / 102.4, shift_x = ℓ·sin θ / 102.4, the ego displacement in the current lidar axes."""
-    cb = can_bus.to(torch.promote_types(can_bus.dtype, torch.float32))
-    dx, dy = cb[:, 0], cb[:, 1]
-    grid_y = (pc_range[4] - pc_range[1]) / bev_h
-    grid_x = (pc_range[3] - pc_range[0]) / bev_w
-    length = torch.sqrt(dx ** 2 + dy ** 2)
-    theta = cb[:, 16] - torch.atan2(dy, dx)          # official works in degrees; same angle in radians
-    shift_y = length * torch.cos(theta) / grid_y / bev_h
-    shift_x = length * torch.sin(theta) / grid_x / bev_w
-    return torch.stack([shift_x, shift_y], -1)
-
-
-def rotate_bev(bev, angle_deg, bev_h, bev_w, pc_range, center=None, mode='nearest'):
-    """Rotate each sample's previous BEV (B, Q, C) by Δyaw (B,) degrees -> (B, Q, C) (BF rotate_prev_bev).
-
-    rotated(x, y) = prev(x·cos Δ - y·sin Δ, x·sin Δ + y·cos Δ), the official sign (DESIGN.md O8), metric (it
-    equals torchvision's pixel rotation for square cells) and about the grid centre (DESIGN.md A); zero fill,
-    `mode` nearest (BF) or bilinear. center (official_quirks): BF's rotate_center (column, row) in pixels from
-    the top-left corner, e.g. OFFICIAL_ROTATE_CENTER, and a pixel rotation about it: prev(c + R·(q - c)).
-    """
-    B, Q, C = bev.shape
-    ang = torch.deg2rad(angle_deg.to(torch.promote_types(angle_deg.dtype, torch.float32)))
-    cos, sin = torch.cos(ang), torch.sin(ang)
-    ax, ay = (pc_range[3] - pc_range[0]) / 2, (pc_range[4] - pc_range[1]) / 2      # half extents (m)
-    zero = torch.zeros_like(cos)
-    theta = torch.stack([torch.stack([cos, -sin * ay / ax, zero], -1),
-                         torch.stack([sin * ax / ay, cos, zero], -1)], 1).to(bev.dtype)           # (B, 2, 3)
-    if center is not None:  # official_quirks: torchvision's rotate(center=c) in pixels, translation c - R·c
-        cx, cy = center[0] - bev_w / 2, center[1] - bev_h / 2                                 # from the grid centre
-        theta = torch.stack([torch.stack([cos, -sin * bev_h / bev_w, (cx - cos * cx + sin * cy) / (bev_w / 2)], -1),
-                             torch.stack([sin * bev_w / bev_h, cos, (cy - sin * cx - cos * cy) / (bev_h / 2)], -1)],
-                            1).to(bev.dtype)                                                  # (B, 2, 3)
-    m = bev.view(B, bev_h, bev_w, C).permute(0, 3, 1, 2)                                      # (B, C, H, W)
-    grid = F.affine_grid(theta, (B, C, bev_h, bev_w), align_corners=False)                    # (B, H, W, 2)
-    out = F.grid_sample(m, grid, mode=mode, padding_mode='zeros', align_corners=False)
-    return out.permute(0, 2, 3, 1).reshape(B, Q, C)
-
-
-#### Temporal self-attention (DESIGN.md O12) ####
-
-
 class TemporalSelfAttention(DeformableAttention):
     """BF TemporalSelfAttention: deformable attention over the 2-entry queue [previous BEV ‖ current query], its
     offsets and weights from [previous BEV (no pos) ‖ query + pos] (2C), softmax over L·P per head and entry;
     the two results averaged, then output_proj, dropout, + identity."""
-    num_bev_queue = 2
 
     def __init__(self, C, num_heads, num_levels=1, num_points=4, dropout=0.1):
         super().__init__(2 * C, C, num_heads, num_levels, num_points, queue=2, dropout=dropout)
 
     def forward(self, query, query_pos, prev, exists, ref, spatial_shapes):
-        """query (B, Q, C) running layer query; query_pos (B, Q, C); prev (B, 2, Q, C) = [aligned previous BEV
-        ‖ encoder input query] or None; exists (B,) bool; ref (2B, Q, L, 2) hybrid references -> (B, Q, C)."""
+        """query, query_pos (B, Q, C); prev (B, 2, Q, C) = [aligned previous BEV ‖ encoder input query] or None;
+        exists (B,) bool; ref (2B, Q, L, 2) the hybrid references -> (B, Q, C)."""
         B, Q, C = query.shape
         nH, L, P = self.nH, self.L, self.P
         cur = query[:, None].expand(B, 2, Q, C)
@@ -384,13 +353,9 @@ class TemporalSelfAttention(DeformableAttention):
         return self.dropout(self.output_proj(out)) + query
 
 
-#### Spatial cross-attention (DESIGN.md O13) ####
-
-
 class MSDeformableAttention3D(DeformableAttention):
-    """BF MSDeformableAttention3D: offsets in feature pixels around the projected anchors; point p = a·D + z
-    samples around anchor z = p mod D; softmax over all L·P points jointly. No output_proj, dropout or
-    residual (SCA owns them)."""
+    """BF MSDeformableAttention3D: offsets in feature pixels around the projected anchors; point p = a·D + z samples
+    around anchor z = p mod D; softmax over all L·P points jointly; no output_proj, dropout or residual (SCA's)."""
 
     def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors):
         super().__init__(C, C, num_heads, num_levels, num_points, output=False)
@@ -409,16 +374,14 @@ class MSDeformableAttention3D(DeformableAttention):
 
 
 class SpatialCrossAttention(nn.Module):
-    """BF SpatialCrossAttention: each BEV query attends the cameras its pillar hits (one of its D anchors
-    visible), averaged over them. Only a camera's hitting queries are rebatched for it, with per-sample indices
-    (DESIGN.md C), and scattered back; / hit cameras, projected, dropout, + residual. The rebatched length is data:
-    an exported graph (export.py) computes it at run time, as here."""
+    """BF SpatialCrossAttention: each BEV query attends the cameras its pillar hits (one of its D anchors visible),
+    averaged over them. A camera's hitting queries are rebatched for it, per sample (DESIGN.md C), and scattered
+    back; / hit cameras, projected, dropout, + residual. The rebatched length is data, in export.py's graph too."""
 
     def __init__(self, C, num_heads, num_levels, num_points, num_z_anchors, dropout=0.1):
         super().__init__()
         self.deformable_attention = MSDeformableAttention3D(C, num_heads, num_levels, num_points, num_z_anchors)
-        self.output_proj = nn.Linear(C, C)
-        self.dropout = nn.Dropout(dropout)
+        self.output_proj, self.dropout = nn.Linear(C, C), nn.Dropout(dropout)
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)
 
@@ -445,9 +408,6 @@ class SpatialCrossAttention(nn.Module):
             slots.index_add_(0, rows[:, n].flatten(), out[:, n].reshape(-1, C))
         slots = slots.view(B, Q, C) / hit.sum(1).clamp(min=1).to(slots.dtype)[..., None]        # / hit cameras
         return self.dropout(self.output_proj(slots)) + query
-
-
-#### Decoder cross-attention over the BEV (DESIGN.md O14) ####
 
 
 class CustomMSDeformableAttention(DeformableAttention):
@@ -485,10 +445,8 @@ def reference_points_3d(H, W, D, B, device, dtype, Z=8.0):
 
 
 def reference_points_2d(H, W, B, device, dtype):
-    """BEV cell centres, normalized (x, y): (B, Q, 1, 2) (BF get_reference_points '2d')."""
-    ys, xs = torch.meshgrid((torch.arange(H, dtype=dtype, device=device) + 0.5) / H,
-                            (torch.arange(W, dtype=dtype, device=device) + 0.5) / W, indexing='ij')
-    return torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)[None, :, None, :].expand(B, H * W, 1, 2)
+    """BEV cell centres, normalized (x, y): (B, Q, 1, 2) (BF get_reference_points '2d'): the pillars' x, y."""
+    return reference_points_3d(H, W, 1, B, device, dtype)[:, 0, :, None, :2]
 
 
 def point_sampling(ref_3d, pc_range, lidar2img, img_shape, eps=1e-5):
@@ -496,10 +454,7 @@ def point_sampling(ref_3d, pc_range, lidar2img, img_shape, eps=1e-5):
     ref_3d (B, D, Q, 3) normalized, lidar2img (B, N, 4, 4), img_shape (H_pad, W_pad) -> ref_cam (N, B, Q, D, 2)
     (u, v) / padded size, bev_mask (N, B, Q, D): depth > eps, strictly inside (0, 1)²; float32+, no matmul (TF32)."""
     dt = torch.promote_types(lidar2img.dtype, torch.float32)
-    ref = ref_3d.to(dt)
-    lo = ref.new_tensor(pc_range[:3])
-    size = ref.new_tensor([pc_range[3] - pc_range[0], pc_range[4] - pc_range[1], pc_range[5] - pc_range[2]])
-    pts = (ref * size + lo)[:, None, :, :, None, :]                                          # (B, 1, D, Q, 1, 3)
+    pts = to_metres(ref_3d.to(dt), pc_range)[:, None, :, :, None, :]                        # (B, 1, D, Q, 1, 3)
     m = lidar2img.to(dt)[:, :, None, None, :3, :]                                           # (B, N, 1, 1, 3, 4)
     cam = m[..., 3] + m[..., 0] * pts[..., 0] + m[..., 1] * pts[..., 1] + m[..., 2] * pts[..., 2]  # (B, N, D, Q, 3)
     depth = cam[..., 2:3]
@@ -524,8 +479,7 @@ class FFN(nn.Module):
 
 
 class EncoderLayer(nn.Module):
-    """BF BEVFormerLayer, post-norm: TSA -> LN -> SCA -> LN -> FFN -> LN; SCA gets no positional
-    embedding (DESIGN.md O11)."""
+    """BF BEVFormerLayer, post-norm: TSA -> LN -> SCA -> LN -> FFN -> LN; SCA gets no positional embedding (O11)."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -538,35 +492,32 @@ class EncoderLayer(nn.Module):
 
     def forward(self, query, *, bev_pos, prev, exists, hybrid_ref, bev_shapes, cams):
         """query, bev_pos (B, Q, C); prev, exists, hybrid_ref, bev_shapes: TSA's; cams: what SCA reads, built once a
-        frame (_encode_feats): (value (B·N, S, C), ref_cam (N, B, Q, D, 2), bev_mask (N, B, Q, D), L (h, w)) -> (B, Q, C)."""
+        frame: (value (B·N, S, C), ref_cam (N, B, Q, D, 2), bev_mask (N, B, Q, D), L (h, w)) -> (B, Q, C)."""
         query = self.norms[0](self.tsa(query, bev_pos, prev=prev, exists=exists, ref=hybrid_ref,
                                        spatial_shapes=bev_shapes))
         query = self.norms[1](self.sca(query, *cams))
         return self.norms[2](self.ffn(query))
 
 
-def hybrid_reference(ref_2d, shift, exists, shift_both=False):
+def hybrid_reference(ref_2d, shift, exists):
     """TSA references (B, Q, 1, 2), shift (B, 2), exists (B,) -> (2B, Q, 1, 2) [b0_prev, b0_cur, b1_prev, ..]:
-    the previous BEV read at ref + shift, the current at ref (DESIGN.md B), [ref, ref] without history (C);
-    shift_both (official_quirks): [ref + shift, ref + shift], as the released checkpoints were trained."""
+    the previous BEV read at ref + shift, the current at ref (DESIGN.md B), [ref, ref] without history (C)."""
     B, Q = ref_2d.shape[:2]
-    shift = shift * exists[:, None].to(shift.dtype)
-    prev = ref_2d + shift[:, None, None, :]
-    return torch.stack([prev, prev if shift_both else ref_2d], 1).reshape(2 * B, Q, *ref_2d.shape[2:])
+    prev = ref_2d + (shift * exists[:, None].to(shift.dtype))[:, None, None, :]
+    return torch.stack([prev, ref_2d], 1).reshape(2 * B, Q, *ref_2d.shape[2:])
 
 
 class Encoder(nn.Module):
-    """BF BEVFormerEncoder.forward (DESIGN.md O11): the hybrid TSA references and the layer loop (no final norm)."""
+    """BF BEVFormerEncoder.forward (DESIGN.md O11): the layer loop (no final norm)."""
 
     def __init__(self, cfg):
         super().__init__()
-        self.bev_h, self.bev_w, self.official_quirks = cfg.bev_h, cfg.bev_w, cfg.official_quirks
+        self.bev_h, self.bev_w = cfg.bev_h, cfg.bev_w
         self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.num_encoder_layers))
 
-    def forward(self, bev_query, *, bev_pos, prev, exists, ref_2d, shift, cams):
-        """bev_query, bev_pos (B, Q, C); prev (B, 2, Q, C) or None; exists (B,) bool; ref_2d (B, Q, 1, 2);
-        shift (B, 2); cams EncoderLayer's -> (B, Q, C)."""
-        hybrid_ref = hybrid_reference(ref_2d, shift, exists, self.official_quirks)              # (2B, Q, 1, 2)
+    def forward(self, bev_query, *, bev_pos, prev, exists, hybrid_ref, cams):
+        """bev_query, bev_pos (B, Q, C); prev (B, 2, Q, C) or None; exists (B,) bool; hybrid_ref (2B, Q, 1, 2)
+        TSA's references (BEVFormer.tsa_reference); cams EncoderLayer's -> (B, Q, C)."""
         bev_shapes = [(self.bev_h, self.bev_w)]
         x = bev_query
         for layer in self.layers:
@@ -608,55 +559,29 @@ class DecoderLayer(nn.Module):
 
 
 class Decoder(nn.Module):
-    """BF DetectionTransformerDecoder with iterative refinement (DESIGN.md O15) fused with the head (O16): layer
-    lid samples the BEV at its reference (x, y); t = reg_branches[lid](output) refines x, y (code 0:2) and z
-    (code 4) in logit space, the next reference sigmoid(.) detached; the head's centre is that refined reference
-    in metres, computed once (BF evaluates the reg branch twice, with the same values and gradients)."""
+    """BF DetectionTransformerDecoder with iterative refinement (O15) fused with the head (O16): layer lid samples
+    the BEV at its reference (x, y); t = reg_branches[lid](output) refines x, y (code 0:2) and z (code 4) in logit
+    space, the next reference sigmoid(.) detached; the head's centre is that reference in metres (computed once)."""
 
     def __init__(self, cfg):
         super().__init__()
         self.bev_h, self.bev_w, self.pc_range = cfg.bev_h, cfg.bev_w, cfg.pc_range
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.num_decoder_layers))
 
-    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None, extension=None, context=None):
+    def forward(self, query, query_pos, ref, bev, reg_branches, cls_branches, mask=None):
         """query, query_pos (B, Nt, C); ref (B, Nt, 3) in (0, 1); bev (B, Q, C); mask (B, Nt, Nt) or None ->
-        dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10), the extension's extras stacked per layer); the
-        seam: extension(lid, code, bev_map (B, C, H, W), context) -> (code, extras dict)."""
-        lo = ref.new_tensor(self.pc_range[:3])
-        size = ref.new_tensor([b - a for a, b in zip(self.pc_range[:3], self.pc_range[3:])])
+        dict(cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10))."""
         bev_shapes = [(self.bev_h, self.bev_w)]
-        cls_all, code_all, extras = [], [], {}
-        if extension is not None:
-            bev_map = bev.view(bev.shape[0], self.bev_h, self.bev_w, -1).permute(0, 3, 1, 2)       # (B, C, H, W)
+        cls_all, code_all = [], []
         for lid, layer in enumerate(self.layers):
             query = layer(query, query_pos, ref[..., :2].unsqueeze(2), bev, bev_shapes, mask)   # (B, Nt, C)
             t = reg_branches[lid](query)                                                         # (B, Nt, 10)
             new = (torch.cat([t[..., 0:2], t[..., 4:5]], -1) + inverse_sigmoid(ref)).sigmoid()   # (B, Nt, 3)
-            xyz = new * size + lo                                                                # metres
-            code = torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1)        # (B, Nt, 10)
-            if extension is not None:
-                code, extra = extension(lid, code, bev_map, context)
-                for k, v in extra.items():
-                    extras.setdefault(k, []).append(v)
-            code_all.append(code)
+            xyz = to_metres(new, self.pc_range)
+            code_all.append(torch.cat([xyz[..., 0:2], t[..., 2:4], xyz[..., 2:3], t[..., 5:]], -1))  # (B, Nt, 10)
             cls_all.append(cls_branches[lid](query))
             ref = new.detach()
-        return dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all),
-                    **{k: torch.stack(v) for k, v in extras.items()})
-
-
-#### Head (DESIGN.md O16) ####
-
-
-def cls_branch(C, num_classes):
-    """[Linear(C, C), LayerNorm, ReLU] × 2 -> Linear(C, K) (BEVFormerHead, Sequential indices 0-6)."""
-    return nn.Sequential(nn.Linear(C, C), nn.LayerNorm(C), nn.ReLU(inplace=True), nn.Linear(C, C), nn.LayerNorm(C),
-                         nn.ReLU(inplace=True), nn.Linear(C, num_classes))
-
-
-def reg_branch(C, code_size):
-    """[Linear(C, C), ReLU] × 2 -> Linear(C, 10) (BEVFormerHead, Sequential indices 0-4)."""
-    return nn.Sequential(nn.Linear(C, C), nn.ReLU(), nn.Linear(C, C), nn.ReLU(), nn.Linear(C, code_size))
+        return dict(cls_logits=torch.stack(cls_all), box_code=torch.stack(code_all))
 
 
 #### NMS-free decoding (DESIGN.md O19) ####
@@ -685,7 +610,6 @@ def results_in_range(boxes, scores, labels):
 
 class Bottleneck(nn.Module):
     """ResNet v1.5 bottleneck (pytorch style: the stride sits in the 3×3 conv), torchvision parameter names."""
-    expansion = 4
 
     def __init__(self, inplanes, planes, stride=1, downsample=None):
         super().__init__()
@@ -709,7 +633,6 @@ class ResNet(nn.Module):
     """Bottleneck ResNet-50/101 without fc (mmdet ResNet, style pytorch) -> the stages in out_indices. frozen_stages
     (stem + layer1..k) and, with frozen_bn, every BN: requires_grad=False and eval mode (mmdet _freeze_stages,
     norm_eval). torchvision's names (its weights load with strict=False) and random init; no DCN (DESIGN.md G)."""
-    out_strides = (4, 8, 16, 32)
 
     def __init__(self, depth=50, out_indices=(3,), frozen_stages=1, frozen_bn=True):
         super().__init__()
@@ -728,7 +651,7 @@ class ResNet(nn.Module):
             inplanes = planes * 4
         self.layer1, self.layer2, self.layer3, self.layer4 = layers
         self.out_channels = [256 * 2 ** i for i in self.out_indices]
-        self.stride = self.out_strides[self.out_indices[-1]]
+        self.stride = 4 * 2 ** self.out_indices[-1]                                  # C2..C5: strides 4..32
         for m in self.modules():  # torchvision init
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode='fan_out', nonlinearity='relu')
@@ -782,8 +705,7 @@ class TinyCNN(nn.Module):
 class FPN(nn.Module):
     """mmdet FPN: 1×1 lateral convs, top-down nearest upsampling + add, 3×3 output convs (bias, no norm, no
     activation); extra levels by stride-2 3×3 convs on the last output (add_extra_convs='on_output'; with
-    relu_before_extra_convs only the second and later extra convs see a ReLU). Xavier-uniform init, bias 0.
-    """
+    relu_before_extra_convs only the second and later extra convs see a ReLU). Xavier-uniform init, bias 0."""
 
     def __init__(self, in_channels, out_channels, num_outs):
         super().__init__()
@@ -806,59 +728,23 @@ class FPN(nn.Module):
         return outs
 
 
-#### Initialization of the whole model (DESIGN.md O21) ####
-
-
-def init_bevformer_(model):
-    """BF PerceptionTransformer.init_weights then BEVFormerHead.init_weights, in their order (DESIGN.md O21):
-    Xavier on every transformer weight, each deformable module's own init, normal level / camera embeddings,
-    reference_points Xavier with bias 0; the last cls bias -log(99) (prior 0.01), other head layers torch's."""
-    transformer = [model.encoder, model.decoder, model.reference_points, model.can_bus_mlp]
-    with torch.no_grad():
-        for part in transformer:
-            for p in part.parameters():
-                if p.dim() > 1:
-                    nn.init.xavier_uniform_(p)
-        nn.init.xavier_uniform_(model.level_embeds)
-        nn.init.xavier_uniform_(model.cams_embeds)
-        for m in model.modules():
-            if isinstance(m, DeformableAttention):
-                init_deformable_(m, groups=m.L * getattr(m, 'num_bev_queue', 1))
-            elif isinstance(m, SpatialCrossAttention):
-                nn.init.xavier_uniform_(m.output_proj.weight)
-                nn.init.zeros_(m.output_proj.bias)
-        nn.init.normal_(model.level_embeds)
-        nn.init.normal_(model.cams_embeds)
-        nn.init.xavier_uniform_(model.reference_points.weight)
-        nn.init.zeros_(model.reference_points.bias)
-        for branch in model.cls_branches:
-            nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
-
-
 #### Detector (DESIGN.md O3, O6, O23) ####
 
 
 class BEVFormer(nn.Module):
-    """BEVFormer (BF P/bevformer/detectors/bevformer.py + PerceptionTransformer + BEVFormerHead), flat. No
-    GridMask (DESIGN.md D); nothing is placed on a device in __init__; float32 and float64 both work.
+    """BEVFormer (BF P/bevformer/detectors/bevformer.py + PerceptionTransformer + BEVFormerHead), flat; no GridMask
+    (DESIGN.md D); float32 and float64 both work. One behaviour, the paper's with the project's fixes (DESIGN.md
+    A-C, E); official.OfficialBEVFormer overrides the three methods where the released weights were trained
+    otherwise: rotate_prev, tsa_reference, history_deltas. Inputs are checked at the public methods."""
 
-    The one seam (DESIGN.md: The seam): `extension`, a module class built as extension(cfg) after the head's
-    branches, adds to each decoder layer's box code (Decoder.forward); forward builds its context once per
-    frame, extension.context(model, bev, can_bus, prev_bev, prev_exists). velocity.py's head is the one user;
-    the paper presets and the official weights have none (extension=None: exactly BEVFormer)."""
-
-    def __init__(self, cfg: BEVFormerConfig, extension=None):
+    def __init__(self, cfg: BEVFormerConfig):
         super().__init__()
         if not isinstance(cfg, BEVFormerConfig):
             raise TypeError(f'cfg must be a BEVFormerConfig, got {type(cfg).__name__}')
         self.cfg = cfg
         C, Q = cfg.embed_dims, cfg.bev_h * cfg.bev_w
-        # image backbone + neck
-        if cfg.backbone == 'tiny_cnn':
-            self.img_backbone = TinyCNN(cfg.tiny_cnn_channels)
-        else:
-            self.img_backbone = ResNet(50 if cfg.backbone == 'resnet50' else 101, cfg.out_indices,
-                                       cfg.frozen_stages, cfg.frozen_bn)
+        self.img_backbone = TinyCNN(cfg.tiny_cnn_channels) if cfg.backbone == 'tiny_cnn' else \
+            ResNet(50 if cfg.backbone == 'resnet50' else 101, cfg.out_indices, cfg.frozen_stages, cfg.frozen_bn)
         self.img_neck = FPN(self.img_backbone.out_channels, C, cfg.num_fpn_levels)
         self.stride = self.img_backbone.stride  # padded image size must be a multiple (extra FPN levels round up)
         # BEV queries and their embeddings (BEVFormerHead, PerceptionTransformer.init_layers; DESIGN.md O6)
@@ -874,14 +760,34 @@ class BEVFormer(nn.Module):
         self.query_embedding = nn.Embedding(cfg.num_query, 2 * C)  # [query_pos ‖ content]
         self.reference_points = nn.Linear(C, 3)
         self.decoder = Decoder(cfg)
-        # one cls / reg branch per decoder layer (with_box_refine=True), BEVFormerHead._init_layers (DESIGN.md O16)
-        self.cls_branches = nn.ModuleList(cls_branch(C, cfg.num_classes) for _ in range(cfg.num_decoder_layers))
-        self.reg_branches = nn.ModuleList(reg_branch(C, 10) for _ in range(cfg.num_decoder_layers))
-        self.extension = None if extension is None else extension(cfg)  # the seam (built here: the same init)
-        init_bevformer_(self)
+        # the head, per decoder layer (with_box_refine=True; BEVFormerHead._init_layers, DESIGN.md O16): cls =
+        # [Linear, LayerNorm, ReLU] × 2 -> Linear(C, K), reg = [Linear, ReLU] × 2 -> Linear(C, 10)
+        self.cls_branches = nn.ModuleList(nn.Sequential(
+            nn.Linear(C, C), nn.LayerNorm(C), nn.ReLU(inplace=True), nn.Linear(C, C), nn.LayerNorm(C),
+            nn.ReLU(inplace=True), nn.Linear(C, cfg.num_classes)) for _ in range(cfg.num_decoder_layers))
+        self.reg_branches = nn.ModuleList(nn.Sequential(nn.Linear(C, C), nn.ReLU(), nn.Linear(C, C), nn.ReLU(),
+                                                        nn.Linear(C, 10)) for _ in range(cfg.num_decoder_layers))
+        self._init_weights()
         # convolutions run channels-last (NHWC), oneDNN's and cuDNN's faster layout: the same values up to rounding
         self.img_backbone.to(memory_format=torch.channels_last)
         self.img_neck.to(memory_format=torch.channels_last)
+
+    @torch.no_grad()
+    def _init_weights(self):
+        """What BF PerceptionTransformer / BEVFormerHead.init_weights leave (O21), each parameter drawn once: Xavier on
+        the transformer's weights but the deformable modules' and SCA's (they init themselves), normal level / camera
+        embeddings, reference_points bias 0, the last cls bias -log(99) (prior 0.01), other head layers torch's."""
+        own = {id(p) for m in self.modules() if isinstance(m, (DeformableAttention, SpatialCrossAttention))
+               for p in m.parameters()}
+        for part in (self.encoder, self.decoder, self.reference_points, self.can_bus_mlp):
+            for p in part.parameters():
+                if p.dim() > 1 and id(p) not in own:
+                    nn.init.xavier_uniform_(p)
+        nn.init.normal_(self.level_embeds)
+        nn.init.normal_(self.cams_embeds)
+        nn.init.zeros_(self.reference_points.bias)
+        for branch in self.cls_branches:
+            nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
 
     def extract_feats(self, img):  # BF extract_img_feat, no GridMask
         """img (B, N, 3, H, W) -> list over L levels of (B, N, C, h, w)."""
@@ -897,39 +803,36 @@ class BEVFormer(nn.Module):
     # ---- BEV encoder, Eq. (1) z_bev = BEVEnc(X_views) ----
 
     def encode(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None):
-        """BEV features of one frame: (B, N, 3, H, W) -> bev (B, Q, C), q = i·W + j. lidar2img (B, N, 4, 4) maps
-        lidar points to padded-image pixels; can_bus (B, 18) in BEVFormer's delta form (DESIGN.md O5); prev_bev
-        (B, Q, C) the previous frame's BEV, or None; prev_exists (B,) bool (None: all True): a sample without
-        history uses the official no-history rule for itself (DESIGN.md C, O12)."""
-        return self._encode_feats(self.extract_feats(img), lidar2img, can_bus, img.shape[-2:], prev_bev=prev_bev,
-                                  prev_exists=prev_exists)
-
-    def _encode_feats(self, feats, lidar2img, can_bus, img_shape, prev_bev, prev_exists):
-        cfg = self.cfg
-        B, N = feats[0].shape[:2]
-        C, H, W, Q = cfg.embed_dims, cfg.bev_h, cfg.bev_w, cfg.bev_h * cfg.bev_w
-        dtype, device = self.bev_embedding.weight.dtype, self.bev_embedding.weight.device
+        """BEV features of one frame: (B, N, 3, H, W) -> bev (B, Q, C), q = i·W + j. lidar2img (B, N, 4, 4): lidar
+        points to padded-image pixels; can_bus (B, 18) in the delta form (O5); prev_bev (B, Q, C) or None;
+        prev_exists (B,) bool (None: all True): a sample without history takes the no-history rule (C, O12)."""
+        feats = self.extract_feats(img)
+        B, N = img.shape[:2]
         _check_tensor('lidar2img', lidar2img, 4, (B, N, 4, 4))
         _check_tensor('can_bus', can_bus, 2, (B, 18))
         if prev_bev is not None:
-            _check_tensor('prev_bev', prev_bev, 3, (B, Q, C))
+            _check_tensor('prev_bev', prev_bev, 3, (B, self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims))
         if prev_exists is not None:
             _check_tensor('prev_exists', prev_exists, 1, (B,), kind='bool')
             if prev_bev is None and bool(prev_exists.any()):
                 raise ValueError('prev_exists is True for a sample but prev_bev is None')
+        return self._encode_feats(feats, lidar2img, can_bus, img.shape[-2:], prev_bev, prev_exists)
+
+    def _encode_feats(self, feats, lidar2img, can_bus, img_shape, prev_bev, prev_exists):
+        cfg = self.cfg
+        B, N = feats[0].shape[:2]
+        C, H, W = cfg.embed_dims, cfg.bev_h, cfg.bev_w
+        dtype, device = self.bev_embedding.weight.dtype, self.bev_embedding.weight.device
         can_bus = can_bus.to(device)
-        exists = (torch.zeros(B, dtype=torch.bool, device=device) if prev_bev is None else
-                  torch.ones(B, dtype=torch.bool, device=device) if prev_exists is None else prev_exists.to(device))
+        exists = prev_exists.to(device) if prev_exists is not None else torch.full((B,), prev_bev is not None,
+                                                                                   device=device)
 
         # BEV queries + learned positional embedding + can_bus MLP (DESIGN.md O6-O8)
-        bev_query = self.bev_embedding.weight[None].expand(B, Q, C)                              # (B, Q, C)
+        bev_query = self.bev_embedding.weight[None] + self.can_bus_mlp(can_bus.to(dtype))[:, None, :]  # (B, Q, C)
         bev_pos = self.positional_encoding(B).to(dtype)                                          # (B, Q, C)
-        bev_query = bev_query + self.can_bus_mlp(can_bus.to(dtype))[:, None, :]
-        shift = self.ego_shift(can_bus).to(dtype)                                                # (B, 2)
-        prev = None
-        if prev_bev is not None:
-            prev_bev = self.rotate_prev(prev_bev.to(dtype), can_bus)
-            prev = torch.stack([prev_bev, bev_query], 1)  # (B, 2, Q, C): the current half is the encoder input (O12)
+        shift = bev_shift(can_bus, cfg.pc_range).to(dtype)                                        # (B, 2)
+        # (B, 2, Q, C) [the rotated previous BEV ‖ the encoder input], TSA's queue (O12)
+        prev = None if prev_bev is None else torch.stack([self.rotate_prev(prev_bev.to(dtype), can_bus), bev_query], 1)
 
         # image features: + camera and level embeddings, levels concatenated (DESIGN.md O6)
         flat, img_shapes = [], []
@@ -939,33 +842,28 @@ class BEVFormer(nn.Module):
             flat.append(f + self.cams_embeds[None, :, None, :] + self.level_embeds[None, None, lvl:lvl + 1, :])
         value = torch.cat(flat, 2).reshape(B * N, -1, C)                                        # (B·N, S, C)
 
-        ref_3d = reference_points_3d(H, W, cfg.num_z_anchors, B, device, dtype,
-                                     cfg.pc_range[5] - cfg.pc_range[2])                         # (B, D, Q, 3)
+        ref_3d = reference_points_3d(H, W, cfg.num_z_anchors, B, device, dtype, cfg.pc_range[5] - cfg.pc_range[2])
         ref_2d = reference_points_2d(H, W, B, device, dtype)                                   # (B, Q, 1, 2)
         ref_cam, bev_mask = point_sampling(ref_3d, cfg.pc_range, lidar2img.to(device), img_shape)
         cams = (value, ref_cam.to(dtype), bev_mask, img_shapes)
-        return self.encoder(bev_query, bev_pos=bev_pos, prev=prev, exists=exists, ref_2d=ref_2d, shift=shift,
-                            cams=cams)
-
-    def ego_shift(self, can_bus):
-        """(B, 18) -> (B, 2): where TSA reads the previous BEV, + shift of each reference (DESIGN.md O7)."""
-        return bev_shift(can_bus, self.cfg.bev_h, self.cfg.bev_w, self.cfg.pc_range)
+        return self.encoder(bev_query, bev_pos=bev_pos, prev=prev, exists=exists,
+                            hybrid_ref=self.tsa_reference(ref_2d, shift, exists), cams=cams)
 
     def rotate_prev(self, prev_bev, can_bus):
-        """The previous BEV (B, Q, C) rotated by the ego's Δyaw (can_bus[:, 17]) (DESIGN.md O8, A)."""
-        cfg = self.cfg
-        return rotate_bev(prev_bev, can_bus[:, 17], cfg.bev_h, cfg.bev_w, cfg.pc_range,
-                          OFFICIAL_ROTATE_CENTER if cfg.official_quirks else None, cfg.prev_bev_interp)
+        """The previous BEV (B, Q, C) rotated by the ego's Δyaw (can_bus[:, 17]) about the grid centre (O8, A)."""
+        c = self.cfg
+        return rotate_bev(prev_bev, rotation_theta(can_bus[:, 17], c.pc_range), c.bev_h, c.bev_w, c.prev_bev_interp)
+
+    @staticmethod
+    def tsa_reference(ref_2d, shift, exists):
+        """TSA's references (2B, Q, 1, 2): hybrid_reference, the previous half shifted (DESIGN.md B)."""
+        return hybrid_reference(ref_2d, shift, exists)
+
+    history_deltas = staticmethod(can_bus_deltas)  # VideoInference's can_bus rule: Δyaw wrapped (DESIGN.md E)
 
     def bev_map(self, bev):
         """(B, Q, C) -> (B, C, H, W) view: row i <-> lidar y, column j <-> lidar x (q = i·W + j)."""
-        H, W, C = self.cfg.bev_h, self.cfg.bev_w, self.cfg.embed_dims
-        _check_tensor('bev', bev, 3, (None, H * W, C))
-        return bev.view(bev.shape[0], H, W, C).permute(0, 3, 1, 2)
-
-    def frame_context(self, bev, can_bus, prev_bev=None, prev_exists=None):
-        """What the extension (the seam) reads of a frame besides each layer's box code, or None without one."""
-        return None if self.extension is None else self.extension.context(self, bev, can_bus, prev_bev, prev_exists)
+        return bev.view(bev.shape[0], self.cfg.bev_h, self.cfg.bev_w, -1).permute(0, 3, 1, 2)
 
     # ---- decoder + head, Eq. (1) q'_dec = Dec(z_bev, q_dec); Head ----
 
@@ -977,43 +875,43 @@ class BEVFormer(nn.Module):
         query_pos, query = query_pos[None].expand(batch_size, Nq, C), query[None].expand(batch_size, Nq, C)
         return query, query_pos, self.reference_points(query_pos).sigmoid()                    # ref (B, Nq, 3)
 
-    def decode(self, bev, context=None):
-        """Decoder + head over the BEV (B, Q, C) -> dict(cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10)):
-        official BEVFormer's Nq learned queries with iterative refinement, per layer; box centres in metres
-        (DESIGN.md O16). context: frame_context's (the extension's input)."""
-        return self.decode_queries(bev, *self.learned_queries(bev.shape[0]), context=context)
+    def decode(self, bev):
+        """Decoder + head over the BEV (B, Q, C) -> dict(cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10)): the Nq
+        learned queries, iterative refinement, per layer; box centres in metres (DESIGN.md O16)."""
+        _check_tensor('bev', bev, 3, (None, self.cfg.bev_h * self.cfg.bev_w, self.cfg.embed_dims))
+        return self._decode(bev, *self.learned_queries(bev.shape[0]))
 
-    def decode_queries(self, bev, query, query_pos, reference_points, self_attn_mask=None, context=None):
-        """A given query set through decode's layers, refinement and head: bev (B, Q, C); query, query_pos
-        (B, Nt, C); reference_points (B, Nt, 3) in (0, 1); self_attn_mask (B, Nt, Nt) bool, True = blocked, or
-        None (an all-False mask is no mask) -> decode's outputs over the Nt queries. GT-QI (Eq. 5) decodes
-        [learned ‖ GT] here under gt_qi.build_self_attn_mask (train.CLIPBEVFormer.forward)."""
-        cfg = self.cfg
-        C, dtype = cfg.embed_dims, self.query_embedding.weight.dtype
-        _check_tensor('bev', bev, 3, (None, cfg.bev_h * cfg.bev_w, C))
+    def decode_queries(self, bev, query, query_pos, reference_points, self_attn_mask=None):
+        """A given query set through decode's layers, refinement and head: bev (B, Q, C); query, query_pos (B, Nt, C);
+        reference_points (B, Nt, 3) in (0, 1); self_attn_mask (B, Nt, Nt) bool, True = blocked, or None -> decode's
+        outputs over the Nt queries. GT-QI (Eq. 5) decodes [learned ‖ GT] here (train.CLIPBEVFormer.forward)."""
+        C = self.cfg.embed_dims
+        _check_tensor('bev', bev, 3, (None, self.cfg.bev_h * self.cfg.bev_w, C))
         B = bev.shape[0]
         _check_tensor('query', query, 3, (B, None, C))
-        G = query.shape[1]
-        _check_tensor('query_pos', query_pos, 3, (B, G, C))
-        _check_tensor('reference_points', reference_points, 3, (B, G, 3))
-        mask = self_attn_mask
-        if mask is not None:
-            _check_tensor('self_attn_mask', mask, 3, (B, G, G), kind='bool')
-            mask = mask if bool(mask.any()) else None  # the very ops of official BEVFormer
+        Nt = query.shape[1]
+        _check_tensor('query_pos', query_pos, 3, (B, Nt, C))
+        _check_tensor('reference_points', reference_points, 3, (B, Nt, 3))
+        if self_attn_mask is not None:
+            _check_tensor('self_attn_mask', self_attn_mask, 3, (B, Nt, Nt), kind='bool')
+        return self._decode(bev, query, query_pos, reference_points, self_attn_mask)
+
+    def _decode(self, bev, query, query_pos, reference_points, mask=None):
+        dtype = self.query_embedding.weight.dtype
+        mask = mask if mask is not None and bool(mask.any()) else None  # no mask: the very ops of official BEVFormer
         return self.decoder(query.to(dtype), query_pos.to(dtype), reference_points.to(dtype), bev, self.reg_branches,
-                            self.cls_branches, mask, self.extension, context)
+                            self.cls_branches, mask)
 
     def forward(self, img, lidar2img, can_bus, prev_bev=None, prev_exists=None):
         """One frame: encode + decode -> dict(bev (B, Q, C), cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10))."""
         bev = self.encode(img, lidar2img, can_bus, prev_bev, prev_exists)
-        return dict(bev=bev, **self.decode(bev, self.frame_context(bev, can_bus, prev_bev, prev_exists)))
+        return dict(bev=bev, **self._decode(bev, *self.learned_queries(bev.shape[0])))
 
     @torch.no_grad()
     def history_bev(self, imgs, lidar2imgs, can_buses, exists):
-        """The training queue's history (BF obtain_history_bev): the BEV of its last frame (B, Q, C), or None if
-        T' = 0. imgs (B, T', N, 3, H, W), lidar2imgs (B, T', N, 4, 4), can_buses (B, T', 18), exists (B, T') bool
-        (each frame's prev_bev_exists). Eval mode (dropout off), no grad, the mode restored after; frame i > 0 is
-        aligned to frame i-1 where exists[:, i], else starts afresh."""
+        """The training queue's history (BF obtain_history_bev): its last frame's BEV (B, Q, C), None if T' = 0.
+        imgs (B, T', N, 3, H, W), lidar2imgs (B, T', N, 4, 4), can_buses (B, T', 18), exists (B, T') bool; in eval
+        mode, no grad (the mode restored after); frame i > 0 aligned to frame i-1 where exists[:, i]."""
         _check_tensor('imgs', imgs, 6)
         B, Tp = imgs.shape[:2]
         _check_tensor('lidar2imgs', lidar2imgs, 5, (B, Tp, imgs.shape[2], 4, 4))
@@ -1029,8 +927,7 @@ class BEVFormer(nn.Module):
             prev = None
             for i in range(Tp):
                 prev = self._encode_feats([f[:, i] for f in feats], lidar2imgs[:, i], can_buses[:, i],
-                                          imgs.shape[-2:], prev_bev=prev,
-                                          prev_exists=None if prev is None else exists[:, i])
+                                          imgs.shape[-2:], prev, None if prev is None else exists[:, i])
         finally:
             self.train(was_training)
         return prev
@@ -1049,60 +946,19 @@ class BEVFormer(nn.Module):
         return results_in_range(*top_k_decode(cls_logits[-1, :, :Nq], box_code[-1, :, :Nq], cfg.max_num))
 
 
-class VideoInference:
-    """Test-time temporal inference (BF BEVFormer.forward_test, video_test_mode=True), per sample of a batch:
-    each call (img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18) absolute, scene_tokens) -> (list of
-    B result dicts, bev (B, Q, C)). A call's history is the call cfg.history_gap back: its BEV and can_bus
-    (can_bus_deltas), or none where the scene token differs. `frame` runs the model on the delta form (eval
-    mode, no grad); export.OnnxInference runs a graph there."""
-
-    def __init__(self, model, cfg=None):
-        self.model, self.cfg = model, cfg or model.cfg
-        self.held = collections.deque(maxlen=self.cfg.history_gap)  # (bev, can_bus, tokens) of the last k calls
-
-    def __call__(self, img, lidar2img, can_bus, scene_tokens):
-        scene_tokens = list(scene_tokens)
-        B = img.shape[0]
-        if len(scene_tokens) != B:
-            raise ValueError(f'scene_tokens must have one token per sample ({B}), got {len(scene_tokens)}')
-        can_bus = can_bus.to(img.device)
-        if len(self.held) < self.held.maxlen or self.held[0][0].shape[0] != B:
-            prev_bev, prev_cb, exists = None, can_bus, torch.zeros(B, dtype=torch.bool, device=img.device)
-        else:
-            prev_bev, prev_cb, prev_tokens = self.held[0]
-            exists = torch.tensor([a == b for a, b in zip(scene_tokens, prev_tokens)], device=img.device)
-        deltas = can_bus_deltas(can_bus, prev_cb, exists, wrap=not self.cfg.official_quirks)
-        dets, bev = self.frame(img, lidar2img, deltas.to(img.dtype), prev_bev, exists)  # no history: its own rule
-        self.held.append((bev, can_bus, scene_tokens))
-        return dets, bev
-
-    @torch.no_grad()
-    def frame(self, img, lidar2img, can_bus, prev_bev, exists):
-        """One frame -> (list of B result dicts, bev (B, Q, C)); prev_bev None when no call is held."""
-        was_training = self.model.training
-        self.model.eval()
-        try:
-            out = self.model(img, lidar2img, can_bus, prev_bev, exists)
-        finally:
-            self.model.train(was_training)
-        return self.model.get_bboxes(out['cls_logits'], out['box_code']), out['bev']
-
-
 #### Parameter count (DESIGN.md O24) and command line ####
 
 
 def random_inputs(cfg, batch_size=1, img_size=None, dtype=torch.float32, generator=None):
     """Random (img (B, N, 3, H, W), lidar2img (B, N, 4, 4), can_bus (B, 18)) of a config's shapes, for shapes and
     timing: a ring of N cameras 1.5 m up looking outward (focal W/2, ≈ 90°), 1 m forward motion, Δyaw 2°."""
-    H, W = img_size or cfg.img_size
-    N = cfg.num_cams
+    (H, W), N = img_size or cfg.img_size, cfg.num_cams
     img = torch.randn(batch_size, N, 3, H, W, generator=generator, dtype=dtype)
     K = torch.tensor([[W / 2, 0, W / 2, 0], [0, W / 2, H / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=torch.float64)
     mats = []
-    for n in range(N):  # camera axes (x right, y down, z forward) in the lidar frame: forward at yaw 2πn/N + π/2
-        c, s = math.cos(2 * math.pi * n / N + math.pi / 2), math.sin(2 * math.pi * n / N + math.pi / 2)
-        l2c = torch.tensor([[s, -c, 0, 0], [0, 0, -1, 1.5], [c, s, 0, 0], [0, 0, 0, 1]], dtype=torch.float64)
-        mats.append(K @ l2c)
+    for a in (2 * math.pi * n / N + math.pi / 2 for n in range(N)):  # camera n looks out at yaw a: its axes
+        c, s = math.cos(a), math.sin(a)                                 # (x right, y down, z forward) in lidar
+        mats.append(K @ torch.tensor([[s, -c, 0, 0], [0, 0, -1, 1.5], [c, s, 0, 0], [0, 0, 0, 1]], dtype=torch.float64))
     lidar2img = torch.stack(mats)[None].expand(batch_size, N, 4, 4).to(dtype).clone()
     can_bus = torch.zeros(batch_size, 18, dtype=dtype)
     can_bus[:, 0], can_bus[:, 1] = math.cos(0.3), math.sin(0.3)
@@ -1112,34 +968,29 @@ def random_inputs(cfg, batch_size=1, img_size=None, dtype=torch.float32, generat
 
 
 def main(argv=None):
-    """python bevformer.py [--preset NAME] [--key=value ...]: build, one random forward, print the parameters."""
+    """python bevformer.py [--preset NAME] [--key=value ...]: build, one random forward, print the sizes."""
     p = Parser(prog='bevformer.py', description='Build a BEVFormer preset, run one random frame, print its sizes.',
                epilog='Any BEVFormerConfig field can be set with --key=value (type-checked).')
     p.add_argument('--preset', default='tiny', choices=sorted(PRESETS), help='model preset (default tiny)')
     args, rest = p.parse_known_args(argv)
     try:
-        bad = [t for t in rest if not t.startswith('--') or '=' not in t]
-        if bad:
-            raise ValueError(f'unexpected argument {bad[0]!r}')
+        if any(not t.startswith('--') or '=' not in t for t in rest):
+            raise ValueError(f'unexpected argument {next(t for t in rest if not t.startswith("--") or "=" not in t)!r}')
         cfg = get_config(args.preset, **{k: literal(v) for k, _, v in (t[2:].partition('=') for t in rest)})
     except (ValueError, TypeError) as e:
         print(f'bevformer.py: error: {e}', file=sys.stderr)
         return 2
-    torch.manual_seed(0)
-    model = BEVFormer(cfg).eval()
-    print(f'preset {args.preset}: {cfg}')
+    model = BEVFormer(cfg).eval()  # random weights: no seed needed, sizes only
     parts = collections.Counter()  # top-level part -> parameters, in definition order (frozen ones included)
     for name, p in model.named_parameters():
         parts[name.split('.')[0]] += p.numel()
-    print('\n'.join(f'  {part:<22s} {n:>12,d}' for part, n in parts.items()))
-    print(f'trainable parameters: {sum(p.numel() for p in model.parameters() if p.requires_grad):,d}')
+    print(f'preset {args.preset}: {cfg}\n' + '\n'.join(f'  {part:<22s} {n:>12,d}' for part, n in parts.items())
+          + f'\ntrainable parameters: {sum(p.numel() for p in model.parameters() if p.requires_grad):,d}')
     img, lidar2img, can_bus = random_inputs(cfg)
     with torch.no_grad():
         feats, out = model.extract_feats(img), model(img, lidar2img, can_bus)
-        dets = model.get_bboxes(out['cls_logits'], out['box_code'])
-    shapes = {'img': img, 'lidar2img': lidar2img, 'can_bus': can_bus, **{f'feature level {k}': f for k, f in
-              enumerate(feats)}, 'bev': out['bev'], 'cls_logits': out['cls_logits'], 'box_code': out['box_code'],
-              **{f'decoded {k}': v for k, v in dets[0].items()}}
+    shapes = {'img': img, **{f'feature level {k}': f for k, f in enumerate(feats)}, **out,
+              **{f'decoded {k}': v for k, v in model.get_bboxes(out['cls_logits'], out['box_code'])[0].items()}}
     print('  '.join(f'{k} {tuple(v.shape)}' for k, v in shapes.items()))
     print(f'total parameters: {sum(p.numel() for p in model.parameters())}')
     return 0

@@ -1,22 +1,26 @@
 """A run's configuration: TrainConfig and its presets, the model a config builds, the checkpoints that carry one.
 
     TrainConfig (everything but the model) + model preset name + model_overrides -> bevformer.BEVFormerConfig
-    (model_config) -> BEVFormer, with velocity.py's head when velocity_head (build_model).
+    (model_config) -> BEVFormer, or official.OfficialBEVFormer for an official checkpoint (build_model).
 
 train.py trains and evaluates a config, export.py exports the model a config builds, viz.py / experiments.py
-read configs back from checkpoints (load_checkpoint, config_from_checkpoint). A command line sets any field
+read configs back from checkpoints (load_checkpoint, config_from_checkpoint); a checkpoint is written by
+save_checkpoint (the RNG states with it) and a run's summary records source_commit. A command line sets any field
 with --key=value (parse_override: a TrainConfig or a BEVFormerConfig field, type-checked against its default).
 No shapes here: the model's legend is bevformer.py's, the training step's train.py's.
 """
+import io
 import os
-from dataclasses import dataclass, field, fields, replace
+import subprocess
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import torch
 
 import bevformer
 import official
 import scenes
-import velocity
 from gt_bev import FORMATS, LM_BACKENDS
-from utils import config_value, literal
+from utils import config_value, literal, write_atomic
 
 
 class UsageError(Exception):
@@ -31,7 +35,6 @@ class TrainConfig:
     """
     model: str = 'bevformer-tiny'       # preset name in bevformer.PRESETS
     model_overrides: dict = field(default_factory=dict)  # BEVFormerConfig fields set by this train preset
-    velocity_head: bool = False         # the CPU preset's motion head on BEVFormer's (velocity.py, the one seam)
     # data: scenes.SyntheticScenes
     train_scenes: int = 40
     val_scenes: int = 10
@@ -109,15 +112,15 @@ CPU_RECIPE = dict(lr=1e-3, backbone_lr_mult=1.0, warmup_steps=150)
 
 TRAIN_PRESETS = {
     # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 30 min on 2 cores.
-    # BEVFormer's head + velocity.py's motion head; history='last': the history frame is always the one
-    # history_gap keyframes back, as at inference (DESIGN.md H).
-    'tiny': TrainConfig(model='tiny', **CPU_RECIPE, history='last', velocity_head=True),
+    # history='last': the history frame is always the one history_gap keyframes back, as at inference
+    # (DESIGN.md H).
+    'tiny': TrainConfig(model='tiny', **CPU_RECIPE, history='last'),
     # Seconds, for tests: the tiny preset narrowed to 160x96 images and a handful of frames.
     'smoke': TrainConfig(
         model='tiny', model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,
                              num_query=20, max_num=20, tiny_cnn_channels=(8, 16, 32, 32)),
         train_scenes=2, val_scenes=1, frames_per_scene=3, image_scale=0.1, steps=4, schedule_steps=8,
-        log_every=1, ckpt_every=2, history='last', velocity_head=True, **{**CPU_RECIPE, 'warmup_steps': 2}),
+        log_every=1, ckpt_every=2, history='last', **{**CPU_RECIPE, 'warmup_steps': 2}),
     # The paper's schedules (GPU): 24 epochs of 28k samples at a global batch of 8 (BF bevformer_tiny.py /
     # bevformer_base.py), here on synthetic scenes of the nuScenes size.
     'bevformer-tiny': TrainConfig(model='bevformer-tiny', train_scenes=700, val_scenes=150, frames_per_scene=40,
@@ -158,9 +161,10 @@ def model_config(cfg):
         raise UsageError(str(e)) from None
 
 
-def build_model(cfg):
-    """The inference model of a run: BEVFormer(model_config(cfg)), with velocity.py's head when cfg.velocity_head."""
-    return bevformer.BEVFormer(model_config(cfg), extension=velocity.VelocityHead if cfg.velocity_head else None)
+def build_model(cfg, official_weights=False):
+    """The inference model of a run: BEVFormer(model_config(cfg)); official.OfficialBEVFormer (the behaviours the
+    released weights were trained with) for an official checkpoint's weights."""
+    return (official.OfficialBEVFormer if official_weights else bevformer.BEVFormer)(model_config(cfg))
 
 
 def variant_name(cfg):
@@ -179,16 +183,16 @@ def variant_name(cfg):
 
 def load_checkpoint(path, model_overrides=None):
     """-> the checkpoint dict; UsageError (one line) if it is missing, unreadable or not one of ours. An official
-    BEVFormer checkpoint (official.py) becomes one of ours for --eval-only: the bevformer-tiny train preset, the
-    model with official_quirks=True (the behaviours its weights were trained with) and the command line's
-    model_overrides (the file records no config), plain BEVFormer (no GT flow)."""
+    BEVFormer checkpoint (official.py) becomes one of ours for --eval-only, marked 'official' (build_model's
+    official_weights): the bevformer-tiny train preset with the command line's model_overrides (the file records
+    no config), no GT flow."""
     if not os.path.isfile(path):
         raise UsageError(f'checkpoint {path} does not exist')
     try:
         ckpt = official.read_checkpoint(path)
         if official.is_official_checkpoint(ckpt):
             cfg = TRAIN_PRESETS['bevformer-tiny']
-            cfg = replace(cfg, model_overrides={**cfg.model_overrides, **(model_overrides or {}), 'official_quirks': True},
+            cfg = replace(cfg, model_overrides={**cfg.model_overrides, **(model_overrides or {})},
                           gt_bev_weight=0.0, gt_qi_weight=0.0)
             return official.as_train_checkpoint(ckpt, path, cfg, model_config(cfg))
     except ValueError as e:
@@ -220,3 +224,47 @@ def config_from_checkpoint(ckpt, path):
         return TrainConfig(**{**d, 'model_overrides': overrides})
     except (ValueError, TypeError) as e:
         raise UsageError(f'checkpoint {path}: {e}') from None
+
+
+def save_checkpoint(path, trainer, optimizer, scheduler, step, cfg, preset, rng_states):
+    """Atomic (utils.write_atomic). `model` = the inference BEVFormer's state_dict only."""
+    state = {
+        'model': trainer.model.state_dict(),
+        'gt_modules': {k: m.state_dict() for k, m in trainer.gt_modules().items()},
+        'optimizer': optimizer.state_dict(),
+        'scheduler': scheduler.state_dict(),
+        'step': step,
+        'config': {'preset': preset, 'train': asdict(cfg), 'model': asdict(trainer.model.cfg)},
+        'rng': rng_states,
+    }
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    write_atomic(path, buf.getvalue())
+
+
+def rng_state(device):
+    state = {'torch': torch.get_rng_state()}
+    if device.type == 'cuda':
+        state['cuda'] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(state, device):
+    torch.set_rng_state(state['torch'])
+    if device.type == 'cuda' and 'cuda' in state:
+        torch.cuda.set_rng_state(state['cuda'], device)
+
+
+def source_commit():
+    """The git commit this tree runs at ('<sha>', '<sha>-dirty' with uncommitted changes to tracked files outside
+    runs/, the results), or None outside a git checkout: what summary.json records beside the resolved config."""
+    root = os.path.dirname(os.path.abspath(__file__))
+    try:
+        sha = subprocess.run(['git', '-C', root, 'rev-parse', 'HEAD'], capture_output=True, text=True, timeout=30)
+        dirty = subprocess.run(['git', '-C', root, 'status', '--porcelain', '--untracked-files=no', '--', '.',
+                                ':!runs'], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if sha.returncode != 0:
+        return None
+    return sha.stdout.strip() + ('-dirty' if dirty.stdout.strip() else '')

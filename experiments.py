@@ -25,8 +25,8 @@ Protocol
      builds the same model and batch and runs 3 training steps (no tracemalloc). The measurement is
      bench.measure_efficiency, beside the benchmarks' other timing helpers.
   4. The time-reversal probe (`--only probe`, minutes): does the history reach the velocity output? A fresh
-     model trains on standing-ego frames seen with their past and with their future as history (GT +v / -v),
-     once with the set's config and once with BEVFormer's own head instead of velocity.py's (time_reversal_probe).
+     model of the set's config trains on standing-ego frames seen with their past and with their future as
+     history (GT +v / -v), then reads its velocity under both (time_reversal_probe).
   5. The report (EXPERIMENTS.md, tables.py): what is not reproduced, the setup, Tables 1 to 5, the temporal
      ablation, the probe and the efficiency table, each with the command that reproduces it, and an Analysis
      section of computed facts (differences, paired per seed, against the seed spread). Text between
@@ -71,11 +71,11 @@ import scenes
 import tables
 import train
 from tables import ALL_VARIANTS, DEFAULT_VARIANTS, LM_VARIANTS, MASK_VARIANTS, TEMPORAL_VARIANTS, VARIANTS
-from velocity import MOVING_SPEED
+from nuscenes_metrics import MOVING_SPEED
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
 # (tests/test_train.py)
 from bench import build_trainer, machine_info, measure_efficiency, step0_batch  # noqa: F401
-from utils import Parser
+from utils import Parser, write_json
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 TRAIN_PY = os.path.join(ROOT, 'train.py')
@@ -541,7 +541,7 @@ def check_plan(out_dir, preset, overrides, seed, write):
     plan = {**fp, 'overrides': list(overrides), 'machine': machine_info(), 'created': time.strftime('%Y-%m-%d %H:%M')}
     if write:
         os.makedirs(out_dir, exist_ok=True)
-        train.write_json(path, plan)
+        write_json(path, plan)
     return plan
 
 
@@ -708,7 +708,7 @@ def efficiency_stage(args, overrides, threads, log):
     except (RuntimeError, config.UsageError) as e:
         log(f'efficiency FAILED: {e}')
         return 1
-    train.write_json(os.path.join(args.out, STAGE_FILES['efficiency']), eff)
+    write_json(os.path.join(args.out, STAGE_FILES['efficiency']), eff)
     b, c = eff['baseline'], eff['clip']
     log(f'efficiency           done {time.time() - t0:8.0f} s  CLIP/baseline: inference '
         f'{c["infer_ms"] / b["infer_ms"]:.3f}, training step {c["train_ms"] / b["train_ms"]:.3f}, step peak RSS '
@@ -718,14 +718,13 @@ def efficiency_stage(args, overrides, threads, log):
 
 
 def probe_stage(args, overrides, log):
-    """The time-reversal probe with BEVFormer's head and with the preset's, into OUT/time_reversal.json."""
+    """The time-reversal probe of the set's CLIP-BEVFormer config, into OUT/time_reversal.json."""
     t0 = time.time()
     base = variant_args(args.preset, 'clip', args.seeds[0], overrides)
     if args.threads:
         base.append(f'--threads={args.threads}')
-    probe = {'bevformer': time_reversal_probe(base + ['--velocity_head=False'], log=log),
-             'preset': time_reversal_probe(base, log=log)}
-    train.write_json(os.path.join(args.out, PROBE_FILE), probe)
+    probe = {'bevformer': time_reversal_probe(base, log=log)}
+    write_json(os.path.join(args.out, PROBE_FILE), probe)
     for name, r in probe.items():
         log(f'probe ({name}) {format_probe(r)}')
     log(f'probe                done {time.time() - t0:8.0f} s')

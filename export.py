@@ -19,7 +19,7 @@ graph at run time, a data-dependent shape onnxruntime handles), by torch's dynam
 writing, the graph runs in onnxruntime on two frames (the first without history, the second with the first's BEV)
 and each output must equal PyTorch's within TOLERANCE of that output's scale (max |PyTorch|, at least 1), or the
 export fails with one line. The run's config travels in the graph's metadata: train.py --onnx reads it and runs the
-graph through OnnxInference, bevformer.VideoInference's history with the graph for the model.
+graph through OnnxInference, evaluate.VideoInference's history with the graph for the model.
 """
 import contextlib
 import io
@@ -34,6 +34,8 @@ import torch
 
 import bevformer
 import config
+import evaluate
+import official
 from utils import Parser, write_atomic
 
 GRAPH_INPUTS = ('img', 'lidar2img', 'can_bus', 'prev_bev', 'prev_exists')
@@ -116,18 +118,19 @@ def onnx_checkpoint(path):
     try:
         saved = json.loads(meta['clip_bevformer'])
         return {'config': {k: saved[k] for k in ('preset', 'train', 'model')}, 'step': saved['step'], 'onnx': True,
-                'inference_parameters': saved.get('inference_parameters')}
+                'official': bool(saved.get('official')), 'inference_parameters': saved.get('inference_parameters')}
     except (KeyError, ValueError, TypeError):
         raise config.UsageError(f'ONNX graph {path} holds no export.py config (metadata clip_bevformer)') from None
 
 
-class OnnxInference(bevformer.VideoInference):
-    """bevformer.VideoInference through a graph of export.py in onnxruntime: the same history and can_bus rules,
-    the graph's positional inputs (img, lidar2img, can_bus, prev_bev, prev_exists) and outputs (bev, cls_logits,
-    box_code, boxes, scores, labels), the centre-range filter of get_bboxes applied here."""
+class OnnxInference(evaluate.VideoInference):
+    """evaluate.VideoInference through a graph of export.py in onnxruntime: the same history and can_bus rules
+    (official.py's for a graph of official weights), the graph's positional inputs (img, lidar2img, can_bus,
+    prev_bev, prev_exists) and outputs (bev, cls_logits, box_code, boxes, scores, labels), the centre-range filter
+    of get_bboxes applied here."""
 
-    def __init__(self, path, cfg, threads=0):
-        super().__init__(None, cfg)
+    def __init__(self, path, cfg, threads=0, official_weights=False):
+        super().__init__(None, cfg, official.official_can_bus_deltas if official_weights else bevformer.can_bus_deltas)
         self.session = onnx_session(path, threads)
         inputs = self.session.get_inputs()
         self.names, self.img_shape = [i.name for i in inputs], tuple(inputs[0].shape)
@@ -180,7 +183,7 @@ def op_types(path):
 
 
 def export(model, path, meta, log=print):
-    """Write `model` (a BEVFormer, any extension) as the one-frame graph to `path` atomically, with `meta` (a
+    """Write `model` (a BEVFormer, or OfficialBEVFormer) as the one-frame graph to `path` atomically, with `meta` (a
     train.py checkpoint's 'config' dict, step and source) in its metadata; verify it -> verify's figures."""
     need_extra()
     import onnx
@@ -222,9 +225,10 @@ def source(args):
     if args.official and not ckpt.get('official'):
         raise config.UsageError(f'{args.official} is not an official BEVFormer checkpoint (give it with --ckpt)')
     cfg = config.config_from_checkpoint(ckpt, args.ckpt or args.official)
-    model = config.build_model(cfg)
+    model = config.build_model(cfg, official_weights=bool(ckpt.get('official')))
     model.load_state_dict(ckpt['model'])
-    return model, {**ckpt['config'], 'step': ckpt['step'], 'source': os.path.abspath(args.ckpt or args.official)}
+    return model, {**ckpt['config'], 'step': ckpt['step'], 'official': bool(ckpt.get('official')),
+                   'source': os.path.abspath(args.ckpt or args.official)}
 
 
 def main(argv=None):

@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from bevformer import _check_tensor
+from bevformer import _check_tensor, to_unit
 from utils import PC_RANGE
 
 
@@ -52,10 +52,9 @@ def digit_features(labels, boxes, num_classes, pc_range):
     Normalized box (project decision 1): cx, cy, cz scaled to [0, 1] by pc_range; log w, log l, log h;
     sin yaw, cos yaw. Velocity is not an input, so GT queries cannot copy it.
     """
-    x0, y0, z0, x1, y1, z1 = pc_range
-    cx, cy, cz, w, l, h, yaw = boxes[:, :7].unbind(-1)
-    box = torch.stack([(cx - x0) / (x1 - x0), (cy - y0) / (y1 - y0), (cz - z0) / (z1 - z0),
-                       w.log(), l.log(), h.log(), yaw.sin(), yaw.cos()], -1)                   # (N, 8)
+    w, l, h, yaw = boxes[:, 3:7].unbind(-1)
+    box = torch.cat([to_unit(boxes[:, :3], pc_range), torch.stack([w.log(), l.log(), h.log(), yaw.sin(), yaw.cos()],
+                                                                  -1)], -1)                      # (N, 8)
     return torch.cat([F.one_hot(labels, num_classes).to(box.dtype), box], -1)                  # (N, K + 8)
 
 
@@ -112,23 +111,13 @@ def footprint_points(boxes, grid=4):
     return torch.stack([cx + a * cos - b * sin, cy + a * sin + b * cos], -1)                     # (..., S, 2)
 
 
-def read_footprints(bev_map, boxes, pc_range, grid=4, shift=None):
-    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, C, n, grid²): bilinear reads at footprint_points (grid_sample,
-    align_corners=False, zero padding; off the map reads 0), each at its normalized position + shift (B, 2)
-    when given (a previous BEV's ego-motion shift, as TSA samples it). Row <-> lidar y, column <-> lidar x:
-    the grid is (2·x_n − 1, 2·y_n − 1) of the normalized position."""
-    x0, y0, _, x1, y1, _ = pc_range
-    pts = footprint_points(boxes.to(bev_map.dtype), grid)                                         # (B, n, S, 2)
-    loc = torch.stack([(pts[..., 0] - x0) / (x1 - x0), (pts[..., 1] - y0) / (y1 - y0)], -1)
-    if shift is not None:
-        loc = loc + shift[:, None, None, :].to(loc)
-    return F.grid_sample(bev_map, loc * 2 - 1, mode='bilinear', padding_mode='zeros', align_corners=False)
-
-
 def pool_footprints(bev_map, boxes, pc_range, grid=4):
-    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, n, C): the mean of the grid × grid reads inside each
-    rotated box footprint (read_footprints)."""
-    return read_footprints(bev_map, boxes, pc_range, grid).mean(-1).transpose(1, 2)               # (B, n, C)
+    """bev_map (B, C, H, W), boxes (B, n, ≥7) -> (B, n, C): the mean of grid × grid bilinear reads at
+    footprint_points inside each rotated box footprint (grid_sample, align_corners=False, zero padding: off the
+    map reads 0). Row <-> lidar y, column <-> lidar x: the grid is 2·(x_n, y_n) − 1 of the normalized position."""
+    loc = to_unit(footprint_points(boxes.to(bev_map.dtype), grid), pc_range)                     # (B, n, S, 2)
+    reads = F.grid_sample(bev_map, loc * 2 - 1, mode='bilinear', padding_mode='zeros', align_corners=False)
+    return reads.mean(-1).transpose(1, 2)                                                          # (B, n, C)
 
 
 def box_pool(bev, boxes, batch_index, pc_range=PC_RANGE, grid=4):

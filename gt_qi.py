@@ -16,7 +16,7 @@ beyond a sample's count), Nq learned queries, Nt = Nq + G decoder queries, Ld de
 import torch
 import torch.nn as nn
 
-from bevformer import _check_tensor
+from bevformer import _check_tensor, to_unit
 from gt_bev import _check_pc_range
 from matcher import detection_losses
 from utils import PC_RANGE
@@ -49,10 +49,7 @@ class GTQueries(nn.Module):
         counts = onehot.sum(0)                                                                    # (B,)
         G = int(counts.max()) if N else 0
 
-        x0, y0, z0, x1, y1, z1 = self.pc_range
-        lo = torch.tensor([x0, y0, z0], dtype=beta.dtype, device=dev)
-        size = torch.tensor([x1 - x0, y1 - y0, z1 - z0], dtype=beta.dtype, device=dev)
-        ref = ((boxes_cat[:, :3].to(beta.dtype) - lo) / size).clamp(self.eps, 1 - self.eps)     # (N, 3)
+        ref = to_unit(boxes_cat[:, :3].to(beta.dtype), self.pc_range).clamp(self.eps, 1 - self.eps)  # (N, 3)
 
         query = beta.new_zeros(B, G, C).index_put((batch_index, slot), beta)
         query_pos = beta.new_zeros(B, G, C).index_put((batch_index, slot), self.pos_proj(beta))
@@ -92,7 +89,7 @@ def build_self_attn_mask(num_query, valid):
 def split_outputs(out, num_query):
     """Decoder/head outputs over [learned ‖ GT] -> (learned dict, GT dict), split along the query axis (dim 2).
 
-    out: dict of (Ld, B, Nt, ...) tensors: cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10) and the extension's.
+    out: dict of (Ld, B, Nt, ...) tensors: cls_logits (Ld, B, Nt, K), box_code (Ld, B, Nt, 10).
     """
     learned, gt = {}, {}
     for k, v in out.items():
@@ -112,7 +109,7 @@ def gt_qi_loss(gt_out, gt_labels, gt_boxes_code, valid, num_norm=None, prefix='g
     gt_boxes_code: lists of B (G_b,) / (G_b, 10) in the box code; valid (B, G) from GTQueries. No matching;
     padded slots weigh 0; normalized by the number of GT queries (num_norm, default max(#valid, 1)).
     Keys: 'gt_qi.loss_cls', 'gt_qi.loss_bbox', 'gt_qi.d0.loss_cls', ... (with the default prefix).
-    loss_kwargs (weight_cls, weight_bbox, alpha, gamma, code_weights, extension) go to matcher.detection_losses,
+    loss_kwargs (weight_cls, weight_bbox, alpha, gamma, code_weights) go to matcher.detection_losses,
     so that L_GT-QI uses the very L_perc of the learned queries.
     """
     _check_tensor('valid', valid, 2, kind='bool')

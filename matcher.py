@@ -18,9 +18,7 @@ import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
-from bevformer import _check_tensor
-
-CODE_WEIGHTS = (1.0,) * 8 + (0.2, 0.2)  # BEVFormer code_weights: velocity counts 0.2 in the L1 loss
+from bevformer import CODE_WEIGHTS, _check_tensor
 
 #### Input check of the public entry points (the matcher, perception_loss, detection_losses) ####
 
@@ -154,8 +152,7 @@ def sigmoid_focal_loss(logits, targets, alpha=0.25, gamma=2.0):
 
 
 def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_norm=None, query_valid=None,
-                    weight_cls=2.0, weight_bbox=0.25, alpha=0.25, gamma=2.0, code_weights=CODE_WEIGHTS,
-                    extension=None):
+                    weight_cls=2.0, weight_bbox=0.25, alpha=0.25, gamma=2.0, code_weights=CODE_WEIGHTS):
     """L_perc of Eq. (1) for one decoder layer, given the assignment -> {'loss_cls', 'loss_bbox', ...}.
 
     cls_logits (B, Nq, K), box_preds (B, Nq, 10); gt_labels / gt_boxes lists of B (G_b,) / (G_b, 10) code;
@@ -167,9 +164,6 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
       official filter, a matched GT whose code is not finite (e.g. a zero size) is left out of the L1.
     - n = max(num_norm, 1), num_norm defaulting to the number of matched queries (official cls_avg_factor and
       num_total_pos, which train.py replaces by the DDP-averaged count).
-    - extension (the seam of bevformer.BEVFormer's head, here for its loss): extension(rows, targets, rho, n)
-      -> (rho, terms) on the matched rows (flat indices into B·Nq) with finite targets: it may replace the
-      element-wise |pred − target| terms rho (M, 10) before the weighting and add named terms after these two.
     Deviation: no nan_to_num on the losses (official does it), so a diverging run is caught by train.py.
     """
     _check_inputs(cls_logits, box_preds, gt_labels, gt_boxes, batched=True)
@@ -198,23 +192,18 @@ def perception_loss(cls_logits, box_preds, gt_labels, gt_boxes, indices, num_nor
     # regression: matched rows with a finite target code
     keep = torch.isfinite(targets).all(-1)                                                       # (M,)
     w = torch.as_tensor(code_weights, dtype=box_preds.dtype, device=dev)
-    rho = (box_preds.reshape(B * Nq, 10)[rows[keep]] - targets[keep]).abs()                      # (M', 10)
-    terms = {}
-    if extension is not None:
-        rho, terms = extension(rows[keep], targets[keep], rho, n)
-    return {'loss_cls': loss_cls, 'loss_bbox': weight_bbox * (rho * w).sum() / n, **terms}
+    l1 = (box_preds.reshape(B * Nq, 10)[rows[keep]] - targets[keep]).abs()                       # (M', 10)
+    return {'loss_cls': loss_cls, 'loss_bbox': weight_bbox * (l1 * w).sum() / n}
 
 
 def detection_losses(all_cls, all_box, gt_labels, gt_boxes, matcher=None, indices=None, num_norm=None,
-                     query_valid=None, prefix='', extension=None, **loss_kwargs):
+                     query_valid=None, prefix='', **loss_kwargs):
     """L_perc on every decoder layer, summed with equal weights by the caller (BEVFormerHead.loss).
 
     all_cls (Ld, B, Nq, K), all_box (Ld, B, Nq, 10). Either `indices` (one fixed assignment for all layers, as
     GT-QI uses) or a `matcher` (matched again on every layer, as BEVFormer does; default HungarianMatcher()).
     Keys: f'{prefix}loss_cls', f'{prefix}loss_bbox' for the last layer and f'{prefix}d{i}.loss_cls',
-    f'{prefix}d{i}.loss_bbox' for layers i = 0..Ld-2 (mmdet DETRHead naming), and the extension's terms alike.
-    extension(layer, rows, targets, rho, n): perception_loss's seam, told the layer. loss_kwargs go to
-    perception_loss.
+    f'{prefix}d{i}.loss_bbox' for layers i = 0..Ld-2 (mmdet DETRHead naming). loss_kwargs go to perception_loss.
     """
     _check_tensor('all_cls', all_cls, 4)
     _check_tensor('all_box', all_box, 4, tuple(all_cls.shape[:-1]) + (10,))
@@ -227,9 +216,8 @@ def detection_losses(all_cls, all_box, gt_labels, gt_boxes, matcher=None, indice
     for i in range(Ld):
         idx = indices if indices is not None else matcher.match_batch(all_cls[i].detach(), all_box[i].detach(),
                                                                       gt_labels, gt_boxes)
-        ext = None if extension is None else (lambda *a, _i=i: extension(_i, *a))
         terms = perception_loss(all_cls[i], all_box[i], gt_labels, gt_boxes, idx, num_norm=num_norm,
-                                query_valid=query_valid, extension=ext, **loss_kwargs)
+                                query_valid=query_valid, **loss_kwargs)
         tag = prefix if i == Ld - 1 else f'{prefix}d{i}.'
         losses.update({tag + k: v for k, v in terms.items()})
     return losses

@@ -55,7 +55,7 @@ How a sample is built (what BEVFormer's converter and dataset do, with the devki
   Otherwise they are derived from the keyframe ego poses of the scene: forward speed and yaw rate by centred
   differences, acceleration by the centred difference of the speeds (one-sided at the ends; 0 in a
   one-sample scene). `ds.can_bus_source[scene_idx]` says which ('can_bus' or 'ego_pose').
-  official_can_bus=True (train.py sets it with official_quirks) reads them as BEVFormer's converter does, for
+  official_can_bus=True (train.py sets it for an official checkpoint) reads them as BEVFormer's converter does, for
   the official weights: the first pose message after the sample (the last one if none is later), and zeros
   for a scene without CAN data.
 - Images (`images`): as the official test pipeline makes them: the JPEG decoded by Pillow to float32 RGB,

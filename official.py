@@ -10,10 +10,11 @@ iter, mmcv_version, time, hook_msgs), so torch.load(weights_only=True) reads the
 names differ from bevformer.py's by module paths only, one name for one name (official_name); the values
 differ in one place, the yaw rows of the regression branches (official_yaw_rows); the head's frozen
 code_weights are checked against the config and dropped. The weights were trained with three temporal
-behaviours that the project fixes (DESIGN.md A, B, E): BEVFormerConfig.official_quirks=True restores them,
-and the official test path's inputs are the project's own (DESIGN.md: Official weights): the one image
-resize of nuscenes_data.py, and can_bus entries 7:16 as the official converter reads them
-(nuscenes_data.NuScenesDataset(official_can_bus=True), which train.py sets with official_quirks).
+behaviours that the project fixes (DESIGN.md A, B, E): OfficialBEVFormer, the model of every official
+checkpoint (config.build_model(official_weights=True)), restores them. The official test path's inputs are the project's
+own (DESIGN.md: Official weights): the one image resize of nuscenes_data.py, and can_bus entries 7:16 as the
+official converter reads them (nuscenes_data.NuScenesDataset(official_can_bus=True), train.py's for an official
+checkpoint).
 """
 import io
 import os
@@ -43,6 +44,50 @@ _OFFICIAL_NAMES = [  # (bevformer.py's name, the official name); the first match
     (r'((bev_embedding|query_embedding|positional_encoding|cls_branches|reg_branches)\..+)', _HEAD + r'\1'),
 ]
 _YAW_ROWS = r'reg_branches\.\d+\.4\.(weight|bias)'  # the last Linear of every reg_branch (Sequential index 4)
+ROTATE_CENTER = (100, 100)  # BF PerceptionTransformer rotate_center default: (column, row) pixels from the top left
+
+
+#### The behaviours the released weights were trained with (DESIGN.md: Official weights) ####
+
+
+def official_theta(angle_deg, bev_h, bev_w, center=ROTATE_CENTER):
+    """Δyaw (B,) degrees -> affine_grid matrices (B, 2, 3) of torchvision's rotate(prev, Δ, center) as BF calls it:
+    a pixel rotation about `center` (not the grid centre, undoing DESIGN.md A), translation c - R·c."""
+    ang = torch.deg2rad(angle_deg.to(torch.promote_types(angle_deg.dtype, torch.float32)))
+    cos, sin = torch.cos(ang), torch.sin(ang)
+    cx, cy = center[0] - bev_w / 2, center[1] - bev_h / 2                                 # from the grid centre
+    return torch.stack([torch.stack([cos, -sin * bev_h / bev_w, (cx - cos * cx + sin * cy) / (bev_w / 2)], -1),
+                        torch.stack([sin * bev_w / bev_h, cos, (cy - sin * cx - cos * cy) / (bev_h / 2)], -1)], 1)
+
+
+def official_hybrid_reference(ref_2d, shift, exists):
+    """TSA references (2B, Q, 1, 2) as the released weights were trained: [ref + shift, ref + shift] (BF's
+    shift_ref_2d aliases ref_2d, so both halves move; undoes DESIGN.md B); [ref, ref] without history."""
+    B, Q = ref_2d.shape[:2]
+    moved = ref_2d + (shift * exists[:, None].to(shift.dtype))[:, None, None, :]
+    return torch.stack([moved, moved], 1).reshape(2 * B, Q, *ref_2d.shape[2:])
+
+
+def official_can_bus_deltas(can_bus, prev, exists):
+    """bevformer.can_bus_deltas with BF's unwrapped Δyaw (forward_test: can_bus[-1] -= the previous angle; undoes
+    DESIGN.md E): a heading across north gives e.g. -356°, not +4°."""
+    out = bevformer.can_bus_deltas(can_bus, prev, exists)
+    out[:, 17] = torch.where(exists, can_bus[:, 17] - prev[:, 17], out.new_zeros(()))
+    return out
+
+
+class OfficialBEVFormer(bevformer.BEVFormer):
+    """BEVFormer as the released checkpoints were trained: the same modules and names (their weights load
+    strictly), the three temporal behaviours above in place of the project's fixes."""
+
+    def rotate_prev(self, prev_bev, can_bus):
+        cfg = self.cfg
+        return bevformer.rotate_bev(prev_bev, official_theta(can_bus[:, 17], cfg.bev_h, cfg.bev_w), cfg.bev_h,
+                                    cfg.bev_w, cfg.prev_bev_interp)
+
+    tsa_reference = staticmethod(official_hybrid_reference)
+    history_deltas = staticmethod(official_can_bus_deltas)
+
 
 
 def official_name(name):
@@ -162,7 +207,7 @@ def official_state_dict(obj, cfg, source='checkpoint', model=None):
 def load_official(path, cfg, model=None):
     """The official BEVFormer checkpoint at `path` -> a state_dict for BEVFormer(cfg) (strict load).
 
-    Evaluate it with cfg.official_quirks=True: the temporal behaviours the weights were trained with.
+    Evaluate it with OfficialBEVFormer(cfg): the temporal behaviours the weights were trained with.
     model: a BEVFormer(cfg) to read the expected names and shapes from (default: one is built here).
     """
     return official_state_dict(read_checkpoint(path), cfg, str(path), model)[0]
@@ -170,8 +215,8 @@ def load_official(path, cfg, model=None):
 
 def as_train_checkpoint(obj, path, train_cfg, model_cfg):
     """An official checkpoint -> a checkpoint dict of train.py's layout for --eval-only (config.load_checkpoint):
-    the weights mapped onto BEVFormer(model_cfg) (official_quirks set by the caller), no GT modules, no optimizer,
-    the preset 'bevformer-tiny' and the meta's iteration as its step."""
+    the weights mapped onto BEVFormer(model_cfg), marked 'official' (evaluated by OfficialBEVFormer), no GT
+    modules, no optimizer, the preset 'bevformer-tiny' and the meta's iteration as its step."""
     state, _ = official_state_dict(obj, model_cfg, f'checkpoint {path}')
     meta = obj.get('meta') if isinstance(obj.get('meta'), dict) else {}
     return {'model': state, 'gt_modules': {}, 'optimizer': None, 'scheduler': None, 'rng': [], 'official': True,
@@ -183,7 +228,7 @@ def as_train_checkpoint(obj, path, train_cfg, model_cfg):
 
 
 def main(argv=None):
-    """Map an official checkpoint onto BEVFormer(preset, official_quirks=True), report; --save OUT.pt writes
+    """Map an official checkpoint onto OfficialBEVFormer(preset), report; --save OUT.pt writes
     {'model': state_dict, 'config': BEVFormerConfig fields}, read back with torch.load(OUT, weights_only=True)
     and no mm* package. Exit 0, or 2 with one line on stderr."""
     p = Parser(prog='official.py', description='Map the official BEVFormer checkpoint (mmcv layout) onto '
@@ -193,12 +238,12 @@ def main(argv=None):
     p.add_argument('--preset', default='bevformer-tiny', help='model preset (default bevformer-tiny)')
     args = p.parse_args(argv)
     try:
-        cfg = bevformer.get_config(args.preset, official_quirks=True)
+        cfg = bevformer.get_config(args.preset)
         sd, report = official_state_dict(read_checkpoint(args.ckpt), cfg, args.ckpt)
     except (ValueError, TypeError) as e:
         print(f'official.py: {e}', file=sys.stderr)
         return 2
-    print(f'{args.ckpt} -> BEVFormer({args.preset}, official_quirks=True): every name and shape of its state_dict')
+    print(f'{args.ckpt} -> OfficialBEVFormer({args.preset}): every name and shape of its state_dict')
     for line in report:
         print(f'  {line}')
     if args.save:

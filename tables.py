@@ -371,13 +371,12 @@ def probe(ctx):
            'past frame as history (GT velocity +v) and with its future frame as history (GT −v); only the '
            'history tells the two apart. Then, for the queries matched to moving GT (>= 1 m/s): flip = '
            'Σ ((v_past − v_future)/2 · û) / Σ |u| (1: the velocity follows the history, 0: it ignores it) and '
-           'the cosine of each output to its target. Beside it the same probe with BEVFormer\'s own head and loss '
-           '(`--velocity_head=False`) instead of velocity.py\'s.', '']
+           'the cosine of each output to its target, for BEVFormer\'s own head and loss.', '']
     r = ctx.get('probe')
     if not r:
         return out + ['Not measured yet.', '']
-    rows = [[name, p['steps'], p['moving_gt']] + [f'{p[k]:.3f}' for k in ('flip', 'cos_forward', 'cos_reversed')]
-            for name, p in (('BEVFormer\'s', r['bevformer']), ('the preset\'s (velocity.py)', r['preset']))]
+    p = r['bevformer']
+    rows = [['BEVFormer\'s', p['steps'], p['moving_gt']] + [f'{p[k]:.3f}' for k in ('flip', 'cos_forward', 'cos_reversed')]]
     return out + [md_table(['Velocity head and loss', 'Steps', 'Moving GT', 'Flip', 'cos (past)', 'cos (future)'],
                            rows), '']
 

@@ -1,12 +1,12 @@
 """The one training / evaluation script of CLIP-BEVFormer: `python train.py --tiny`.
 
-Top to bottom: the lr schedule -> data (synthetic nuScenes-shaped scenes, BEVFormer's training queue) -> the training
-model (the inference BEVFormer + the GT flow of CLIP-BEVFormer, Eq. (6): L = L_base + L_GT-BEV + L_GT-QI)
--> AdamW with warm-up + cosine, gradient clipping -> checkpoints -> evaluation with nuscenes_metrics.py on
-the val split, frames in order with the previous BEV carried through each scene.
+Top to bottom, as the paper trains: the data (BEVFormer's training queue on synthetic nuScenes-shaped scenes or a
+dataroot) -> the training model (BEVFormer + the GT flow of CLIP-BEVFormer) and its loss, Eq. (6): L = L_base +
+L_GT-BEV + L_GT-QI -> one optimization step (AdamW, warm-up + cosine, clipping) -> the loop -> the evaluation of the
+val split (evaluate.py) -> run management (sessions, checkpoints, logs) -> the command line, main last.
 
-    python train.py --tiny                      # CLIP-BEVFormer (GT-BEV + GT-QI, MLP encoder), CPU, ≈ 30 min
-    python train.py --tiny --baseline           # plain BEVFormer, same data / steps / hyperparameters
+    python train.py --tiny                      # CLIP-BEVFormer: BEVFormer + GT-BEV + GT-QI (MLP encoder), CPU
+    python train.py --tiny --baseline           # exactly BEVFormer (Eq. 1's loss), same data / steps / recipe
     python train.py --tiny --resume             # continue runs/tiny-clip from its checkpoint.pt
     python train.py --eval-only --ckpt runs/tiny-clip/checkpoint.pt --mask-camera random   # paper Table 3
     python train.py --tiny --dataroot data/nuscenes --version v1.0-mini  # a nuScenes dataroot (nuscenes_data.py)
@@ -22,11 +22,9 @@ G GT queries (padded per batch), Ld decoder layers, K classes.
 """
 import argparse
 import glob
-import io
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -39,30 +37,18 @@ import torch.distributed as dist
 import torch.nn as nn
 
 import bevformer
+import evaluate
 import export
 import nuscenes_data
 import nuscenes_metrics
 import scenes
-import velocity
 from config import (BOOKKEEPING, HISTORIES, MODEL_FIELDS, TRAIN_FIELDS, TRAIN_PRESETS, TrainConfig, UsageError,
-                    build_model, config_from_checkpoint, load_checkpoint, model_config, parse_override, variant_name)
+                    build_model, config_from_checkpoint, load_checkpoint, model_config, parse_override, rng_state,
+                    save_checkpoint, set_rng_state, source_commit, variant_name)
 from gt_bev import GTBEV, LMGTEncoder, build_gt_encoder
 from gt_qi import GTQueries, build_self_attn_mask, gt_qi_loss, split_outputs
 from matcher import HungarianMatcher, detection_losses
-from utils import Parser, peak_rss_mb, write_atomic
-
-class NonFinite(Exception):
-    """The run diverged (a NaN/inf in the model outputs or the loss): stop without writing a checkpoint."""
-
-
-def lr_factor(step, cfg):
-    """The learning-rate multiplier at a step (pure): linear warm-up from warmup_ratio, then cosine to
-    min_lr_ratio at schedule_steps, then flat. Official: warm-up per iteration, cosine per epoch (DESIGN.md O22, H)."""
-    progress = min(step, cfg.schedule_steps) / max(cfg.schedule_steps, 1)
-    factor = cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-    if step < cfg.warmup_steps:
-        factor *= 1 - (1 - step / cfg.warmup_steps) * (1 - cfg.warmup_ratio)
-    return factor
+from utils import Parser, peak_rss_mb, write_atomic, write_json
 
 
 #### Data: the training queue (BF CustomNuScenesDataset.prepare_train_data + union2one) ####
@@ -159,18 +145,19 @@ def step_items(step, rank, world, cfg, n):
     return epoch, perm[start:start + cfg.batch_size].tolist()
 
 
-#### The training model: BEVFormer + the GT flow ####
+#### The training model: BEVFormer + the GT flow, Eq. (6) ####
+
+
+class NonFinite(Exception):
+    """The run diverged (a NaN/inf in the model outputs or the loss): stop without writing a checkpoint."""
 
 
 def encode_queue(model, batch):
-    """The current frame's BEV of a batch of training queues -> (bev (B, Q, C), the frame context of the model's
-    extension or None). The history frames run without grad, in eval mode (BF obtain_history_bev); then the
-    current frame."""
+    """The current frame's BEV (B, Q, C) of a batch of training queues, Eq. (1)'s z_bev: the history frames
+    without grad, in eval mode (BF obtain_history_bev), then the current frame."""
     img, l2i, cb, exists = batch['img'], batch['lidar2img'], batch['can_bus'], batch['exists']
     prev_bev = model.history_bev(img[:, :-1], l2i[:, :-1], cb[:, :-1], exists[:, :-1]) if img.shape[1] > 1 else None
-    prev_exists = exists[:, -1] if prev_bev is not None else None
-    bev = model.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, prev_exists)
-    return bev, model.frame_context(bev, cb[:, -1], prev_bev, prev_exists)
+    return model.encode(img[:, -1], l2i[:, -1], cb[:, -1], prev_bev, exists[:, -1] if prev_bev is not None else None)
 
 
 class CLIPBEVFormer(nn.Module):
@@ -204,47 +191,37 @@ class CLIPBEVFormer(nn.Module):
         gt_boxes, gt_labels = batch['gt_boxes'], batch['gt_labels']
         gt_codes = [bevformer.encode_boxes(b) for b in gt_boxes]
         B = batch['img'].shape[0]
-        bev, context = encode_queue(m, batch)
+        bev = encode_queue(m, batch)                                                             # Eq. (1)
 
         if self.gt_bev is not None:
             beta, batch_index, boxes_cat, _ = self.gt_bev.encode(gt_labels, gt_boxes, batch.get('gt_scenes'))  # Eq. (2)
         if self.gt_qi is None:
-            out = m.decode(bev, context)                                                         # learned queries
+            out = m.decode(bev)                                                                  # learned queries
             outs = [out]
         else:  # Eq. (5): [learned ‖ GT] queries in one pass; the mask keeps them apart (DESIGN.md U)
             gtq = self.gt_qi(beta, batch_index, boxes_cat, B)
             queries = [torch.cat(pair, 1) for pair in zip(m.learned_queries(B), (gtq['query'], gtq['query_pos'],
                                                                                   gtq['reference_points']))]
             Nq = m.cfg.num_query
-            outs = split_outputs(m.decode_queries(bev, *queries, build_self_attn_mask(Nq, gtq['valid']), context), Nq)
+            outs = split_outputs(m.decode_queries(bev, *queries, build_self_attn_mask(Nq, gtq['valid'])), Nq)
             out, gt_out = outs
         if not all(torch.isfinite(o['cls_logits']).all() and torch.isfinite(o['box_code']).all() for o in outs):
             raise NonFinite('non-finite model outputs (the matcher cannot assign them)')
 
         loss_kw = dict(weight_cls=self.cfg.cls_weight, weight_bbox=self.cfg.bbox_weight, code_weights=m.cfg.code_weights)
         losses = detection_losses(out['cls_logits'], out['box_code'], gt_labels, gt_codes, matcher=self.matcher,
-                                  num_norm=num_norm, extension=self.extension_loss(out), **loss_kw)  # L_base, Eq. (1)
+                                  num_norm=num_norm, **loss_kw)                                  # L_base, Eq. (1)
         if self.cfg.gt_bev_weight > 0:                                                           # Eq. (3)-(4)
             losses['loss_gt_bev'] = self.gt_bev.loss(m.bev_map(bev), boxes_cat, batch_index, beta)
         if self.gt_qi is not None:
-            losses.update(gt_qi_loss(gt_out, gt_labels, gt_codes, gtq['valid'], num_norm=num_norm,
-                                     extension=self.extension_loss(gt_out), **loss_kw))
-        if m.extension is not None:  # velocity.py: its reads at the GT boxes
-            losses.update(m.extension.read_loss(m.bev_map(bev), gt_boxes, context, num_norm))
+            losses.update(gt_qi_loss(gt_out, gt_labels, gt_codes, gtq['valid'], num_norm=num_norm, **loss_kw))
         return losses
-
-    def extension_loss(self, out):
-        """The loss seam of matcher.py for a decoder pass's outputs: velocity.py's VelocityLoss, or None."""
-        return None if self.model.extension is None else velocity.VelocityLoss(out)
 
 
 def loss_weight(key, cfg):
-    """Eq. (6): L = L_base + w_bev·L_GT-BEV + w_qi·L_GT-QI (every decoder layer of L_base / L_GT-QI weighs 1),
-    plus velocity.py's read terms at their weight."""
+    """Eq. (6): L = L_base + w_bev·L_GT-BEV + w_qi·L_GT-QI (every decoder layer of L_base / L_GT-QI weighs 1)."""
     if key == 'loss_gt_bev':
         return cfg.gt_bev_weight
-    if key in velocity.READ_TERMS:
-        return velocity.READ_WEIGHT
     if key.startswith('gt_qi.'):
         return cfg.gt_qi_weight
     return 1.0
@@ -252,6 +229,31 @@ def loss_weight(key, cfg):
 
 def total_loss(losses, cfg):
     return sum(loss_weight(k, cfg) * v for k, v in losses.items())
+
+
+#### One optimization step ####
+
+
+def lr_factor(step, cfg):
+    """The learning-rate multiplier at a step (pure): linear warm-up from warmup_ratio, then cosine to
+    min_lr_ratio at schedule_steps, then flat. Official: warm-up per iteration, cosine per epoch (DESIGN.md O22, H)."""
+    progress = min(step, cfg.schedule_steps) / max(cfg.schedule_steps, 1)
+    factor = cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+    if step < cfg.warmup_steps:
+        factor *= 1 - (1 - step / cfg.warmup_steps) * (1 - cfg.warmup_ratio)
+    return factor
+
+
+def make_optimizer(trainer, cfg):
+    """AdamW, backbone lr x backbone_lr_mult (BF paramwise_cfg img_backbone lr_mult 0.1); frozen params left out."""
+    backbone, rest = [], []
+    for name, p in trainer.named_parameters():
+        if p.requires_grad:
+            (backbone if name.startswith('model.img_backbone.') else rest).append(p)
+    groups = [{'params': rest, 'lr': cfg.lr}, {'params': backbone, 'lr': cfg.lr * cfg.backbone_lr_mult}]
+    # foreach: one multi-tensor update for all parameters instead of a Python loop over them (bit-identical)
+    return torch.optim.AdamW([g for g in groups if g['params']], lr=cfg.lr, weight_decay=cfg.weight_decay,
+                             foreach=True)
 
 
 def train_step(ddp, optimizer, scheduler, batch, cfg, world=1):
@@ -282,6 +284,258 @@ def train_step(ddp, optimizer, scheduler, batch, cfg, world=1):
     return losses, loss
 
 
+#### The training loop ####
+
+
+def train_loop(s, trainer, ddp, optimizer, scheduler, start, train_ds):
+    """Steps start..cfg.steps: batch, train_step, progress, checkpoints -> (the last step, the step times in s), or
+    None when the run diverged (NonFinite: stopped without writing a checkpoint)."""
+    cfg = s.cfg
+    frames = FrameCache(train_ds, cfg.cache_mb)
+    step_times, t_loop, step = [], time.time(), start
+    trainer.train()
+    while step < cfg.steps:
+        t0 = time.time()
+        epoch, items = step_items(step, s.rank, s.world, cfg, len(train_ds))
+        batch = make_batch([[frames[j] for j in training_queue(i, epoch, cfg, s.mcfg)] for i in items], s.device)
+        try:
+            losses, loss = train_step(ddp, optimizer, scheduler, batch, cfg, s.world)
+        except NonFinite as e:
+            s.log(f'error: {e} at step {step}; stopping without writing a checkpoint (the last good one is kept)')
+            return None
+        step += 1
+        step_times.append(time.time() - t0)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            log_step(s, step, start, t_loop, losses, loss, scheduler)
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            states = [rng_state(s.device)]  # this process's RNG, every process's in the checkpoint
+            if s.world > 1:
+                states = [None] * s.world
+                dist.all_gather_object(states, rng_state(s.device))
+            if s.master:
+                save_checkpoint(s.ckpt_path, trainer, optimizer, scheduler, step, cfg, s.args.preset, states)
+    s.log(f'trained {step - start} steps in {time.time() - t_loop:.0f} s; evaluating the val split')
+    return step, step_times
+
+
+def log_step(s, step, start, t_loop, losses, loss, scheduler):
+    """The progress line (the last layer's terms by name) and a losses.jsonl row with every term."""
+    rate = (step - start) / (time.time() - t_loop)
+    terms = {k: v.item() for k, v in losses.items() if '.d' not in k and not k.startswith('d')}
+    eta = (s.cfg.steps - step) / rate
+    s.log(f'step {step}/{s.cfg.steps} | loss {loss.item():.4f} | ' + ' '.join(f'{k} {v:.4f}' for k, v in terms.items())
+          + f' | lr {scheduler.get_last_lr()[0]:.2e} | {rate:.2f} it/s | ETA {int(eta // 60)}:{int(eta % 60):02d}')
+    if s.master:
+        with open(os.path.join(s.out_dir, 'losses.jsonl'), 'a') as f:
+            f.write(json.dumps({'step': step, 'loss': loss.item(), **{k: v.item() for k, v in losses.items()}}) + '\n')
+
+
+#### Evaluation ####
+
+
+def mask_tag(mask_camera):
+    return '' if mask_camera == 'none' else f'_mask{mask_camera}'
+
+
+def synthetic_split(cfg, split, official_weights=False):
+    """The synthetic 'train' or 'val' split of a run (scenes.py), as its config sets it; with cfg.dataroot, the
+    nuScenes version's train or val split (nuscenes_data.py: mini_train / mini_val, train / val), its can_bus
+    read as BF's converter does for official weights."""
+    if cfg.dataroot:
+        try:
+            names = nuscenes_data.version_splits(cfg.nusc_version)
+            return nuscenes_data.NuScenesDataset(cfg.dataroot, cfg.nusc_version, names[split == 'val'],
+                                                 scale=cfg.image_scale, official_can_bus=official_weights)
+        except (ValueError, TypeError) as e:
+            raise UsageError(str(e)) from None
+    return scenes.SyntheticScenes(split, cfg.train_scenes if split == 'train' else cfg.val_scenes,
+                                  cfg.frames_per_scene, seed=cfg.data_seed, scale=cfg.image_scale)
+
+
+def run_eval(s, model):
+    """A session's evaluation of the val split: results, GT and metrics written to OUT, the summary and the
+    velocity diagnostics (nuscenes_metrics.moving_speed: does the temporal half show?) logged -> (metrics, the
+    matched moving cars' speeds)."""
+    val = synthetic_split(s.cfg, 'val', s.official)
+    if s.cfg.dataroot:
+        s.log(f'eval data: {val.describe()}')
+    results, gt, metrics = evaluate.evaluate_split(model, val, s.device, s.args.mask_camera, s.cfg.seed, s.log)
+    tag = mask_tag(s.args.mask_camera)
+    for name, obj in ((f'results_val{tag}', results), ('gt_val', gt), (f'metrics_val{tag}', metrics)):
+        write_json(os.path.join(s.out_dir, f'{name}.json'), obj)
+    s.log(nuscenes_metrics.format_summary(metrics))
+    by_class = nuscenes_metrics.velocity_by_class(metrics, gt, results)
+    moving = {k: v for k, v in by_class['car'].items() if k != 'ave'}    # = moving_speed(gt, results), cars
+    s.log(nuscenes_metrics.format_moving_speed(moving) + '\n' + nuscenes_metrics.format_velocity_by_class(by_class))
+    return metrics, moving
+
+
+#### Run management: the session, checkpoints, logs, summaries ####
+
+
+class Session(NamedTuple):
+    """One invocation of train.py, resolved (start_session): its command line, config, output folder and
+    processes; official: it evaluates an official checkpoint; log writes to stdout and OUT/log.txt on rank 0."""
+    args: argparse.Namespace
+    cfg: TrainConfig
+    mcfg: bevformer.BEVFormerConfig
+    out_dir: str
+    rank: int
+    world: int
+    device: torch.device
+    log: object
+    command: str
+    t_start: float
+    official: bool
+
+    @property
+    def master(self):
+        return self.rank == 0
+
+    @property
+    def ckpt_path(self):
+        return os.path.join(self.out_dir, 'checkpoint.pt')
+
+
+def setup_distributed(device_name):
+    """torchrun sets RANK/WORLD_SIZE/LOCAL_RANK: DDP with gloo on CPU, nccl on CUDA. -> (rank, world, local, device)."""
+    if device_name == 'cuda' and not torch.cuda.is_available():
+        raise UsageError('--device cuda: CUDA is not available on this machine')
+    world = int(os.environ.get('WORLD_SIZE', '1'))
+    rank, local = int(os.environ.get('RANK', '0')), int(os.environ.get('LOCAL_RANK', '0'))
+    backend = 'nccl' if device_name == 'cuda' else 'gloo'
+    attempt = os.environ.get('TORCHELASTIC_RESTART_COUNT')
+    if world > 1 and attempt is not None and os.environ.get('GROUP_WORLD_SIZE') == '1':
+        # torchrun's key-value store outlives a restart: the new workers would also find the dead ones' keys
+        # (peer addresses, barrier counts) and connect to dead ports or hang (pytorch/pytorch#135712). One key
+        # space per attempt; on one node every worker has the same restart count, so all of them agree on it.
+        store, _, _ = next(dist.rendezvous('env://'))
+        dist.init_process_group(backend, store=dist.PrefixStore(f'attempt{attempt}', store), rank=rank,
+                                world_size=world)
+    elif world > 1:
+        dist.init_process_group(backend)
+    if device_name == 'cuda':
+        torch.cuda.set_device(local)
+        return rank, world, local, torch.device('cuda', local)
+    return rank, world, local, torch.device('cpu')
+
+
+def start_session(args, cfg, ckpt, out_dir, argv, t_start):
+    """Check the data, join the processes (torchrun), set the threads, open the log -> Session."""
+    official = bool(ckpt and ckpt.get('official'))
+    if cfg.dataroot:  # a bad dataroot is reported before anything is written (the tables are read once)
+        for split in ('val',) if args.eval_only else ('train', 'val'):
+            synthetic_split(cfg, split, official)
+    rank, world, local, device = setup_distributed(args.device)
+    local_world = int(os.environ.get('LOCAL_WORLD_SIZE', str(world)))
+    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // local_world))
+    torch.set_flush_denormal(True)  # CPU: denormal optimizer moments otherwise slow AdamW's sqrt by ~100x
+    if rank == 0:
+        try:
+            os.makedirs(out_dir, exist_ok=True)
+        except OSError as e:
+            raise UsageError(f'--out {out_dir} cannot be created ({e.strerror or e})') from None
+    log_file = os.path.join(out_dir, 'log.txt')
+
+    def log(msg):
+        if rank == 0:
+            print(msg, flush=True)
+            with open(log_file, 'a') as f:
+                f.write(msg + '\n')
+    command = ' '.join(['python', 'train.py'] + list(argv)) if world == 1 else \
+        ' '.join([f'torchrun --nproc_per_node={world}', 'train.py'] + list(argv))
+    return Session(args, cfg, model_config(cfg), out_dir, rank, world, device, log, command, t_start, official)
+
+
+def end_session(s):
+    if s.world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+
+
+def resolve_run(args, cfg, explicit):
+    """Reconcile the command line with the checkpoint it continues or evaluates -> (cfg, ckpt or None, out_dir).
+
+    Training writes to OUT (--out, default runs/<preset>-<variant>[-s<seed>]). Without --resume it starts
+    fresh and refuses an OUT that holds a checkpoint (unless --overwrite); --resume continues OUT/checkpoint.pt,
+    which must exist; --resume=auto continues it if it exists and starts fresh if not, so that one command
+    serves the first start and every restart (torchrun --max-restarts, a re-submitted job). --eval-only reads
+    --ckpt and writes beside it (or to OUT). A checkpoint that is missing, unreadable or not train.py's is a
+    UsageError and stays untouched. A continued run takes its config from the checkpoint: what the command
+    line sets must agree with it, bookkeeping aside; --eval-only may change every TrainConfig field, not the model.
+    """
+    if args.eval_only:
+        path = args.ckpt or args.onnx
+        out_dir = args.out or os.path.dirname(path) or '.'
+    else:
+        out_dir = args.out or os.path.join('runs', f'{args.preset}-{variant_name(cfg)}'
+                                           + (f'-s{cfg.seed}' if cfg.seed else ''))
+        path = os.path.join(out_dir, 'checkpoint.pt')
+        if not (args.resume is True or (args.resume == 'auto' and os.path.exists(path))):
+            if not args.resume and not args.overwrite and os.path.exists(path):
+                raise UsageError(f'{path} exists: pass --resume to continue it, --overwrite to start afresh, '
+                                 f'or another --out')
+            return cfg, None, out_dir
+    ckpt = export.onnx_checkpoint(path) if args.onnx else \
+        load_checkpoint(path, {k: v for k, v in explicit.items() if k in MODEL_FIELDS})  # the official file's model
+    if ckpt.get('official') and not args.eval_only:
+        raise UsageError(f'checkpoint {path} is an official BEVFormer checkpoint: evaluate it with --eval-only --ckpt')
+    saved = config_from_checkpoint(ckpt, path)
+    if args.preset_given and args.preset != ckpt['config']['preset']:
+        raise UsageError(f'checkpoint {path} is of preset {ckpt["config"]["preset"]!r}, not {args.preset!r}')
+    args.preset = ckpt['config']['preset']
+    for key, value in explicit.items():  # what the command line sets must agree with the run, bookkeeping aside
+        if key in BOOKKEEPING or (args.eval_only and key not in MODEL_FIELDS):
+            continue
+        have = saved.model_overrides.get(key, getattr(bevformer.PRESETS[saved.model], key)) \
+            if key in MODEL_FIELDS else getattr(saved, key)
+        if have != value:
+            raise UsageError(f'checkpoint {path} was trained with {key}={have!r}, not {value!r}')
+    cfg = replace(saved, **{k: v for k, v in explicit.items()
+                            if k in BOOKKEEPING or (args.eval_only and k in TRAIN_FIELDS)})
+    return cfg, ckpt, out_dir
+
+
+def build_training(s, model, ckpt):
+    """The trainer (CLIPBEVFormer around the model), AdamW and the schedule, at the checkpoint's state when one is
+    continued -> (trainer, its DDP wrapper or itself, optimizer, scheduler, start step)."""
+    cfg, device = s.cfg, s.device
+    try:  # an LM GT encoder: a missing package, folder or file is one line naming what to install or pass
+        lm_cache = os.path.join(os.path.dirname(os.path.abspath(s.out_dir)), 'gt_lm_cache')  # shared by runs beside
+        trainer = CLIPBEVFormer(model, cfg, lm_cache).to(device)
+    except (ImportError, ValueError) as e:
+        raise UsageError(str(e).splitlines()[0]) from None
+    optimizer = make_optimizer(trainer, cfg)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, cfg))
+    start = 0
+    if ckpt is not None:
+        try:
+            model.load_state_dict(ckpt['model'])
+            mods = trainer.gt_modules()
+            if set(mods) != set(ckpt['gt_modules']):
+                raise UsageError(f'checkpoint {s.ckpt_path} holds GT modules {sorted(ckpt["gt_modules"])}, '
+                                 f'this run builds {sorted(mods)}')
+            for k, m in mods.items():
+                m.load_state_dict(ckpt['gt_modules'][k])
+            optimizer.load_state_dict(ckpt['optimizer'])
+            scheduler.load_state_dict(ckpt['scheduler'])
+        except (RuntimeError, KeyError, ValueError) as e:
+            raise UsageError(f'checkpoint {s.ckpt_path} does not fit this run ({str(e).splitlines()[0][:200]})') \
+                from None
+        start = int(ckpt['step'])
+    if s.world > 1:  # every rank read the checkpoint before the process group formed, so before any new write:
+        starts = [None] * s.world  # the same file; checked, since a silent mismatch would train on diverged weights
+        dist.all_gather_object(starts, start if ckpt is not None else None)
+        if len(set(starts)) > 1:
+            raise UsageError(f'the processes started from different states of {s.ckpt_path} (steps {starts})')
+    torch.manual_seed(cfg.seed * 1000 + 1 + s.rank)   # dropout stream, the same for every variant
+    if ckpt is not None and len(ckpt['rng']) == s.world:
+        set_rng_state(ckpt['rng'][s.rank], device)
+    ddp = trainer if s.world == 1 else nn.parallel.DistributedDataParallel(
+        trainer, device_ids=[device.index] if device.type == 'cuda' else None)
+    return trainer, ddp, optimizer, scheduler, start
+
+
 def training_gt_texts(ds):
     """(labels, boxes, scene descriptions) of every sample's training GT, read with ds.meta (no rendering)."""
     for i in range(len(ds)):
@@ -307,148 +561,101 @@ def precompute_lm_features(encoder, ds, master, world, log):
         encoder.cache.load()
 
 
-def make_optimizer(trainer, cfg):
-    """AdamW, backbone lr x backbone_lr_mult (BF paramwise_cfg img_backbone lr_mult 0.1); frozen params left out."""
-    backbone, rest = [], []
-    for name, p in trainer.named_parameters():
-        if p.requires_grad:
-            (backbone if name.startswith('model.img_backbone.') else rest).append(p)
-    groups = [{'params': rest, 'lr': cfg.lr}, {'params': backbone, 'lr': cfg.lr * cfg.backbone_lr_mult}]
-    # foreach: one multi-tensor update for all parameters instead of a Python loop over them (bit-identical)
-    return torch.optim.AdamW([g for g in groups if g['params']], lr=cfg.lr, weight_decay=cfg.weight_decay,
-                             foreach=True)
+def log_start(s, trainer, train_ds, ckpt, start):
+    """The run's header lines (command, configs, sizes, data) and where it starts; stale temp files removed."""
+    cfg, log = s.cfg, s.log
+    log(f'{s.command}\nconfig: {json.dumps(asdict(cfg))}\nmodel: {json.dumps(asdict(s.mcfg))}')
+    log(f'{variant_name(cfg)} | inference parameters {sum(p.numel() for p in trainer.model.parameters()):,} | '
+        f'training-only parameters {sum(p.numel() for m in trainer.gt_modules().values() for p in m.parameters()):,}'
+        f' | {len(train_ds)} train samples | {s.world} process(es) x batch {cfg.batch_size} | device {s.device}')
+    if cfg.dataroot:
+        log(f'train data: {train_ds.describe()}')
+    if cfg.steps > cfg.schedule_steps:
+        log(f'note: steps {cfg.steps} > schedule_steps {cfg.schedule_steps}: the lr stays at its final value after that')
+    attempt = int(os.environ.get('TORCHELASTIC_RESTART_COUNT', '0'))  # set by torchrun: 0, then 1, 2, ... per restart
+    restarted = f' (torchrun restart {attempt})' if attempt else ''
+    if ckpt is not None:
+        log(f'resumed from {s.ckpt_path} at step {start}{restarted}')
+    elif s.args.resume == 'auto':
+        log(f'--resume=auto: no checkpoint at {s.ckpt_path}, starting fresh{restarted}')
+    if s.master:  # a writer killed mid-write leaves its temp file behind (the file itself is whole: os.replace)
+        for tmp in glob.glob(os.path.join(glob.escape(s.out_dir), '.tmp-*')):
+            os.remove(tmp)
+            log(f'removed {tmp}: a write cut off by a kill')
+        keep_losses(os.path.join(s.out_dir, 'losses.jsonl'), start)
 
 
-#### Checkpoints ####
+def keep_losses(path, step):
+    """losses.jsonl keeps the rows up to `step` (the checkpoint a run continues; 0: a fresh start), so that rows
+    logged after a run's last checkpoint are not there twice once it continues."""
+    rows = [r for r in read_losses(path) if r['step'] <= step]
+    if os.path.isfile(path):
+        write_atomic(path, ''.join(json.dumps(r) + '\n' for r in rows))
 
 
-def save_checkpoint(path, trainer, optimizer, scheduler, step, cfg, preset, rng_states):
-    """Atomic (utils.write_atomic). `model` = the inference BEVFormer's state_dict only."""
-    state = {
-        'model': trainer.model.state_dict(),
-        'gt_modules': {k: m.state_dict() for k, m in trainer.gt_modules().items()},
-        'optimizer': optimizer.state_dict(),
-        'scheduler': scheduler.state_dict(),
-        'step': step,
-        'config': {'preset': preset, 'train': asdict(cfg), 'model': asdict(trainer.model.cfg)},
-        'rng': rng_states,
-    }
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    write_atomic(path, buf.getvalue())
+def read_losses(path):
+    """losses.jsonl -> list of dicts (an unfinished last line is ignored)."""
+    out = []
+    if os.path.isfile(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:
+                    pass
+    return out
 
 
-def rng_state(device):
-    state = {'torch': torch.get_rng_state()}
-    if device.type == 'cuda':
-        state['cuda'] = torch.cuda.get_rng_state(device)
-    return state
+def summary_dict(s, steps, median_step, inference_params, metrics, moving):
+    """summary.json: the run's figures, its command, the configuration it resolved to and the commit it ran at."""
+    return {'steps': steps, 'wall_seconds': time.time() - s.t_start, 'median_step_seconds': median_step,
+            'peak_rss_mb': peak_rss_mb(), 'inference_parameters': inference_params, 'nd_score': metrics['nd_score'],
+            'mean_ap': metrics['mean_ap'], 'tp_errors': metrics['tp_errors'], 'label_aps': metrics['label_aps'],
+            'moving_car': moving, 'command': s.command,
+            'config': {'train': asdict(s.cfg), 'model': asdict(s.mcfg)}, 'commit': source_commit()}
 
 
-def set_rng_state(state, device):
-    torch.set_rng_state(state['torch'])
-    if device.type == 'cuda' and 'cuda' in state:
-        torch.cuda.set_rng_state(state['cuda'], device)
-
-
-def sigkill_hook(rank, step):
-    """Test hook (tests/test_restart.py): TRAIN_TEST_SIGKILL=RANK:STEP makes process RANK kill itself with
-    SIGKILL when STEP steps are done, as a crashed or preempted worker dies (no handler runs), on the first
-    attempt only (TORCHELASTIC_RESTART_COUNT, which torchrun sets, unset or 0)."""
-    if os.environ.get('TRAIN_TEST_SIGKILL') == f'{rank}:{step}' \
-            and os.environ.get('TORCHELASTIC_RESTART_COUNT', '0') == '0':
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
-#### Evaluation ####
-
-
-META = {'use_camera': True, 'use_lidar': False, 'use_radar': False, 'use_map': False, 'use_external': False}
-
-
-def mask_tag(mask_camera):
-    return '' if mask_camera == 'none' else f'_mask{mask_camera}'
-
-
-@torch.no_grad()
-def infer_video(model, ds, indices, device, mask_camera='none', seed=0):
-    """Test-time inference over samples `indices` of ds in the given order, the previous BEV carried through
-    each scene (BF forward_test, video_test_mode): yields (i, sample, det dict of tensors, bev (1, Q, C)).
-
-    model: a BEVFormer, or a bevformer.VideoInference (export.OnnxInference: an exported graph). Start each scene at its
-    first frame for the history to be the one evaluation sees (VideoInference resets at a scene change).
-    mask_camera: 'none', 'random' (one camera per sample, drawn from (seed, index)) or a camera index 0-5: that
-    camera's image is blanked (zero after normalization, the mean colour), the paper's Table 3 protocol.
-    """
-    infer = model if isinstance(model, bevformer.VideoInference) else bevformer.VideoInference(model)
-    for i in indices:
-        s = ds[i]
-        img = torch.as_tensor(s['img'])[None].to(device)                                        # (1, N, 3, H, W)
-        if mask_camera != 'none':
-            k = int(np.random.default_rng([seed, i]).integers(6)) if mask_camera == 'random' else int(mask_camera)
-            img[:, k] = 0
-        l2i = torch.as_tensor(s['lidar2img'], dtype=torch.float32)[None].to(device)
-        dets, bev = infer(img, l2i, torch.as_tensor(s['can_bus'], dtype=torch.float64)[None], [s['scene_token']])
-        yield i, s, dets[0], bev
-
-
-def evaluate_split(model, ds, device, mask_camera='none', seed=0, log=print):
-    """Run the val split in order through infer_video (model: as there) -> (results dict in the official format,
-    GT dict, metrics dict). mask_camera and seed as in infer_video."""
-    if isinstance(model, nn.Module):
-        model.eval()
-    results, t0 = {}, time.time()
-    for i, s, det, _ in infer_video(model, ds, range(len(ds)), device, mask_camera, seed):
-        results[s['sample_token']] = nuscenes_metrics.result_boxes(
-            s['sample_token'], det['boxes'].double().cpu().numpy(), det['scores'].cpu().numpy(),
-            det['labels'].cpu().numpy(), np.asarray(s['lidar2ego']), np.asarray(s['ego2global']))
-        if (i + 1) % 50 == 0 or i + 1 == len(ds):
-            log(f'eval {i + 1}/{len(ds)} samples ({(i + 1) / (time.time() - t0):.1f} samples/s)')
-    results = {'meta': dict(META), 'results': results}
-    if isinstance(ds, nuscenes_data.NuScenesDataset):  # GT from the tables; racked cycles out of both (devkit)
-        results, gt = ds.drop_racked(results), ds.gt_json()
+def evaluate_only(s, ckpt, model):
+    """--eval-only: the checkpoint's weights (or the ONNX graph) on the val split -> OUT/summary_eval*.json."""
+    args, cfg = s.args, s.cfg
+    params = sum(p.numel() for p in model.parameters())
+    if args.onnx:
+        model, params = export.OnnxInference(args.onnx, s.mcfg, cfg.threads, s.official), ckpt['inference_parameters']
     else:
-        gt = scenes.gt_json(ds)
-    return results, gt, nuscenes_metrics.evaluate(gt, results)
+        missing = model.load_state_dict(ckpt['model'], strict=False)
+        if missing.missing_keys or missing.unexpected_keys:
+            raise UsageError(f'checkpoint {args.ckpt} does not fit the {cfg.model} model (missing '
+                             f'{len(missing.missing_keys)}, unexpected {len(missing.unexpected_keys)} keys)')
+    s.log(f'eval-only: {args.ckpt or args.onnx} (step {ckpt["step"]}, {variant_name(cfg)}), '
+          f'mask-camera {args.mask_camera}')
+    if s.master:
+        metrics, moving = run_eval(s, model)
+        write_json(os.path.join(s.out_dir, f'summary_eval{mask_tag(args.mask_camera)}.json'),
+                   summary_dict(s, ckpt['step'], None, params, metrics, moving))
+    end_session(s)
+    return 0
 
 
-def write_json(path, obj):
-    """Atomic JSON write (NaN written as the literal NaN, as the devkit's json.dump does)."""
-    write_atomic(path, json.dumps(obj, indent=2))
-
-
-def synthetic_split(cfg, split):
-    """The synthetic 'train' or 'val' split of a run (scenes.py), as its config sets it; with cfg.dataroot, the
-    nuScenes version's train or val split (nuscenes_data.py: mini_train / mini_val, train / val)."""
-    if cfg.dataroot:
-        try:
-            names = nuscenes_data.version_splits(cfg.nusc_version)
-            return nuscenes_data.NuScenesDataset(cfg.dataroot, cfg.nusc_version, names[split == 'val'],
-                                                 scale=cfg.image_scale,
-                                                 official_can_bus=model_config(cfg).official_quirks)
-        except (ValueError, TypeError) as e:
-            raise UsageError(str(e)) from None
-    return scenes.SyntheticScenes(split, cfg.train_scenes if split == 'train' else cfg.val_scenes,
-                                  cfg.frames_per_scene, seed=cfg.data_seed, scale=cfg.image_scale)
-
-
-def run_eval(model, cfg, out_dir, device, mask_camera, log):
-    """Evaluate the val split: results, GT and metrics written to out_dir, the summary and the velocity
-    diagnostics (velocity.py: does the temporal half show?) logged -> (metrics, the matched moving cars' speeds)."""
-    val = synthetic_split(cfg, 'val')
-    if cfg.dataroot:
-        log(f'eval data: {val.describe()}')
-    results, gt, metrics = evaluate_split(model, val, device, mask_camera, cfg.seed, log)
-    tag = mask_tag(mask_camera)
-    write_json(os.path.join(out_dir, f'results_val{tag}.json'), results)
-    write_json(os.path.join(out_dir, 'gt_val.json'), gt)
-    write_json(os.path.join(out_dir, f'metrics_val{tag}.json'), metrics)
-    log(nuscenes_metrics.format_summary(metrics))
-    by_class = velocity.velocity_by_class(metrics, gt, results)
-    moving = {k: v for k, v in by_class['car'].items() if k != 'ave'}    # = moving_speed(gt, results), cars
-    log(velocity.format_moving_speed(moving))
-    log(velocity.format_velocity_by_class(by_class))
-    return metrics, moving
+def finish(s, model, step, step_times, train_seconds):
+    """Rank 0: evaluate the val split, write summary.json and the run's figures (viz.py, a process of its own)."""
+    if not s.master:
+        return
+    args = s.args
+    metrics, moving = run_eval(s, model)
+    summary = summary_dict(s, step, float(np.median(step_times)) if step_times else None,
+                           sum(p.numel() for p in model.parameters()), metrics, moving)
+    summary['train_seconds'] = train_seconds
+    write_json(os.path.join(s.out_dir, 'summary.json' if args.mask_camera == 'none'
+                            else f'summary{mask_tag(args.mask_camera)}.json'), summary)
+    if not args.no_viz:  # seconds: the loss curves and the figures of a few fixed val samples
+        viz = subprocess.run([sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), 'viz.py'),
+                              '--ckpt', s.ckpt_path, '--run-figures', f'--threads={torch.get_num_threads()}',
+                              '--device', args.device], capture_output=True, text=True)
+        lines = (viz.stdout.strip() or viz.stderr.strip() or 'no output').splitlines()
+        s.log(lines[-1] if viz.returncode == 0 else
+              f'viz: failed ({lines[-1][:200]}); the checkpoint and metrics are written')
+    s.log(f'done in {time.time() - s.t_start:.0f} s: NDS {metrics["nd_score"]:.4f} mAP {metrics["mean_ap"]:.4f} '
+          f'-> {s.out_dir}')
 
 
 #### Command line ####
@@ -459,7 +666,6 @@ def nonneg_int(text):
     if v < 0:
         raise ValueError
     return v
-
 
 nonneg_int.__name__ = 'non-negative integer'
 
@@ -472,7 +678,6 @@ def camera_arg(text):
     if text.isdigit() and int(text) < 6:
         return text
     raise ValueError
-
 
 camera_arg.__name__ = "camera ('none', 'random', 0-5 or a camera name)"
 
@@ -489,8 +694,9 @@ def build_parser():
     p.add_argument('--out', help='output directory (default runs/<preset>-<variant>[-s<seed>])')
     p.add_argument('--dataroot', help="a nuScenes dataroot: train on the version's train split, evaluate on val")
     p.add_argument('--version', dest='nusc_version', help='the dataroot version (default v1.0-mini; or v1.0-trainval)')
-    # * GT flow (CLIP-BEVFormer); default: GT-BEV + GT-QI
-    p.add_argument('--baseline', action='store_true', help='plain BEVFormer: no GT flow')
+    # * GT flow (CLIP-BEVFormer, training only); default: BEVFormer + GT-BEV + GT-QI
+    p.add_argument('--baseline', action='store_true',
+                   help="exactly BEVFormer: its parameters and Eq. (1)'s loss on every decoder layer, no GT flow")
     p.add_argument('--no-gt-bev', action='store_true', help='switch GT-BEV off (its loss weight to 0)')
     p.add_argument('--no-gt-qi', action='store_true', help='switch GT-QI off (its loss weight to 0)')
     # * Checkpoints and evaluation
@@ -546,314 +752,13 @@ def parse_args(argv):
     return args, cfg, explicit
 
 
-def setup_distributed(device_name):
-    """torchrun sets RANK/WORLD_SIZE/LOCAL_RANK: DDP with gloo on CPU, nccl on CUDA. -> (rank, world, local, device)."""
-    if device_name == 'cuda' and not torch.cuda.is_available():
-        raise UsageError('--device cuda: CUDA is not available on this machine')
-    world = int(os.environ.get('WORLD_SIZE', '1'))
-    rank, local = int(os.environ.get('RANK', '0')), int(os.environ.get('LOCAL_RANK', '0'))
-    backend = 'nccl' if device_name == 'cuda' else 'gloo'
-    attempt = os.environ.get('TORCHELASTIC_RESTART_COUNT')
-    if world > 1 and attempt is not None and os.environ.get('GROUP_WORLD_SIZE') == '1':
-        # torchrun's key-value store outlives a restart: the new workers would also find the dead ones' keys
-        # (peer addresses, barrier counts) and connect to dead ports or hang (pytorch/pytorch#135712). One key
-        # space per attempt; on one node every worker has the same restart count, so all of them agree on it.
-        store, _, _ = next(dist.rendezvous('env://'))
-        dist.init_process_group(backend, store=dist.PrefixStore(f'attempt{attempt}', store), rank=rank,
-                                world_size=world)
-    elif world > 1:
-        dist.init_process_group(backend)
-    if device_name == 'cuda':
-        torch.cuda.set_device(local)
-        return rank, world, local, torch.device('cuda', local)
-    return rank, world, local, torch.device('cpu')
-
-
-def main(argv=None):
-    try:
-        return run(sys.argv[1:] if argv is None else argv)
-    except UsageError as e:
-        print(f'train.py: error: {e}', file=sys.stderr)
-        return 2
-
-
-def resolve_run(args, cfg, explicit):
-    """Reconcile the command line with the checkpoint it continues or evaluates -> (cfg, ckpt or None, out_dir).
-
-    Training writes to OUT (--out, default runs/<preset>-<variant>[-s<seed>]). Without --resume it starts
-    fresh and refuses an OUT that holds a checkpoint (unless --overwrite); --resume continues OUT/checkpoint.pt,
-    which must exist; --resume=auto continues it if it exists and starts fresh if not, so that one command
-    serves the first start and every restart (torchrun --max-restarts, a re-submitted job). --eval-only reads
-    --ckpt and writes beside it (or to OUT). A checkpoint that is missing, unreadable or not train.py's is a
-    UsageError and stays untouched. A continued run takes its config from the checkpoint: what the command
-    line sets must agree with it, bookkeeping aside; --eval-only may change every TrainConfig field, not the model.
-    """
-    if args.eval_only:
-        path = args.ckpt or args.onnx
-        out_dir = args.out or os.path.dirname(path) or '.'
-    else:
-        out_dir = args.out or os.path.join('runs', f'{args.preset}-{variant_name(cfg)}'
-                                           + (f'-s{cfg.seed}' if cfg.seed else ''))
-        path = os.path.join(out_dir, 'checkpoint.pt')
-        if not (args.resume is True or (args.resume == 'auto' and os.path.exists(path))):
-            if not args.resume and not args.overwrite and os.path.exists(path):
-                raise UsageError(f'{path} exists: pass --resume to continue it, --overwrite to start afresh, '
-                                 f'or another --out')
-            return cfg, None, out_dir
-    ckpt = export.onnx_checkpoint(path) if args.onnx else \
-        load_checkpoint(path, {k: v for k, v in explicit.items() if k in MODEL_FIELDS})  # the official file's model
-    if ckpt.get('official') and not args.eval_only:
-        raise UsageError(f'checkpoint {path} is an official BEVFormer checkpoint: evaluate it with --eval-only --ckpt')
-    saved = config_from_checkpoint(ckpt, path)
-    if args.preset_given and args.preset != ckpt['config']['preset']:
-        raise UsageError(f'checkpoint {path} is of preset {ckpt["config"]["preset"]!r}, not {args.preset!r}')
-    args.preset = ckpt['config']['preset']
-    for key, value in explicit.items():  # what the command line sets must agree with the run, bookkeeping aside
-        if key in BOOKKEEPING or (args.eval_only and key not in MODEL_FIELDS):
-            continue
-        have = saved.model_overrides.get(key, getattr(bevformer.PRESETS[saved.model], key)) \
-            if key in MODEL_FIELDS else getattr(saved, key)
-        if have != value:
-            raise UsageError(f'checkpoint {path} was trained with {key}={have!r}, not {value!r}')
-    cfg = replace(saved, **{k: v for k, v in explicit.items()
-                            if k in BOOKKEEPING or (args.eval_only and k in TRAIN_FIELDS)})
-    return cfg, ckpt, out_dir
-
-
-class Session(NamedTuple):
-    """One invocation of train.py, resolved (start_session): its command line, config, output folder and
-    processes; log writes to stdout and OUT/log.txt on rank 0."""
-    args: argparse.Namespace
-    cfg: TrainConfig
-    mcfg: bevformer.BEVFormerConfig
-    out_dir: str
-    rank: int
-    world: int
-    device: torch.device
-    log: object
-    command: str
-    t_start: float
-
-    @property
-    def master(self):
-        return self.rank == 0
-
-    @property
-    def ckpt_path(self):
-        return os.path.join(self.out_dir, 'checkpoint.pt')
-
-
-def start_session(args, cfg, out_dir, argv, t_start):
-    """Check the data, join the processes (torchrun), set the threads, open the log -> Session."""
-    if cfg.dataroot:  # a bad dataroot is reported before anything is written (the tables are read once)
-        for split in ('val',) if args.eval_only else ('train', 'val'):
-            synthetic_split(cfg, split)
-    rank, world, local, device = setup_distributed(args.device)
-    local_world = int(os.environ.get('LOCAL_WORLD_SIZE', str(world)))
-    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // local_world))
-    torch.set_flush_denormal(True)  # CPU: denormal optimizer moments otherwise slow AdamW's sqrt by ~100x
-    if rank == 0:
-        try:
-            os.makedirs(out_dir, exist_ok=True)
-        except OSError as e:
-            raise UsageError(f'--out {out_dir} cannot be created ({e.strerror or e})') from None
-    log_file = os.path.join(out_dir, 'log.txt')
-
-    def log(msg):
-        if rank == 0:
-            print(msg, flush=True)
-            with open(log_file, 'a') as f:
-                f.write(msg + '\n')
-    command = ' '.join(['python', 'train.py'] + list(argv)) if world == 1 else \
-        ' '.join([f'torchrun --nproc_per_node={world}', 'train.py'] + list(argv))
-    return Session(args, cfg, model_config(cfg), out_dir, rank, world, device, log, command, t_start)
-
-
-def end_session(s):
-    if s.world > 1:
-        dist.barrier()
-        dist.destroy_process_group()
-
-
-def evaluate_only(s, ckpt, model):
-    """--eval-only: the checkpoint's weights (or the ONNX graph) on the val split -> OUT/summary_eval*.json."""
-    args, cfg = s.args, s.cfg
-    params = sum(p.numel() for p in model.parameters())
-    if args.onnx:
-        model, params = export.OnnxInference(args.onnx, s.mcfg, cfg.threads), ckpt['inference_parameters']
-    else:
-        missing = model.load_state_dict(ckpt['model'], strict=False)
-        if missing.missing_keys or missing.unexpected_keys:
-            raise UsageError(f'checkpoint {args.ckpt} does not fit the {cfg.model} model (missing '
-                             f'{len(missing.missing_keys)}, unexpected {len(missing.unexpected_keys)} keys)')
-    s.log(f'eval-only: {args.ckpt or args.onnx} (step {ckpt["step"]}, {variant_name(cfg)}), '
-          f'mask-camera {args.mask_camera}')
-    if s.master:
-        metrics, moving = run_eval(model, cfg, s.out_dir, s.device, args.mask_camera, s.log)
-        write_json(os.path.join(s.out_dir, f'summary_eval{mask_tag(args.mask_camera)}.json'), summary_dict(
-            ckpt['step'], time.time() - s.t_start, None, params, metrics, moving, s.command, cfg))
-    end_session(s)
-    return 0
-
-
-def build_training(s, model, ckpt):
-    """The trainer (CLIPBEVFormer around the model), AdamW and the schedule, at the checkpoint's state when one is
-    continued -> (trainer, its DDP wrapper or itself, optimizer, scheduler, start step)."""
-    cfg, device = s.cfg, s.device
-    try:  # an LM GT encoder: a missing package, folder or file is one line naming what to install or pass
-        lm_cache = os.path.join(os.path.dirname(os.path.abspath(s.out_dir)), 'gt_lm_cache')  # shared by runs beside
-        trainer = CLIPBEVFormer(model, cfg, lm_cache).to(device)
-    except (ImportError, ValueError) as e:
-        raise UsageError(str(e).splitlines()[0]) from None
-    optimizer = make_optimizer(trainer, cfg)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_factor(step, cfg))
-    start = 0
-    if ckpt is not None:
-        try:
-            model.load_state_dict(ckpt['model'])
-            mods = trainer.gt_modules()
-            if set(mods) != set(ckpt['gt_modules']):
-                raise UsageError(f'checkpoint {s.ckpt_path} holds GT modules {sorted(ckpt["gt_modules"])}, '
-                                 f'this run builds {sorted(mods)}')
-            for k, m in mods.items():
-                m.load_state_dict(ckpt['gt_modules'][k])
-            optimizer.load_state_dict(ckpt['optimizer'])
-            scheduler.load_state_dict(ckpt['scheduler'])
-        except (RuntimeError, KeyError, ValueError) as e:
-            raise UsageError(f'checkpoint {s.ckpt_path} does not fit this run ({str(e).splitlines()[0][:200]})') \
-                from None
-        start = int(ckpt['step'])
-    if s.world > 1:  # every rank read the checkpoint before the process group formed, so before any new write:
-        starts = [None] * s.world  # the same file; checked, since a silent mismatch would train on diverged weights
-        dist.all_gather_object(starts, start if ckpt is not None else None)
-        if len(set(starts)) > 1:
-            raise UsageError(f'the processes started from different states of {s.ckpt_path} (steps {starts})')
-    torch.manual_seed(cfg.seed * 1000 + 1 + s.rank)   # dropout stream, the same for every variant
-    if ckpt is not None and len(ckpt['rng']) == s.world:
-        set_rng_state(ckpt['rng'][s.rank], device)
-    ddp = trainer if s.world == 1 else nn.parallel.DistributedDataParallel(
-        trainer, device_ids=[device.index] if device.type == 'cuda' else None)
-    return trainer, ddp, optimizer, scheduler, start
-
-
-def log_start(s, trainer, train_ds, ckpt, start):
-    """The run's header lines (command, configs, sizes, data) and where it starts; stale temp files removed."""
-    cfg, log = s.cfg, s.log
-    log(f'{s.command}\nconfig: {json.dumps(asdict(cfg))}\nmodel: {json.dumps(asdict(s.mcfg))}')
-    log(f'{variant_name(cfg)} | inference parameters {sum(p.numel() for p in trainer.model.parameters()):,} | '
-        f'training-only parameters {sum(p.numel() for m in trainer.gt_modules().values() for p in m.parameters()):,}'
-        f' | {len(train_ds)} train samples | {s.world} process(es) x batch {cfg.batch_size} | device {s.device}')
-    if cfg.dataroot:
-        log(f'train data: {train_ds.describe()}')
-    if cfg.steps > cfg.schedule_steps:
-        log(f'note: steps {cfg.steps} > schedule_steps {cfg.schedule_steps}: the lr stays at its final value after that')
-    attempt = int(os.environ.get('TORCHELASTIC_RESTART_COUNT', '0'))  # set by torchrun: 0, then 1, 2, ... per restart
-    restarted = f' (torchrun restart {attempt})' if attempt else ''
-    if ckpt is not None:
-        log(f'resumed from {s.ckpt_path} at step {start}{restarted}')
-    elif s.args.resume == 'auto':
-        log(f'--resume=auto: no checkpoint at {s.ckpt_path}, starting fresh{restarted}')
-    if s.master:  # a writer killed mid-write leaves its temp file behind (the file itself is whole: os.replace)
-        for tmp in glob.glob(os.path.join(glob.escape(s.out_dir), '.tmp-*')):
-            os.remove(tmp)
-            log(f'removed {tmp}: a write cut off by a kill')
-        keep_losses(os.path.join(s.out_dir, 'losses.jsonl'), start)
-
-
-def keep_losses(path, step):
-    """losses.jsonl keeps the rows up to `step` (the checkpoint a run continues; 0: a fresh start), so that rows
-    logged after a run's last checkpoint are not there twice once it continues."""
-    rows = [r for r in read_losses(path) if r['step'] <= step]
-    if os.path.isfile(path):
-        write_atomic(path, ''.join(json.dumps(r) + '\n' for r in rows))
-
-
-def read_losses(path):
-    """losses.jsonl -> list of dicts (an unfinished last line is ignored)."""
-    out = []
-    if os.path.isfile(path):
-        with open(path) as f:
-            for line in f:
-                try:
-                    out.append(json.loads(line))
-                except json.JSONDecodeError:
-                    pass
-    return out
-
-
-def log_step(s, step, start, t_loop, losses, loss, scheduler):
-    """The progress line (the last layer's terms by name) and a losses.jsonl row with every term."""
-    rate = (step - start) / (time.time() - t_loop)
-    terms = {k: v.item() for k, v in losses.items() if '.d' not in k and not k.startswith('d')}
-    eta = (s.cfg.steps - step) / rate
-    s.log(f'step {step}/{s.cfg.steps} | loss {loss.item():.4f} | ' + ' '.join(f'{k} {v:.4f}' for k, v in terms.items())
-          + f' | lr {scheduler.get_last_lr()[0]:.2e} | {rate:.2f} it/s | ETA {int(eta // 60)}:{int(eta % 60):02d}')
-    if s.master:
-        with open(os.path.join(s.out_dir, 'losses.jsonl'), 'a') as f:
-            f.write(json.dumps({'step': step, 'loss': loss.item(), **{k: v.item() for k, v in losses.items()}}) + '\n')
-
-
-def train_loop(s, trainer, ddp, optimizer, scheduler, start, train_ds):
-    """Steps start..cfg.steps: batch, train_step, progress, checkpoints -> (the last step, the step times in s), or
-    None when the run diverged (NonFinite: stopped without writing a checkpoint)."""
-    cfg = s.cfg
-    frames = FrameCache(train_ds, cfg.cache_mb)
-    step_times, t_loop, step = [], time.time(), start
-    trainer.train()
-    while step < cfg.steps:
-        sigkill_hook(s.rank, step)
-        t0 = time.time()
-        epoch, items = step_items(step, s.rank, s.world, cfg, len(train_ds))
-        batch = make_batch([[frames[j] for j in training_queue(i, epoch, cfg, s.mcfg)] for i in items], s.device)
-        try:
-            losses, loss = train_step(ddp, optimizer, scheduler, batch, cfg, s.world)
-        except NonFinite as e:
-            s.log(f'error: {e} at step {step}; stopping without writing a checkpoint (the last good one is kept)')
-            return None
-        step += 1
-        step_times.append(time.time() - t0)
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            log_step(s, step, start, t_loop, losses, loss, scheduler)
-        if step % cfg.ckpt_every == 0 or step == cfg.steps:
-            states = [rng_state(s.device)]  # this process's RNG, every process's in the checkpoint
-            if s.world > 1:
-                states = [None] * s.world
-                dist.all_gather_object(states, rng_state(s.device))
-            if s.master:
-                save_checkpoint(s.ckpt_path, trainer, optimizer, scheduler, step, cfg, s.args.preset, states)
-    s.log(f'trained {step - start} steps in {time.time() - t_loop:.0f} s; evaluating the val split')
-    return step, step_times
-
-
-def finish(s, model, step, step_times, train_seconds):
-    """Rank 0: evaluate the val split, write summary.json and the run's figures (viz.py, a process of its own)."""
-    if not s.master:
-        return
-    args, cfg = s.args, s.cfg
-    metrics, moving = run_eval(model, cfg, s.out_dir, s.device, args.mask_camera, s.log)
-    summary = summary_dict(step, time.time() - s.t_start, float(np.median(step_times)) if step_times else None,
-                           sum(p.numel() for p in model.parameters()), metrics, moving, s.command, cfg)
-    summary['train_seconds'] = train_seconds
-    write_json(os.path.join(s.out_dir, 'summary.json' if args.mask_camera == 'none'
-                            else f'summary{mask_tag(args.mask_camera)}.json'), summary)
-    if not args.no_viz:  # seconds: the loss curves and the figures of a few fixed val samples
-        viz = subprocess.run([sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), 'viz.py'),
-                              '--ckpt', s.ckpt_path, '--run-figures', f'--threads={torch.get_num_threads()}',
-                              '--device', args.device], capture_output=True, text=True)
-        lines = (viz.stdout.strip() or viz.stderr.strip() or 'no output').splitlines()
-        s.log(lines[-1] if viz.returncode == 0 else
-              f'viz: failed ({lines[-1][:200]}); the checkpoint and metrics are written')
-    s.log(f'done in {time.time() - s.t_start:.0f} s: NDS {metrics["nd_score"]:.4f} mAP {metrics["mean_ap"]:.4f} '
-          f'-> {s.out_dir}')
-
-
 def run(argv):
     t_start = time.time()
     args, cfg, explicit = parse_args(argv)
     cfg, ckpt, out_dir = resolve_run(args, cfg, explicit)
-    s = start_session(args, cfg, out_dir, argv, t_start)
+    s = start_session(args, cfg, ckpt, out_dir, argv, t_start)
     torch.manual_seed(cfg.seed)           # same seed -> same BEVFormer init for every variant
-    model = build_model(cfg).to(s.device)
+    model = build_model(cfg, s.official).to(s.device)
     if args.eval_only:
         return evaluate_only(s, ckpt, model)
     trainer, ddp, optimizer, scheduler, start = build_training(s, model, ckpt)
@@ -870,29 +775,12 @@ def run(argv):
     return 0
 
 
-def source_commit():
-    """The git commit this tree runs at ('<sha>', '<sha>-dirty' with uncommitted changes to tracked files outside
-    runs/, the results), or None outside a git checkout: what summary.json records beside the resolved config."""
-    root = os.path.dirname(os.path.abspath(__file__))
+def main(argv=None):
     try:
-        sha = subprocess.run(['git', '-C', root, 'rev-parse', 'HEAD'], capture_output=True, text=True, timeout=30)
-        dirty = subprocess.run(['git', '-C', root, 'status', '--porcelain', '--untracked-files=no', '--', '.',
-                                ':!runs'], capture_output=True, text=True, timeout=30)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    if sha.returncode != 0:
-        return None
-    return sha.stdout.strip() + ('-dirty' if dirty.stdout.strip() else '')
-
-
-def summary_dict(steps, wall, median_step, inference_params, metrics, moving, command, cfg):
-    """summary.json: the run's figures, its command, the configuration it resolved to and the commit it ran at."""
-    return {'steps': steps, 'wall_seconds': wall, 'median_step_seconds': median_step,
-            'peak_rss_mb': peak_rss_mb(),
-            'inference_parameters': inference_params, 'nd_score': metrics['nd_score'],
-            'mean_ap': metrics['mean_ap'], 'tp_errors': metrics['tp_errors'], 'label_aps': metrics['label_aps'],
-            'moving_car': moving, 'command': command,
-            'config': {'train': asdict(cfg), 'model': asdict(model_config(cfg))}, 'commit': source_commit()}
+        return run(sys.argv[1:] if argv is None else argv)
+    except UsageError as e:
+        print(f'train.py: error: {e}', file=sys.stderr)
+        return 2
 
 
 if __name__ == '__main__':

@@ -12,6 +12,7 @@ No tensors here: the model files (bevformer.py, gt_bev.py, gt_qi.py) take PC_RAN
 """
 import argparse
 import ast
+import json
 import os
 import sys
 import tempfile
@@ -43,6 +44,11 @@ def write_atomic(path, data):
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+def write_json(path, obj):
+    """Atomic JSON write (NaN written as the literal NaN, as the devkit's json.dump does)."""
+    write_atomic(path, json.dumps(obj, indent=2))
 
 
 class Parser(argparse.ArgumentParser):

@@ -4,7 +4,7 @@ The paper shows its results as pictures too ("Visualization results on nuScenes 
 cameras with the boxes drawn in, and the BEV, ground truth against BEVFormer against CLIP-BEVFormer). This
 file draws them with matplotlib (non-interactive Agg backend) from the sample dicts of scenes.py and the
 decoded predictions of bevformer.BEVFormer.get_bboxes. It holds no model code: a checkpoint is loaded through
-train.py and run as train.evaluate_split runs it (the val split in order, the previous BEV carried through
+train.py and run as evaluate.evaluate_split runs it (the val split in order, the previous BEV carried through
 the scene), so a picture shows exactly what the evaluation scored.
 
     python viz.py --ckpt runs/tiny-clip/checkpoint.pt --sample 10 --compare runs/tiny-baseline/checkpoint.pt \
@@ -60,6 +60,7 @@ import torch.nn.functional as F  # noqa: E402
 
 import bevformer  # noqa: E402
 import config  # noqa: E402
+import evaluate  # noqa: E402
 import nuscenes_metrics as nm  # noqa: E402
 import render  # noqa: E402
 import scenes  # noqa: E402
@@ -630,8 +631,8 @@ def load_run(path, device='cpu'):
 
 @torch.no_grad()
 def infer_samples(model, ds, indices, device='cpu'):
-    """Predictions and BEV of samples `indices` of ds, each as train.evaluate_split computes it: the frames of
-    its scene in order from the scene's first (sample i - frame_idx) through train.infer_video.
+    """Predictions and BEV of samples `indices` of ds, each as evaluate.evaluate_split computes it: the frames of
+    its scene in order from the scene's first (sample i - frame_idx) through evaluate.infer_video.
 
     -> {i: (sample dict, det dict of numpy arrays (boxes (n, 9), scores, labels), bev map (C, H, W) cpu)}.
     """
@@ -642,7 +643,7 @@ def infer_samples(model, ds, indices, device='cpu'):
         last[start] = max(last.get(start, i), i)
     out = {}
     for start in sorted(last):
-        for i, s, det, bev in train.infer_video(model, ds, range(start, last[start] + 1), device):
+        for i, s, det, bev in evaluate.infer_video(model, ds, range(start, last[start] + 1), device):
             if i in want:
                 out[i] = (s, {k: v.cpu().numpy() for k, v in det.items()}, model.bev_map(bev)[0].cpu())
     return out

@@ -51,7 +51,7 @@ def smoke(tmp_path_factory):
 
 
 def running_children(pid):
-    """'pid P (RANK r)' of every live child process of `pid` (Linux /proc; RANK from its environment)."""
+    """(pid, RANK) of every live child process of `pid` (Linux /proc; RANK from its environment, '?' without)."""
     found = []
     for entry in os.listdir('/proc') if os.path.isdir('/proc') else ():
         try:
@@ -61,7 +61,7 @@ def running_children(pid):
                 continue
             with open(f'/proc/{entry}/environ', 'rb') as f:
                 env = dict(kv.split(b'=', 1) for kv in f.read().split(b'\0') if b'=' in kv)
-            found.append(f'pid {entry} (RANK {env.get(b"RANK", b"?").decode()})')
+            found.append((int(entry), env.get(b'RANK', b'?').decode()))
         except (OSError, ValueError, IndexError):
             continue
     return found
@@ -83,7 +83,7 @@ def wait_torchrun(job, timeout=240):
     try:
         job.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
-        hung = running_children(job.pid)
+        hung = [f'pid {pid} (RANK {rank})' for pid, rank in running_children(job.pid)]
         job.terminate()  # torchrun stops its workers
         try:
             job.wait(timeout=60)

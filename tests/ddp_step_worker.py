@@ -20,7 +20,7 @@ PAIR = (2, 5)  # smoke train samples (the third frame of each scene: a history f
 
 
 def pair_config():
-    """The smoke preset with GT-QI and the velocity head, without GT-BEV (its contrastive loss contrasts the GT of
+    """The smoke preset with GT-QI, without GT-BEV (its contrastive loss contrasts the GT of
     one process's batch, which no single process with both batches reproduces) and without clipping."""
     return replace(config.TRAIN_PRESETS['smoke'], gt_bev_weight=0.0, grad_clip=1e9)
 

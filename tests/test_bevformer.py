@@ -12,6 +12,7 @@ import pytest
 import torch
 
 import bevformer as bf
+import evaluate
 from nuscenes_metrics import transform_matrix, yaw_to_quat
 
 PC = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
@@ -130,19 +131,6 @@ def test_ms_deform_attn_gradcheck():
     assert torch.autograd.gradcheck(lambda v, l, a: bf.ms_deform_attn(v, shapes, l, a), (value, loc, aw))
 
 
-def test_ms_deform_attn_bad_input():
-    v = torch.zeros(1, 6, 2, 2)
-    loc, aw = torch.zeros(1, 3, 2, 1, 2, 2), torch.zeros(1, 3, 2, 1, 2)
-    with pytest.raises(ValueError, match='spatial_shapes'):
-        bf.ms_deform_attn(v, [(2, 2)], loc, aw)
-    with pytest.raises(ValueError, match='sampling_locations'):
-        bf.ms_deform_attn(v, [(2, 3)], loc[..., :1], aw)
-    with pytest.raises(ValueError, match='attention_weights'):
-        bf.ms_deform_attn(v, [(2, 3)], loc, aw[..., :1])
-    with pytest.raises(TypeError, match='value'):
-        bf.ms_deform_attn(v.numpy(), [(2, 3)], loc, aw)
-
-
 # ---------------------------------------------------------------------------------------------------
 # Reference points, projection and camera hits (DESIGN.md O9, O10)
 
@@ -225,8 +213,8 @@ def test_shift_sign(yaw):
     ell = 3.0
     fwd = (ell * math.cos(yaw), ell * math.sin(yaw), 0.0)
     left = (-ell * math.sin(yaw), ell * math.cos(yaw), 0.0)
-    s_fwd = bf.bev_shift(can_bus_from_poses((0, 0, 0), yaw, fwd, yaw), 50, 50, PC)
-    s_left = bf.bev_shift(can_bus_from_poses((0, 0, 0), yaw, left, yaw), 50, 50, PC)
+    s_fwd = bf.bev_shift(can_bus_from_poses((0, 0, 0), yaw, fwd, yaw), PC)
+    s_left = bf.bev_shift(can_bus_from_poses((0, 0, 0), yaw, left, yaw), PC)
     assert s_fwd[0].tolist() == pytest.approx([0.0, ell / (2.048 * 50)], abs=1e-12)
     assert s_left[0].tolist() == pytest.approx([-ell / 102.4, 0.0], abs=1e-12)
 
@@ -236,7 +224,7 @@ def test_rotation_pin(angle, expect):
     # one-hot cell just right of the centre: (i, j) = (25, 27) is metric (x, y) = (+2.5, +0.5) cells
     m = torch.zeros(1, 50 * 50, 1, dtype=torch.float64)
     m[0, 25 * 50 + 27] = 1.0
-    out = bf.rotate_bev(m, torch.tensor([angle], dtype=torch.float64), 50, 50, PC).view(50, 50)
+    out = bf.rotate_bev(m, bf.rotation_theta(torch.tensor([angle], dtype=torch.float64), PC), 50, 50).view(50, 50)
     assert out.sum().item() == 1.0 and out[expect].item() == 1.0
 
 
@@ -307,8 +295,8 @@ def test_ego_alignment_lands_world_point(dyaw_deg, d_ego, yaw0, interp):
     xy = ref[0, :, 0] * 102.4 - 51.2                                                          # (Q, 2) metres
     bump = lambda p: torch.exp(-((xy - torch.tensor(p[:2])) ** 2).sum(-1) / (2 * 3.0 ** 2))  # (Q,) on the grid
     prev_bev = bump(p_prev)[None, :, None].repeat(1, 1, 4)
-    rot = bf.rotate_bev(prev_bev, cb[:, 17], H, W, PC, mode=interp)
-    hyb = bf.hybrid_reference(ref, bf.bev_shift(cb, H, W, PC), torch.tensor([True]))
+    rot = bf.rotate_bev(prev_bev, bf.rotation_theta(cb[:, 17], PC), H, W, mode=interp)
+    hyb = bf.hybrid_reference(ref, bf.bev_shift(cb, PC), torch.tensor([True]))
     zeros = torch.zeros(1, H * W, 4, dtype=torch.float64)
     with torch.no_grad():
         field = identity_tsa()(zeros, zeros, torch.stack([rot, zeros], 1), torch.tensor([True]), hyb, [(H, W)])[0, :, 0]
@@ -457,7 +445,7 @@ def test_video_inference_carries_and_resets(small_model):
     img, l2i, cb, _ = batch_inputs(cfg, seed=6)
     img, l2i, cb = img[:1], l2i[:1], cb[:1]
     yes, no = torch.tensor([True]), torch.tensor([False])
-    video = bf.VideoInference(m)
+    video = evaluate.VideoInference(m)
     _, bev_a = video(img, l2i, cb, ['scene-1'])
     res_b, bev_b = video(img * 0.5, l2i, moved(cb, 2.0), ['scene-1'])
     with torch.no_grad():
@@ -480,7 +468,7 @@ def test_video_inference_over_a_gap_reads_the_bev_k_calls_back(small_model):
     z = [bf.can_bus_deltas(c, c, no) for c in cbs]
     m.cfg = replace(cfg, history_gap=2)
     try:
-        video = bf.VideoInference(m)
+        video = evaluate.VideoInference(m)
         frames = [img * s for s in (1.0, 0.5, -0.7, 0.3)]
         bevs = [video(f, l2i, c, ['scene-1'])[1] for f, c in zip(frames[:3], cbs)]
         _, bev_d = video(frames[3], l2i, cbs[3], ['scene-2'])

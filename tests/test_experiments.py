@@ -103,10 +103,9 @@ def test_report_temporal_ablation_and_probe_sections():
     assert '-0.400 ± 0.000 (n=3, paired)' in row          # mAVE 0.5 vs 0.9 (lower is better)
     probe = {'steps': 450, 'moving_gt': 17, 'flip': 0.912, 'cos_forward': 0.99, 'cos_reversed': 0.98,
              'mean_speed': 4.86}
-    ctx['probe'] = {'preset': probe, 'bevformer': {**probe, 'flip': 0.0, 'cos_forward': 0.1, 'cos_reversed': -0.1}}
+    ctx['probe'] = {'bevformer': probe}
     text = tables.render_report(ctx)
-    assert "| the preset's (velocity.py) | 450 | 17 | 0.912 | 0.990 | 0.980 |" in text
-    assert "| BEVFormer's | 450 | 17 | 0.000 | 0.100 | -0.100 |" in text
+    assert "| BEVFormer's | 450 | 17 | 0.912 | 0.990 | 0.980 |" in text
     assert 'flip 0.912 of the target (4.43 of 4.86 m/s over 17 moving GT)' in ex.format_probe(probe)
 
 
@@ -316,7 +315,7 @@ def test_plan_refuses_another_config_in_the_same_out(tmp_path):
     # a plan written before a TrainConfig field existed: that field matches at its default only
     plan = json.load(open(os.path.join(out, 'plan.json')))
     del plan['config']['gt_pool_grid']
-    ex.train.write_json(os.path.join(out, 'plan.json'), plan)
+    ex.write_json(os.path.join(out, 'plan.json'), plan)
     assert ex.check_plan(out, 'smoke', ['--steps=3'], 0, write=True)['preset'] == 'smoke'
     with pytest.raises(ex.config.UsageError, match='gt_pool_grid'):
         ex.check_plan(out, 'smoke', ['--steps=3', '--gt_pool_grid=3'], 0, write=True)

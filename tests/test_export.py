@@ -12,6 +12,7 @@ pytest.importorskip('onnxruntime')
 
 import bevformer  # noqa: E402
 import config  # noqa: E402
+import evaluate  # noqa: E402
 import export  # noqa: E402
 import train  # noqa: E402
 
@@ -42,7 +43,7 @@ def test_graph_has_standard_operators_fixed_inputs_and_the_run_config(graph):
 
 
 def test_onnxruntime_follows_pytorch_over_a_video_with_history(graph):
-    """OnnxInference against bevformer.VideoInference on the smoke val split's frames in order: the same
+    """OnnxInference against evaluate.VideoInference on the smoke val split's frames in order: the same
     boxes, scores and labels, and the BEV carried from frame to frame (history from the second frame on)."""
     path, ckpt, _ = graph
     saved = config.load_checkpoint(ckpt)
@@ -51,8 +52,8 @@ def test_onnxruntime_follows_pytorch_over_a_video_with_history(graph):
     model.load_state_dict(saved['model'])
     ds = train.synthetic_split(cfg, 'val')
     assert ds[1]['prev_token'] == ds[0]['sample_token']
-    ort = list(train.infer_video(export.OnnxInference(path, model.cfg), ds, range(3), 'cpu'))
-    pt = list(train.infer_video(model, ds, range(3), 'cpu'))
+    ort = list(evaluate.infer_video(export.OnnxInference(path, model.cfg), ds, range(3), 'cpu'))
+    pt = list(evaluate.infer_video(model, ds, range(3), 'cpu'))
     for (_, _, a, bev_a), (_, _, b, bev_b) in zip(ort, pt):
         assert torch.equal(a['labels'], b['labels'])
         torch.testing.assert_close(a['scores'], b['scores'], rtol=0, atol=1e-5)

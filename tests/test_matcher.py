@@ -147,33 +147,20 @@ def test_loss_equals_hand_computation():
     assert float(out0['loss_bbox']) == pytest.approx(0.25 * l1, rel=1e-12)
 
 
-def test_the_extension_seam_sees_the_matched_finite_rows_and_its_terms_follow():
-    """perception_loss's seam: extension(rows, targets, rho, n) gets the flat (B·Nq) indices of the matched queries
-    whose target code is finite, those targets and L1's element-wise terms; loss_bbox weighs the rho it returns,
-    its terms follow loss_cls and loss_bbox; detection_losses tells it the layer and names its terms per layer."""
+def test_a_matched_gt_with_a_non_finite_code_leaves_the_l1_only():
+    """A zero-size GT (log 0 = -inf in its code) is out of loss_bbox, as the official isfinite filter leaves it, and
+    still a positive of loss_cls and of the normalizer: loss_bbox = 0.25 · Σ over the finite matched rows / n."""
     cls = torch.zeros(2, 4, 2, dtype=torch.float64)
     box = torch.arange(80, dtype=torch.float64).view(2, 4, 10) / 10
     labels = [torch.tensor([0, 1, 0]), torch.tensor([1])]
     gt = [torch.zeros(3, 10, dtype=torch.float64), torch.ones(1, 10, dtype=torch.float64)]
-    gt[0][2, 2] = float('-inf')                     # a zero-size GT: out of the L1 and of the seam
+    gt[0][2, 2] = float('-inf')
     idx = [(torch.tensor([3, 1, 0]), torch.tensor([0, 1, 2])), (torch.tensor([2]), torch.tensor([0]))]
-    seen = []
-
-    def ext(rows, targets, rho, n):
-        seen.append((rows.tolist(), targets.clone(), rho.clone(), float(n)))
-        return 2 * rho, {'loss_extra': rho.sum()}
-    out = perception_loss(cls, box, labels, gt, idx, code_weights=(1.0,) * 10, extension=ext)
-    rows, targets, rho, n = seen[0]
-    assert rows == [3, 1, 6] and n == 4              # sample 1: row 4 + 2; n counts every matched query
-    assert torch.equal(targets, torch.stack([gt[0][0], gt[0][1], gt[1][0]]))
-    assert torch.equal(rho, (box.view(8, 10)[rows] - targets).abs())
-    plain = perception_loss(cls, box, labels, gt, idx, code_weights=(1.0,) * 10)
-    assert float(out['loss_bbox']) == pytest.approx(2 * float(plain['loss_bbox']), rel=1e-12)
-    assert list(out) == ['loss_cls', 'loss_bbox', 'loss_extra'] and out['loss_cls'] == plain['loss_cls']
-    layers = []
-    terms = detection_losses(cls.expand(2, 2, 4, 2), box.expand(2, 2, 4, 10), labels, gt, indices=idx,
-                             extension=lambda layer, *a: (layers.append(layer), ext(*a))[1])
-    assert layers == [0, 1] and {'d0.loss_extra', 'loss_extra'} <= set(terms)
+    out = perception_loss(cls, box, labels, gt, idx, code_weights=(1.0,) * 10)
+    rows = [(0, 3, gt[0][0]), (0, 1, gt[0][1]), (1, 2, gt[1][0])]          # query 0 of sample 0 holds the -inf GT
+    l1 = sum(float((box[b, q] - g).abs().sum()) for b, q, g in rows)
+    assert float(out['loss_bbox']) == pytest.approx(0.25 * l1 / 4, rel=1e-12)   # n = 4 matched queries
+    assert list(out) == ['loss_cls', 'loss_bbox'] and torch.isfinite(out['loss_cls'])
 
 
 def test_no_gt_is_all_background_and_finite():

@@ -18,6 +18,7 @@ import torch
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
+import evaluate
 import nuscenes_data as nd
 import nuscenes_metrics as nm
 import scenes
@@ -117,8 +118,8 @@ def test_export_gt_json_is_the_world_and_scores_as_the_synthetic_gt(export_root)
         scores = rng.uniform(0, 1, len(boxes))
         for res, tok in ((res_sy, d['sample_token']), (res_ds, ds.meta(i)['sample_token'])):
             res[tok] = nm.result_boxes(tok, boxes, scores, d['gt_labels'], d['lidar2ego'], d['ego2global'])
-    m_ds = nm.evaluate(gt, {'meta': train.META, 'results': res_ds})
-    m_sy = nm.evaluate(scenes.gt_json(sy), {'meta': train.META, 'results': res_sy})
+    m_ds = nm.evaluate(gt, {'meta': evaluate.META, 'results': res_ds})
+    m_sy = nm.evaluate(scenes.gt_json(sy), {'meta': evaluate.META, 'results': res_sy})
     assert m_ds['label_aps'] == m_sy['label_aps']
     for k in ('trans_err', 'scale_err', 'orient_err', 'vel_err', 'attr_err'):
         assert m_ds['tp_errors'][k] == pytest.approx(m_sy['tp_errors'][k], abs=2e-3), k
@@ -496,7 +497,7 @@ def test_images_are_the_official_test_pipelines_decode_normalize_resize_pad(tmp_
 
 
 def test_official_can_bus_rule_reads_the_message_after_the_sample(hand_root, tmp_path):
-    """official_can_bus (official_quirks): can_bus 7:16 from the first CAN pose message after the sample, the
+    """official_can_bus (for official weights): can_bus 7:16 from the first CAN pose message after the sample, the
     last one if none is later, zeros for a scene without CAN data; every other entry as the default reading."""
     ds, off = (nd.NuScenesDataset(hand_root, 'v1.0-mini', 'mini_val', scale=SCALE, official_can_bus=q)
                for q in (False, True))
@@ -540,7 +541,7 @@ def test_handmade_gt_json_drops_racked_cycles(hand_root):
                               'velocity': [0, 0], 'detection_name': name, 'detection_score': 0.5,
                               'attribute_name': ''}
     rack = box_at('r1', 0.0)[0].tolist()
-    results = {'meta': train.META, 'results': {tok: [pred('bicycle', rack), pred('car', rack),
+    results = {'meta': evaluate.META, 'results': {tok: [pred('bicycle', rack), pred('car', rack),
                                                      pred('bicycle', [0.0, 0.0, 0.0])]}}
     kept = ds.drop_racked(results)['results'][tok]
     assert [(b['detection_name'], b['translation']) for b in kept] == [('car', rack), ('bicycle', [0.0, 0.0, 0.0])]
@@ -704,7 +705,7 @@ def noisy_results(ds, seed=0):
         boxes = np.nan_to_num(d['gt_boxes']) + rng.normal(0, 0.4, d['gt_boxes'].shape) * [1, 1, 0.2, 0, 0, 0, 1, 1, 1]
         res[d['sample_token']] = nm.result_boxes(d['sample_token'], boxes, rng.uniform(0.05, 1, len(boxes)),
                                                  d['gt_labels'], d['lidar2ego'], d['ego2global'])
-    return {'meta': train.META, 'results': res}
+    return {'meta': evaluate.META, 'results': res}
 
 
 @pytest.mark.skipif(not os.environ.get('DEVKIT_PYTHON'), reason='DEVKIT_PYTHON (a nuscenes-devkit venv) not set')

@@ -1,4 +1,5 @@
-"""Loading the official BEVFormer-tiny checkpoint (official.py) and the official_quirks switch.
+"""Loading the official BEVFormer-tiny checkpoint (official.py) and the behaviours it was trained with
+(official.OfficialBEVFormer).
 
 No real checkpoint here: a fake one is built from tests/data/bevformer_tiny_keys.tsv, a copy of a public
 listing of the official bevformer_tiny_epoch_24.pth state_dict (643 keys: name, shape, dtype), with
@@ -16,10 +17,10 @@ import torch
 
 import bevformer as bf
 import config
+import evaluate
 import official
 import scenes
 import train
-from velocity import VelocityHead
 from nuscenes_metrics import CLASS_NAMES
 
 KEYS_TSV = os.path.join(os.path.dirname(__file__), 'data', 'bevformer_tiny_keys.tsv')
@@ -95,9 +96,9 @@ def official_file(tmp_path_factory):
     ckpt = fake_official()
     path = str(tmp_path_factory.mktemp('official') / 'bevformer_tiny_epoch_24.pth')
     torch.save(ckpt, path)
-    cfg = bf.get_config('bevformer-tiny', official_quirks=True)
+    cfg = bf.get_config('bevformer-tiny')
     torch.manual_seed(0)
-    model = bf.BEVFormer(cfg).eval()
+    model = official.OfficialBEVFormer(cfg).eval()
     sd = official.load_official(path, cfg, model)
     model.load_state_dict(sd)                                                 # strict
     return path, ckpt, cfg, sd, model
@@ -191,7 +192,7 @@ def test_quirks_reproduce_the_official_formulas():
     frames = [{'can_bus': scenes.can_bus_vector(xy, yaw, 6.0, 0.1, 0.0), 'scene_token': 's'}
               for xy, yaw in ((xy0, yaw0), (xy1, yaw1))]
     now, before = (torch.as_tensor(f['can_bus'], dtype=torch.float64)[None] for f in frames[::-1])
-    cb = bf.can_bus_deltas(now, before, torch.tensor([True]), wrap=False)[0]
+    cb = official.official_can_bus_deltas(now, before, torch.tensor([True]))[0]
     cb_fixed = bf.can_bus_deltas(now, before, torch.tensor([True]))[0]
     # union2one / forward_test: can_bus[:3] -= previous pose, can_bus[-1] -= previous angle
     assert np.allclose(cb[:2].numpy(), xy1 - xy0)
@@ -204,13 +205,13 @@ def test_quirks_reproduce_the_official_formulas():
     length, grid = math.hypot(dx, dy), 102.4 / 50
     rad = bev_angle / 180 * math.pi
     want = [length * math.sin(rad) / grid / W, length * math.cos(rad) / grid / H]   # (shift_x, shift_y)
-    shift = bf.bev_shift(cb[None], H, W, PC)
+    shift = bf.bev_shift(cb[None], PC)
     assert np.allclose(shift[0].numpy(), want, atol=1e-12)
     # torchvision rotate(prev, Δ, center=[100, 100]), nearest, zero fill: the output pixel q shows the input
     # point p that a counter-clockwise (as drawn, rows down) turn by Δ about c carries to q
     g = torch.Generator().manual_seed(2)
     prev = torch.randn(1, H * W, 3, generator=g, dtype=torch.float64)
-    rot = bf.rotate_bev(prev, cb[17:18], H, W, PC, center=(100, 100))
+    rot = bf.rotate_bev(prev, official.official_theta(cb[17:18], H, W), H, W)
     a = math.radians(float(cb[17]))
     ccw_drawn = np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])   # (column, row) axes
     inv = np.linalg.inv(ccw_drawn)
@@ -227,7 +228,7 @@ def test_quirks_reproduce_the_official_formulas():
     assert np.array_equal(rot.view(H, W, 3).numpy(), want)
     moved = (np.abs(want).sum(-1) > 0).sum()
     assert 0 < moved < H * W                                                 # a real shift: content left the map
-    fixed_rot = bf.rotate_bev(prev, cb_fixed[17:18], H, W, PC)
+    fixed_rot = bf.rotate_bev(prev, bf.rotation_theta(cb_fixed[17:18], PC), H, W)
     assert not torch.equal(fixed_rot, rot)
     # TSA references: BF's shift_ref_2d = ref_2d (an alias), += shift, then stack([shift_ref_2d, ref_2d])
     ref = bf.reference_points_2d(H, W, 1, 'cpu', torch.float64)
@@ -236,30 +237,34 @@ def test_quirks_reproduce_the_official_formulas():
     shift_ref += shift[:, None, None, :]
     official_hybrid = torch.stack([shift_ref, alias], 1).reshape(2, H * W, 1, 2)
     exists_t = torch.tensor([True])
-    assert torch.equal(bf.hybrid_reference(ref, shift, exists_t, shift_both=True), official_hybrid)
+    assert torch.equal(official.official_hybrid_reference(ref, shift, exists_t), official_hybrid)
     fixed_hybrid = bf.hybrid_reference(ref, shift, exists_t)
     assert torch.equal(fixed_hybrid[0], official_hybrid[0]) and torch.equal(fixed_hybrid[1], ref[0])
 
 
-def test_quirk_switch_is_wired(monkeypatch):
-    """official_quirks reaches the rotation (BF's centre) and the TSA references (both halves shifted) and
-    changes the BEV; every preset keeps the fixes (decisions A, B, E)."""
-    assert not any(c.official_quirks for c in bf.PRESETS.values())
-    calls, rotate, hybrid = [], bf.rotate_bev, bf.hybrid_reference
-    monkeypatch.setattr(bf, 'rotate_bev', lambda *a: calls.append(('center', a[5])) or rotate(*a))
-    monkeypatch.setattr(bf, 'hybrid_reference', lambda *a: calls.append(('shift_both', a[3])) or hybrid(*a))
-    bevs = []
-    for quirks in (False, True):
-        cfg = bf.get_config('tiny', embed_dims=32, num_heads=2, ffn_dims=64, num_decoder_layers=1, num_query=10,
-                            bev_h=10, bev_w=10, img_size=(64, 96), tiny_cnn_channels=(8, 16, 16, 32),
-                            official_quirks=quirks)
-        torch.manual_seed(0)
-        model = bf.BEVFormer(cfg).eval()
-        img, l2i, cb = bf.random_inputs(cfg, generator=torch.Generator().manual_seed(0))
-        with torch.no_grad():
-            bevs.append(model.encode(img, l2i, cb, prev_bev=torch.randn(1, 100, 32, generator=torch.Generator())))
-    assert calls == [('center', None), ('shift_both', False), ('center', (100, 100)), ('shift_both', True)]
-    assert not torch.allclose(bevs[0], bevs[1])
+def test_official_model_is_wired_to_the_three_behaviours(monkeypatch):
+    """OfficialBEVFormer: the same parameters as BEVFormer, its encode rotates with BF's pixel centre and reads TSA
+    with both halves shifted (and nothing else changes the BEV: with those two swapped back it is BEVFormer's);
+    its video inference takes the unwrapped Δyaw. config.build_model picks it for official weights only."""
+    cfg = bf.get_config('tiny', embed_dims=32, num_heads=2, ffn_dims=64, num_decoder_layers=1, num_query=10,
+                        bev_h=10, bev_w=10, img_size=(64, 96), tiny_cnn_channels=(8, 16, 16, 32))
+    torch.manual_seed(0)
+    plain = bf.BEVFormer(cfg).eval()
+    mine = official.OfficialBEVFormer(cfg).eval()
+    mine.load_state_dict(plain.state_dict())                                   # strict: the same modules
+    img, l2i, cb = bf.random_inputs(cfg, generator=torch.Generator().manual_seed(0))
+    prev = torch.randn(1, 100, 32, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        bevs = [m.encode(img, l2i, cb, prev_bev=prev) for m in (plain, mine)]
+        assert not torch.allclose(bevs[0], bevs[1])
+        monkeypatch.setattr(mine, 'rotate_prev', plain.rotate_prev)
+        monkeypatch.setattr(mine, 'tsa_reference', plain.tsa_reference)
+        assert torch.equal(mine.encode(img, l2i, cb, prev_bev=prev), bevs[0])
+    assert evaluate.VideoInference(mine).deltas is official.official_can_bus_deltas
+    assert evaluate.VideoInference(plain).deltas is bf.can_bus_deltas
+    run = config.TRAIN_PRESETS['bevformer-tiny']
+    assert type(config.build_model(run)) is bf.BEVFormer
+    assert type(config.build_model(run, official_weights=True)) is official.OfficialBEVFormer
 
 
 ENC_KEY = 'pts_bbox_head.transformer.encoder.layers.1.attentions.0.value_proj.weight'
@@ -290,13 +295,10 @@ def test_bad_checkpoint_one_clear_line(official_file, case):
 def test_another_preset_and_not_official_one_clear_line(official_file):
     path, ckpt, cfg, sd, model = official_file
     # the CPU preset: another backbone, widths
-    small = bf.get_config('tiny', official_quirks=True)
+    small = bf.get_config('tiny')
     with pytest.raises(ValueError, match=r"^fake.pth: unknown key '.*another preset") as e:
         official.official_state_dict(ckpt, small, 'fake.pth', bf.BEVFormer(small))
     assert '\n' not in str(e.value)
-    with_head = bf.BEVFormer(cfg, extension=VelocityHead)  # a module BEVFormer does not have
-    with pytest.raises(ValueError, match=r"^fake.pth: this config's 'extension.vel_branches.0.weight' has no counterp"):
-        official.official_state_dict(ckpt, cfg, 'fake.pth', with_head)
     with pytest.raises(ValueError, match='^fake.pth: not an official BEVFormer checkpoint'):
         official.official_state_dict({'model': ckpt['state_dict']}, cfg, 'fake.pth', model)   # train.py's layout
 
@@ -329,7 +331,7 @@ def test_cli_maps_and_saves(official_file, tmp_path, call_main):
 
 
 def test_train_eval_only_reads_an_official_file(official_file, tmp_path, call_main):
-    """train.py --eval-only --ckpt: the mmcv layout is detected and mapped, official_quirks set; it is not a
+    """train.py --eval-only --ckpt: the mmcv layout is detected and mapped, marked official; it is not a
     run to --resume and not of another preset."""
     path, ckpt, cfg, sd, model = official_file
     mine = config.load_checkpoint(path)
@@ -346,19 +348,19 @@ def test_train_eval_only_reads_an_official_file(official_file, tmp_path, call_ma
 
 def test_eval_only_runs_an_official_file_end_to_end_on_a_dataroot(tmp_path, call_main):
     """train.py --eval-only --ckpt on the mmcv layout, end to end: a small BEVFormer written out in the official
-    names (the yaw rows back in the official convention), evaluated with official_quirks=True and the command
+    names (the yaw rows back in the official convention), evaluated by OfficialBEVFormer with the command
     line's model overrides (the file records no config) on the synthetic world exported as a dataroot; the
-    results are those of the small model itself run through train.evaluate_split."""
+    results are those of the small model itself run through evaluate.evaluate_split."""
     import nuscenes_data as nd
     small = dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=1, num_query=20,
                  max_num=20, bev_h=10, bev_w=10)
     root = str(tmp_path / 'nuscenes')
     nd.export_synthetic(root, 'v1.0-mini', 1, 1, 2, 0, scale=0.1)
     run = train.replace(config.TRAIN_PRESETS['bevformer-tiny'], image_scale=0.1, dataroot=root, gt_bev_weight=0.0,
-                        gt_qi_weight=0.0, model_overrides={**small, 'official_quirks': True})
+                        gt_qi_weight=0.0, model_overrides=small)
     cfg = config.model_config(run)
     torch.manual_seed(3)
-    model = bf.BEVFormer(cfg).eval()
+    model = official.OfficialBEVFormer(cfg).eval()
     state = {official.official_name(k): official.official_yaw_rows(v) if k.startswith('reg_branches.') and '.4.' in k
              else v for k, v in model.state_dict().items()}
     state[official.OFFICIAL_CODE_WEIGHTS] = torch.tensor(cfg.code_weights)
@@ -370,7 +372,7 @@ def test_eval_only_runs_an_official_file_end_to_end_on_a_dataroot(tmp_path, call
                               '--threads=2')
     assert rc == 0, err
     summary = json.load(open(out / 'summary_eval.json'))
-    assert summary['steps'] == 7 and summary['config']['model']['official_quirks'] is True
-    want, _, _ = train.evaluate_split(model, nd.NuScenesDataset(root, 'v1.0-mini', 'mini_val', scale=0.1,
+    assert summary['steps'] == 7
+    want, _, _ = evaluate.evaluate_split(model, nd.NuScenesDataset(root, 'v1.0-mini', 'mini_val', scale=0.1,
                                                                 official_can_bus=True), 'cpu', log=lambda m: None)
     assert json.load(open(out / 'results_val.json')) == json.loads(json.dumps(want))

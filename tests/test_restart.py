@@ -2,14 +2,17 @@
 
 The resume=auto decisions (fresh / continue / refuse) are checked in-process through conftest.py's `call_main`
 on runs of one or two steps; the killed worker through the real torchrun, on the smallest run the smoke
-preset allows (two 80x48 frames, a 16x16 BEV, four steps, a checkpoint every two)."""
+preset allows (two 80x48 frames, a 16x16 BEV, a checkpoint every two steps), killed from outside."""
 import os
+import re
+import signal
+import time
 
 import pytest
 import torch
 
 import train
-from conftest import start_torchrun, wait_torchrun
+from conftest import running_children, start_torchrun, wait_torchrun
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the smoke preset shrunk further: 1 train scene of 2 frames (one global batch of 2), 1 val scene, 80x48 images,
@@ -90,13 +93,20 @@ def test_resume_flag_errors(args, message, tmp_path, call_main):
 
 
 def test_torchrun_restarts_a_killed_worker_bit_identically(tmp_path):
-    """torchrun --max-restarts: worker 1 SIGKILLs itself after step 3 (train.py's TRAIN_TEST_SIGKILL hook), the
-    group restarts with the same command, resumes from the step-2 checkpoint and ends with the weights of an
-    uninterrupted 2-process run. Both jobs run at once (--standalone: each on a free port)."""
-    argv = ['--nproc_per_node=2', '--max-restarts=3', os.path.join(ROOT, 'train.py'), *TINY, '--resume=auto']
-    env = {k: v for k, v in os.environ.items() if k != 'TRAIN_TEST_SIGKILL'}
-    jobs = {name: start_torchrun(argv + ['--out', str(tmp_path / name)], tmp_path / f'{name}.out', {**env, **extra})
-            for name, extra in (('whole', {}), ('killed', {'TRAIN_TEST_SIGKILL': '1:3'}))}
+    """torchrun --max-restarts: once the first checkpoint exists, the test SIGKILLs worker RANK 1 from outside (as a
+    crashed or preempted worker dies: no handler runs); the group restarts with the same command, resumes from the
+    last checkpoint and ends with the weights of an uninterrupted 2-process run. Both jobs run at once
+    (--standalone: each on a free port)."""
+    argv = ['--nproc_per_node=2', '--max-restarts=3', os.path.join(ROOT, 'train.py'), *TINY, '--steps=8',
+            '--resume=auto']
+    jobs = {name: start_torchrun(argv + ['--out', str(tmp_path / name)], tmp_path / f'{name}.out')
+            for name in ('whole', 'killed')}
+    ckpt, deadline = tmp_path / 'killed' / 'checkpoint.pt', time.time() + 180
+    while not ckpt.exists() and jobs['killed'].poll() is None and time.time() < deadline:
+        time.sleep(0.01)
+    victims = [pid for pid, rank in running_children(jobs['killed'].pid) if rank == '1']
+    assert ckpt.exists() and victims, 'the killed job ended or hung before its first checkpoint'
+    os.kill(victims[0], signal.SIGKILL)
     for name, job in jobs.items():
         rc, out = wait_torchrun(job)
         assert rc == 0, out[-3000:]
@@ -104,10 +114,10 @@ def test_torchrun_restarts_a_killed_worker_bit_identically(tmp_path):
     assert 'exitcode: -9' in out, out[-3000:]  # torchrun saw the SIGKILL
     log = (tmp_path / 'killed' / 'log.txt').read_text()  # a failure below shows both, to tell why
     assert log.count('--resume=auto: no checkpoint') == 1, log + out[-3000:]
-    resumed = f'resumed from {tmp_path / "killed" / "checkpoint.pt"} at step 2 (torchrun restart 1)'
-    assert resumed in log, log + out[-3000:]
+    resumed = re.search(rf'resumed from {re.escape(str(ckpt))} at step (\d+) \(torchrun restart 1\)', log)
+    assert resumed and 2 <= int(resumed.group(1)) < 8, log + out[-3000:]  # the kill came before the end
     assert 'resumed from' not in (tmp_path / 'whole' / 'log.txt').read_text()
-    a, b = load(tmp_path / 'whole' / 'checkpoint.pt'), load(tmp_path / 'killed' / 'checkpoint.pt')
-    assert a['step'] == b['step'] == 4 and a['model'].keys() == b['model'].keys()
+    a, b = load(tmp_path / 'whole' / 'checkpoint.pt'), load(ckpt)
+    assert a['step'] == b['step'] == 8 and a['model'].keys() == b['model'].keys()
     for k in a['model']:
         assert torch.equal(a['model'][k], b['model'][k]), k

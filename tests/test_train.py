@@ -15,6 +15,8 @@ import torch
 
 import bevformer
 import config
+import evaluate
+import official
 import train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -70,11 +72,10 @@ def test_baseline_and_clip_checkpoints_share_the_inference_model(smoke):
     assert clip['model'].keys() == baseline['model'].keys()
     assert all(clip['model'][k].shape == baseline['model'][k].shape for k in clip['model'])
     assert baseline['gt_modules'] == {}
-    # a CLIP-BEVFormer checkpoint loads into the run's inference model (BEVFormer + velocity.py's head), strict
+    # a CLIP-BEVFormer checkpoint loads into plain BEVFormer, strict: inference is the detector alone
     cfg = bevformer.BEVFormerConfig(**{k: tuple(v) if isinstance(v, list) else v
                                        for k, v in clip['config']['model'].items()})
-    assert clip['config']['train']['velocity_head']
-    model = bevformer.BEVFormer(cfg, extension=train.velocity.VelocityHead)
+    model = bevformer.BEVFormer(cfg)
     model.load_state_dict(clip['model'], strict=True)
     assert sum(p.numel() for p in model.parameters()) == json.load(
         open(os.path.join(smoke[0], 'summary.json')))['inference_parameters']
@@ -162,6 +163,8 @@ def test_non_finite_loss_stops_and_keeps_the_good_checkpoint(smoke, tmp_path):
     (['--smoke', '--velocity_scale=5.0'], 'velocity_scale'),
     (['--smoke', '--prefetch=True'], 'prefetch'),
     (['--smoke', '--off_street=0.5'], 'off_street'),
+    (['--smoke', '--velocity_head=True'], 'velocity_head'),     # the paper-model change deleted the head
+    (['--smoke', '--official_quirks=True'], 'official_quirks'),  # official.OfficialBEVFormer holds them now
 ])
 def test_bad_flags_exit_2_with_one_line(args, message, tmp_path, call_main):
     rc, _, err = call_main(train.main, *args, '--out', str(tmp_path / 'x'))
@@ -238,8 +241,9 @@ def test_a_checkpoint_rebuilds_its_own_model_after_the_preset_changes(smoke, tmp
 
 
 def test_can_bus_deltas_follow_union2one():
-    """bevformer.can_bus_deltas: [0:3] minus the history frame's, Δyaw wrapped to (-180, 180] (unwrapped under
-    the quirks), both 0 without history; make_batch gives each queue frame its delta against the frame before."""
+    """bevformer.can_bus_deltas: [0:3] minus the history frame's, Δyaw wrapped to (-180, 180] (unwrapped for the
+    official weights), both 0 without history; make_batch gives each queue frame its delta against the frame
+    before."""
     def cb(xyz, yaw_deg):
         v = torch.zeros(1, 18, dtype=torch.float64)
         v[0, :3], v[0, 17] = torch.tensor(xyz, dtype=torch.float64), yaw_deg
@@ -247,7 +251,7 @@ def test_can_bus_deltas_follow_union2one():
     yes, no = torch.tensor([True]), torch.tensor([False])
     d = bevformer.can_bus_deltas(cb((12, 4, 0), 1.0), cb((10, 5, 0), 359.0), yes)[0]
     assert d[:3].tolist() == [2, -1, 0] and d[17] == pytest.approx(2.0)       # wrapped: not -358
-    assert bevformer.can_bus_deltas(cb((12, 4, 0), 1.0), cb((10, 5, 0), 359.0), yes, wrap=False)[0, 17] == -358.0
+    assert official.official_can_bus_deltas(cb((12, 4, 0), 1.0), cb((10, 5, 0), 359.0), yes)[0, 17] == -358.0
     assert bevformer.can_bus_deltas(cb((0, 0, 0), 300.0), cb((0, 0, 0), 1.0), yes)[0, 17] == pytest.approx(-61.0)
     assert bevformer.can_bus_deltas(cb((0, 0, 0), 0.0), cb((0, 0, 0), 180.0), yes)[0, 17] == 180.0   # not -180
     d = bevformer.can_bus_deltas(cb((100, 100, 0), 10.0), cb((10, 5, 0), 359.0), no)[0]             # no history
@@ -271,7 +275,7 @@ def test_video_inference_takes_the_history_gap_back_as_training_does():
     for k in (1, 2, 3):
         seen = []
 
-        class Probe(bevformer.VideoInference):
+        class Probe(evaluate.VideoInference):
             def frame(self, img, lidar2img, can_bus, prev_bev, exists):
                 seen.append((can_bus[0].double(), bool(exists[0])))
                 return [None], torch.zeros(1, 4, 2)
@@ -346,20 +350,17 @@ def test_config_code_weights_reach_the_loss():
 
 
 def test_tiny_preset_is_the_measured_one():
-    """`--tiny` is the run TUNING.md measured as `--preset tiny-velocity` (V7): BEVFormer at the CPU size with one
-    history frame two keyframes back, bilinear rotation, velocity weighed 1 in the box loss, and velocity.py's
-    head; BEVFormer's optimization with the CPU recipe; the paper presets have no head."""
+    """`--tiny`: BEVFormer at the CPU size with one history frame two keyframes back, bilinear rotation, velocity
+    weighed 1 in the box loss, BEVFormer's own head; BEVFormer's optimization with the CPU recipe."""
     _, cfg, _ = train.parse_args(['--tiny'])
-    assert cfg.velocity_head and cfg.history == 'last' and cfg.model == 'tiny' and not cfg.model_overrides
+    assert cfg.history == 'last' and cfg.model == 'tiny' and not cfg.model_overrides
     assert (cfg.lr, cfg.backbone_lr_mult, cfg.warmup_steps, cfg.steps) == (1e-3, 1.0, 150, 2400)
     m = config.model_config(cfg)
     assert (m.embed_dims, m.num_heads, m.ffn_dims, m.num_encoder_layers, m.num_decoder_layers, m.num_query) == \
         (64, 4, 128, 1, 3, 100)
     assert (m.queue_length, m.history_gap, m.prev_bev_interp, m.code_weights) == (2, 2, 'bilinear', (1.0,) * 10)
     assert (m.img_size, m.backbone, m.dropout, m.frozen_stages, m.frozen_bn) == ((288, 480), 'tiny_cnn', 0.0, 0, False)
-    assert isinstance(config.build_model(cfg).extension, train.velocity.VelocityHead)
-    for name in ('bevformer-tiny', 'bevformer-base'):
-        _, paper, _ = train.parse_args(['--preset', name])
-        assert not paper.velocity_head and paper.history == 'random' and config.build_model(paper).extension is None \
-            if name == 'bevformer-tiny' else not paper.velocity_head
+    assert type(config.build_model(cfg)) is bevformer.BEVFormer
+    _, paper, _ = train.parse_args(['--preset', 'bevformer-tiny'])
+    assert paper.history == 'random' and type(config.build_model(paper)) is bevformer.BEVFormer
 

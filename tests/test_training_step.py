@@ -18,8 +18,8 @@ import bench  # noqa: E402
 import bevformer  # noqa: E402
 import config  # noqa: E402
 import ddp_step_worker as worker  # noqa: E402
+import evaluate  # noqa: E402
 import train  # noqa: E402
-import velocity  # noqa: E402
 
 SMOKE = config.TRAIN_PRESETS['smoke']
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -55,20 +55,47 @@ def num_norm(batch):
 #### Eq. (6): its terms and weights ####
 
 
+def eq1_terms():
+    """L_perc's names on every decoder layer of the smoke model (Eq. (1), mmdet DETRHead naming)."""
+    Ld = SMOKE.model_overrides['num_decoder_layers']
+    return [f'{p}loss_{t}' for p in [f'd{i}.' for i in range(Ld - 1)] + [''] for t in ('cls', 'bbox')]
+
+
+def test_the_baseline_trains_exactly_bevformer_and_the_clip_arm_adds_only_the_gt_flow(batch):
+    """--baseline: the trainable parameters are BEVFormer's own (by name and count) and the loss dict holds Eq. (1)'s
+    terms only; the CLIP arm: BEVFormer's parameters plus the GT flow's modules, and exactly GT-BEV's and GT-QI's
+    terms more."""
+    _, _, explicit = train.parse_args(['--smoke', '--baseline'])
+    baseline_cfg = replace(SMOKE, **explicit)
+    bevformer_params = {n for n, p in config.build_model(SMOKE).named_parameters() if p.requires_grad}
+    arms = {}
+    for name, cfg in (('baseline', baseline_cfg), ('clip', SMOKE)):
+        trainer, optimizer = trainer_of(cfg)
+        trainable = {n for n, p in trainer.named_parameters() if p.requires_grad}
+        with torch.no_grad():
+            arms[name] = (trainable, trainer(batch, num_norm(batch)), optimizer)
+    trainable, losses, optimizer = arms['baseline']
+    assert trainable == {'model.' + n for n in bevformer_params}
+    assert sum(len(g['params']) for g in optimizer.param_groups) == len(bevformer_params)
+    assert set(losses) == set(eq1_terms())
+    trainable, losses, _ = arms['clip']
+    assert {n for n in trainable if n.startswith('model.')} == {'model.' + n for n in bevformer_params}
+    assert {n.split('.')[0] for n in trainable if not n.startswith('model.')} == {'gt_bev', 'gt_qi'}
+    assert set(losses) - set(eq1_terms()) == {'loss_gt_bev'} | {'gt_qi.' + k for k in eq1_terms()}
+
+
 def test_the_step_computes_every_term_of_eq6_and_total_loss_weighs_them(batch):
-    """L = L_base + w_bev·L_GT-BEV + w_qi·L_GT-QI (+ velocity.py's reads at READ_WEIGHT): every term present, and
-    total_loss moves with each weight by exactly that term (hand sums over the named terms)."""
+    """L = L_base + w_bev·L_GT-BEV + w_qi·L_GT-QI: every term present, and total_loss moves with each weight by
+    exactly that term (hand sums over the named terms)."""
     trainer, _ = trainer_of()
     with torch.no_grad():
         losses = trainer(batch, num_norm(batch))
-    Ld = SMOKE.model_overrides['num_decoder_layers']
-    base = [f'{p}loss_{t}' for p in [f'd{i}.' for i in range(Ld - 1)] + [''] for t in ('cls', 'bbox', 'moving')]
+    base = eq1_terms()
     qi = ['gt_qi.' + k for k in base]
-    assert set(losses) == set(base) | {'loss_gt_bev'} | set(qi) | set(velocity.READ_TERMS)
+    assert set(losses) == set(base) | {'loss_gt_bev'} | set(qi)
     assert all(torch.isfinite(v) and v > 0 for v in losses.values())
     hand = sum(losses[k] for k in base) + SMOKE.gt_bev_weight * losses['loss_gt_bev'] \
-        + SMOKE.gt_qi_weight * sum(losses[k] for k in qi) \
-        + velocity.READ_WEIGHT * sum(losses[k] for k in velocity.READ_TERMS)
+        + SMOKE.gt_qi_weight * sum(losses[k] for k in qi)
     assert torch.allclose(train.total_loss(losses, SMOKE), hand, rtol=1e-6)
     heavier = replace(SMOKE, gt_bev_weight=3.0, gt_qi_weight=0.5)
     delta = train.total_loss(losses, heavier) - train.total_loss(losses, SMOKE)
@@ -222,11 +249,11 @@ def test_the_current_bev_reads_its_history_frame(batch):
     other = dict(batch, img=batch['img'].clone())
     other['img'][:, 0] = torch.flip(other['img'][:, 0], [-1])  # another history image, the same current one
     with torch.no_grad():
-        bev, _ = train.encode_queue(model, batch)
-        bev_other, _ = train.encode_queue(model, other)
+        bev = train.encode_queue(model, batch)
+        bev_other = train.encode_queue(model, other)
         alone = model.encode(batch['img'][:, -1], batch['lidar2img'][:, -1], batch['can_bus'][:, -1])
         cut = dict(batch, exists=torch.zeros_like(batch['exists']))
-        bev_cut, _ = train.encode_queue(model, cut)
+        bev_cut = train.encode_queue(model, cut)
     assert batch['exists'][:, -1].all()
     assert not torch.allclose(bev, bev_other, atol=1e-4) and not torch.allclose(bev, alone, atol=1e-4)
     assert torch.allclose(bev_cut, alone, atol=1e-5, rtol=1e-5)
@@ -250,11 +277,11 @@ def test_make_batch_gives_each_queue_frame_its_can_bus_delta(batch):
 
 
 def images_seen(model, ds, mask, seed):
-    """The image (N, 3, H, W) the model receives for each of val samples 0-2 under train.infer_video."""
+    """The image (N, 3, H, W) the model receives for each of val samples 0-2 under evaluate.infer_video."""
     seen = []
     hook = model.register_forward_pre_hook(lambda m, args: seen.append(args[0][0].clone()))
     try:
-        list(train.infer_video(model, ds, range(3), 'cpu', mask, seed))
+        list(evaluate.infer_video(model, ds, range(3), 'cpu', mask, seed))
     finally:
         hook.remove()
     return seen
@@ -262,7 +289,7 @@ def images_seen(model, ds, mask, seed):
 
 @pytest.mark.parametrize('mask', ['2', 'random'])
 def test_a_masked_camera_reaches_the_model_as_zeros(mask):
-    """train.infer_video's Table 3 protocol: the masked camera's normalized image is 0 (the mean colour) when the
+    """evaluate.infer_video's Table 3 protocol: the masked camera's normalized image is 0 (the mean colour) when the
     model sees it, the other cameras untouched; 'random' blanks one camera per sample, drawn from (seed, index)."""
     torch.manual_seed(0)
     model = config.build_model(SMOKE).eval()
