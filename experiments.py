@@ -583,9 +583,12 @@ def setup_lines(args, overrides, plan, runs):
         'Model': f'bevformer preset `{cfg.model}`: C = {mcfg.embed_dims}, BEV {mcfg.bev_h}x{mcfg.bev_w}, '
                  f'{mcfg.num_encoder_layers} encoder / {mcfg.num_decoder_layers} decoder layers, {mcfg.num_query} '
                  f'queries, queue {mcfg.queue_length} frames, backbone {mcfg.backbone}',
-        'Losses': f'L_perc cls {cfg.cls_weight:g} / bbox {cfg.bbox_weight:g}; CLIP-BEVFormer adds GT-BEV x '
-                  f'{cfg.gt_bev_weight:g} (footprint grid {cfg.gt_pool_grid}) and GT-QI x {cfg.gt_qi_weight:g}; '
-                  f'the baseline sets both weights to 0, GT-BEV only sets the GT-QI weight to 0; all else is equal',
+        'What each arm trains': f'the baseline (`--baseline`) is exactly BEVFormer: its parameters, Eq. (1)\'s '
+                  f'L_perc (cls {cfg.cls_weight:g} / bbox {cfg.bbox_weight:g}, code weights '
+                  f'{", ".join(f"{w:g}" for w in mcfg.code_weights)}) on every decoder layer; CLIP-BEVFormer adds '
+                  f'GT-BEV x {cfg.gt_bev_weight:g} (footprint grid {cfg.gt_pool_grid}) and GT-QI x '
+                  f'{cfg.gt_qi_weight:g}, training only; GT-BEV only drops GT-QI; inference is BEVFormer in every '
+                  f'arm; all else is equal',
         'Machine (set created on)': plan.get('machine', machine_info()),
     }
     for v, c in example.items():
