@@ -111,7 +111,7 @@ BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb')
 CPU_RECIPE = dict(lr=1e-3, backbone_lr_mult=1.0, warmup_steps=150)
 
 TRAIN_PRESETS = {
-    # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 30 min on 2 cores.
+    # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 10 min on 2 cores.
     # history='last': the history frame is always the one history_gap keyframes back, as at inference
     # (DESIGN.md H).
     'tiny': TrainConfig(model='tiny', **CPU_RECIPE, history='last'),

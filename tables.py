@@ -377,7 +377,7 @@ def probe(ctx):
         return out + ['Not measured yet.', '']
     p = r['bevformer']
     rows = [['BEVFormer\'s', p['steps'], p['moving_gt']] + [f'{p[k]:.3f}' for k in ('flip', 'cos_forward', 'cos_reversed')]]
-    return out + [md_table(['Velocity head and loss', 'Steps', 'Moving GT', 'Flip', 'cos (past)', 'cos (future)'],
+    return out + [md_table(['Head and loss', 'Steps', 'Moving GT', 'Flip', 'cos (past)', 'cos (future)'],
                            rows), '']
 
 

@@ -278,7 +278,7 @@ ALIGN_TOL = {'nearest': 0.6, 'bilinear': 0.05}
 def test_ego_alignment_lands_world_point(dyaw_deg, d_ego, yaw0, interp):
     """A static object (a bump at a world point) in the previous BEV, rotated + shifted as the encoder does and
     read by TSA's queue 0 (zero offsets), peaks where that point lies in the current lidar frame, within
-    ALIGN_TOL[interp] (DESIGN.md Z: prev_bev_interp)."""
+    ALIGN_TOL[interp] (DESIGN.md H: prev_bev_interp)."""
     H = W = 50
     yaw1 = yaw0 + math.radians(dyaw_deg)
     t0 = np.array([100.0, 50.0, 0.0])
