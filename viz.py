@@ -79,6 +79,7 @@ BEV_BACKGROUND = (0.13, 0.13, 0.15)
 RING_STEP = 10.0                      # m between range rings
 EGO_SIZE = (1.8, 4.5)                 # (w, l) of the ego car drawn at the lidar origin, nominal
 VELOCITY_SECONDS = 1.0                # a velocity arrow is the motion in this time
+RUNNING_WINDOW = 8                    # loss curves: the running mean over this many logged points (8 × 25 steps)
 MIN_SPEED = 0.2                       # m/s: slower boxes get no arrow
 
 #### Geometry: box corners, wireframes, clipping at the near plane ####
@@ -486,10 +487,23 @@ def _family(key):
     return re.sub(r'(^|\.)d\d+\.', r'\1', key)
 
 
+def running_mean(v, window=RUNNING_WINDOW):
+    """(n,) -> (n,): the mean of the last `window` finite values up to each point (fewer at the start; NaN where
+    none is finite yet): the trend under a loss's per-step noise."""
+    v = np.asarray(v, np.float64)
+    ok = np.isfinite(v)
+    c, k = np.concatenate([[0.0], np.cumsum(np.where(ok, v, 0.0))]), np.concatenate([[0], np.cumsum(ok)])
+    lo = np.maximum(np.arange(1, len(v) + 1) - window, 0)
+    n = k[1:] - k[lo]
+    with np.errstate(invalid='ignore', divide='ignore'):
+        return np.where(n > 0, (c[1:] - c[lo]) / n, np.nan)
+
+
 def losses_figure(records, cfg=None, evaluations=None, title=''):
     """Every loss term of losses.jsonl records against the step, one panel per family (the last decoder
-    layer bold, the earlier layers thin), the lr of cfg's schedule, and the NDS / mAP of several
-    evaluations ({name: metrics dict}) when there are at least two."""
+    layer bold, the earlier layers thin): the raw logged points faint, their running mean (RUNNING_WINDOW
+    points) drawn over them; the lr of cfg's schedule, and the NDS / mAP of several evaluations ({name:
+    metrics dict}) when there are at least two."""
     records = loss_history(records)
     if not records:
         raise ValueError('records must hold at least one losses.jsonl entry')
@@ -537,8 +551,9 @@ def losses_figure(records, cfg=None, evaluations=None, title=''):
             s, v = np.array(pts, np.float64).T
             values.append(v)
             last = k == name
-            ax.plot(s, v, lw=1.3 if last else 0.7, alpha=1.0 if last else 0.55, label=k,
-                    color='k' if last else None)
+            line, = ax.plot(s, running_mean(v), lw=1.3 if last else 0.7, alpha=1.0 if last else 0.55, label=k,
+                            color='k' if last else None, zorder=3)
+            ax.plot(s, v, lw=0.4, alpha=0.25, color=line.get_color(), zorder=2)  # the raw points
         allv = np.concatenate(values) if values else np.zeros(0)
         finite = allv[np.isfinite(allv)]
         if len(finite) and finite.min() > 0 and finite.max() / finite.min() > 5:
@@ -819,7 +834,8 @@ def _run(args):
     other = None
     if args.compare:
         other = load_run(args.compare, args.device)
-        keys = ('val_scenes', 'frames_per_scene', 'data_seed', 'image_scale', 'dataroot', 'nusc_version')
+        keys = ('val_scenes', 'frames_per_scene', 'data_seed', 'image_scale', 'image_crop_top', 'dataroot',
+                'nusc_version')
         diff = [k for k in keys if getattr(other.cfg, k) != getattr(run.cfg, k)]
         if diff and not args.dataroot:
             raise ValueError(f'--compare {args.compare} has another val split ({", ".join(diff)} differ)')

@@ -204,9 +204,26 @@ def test_loss_history_and_every_term_plotted():
     assert {'loss', 'loss_cls', 'd0.loss_cls', 'gt_qi.loss_bbox', 'gt_qi.d0.loss_bbox', 'lr'} <= labels
     lr = next(line for ax in fig.axes for line in ax.get_lines() if line.get_label() == 'lr')
     assert np.allclose(lr.get_ydata(), [cfg.lr * viz.train.lr_factor(int(s), cfg) for s in lr.get_xdata()])
+    # the labelled curve of a term is its running mean; its raw points are drawn faint beside it
+    loss = next(line for ax in fig.axes for line in ax.get_lines() if line.get_label() == 'loss')
+    assert np.allclose(loss.get_ydata(), viz.running_mean([10.0, 5.0, 10 / 3, 2.5, 2.5]))
     matplotlib.pyplot.close(fig)
     with pytest.raises(ValueError, match='records'):
         viz.losses_figure([])
+
+
+def test_running_mean_against_a_loop():
+    """The mean of the last `window` finite values at each point (a NaN skipped, none yet -> NaN)."""
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=40)
+    v[[3, 17, 18]] = np.nan
+    for window in (1, 3, 8, 50):
+        want = []
+        for i in range(len(v)):
+            last = [x for x in v[max(0, i + 1 - window):i + 1] if np.isfinite(x)]
+            want.append(sum(last) / len(last) if last else np.nan)
+        np.testing.assert_allclose(viz.running_mean(v, window), want, rtol=1e-12, atol=1e-12)
+    assert np.isnan(viz.running_mean([np.nan, 1.0], 1)[0]) and viz.running_mean([np.nan, 1.0], 1)[1] == 1.0
 
 
 def test_figures_are_written_atomically(tmp_path, monkeypatch):
