@@ -69,7 +69,8 @@ class BEVFormerConfig:
     num_fpn_levels: int = 1              # L; outputs beyond len(out_indices) come from stride-2 convs
     frozen_stages: int = 1               # stem + layer1 frozen (ResNet only)
     frozen_bn: bool = True               # BN affine requires_grad=False and BN always in eval (norm_eval)
-    tiny_cnn_channels: tuple = (16, 32, 64, 128)  # one stride-2 3×3 conv stage per entry (backbone='tiny_cnn')
+    tiny_cnn_channels: tuple = (16, 32, 64, 128)  # one conv stage per entry (backbone='tiny_cnn'): stride 2, 3×3,
+    tiny_cnn_stem: int = 2                        # but the first's: a stem×stem conv of stride stem (4: patchify)
     # temporal
     queue_length: int = 3                # frames per training sample: queue_length - 1 history frames
     history_gap: int = 1                 # keyframes from a frame back to its history frame (BF: 1 = 0.5 s; DESIGN.md H)
@@ -93,6 +94,7 @@ class BEVFormerConfig:
         need(self.sca_points % self.num_z_anchors == 0, 'sca_points', 'must be a multiple of num_z_anchors')
         need(self.backbone in ('tiny_cnn', 'resnet50', 'resnet101'), 'backbone', 'must be tiny_cnn, resnet50, resnet101')
         need(len(self.tiny_cnn_channels) >= 1, 'tiny_cnn_channels', 'must not be empty')
+        need(self.tiny_cnn_stem >= 2, 'tiny_cnn_stem', 'must be >= 2 (2: a 3×3 conv of stride 2)')
         need(len(self.out_indices) == 1 if self.backbone == 'tiny_cnn' else len(self.out_indices) >= 1 and all(
             0 <= i <= 3 for i in self.out_indices) and list(self.out_indices) == sorted(set(self.out_indices)),
              'out_indices', 'must be increasing stages in 0..3 (one entry for tiny_cnn: its last stage)')
@@ -683,17 +685,20 @@ class ResNet(nn.Module):
 
 
 class TinyCNN(nn.Module):
-    """CPU backbone of the `tiny` preset: per entry of `channels` one stride-2 3×3 conv + BN + ReLU (trained:
-    no pretrained weights) -> [last stage] at stride 2^len(channels)."""
+    """CPU backbone of the `tiny` preset: per entry of `channels` one stride-2 3×3 conv + BN + ReLU, the first a
+    stem×stem conv of stride `stem` when stem > 2 (a patchify stem), trained from scratch -> [last stage] at stride
+    stem·2^(len(channels) - 1)."""
 
-    def __init__(self, channels=(16, 32, 64, 128)):
+    def __init__(self, channels=(16, 32, 64, 128), stem=2):
         super().__init__()
         mods, cin = [], 3
-        for c in channels:
-            mods += [nn.Conv2d(cin, c, 3, 2, 1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
+        for k, c in enumerate(channels):
+            conv = nn.Conv2d(cin, c, stem, stem, bias=False) if k == 0 and stem > 2 else \
+                nn.Conv2d(cin, c, 3, 2, 1, bias=False)
+            mods += [conv, nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
             cin = c
         self.body = nn.Sequential(*mods)
-        self.out_channels, self.stride = [cin], 2 ** len(channels)
+        self.out_channels, self.stride = [cin], stem * 2 ** (len(channels) - 1)
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode='fan_out', nonlinearity='relu')
@@ -743,7 +748,7 @@ class BEVFormer(nn.Module):
             raise TypeError(f'cfg must be a BEVFormerConfig, got {type(cfg).__name__}')
         self.cfg = cfg
         C, Q = cfg.embed_dims, cfg.bev_h * cfg.bev_w
-        self.img_backbone = TinyCNN(cfg.tiny_cnn_channels) if cfg.backbone == 'tiny_cnn' else \
+        self.img_backbone = TinyCNN(cfg.tiny_cnn_channels, cfg.tiny_cnn_stem) if cfg.backbone == 'tiny_cnn' else \
             ResNet(50 if cfg.backbone == 'resnet50' else 101, cfg.out_indices, cfg.frozen_stages, cfg.frozen_bn)
         self.img_neck = FPN(self.img_backbone.out_channels, C, cfg.num_fpn_levels)
         self.stride = self.img_backbone.stride  # padded image size must be a multiple (extra FPN levels round up)

@@ -41,6 +41,7 @@ class TrainConfig:
     frames_per_scene: int = 20
     data_seed: int = 0                  # the scenes; fixed across run seeds so every variant sees the same data
     image_scale: float = 0.3            # 1600x900 x s, padded to a multiple of 32
+    image_crop_top: int = 0             # rows cut at the top of the scaled image (the sky; scenes.image_sizes)
     dataroot: str = ''                  # a nuScenes dataroot (nuscenes_data.py) instead of the synthetic scenes:
     nusc_version: str = 'v1.0-mini'     # train on this version's train split, evaluate on its val split
     # optimization (DESIGN.md O22)
@@ -85,7 +86,7 @@ class TrainConfig:
         for name in ('lr', 'image_scale', 'grad_clip'):
             need(getattr(self, name) > 0, name, 'must be > 0')
         for name in ('gt_bev_weight', 'gt_qi_weight', 'cls_weight', 'bbox_weight', 'weight_decay', 'warmup_steps',
-                     'threads', 'cache_mb', 'steps', 'seed', 'data_seed'):
+                     'threads', 'cache_mb', 'steps', 'seed', 'data_seed', 'image_crop_top'):
             need(getattr(self, name) >= 0, name, 'must be >= 0')
         need(self.history in HISTORIES, 'history', f'must be one of {", ".join(HISTORIES)}')
         need(self.model in bevformer.PRESETS, 'model', f'must be a model preset ({", ".join(bevformer.PRESETS)})')
@@ -153,7 +154,7 @@ def parse_override(token, values, model_overrides):
 
 def model_config(cfg):
     """The BEVFormerConfig of a run: the preset, the train preset's overrides, an img_size that fits the scenes."""
-    H, W = scenes.image_sizes(cfg.image_scale)[1]
+    H, W = scenes.image_sizes(cfg.image_scale, cfg.image_crop_top)[1]
     overrides = {'img_size': (H, W), **cfg.model_overrides}
     try:
         return bevformer.get_config(cfg.model, **overrides)

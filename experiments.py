@@ -578,8 +578,9 @@ def setup_lines(args, overrides, plan, runs):
                     f'{cfg.weight_decay:g}, {cfg.warmup_steps} warm-up steps, cosine over {cfg.schedule_steps} '
                     f'steps, gradient clip {cfg.grad_clip:g}',
         'Data': f'{cfg.train_scenes} train scenes and {cfg.val_scenes} val scenes of {cfg.frames_per_scene} '
-                f'frames ({n_train} train / {n_val} val samples), images 1600x900 x {cfg.image_scale:g} padded '
-                f'to {mcfg.img_size[1]}x{mcfg.img_size[0]}',
+                f'frames ({n_train} train / {n_val} val samples), images 1600x900 x {cfg.image_scale:g}'
+                + (f' less the top {cfg.image_crop_top} rows' if cfg.image_crop_top else '')
+                + f' padded to {mcfg.img_size[1]}x{mcfg.img_size[0]}',
         'Model': f'bevformer preset `{cfg.model}`: C = {mcfg.embed_dims}, BEV {mcfg.bev_h}x{mcfg.bev_w}, '
                  f'{mcfg.num_encoder_layers} encoder / {mcfg.num_decoder_layers} decoder layers, {mcfg.num_query} '
                  f'queries, queue {mcfg.queue_length} frames, backbone {mcfg.backbone}',

@@ -62,7 +62,8 @@ How a sample is built (what BEVFormer's converter and dataset do, with the devki
   normalized, resized to (h, w) = scenes.image_sizes(scale) (BEVFormer's int(900·s) x int(1600·s) of a
   nuScenes image) where its size differs, bilinearly without antialiasing (mmcv.imresize, cv2.INTER_LINEAR),
   its intrinsics scaled alike (sx = w / width, sy = h / height: s itself for nuScenes' 1600x900; BEVFormer
-  also ignores the quarter-pixel offset of a resize), then zero-padded to (H, W). The training cache takes
+  also ignores the quarter-pixel offset of a resize), with crop_top the top rows cut after the resize (lidar2img
+  times scenes.crop_matrix), then zero-padded to (H, W). The training cache takes
   the same resize of the raw values, rounded to uint8. A dataroot written at scale s (the export) holds
   images of that size with matching intrinsics, so reading it at the same scale resizes nothing.
 - GT JSON (`gt_json`, the evaluator's input): from the tables as they are (global translation, size,
@@ -311,17 +312,17 @@ class NuScenesDataset(torch.utils.data.Dataset):
     """The keyframe samples of one split of a nuScenes dataroot (see the module docstring).
 
     dataroot: the folder holding VERSION/ and samples/; version: 'v1.0-mini', 'v1.0-trainval' (any name ending
-    in 'mini' or 'trainval'); split: one of the version's (mini_train, mini_val / train, val); scale: the image
-    size = 1600x900 x scale, as SyntheticScenes; can_bus_root: the CAN-bus folder (None: DATAROOT/can_bus or
+    in 'mini' or 'trainval'); split: one of the version's (mini_train, mini_val / train, val); scale, crop_top: the
+    image size = 1600x900 x scale less crop_top rows at the top, as SyntheticScenes; can_bus_root: the CAN-bus folder (None: DATAROOT/can_bus or
     a can_bus folder beside DATAROOT if one exists; '': never read CAN data).
     """
 
     def __init__(self, dataroot, version='v1.0-mini', split='mini_train', *, scale=scenes.DEFAULT_SCALE,
-                 can_bus_root=None, official_can_bus=False):
+                 crop_top=0, can_bus_root=None, official_can_bus=False):
         _check_split(split, version)
         self.official_can_bus = official_can_bus
-        (self.h, self.w), (self.H, self.W) = scenes.image_sizes(scale)
-        self.scale, self.split, self.version = scale, split, version
+        (self.h, self.w), (self.H, self.W) = scenes.image_sizes(scale, crop_top)
+        self.scale, self.crop_top, self.split, self.version = scale, crop_top, split, version
         self.img_shape, self.valid_shape = (self.H, self.W), (self.h, self.w)
         self.tables = tb = load_tables(dataroot, version)
         self.dataroot = tb.dataroot
@@ -431,7 +432,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
             K4[:3, :3] = _vector(cs, 'camera_intrinsic', (3, 3), f'calibrated_sensor {cs["token"]}')
             width, height = self._image_size(sd)
             lidar2cam = rigid_inverse(c2e) @ relative_pose(e2g_c, e2g_l) @ l2e
-            out[c] = np.diag([self.w / width, self.h / height, 1.0, 1.0]) @ K4 @ lidar2cam
+            sy = (self.h + self.crop_top) / height                       # the resize, then the crop
+            out[c] = scenes.crop_matrix(self.crop_top) @ np.diag([self.w / width, sy, 1.0, 1.0]) @ K4 @ lidar2cam
         return out
 
     def _image_size(self, sd):
@@ -530,11 +532,11 @@ class NuScenesDataset(torch.utils.data.Dataset):
         """(N, 3, H, W) images of sample i as the official test pipeline makes them (DESIGN.md: Official weights):
         each JPEG decoded to float32 RGB, normalized (scenes.IMG_MEAN / IMG_STD), resized to (h, w) where its size
         differs, bilinearly without antialiasing (mmcv.imresize's cv2.INTER_LINEAR: at 0.5, the mean of each
-        2×2 block), zero-padded to (H, W) -> float32. normalize=False: the same resize of the raw values, rounded
+        2×2 block), the crop_top rows cut, zero-padded to (H, W) -> float32. normalize=False: the same resize of the raw values, rounded
         to uint8 and padded with scenes.PAD_U8 (the training cache, normalized per step by scenes.normalize_images;
         bilinear weights sum to one, so that order gives the same values up to the uint8 rounding)."""
         s = self.samples[self._index(i)]
-        N, (h, w) = len(CAMERA_NAMES), (self.h, self.w)
+        N, (h, w), top = len(CAMERA_NAMES), (self.h, self.w), self.crop_top
         out = torch.zeros(N, 3, self.H, self.W) if normalize else \
             torch.from_numpy(np.broadcast_to(scenes.PAD_U8[None, :, None, None], (N, 3, self.H, self.W)).copy())
         mean, std = (torch.tensor(v, dtype=torch.float32).view(3, 1, 1) for v in (scenes.IMG_MEAN, scenes.IMG_STD))
@@ -550,8 +552,10 @@ class NuScenesDataset(torch.utils.data.Dataset):
                 raise ValueError(f'image {path} cannot be read ({type(e).__name__}: {str(e)[:100]})') from None
             if normalize:
                 x.sub_(mean).div_(std)  # in place, as scenes.normalize_images: the same values
-            if x.shape[1:] != (h, w):
-                x = F.interpolate(x[None], size=(h, w), mode='bilinear', align_corners=False, antialias=False)[0]
+            if x.shape[1:] != (h + top, w):
+                x = F.interpolate(x[None], size=(h + top, w), mode='bilinear', align_corners=False,
+                                  antialias=False)[0]
+            x = x[:, top:]                                                       # the crop (crop_top rows)
             out[c, :, :h, :w] = x if normalize else x.round().clamp(0, 255).to(torch.uint8)
         return out
 

@@ -136,9 +136,9 @@ SIZE_DIVISOR = 32
 DEFAULT_SCALE = 0.3
 
 
-def image_sizes(scale=DEFAULT_SCALE):
-    """Rendered (h, w) = 1600x900 scaled by `scale` (BEVFormer's int(900·s), int(1600·s)), and (H, W) padded to a
-    multiple of 32.
+def image_sizes(scale=DEFAULT_SCALE, crop_top=0):
+    """Rendered (h, w) = 1600x900 scaled by `scale` (BEVFormer's int(900·s), int(1600·s)) less the crop_top rows
+    cut at the top (the sky: crop_matrix), and (H, W) padded to a multiple of 32.
 
     Default 0.3 gives (270, 480) -> (288, 480): the CPU cost grows with the pixel count, while the smallest
     objects must stay visible at their eval range (at 0.3, f ≈ 380 px: a traffic cone at 30 m covers ≈ 5 x 14
@@ -151,37 +151,49 @@ def image_sizes(scale=DEFAULT_SCALE):
     h, w = int(FULL_SIZE[0] * scale), int(FULL_SIZE[1] * scale)
     if h < 1 or w < 1:
         raise ValueError(f'scale={scale!r} gives a non-positive image size ({h}, {w})')
+    if isinstance(crop_top, bool) or not isinstance(crop_top, (int, np.integer)) or not 0 <= crop_top < h:
+        raise ValueError(f'crop_top must be an int in [0, {h}) (the rows of the {h}-row image), got {crop_top!r}')
+    h -= int(crop_top)
     pad = lambda n: -(-n // SIZE_DIVISOR) * SIZE_DIVISOR
     return (h, w), (pad(h), pad(w))
 
 
-def intrinsics(scale=1.0):
-    """(N, 4, 4) K4 = [[fx, 0, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]], rows 0-1 times scale."""
+def intrinsics(scale=1.0, crop_top=0):
+    """(N, 4, 4) K4 = [[fx, 0, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]], rows 0-1 times scale, then the
+    crop (crop_matrix)."""
     K = np.tile(np.eye(4), (len(CAMERAS), 1, 1))
     for i, c in enumerate(CAMERAS):
         K[i, 0, 0] = K[i, 1, 1] = c.f
         K[i, 0, 2], K[i, 1, 2] = c.cx, c.cy
-    return np.diag([scale, scale, 1.0, 1.0]) @ K
+    return crop_matrix(crop_top) @ np.diag([scale, scale, 1.0, 1.0]) @ K
 
 
-def build_lidar2img(scale=DEFAULT_SCALE):
-    """(N, 4, 4) lidar2img for images rendered at `scale`, built as BEVFormer builds it.
+def crop_matrix(crop_top):
+    """(4, 4): pixel rows moved up by crop_top, v' = v - crop_top (the rows above are cut), as a left factor of K4
+    or lidar2img (mmdet3d's image crop: the same translation of the projection)."""
+    m = np.eye(4)
+    m[1, 2] = -float(crop_top)
+    return m
+
+
+def build_lidar2img(scale=DEFAULT_SCALE, crop_top=0):
+    """(N, 4, 4) lidar2img for images rendered at `scale` less crop_top rows, built as BEVFormer builds it.
 
     fundamentalvision/BEVFormer nuscenes_dataset.py get_data_info: sensor2lidar = the static chain
     lidar<-ego<-cam (every sensor fires at the keyframe instant, so there is no ego-motion term);
     R_l2c = inv(R_s2l), t = R_l2c·T_s2l, lidar2cam = [[R_l2c, -t], [0, 1]], lidar2img = K4·lidar2cam;
     then RandomScaleImageMultiViewImage: lidar2img <- diag(s, s, 1, 1)·lidar2img. The images are rendered
     directly at the scaled size with K scaled by s, so the 0.25 px offset of a bilinear resize does not
-    exist here.
+    exist here. The crop: crop_matrix on the left.
     """
-    image_sizes(scale)  # validates scale
+    image_sizes(scale, crop_top)  # validates scale and crop_top
     sensor2lidar = np.linalg.inv(LIDAR2EGO) @ CAM2EGO  # (N, 4, 4)
     lidar2cam = np.tile(np.eye(4), (len(CAMERAS), 1, 1))
     for i in range(len(CAMERAS)):
         R_l2c = np.linalg.inv(sensor2lidar[i, :3, :3])
         lidar2cam[i, :3, :3] = R_l2c
         lidar2cam[i, :3, 3] = -(R_l2c @ sensor2lidar[i, :3, 3])
-    return np.diag([scale, scale, 1.0, 1.0]) @ intrinsics(1.0) @ lidar2cam
+    return crop_matrix(crop_top) @ np.diag([scale, scale, 1.0, 1.0]) @ intrinsics(1.0) @ lidar2cam
 
 
 def project_points(points, lidar2img, img_shape=None):
@@ -611,9 +623,10 @@ def describe_scene(world):
 #### Dataset ####
 
 
-def renderer(scale=DEFAULT_SCALE):
-    """render.Renderer of the rig at `scale`: the camera matrices scaled by s, the rendered and padded sizes."""
-    return Renderer(intrinsics(scale), CAM2EGO, *image_sizes(scale), PAD_U8)
+def renderer(scale=DEFAULT_SCALE, crop_top=0):
+    """render.Renderer of the rig at `scale`: the camera matrices scaled by s (and cropped), the rendered and padded
+    sizes; a cropped image is rendered as the rows it keeps (the principal point moved up)."""
+    return Renderer(intrinsics(scale, crop_top), CAM2EGO, *image_sizes(scale, crop_top), PAD_U8)
 
 
 SPLITS = ('train', 'val')
@@ -632,13 +645,14 @@ class SyntheticScenes(torch.utils.data.Dataset):
     """num_scenes scenes x frames_per_scene keyframes; sample i = frame i % F of scene i // F.
 
     split 'train' or 'val' (disjoint scenes: the split is part of every scene's seed); seed >= 0;
-    scale: image scale of 1600x900 (0.3 -> 480x270, padded 480x288); noise_std: Gaussian pixel noise (0-255 units);
+    scale: image scale of 1600x900 (0.3 -> 480x270, padded 480x288); crop_top: rows cut at the top of the scaled
+    image (the sky; image_sizes); noise_std: Gaussian pixel noise (0-255 units);
     cache_scenes: how many generated scenes to keep (a scene is ≈ 20 ms to generate).
     The same (split, seed, index) and settings always give bit-identical samples (cost: bench.py scenes_sample).
     """
 
     def __init__(self, split='train', num_scenes=10, frames_per_scene=20, seed=0, *, scale=DEFAULT_SCALE,
-                 noise_std=6.0, cache_scenes=64):
+                 crop_top=0, noise_std=6.0, cache_scenes=64):
         if split not in SPLITS:
             raise ValueError(f'split must be one of {SPLITS}, got {split!r}')
         self.split = split
@@ -647,11 +661,11 @@ class SyntheticScenes(torch.utils.data.Dataset):
         self.seed = _check('seed', seed, 0)
         self.noise_std = _check('noise_std', noise_std, 0.0, float)
         self.cache_scenes = _check('cache_scenes', cache_scenes, 0)
-        self.renderer = renderer(scale)
-        self.scale = scale
+        self.renderer = renderer(scale, crop_top)
+        self.scale, self.crop_top = scale, crop_top
         self.img_shape = (self.renderer.H, self.renderer.W)
         self.valid_shape = (self.renderer.h, self.renderer.w)
-        self.lidar2img = build_lidar2img(scale)
+        self.lidar2img = build_lidar2img(scale, crop_top)
         self._worlds = collections.OrderedDict()
         self._num_pts = {}  # index -> (M,) pixel counts of all scene objects (deterministic, so cacheable)
 

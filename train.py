@@ -83,7 +83,7 @@ class FrameCache:
 
     def __init__(self, ds, cache_mb):
         self.ds, self.frames = ds, {}
-        H, W = scenes.image_sizes(ds.scale)[1]
+        H, W = ds.img_shape
         self.capacity = max(0, int(cache_mb * 2 ** 20 // (6 * 3 * H * W)))
 
     def __getitem__(self, i):
@@ -345,11 +345,13 @@ def synthetic_split(cfg, split, official_weights=False):
         try:
             names = nuscenes_data.version_splits(cfg.nusc_version)
             return nuscenes_data.NuScenesDataset(cfg.dataroot, cfg.nusc_version, names[split == 'val'],
-                                                 scale=cfg.image_scale, official_can_bus=official_weights)
+                                                 scale=cfg.image_scale, crop_top=cfg.image_crop_top,
+                                                 official_can_bus=official_weights)
         except (ValueError, TypeError) as e:
             raise UsageError(str(e)) from None
     return scenes.SyntheticScenes(split, cfg.train_scenes if split == 'train' else cfg.val_scenes,
-                                  cfg.frames_per_scene, seed=cfg.data_seed, scale=cfg.image_scale)
+                                  cfg.frames_per_scene, seed=cfg.data_seed, scale=cfg.image_scale,
+                                  crop_top=cfg.image_crop_top)
 
 
 def run_eval(s, model):

@@ -496,6 +496,17 @@ def test_images_are_the_official_test_pipelines_decode_normalize_resize_pad(tmp_
             assert np.abs(img[4, :, 0, 0] - block).max() < 1e-5
 
 
+def test_a_crop_cuts_the_resized_images_top_rows_and_moves_lidar2img(hand_root):
+    """crop_top k: the resized image's rows k.., its lidar2img the uncropped one times scenes.crop_matrix(k)."""
+    full = nd.NuScenesDataset(hand_root, 'v1.0-mini', 'mini_val', scale=SCALE)
+    cut = nd.NuScenesDataset(hand_root, 'v1.0-mini', 'mini_val', scale=SCALE, crop_top=10)
+    h, w = full.valid_shape
+    assert cut.valid_shape == (h - 10, w) and cut.img_shape == scenes.image_sizes(SCALE, 10)[1]
+    a, b = full.sample(3), cut.sample(3)
+    torch.testing.assert_close(b['img'][:, :, :h - 10, :w], a['img'][:, :, 10:h, :w], rtol=0, atol=0)
+    np.testing.assert_allclose(b['lidar2img'].numpy(), scenes.crop_matrix(10) @ a['lidar2img'].numpy(), atol=1e-9)
+
+
 def test_official_can_bus_rule_reads_the_message_after_the_sample(hand_root, tmp_path):
     """official_can_bus (for official weights): can_bus 7:16 from the first CAN pose message after the sample, the
     last one if none is later, zeros for a scene without CAN data; every other entry as the default reading."""

@@ -78,6 +78,31 @@ def test_image_sizes():
         scenes.image_sizes('0.2')
 
 
+def test_a_crop_cuts_the_top_rows_and_moves_the_projection_with_them():
+    """crop_top k: (h - k, w) rendered, padded as any size; lidar2img and K are the uncropped ones with v - k (a
+    point's pixel row drops by k, its column stays); the cropped render shows the uncropped one's rows k.. (the
+    ray caster's object ids; the shading noise is drawn for the smaller image); bad crops are one ValueError."""
+    assert scenes.image_sizes(0.3, 78) == ((192, 480), (192, 480))
+    assert scenes.image_sizes(0.2, 20) == ((160, 320), (160, 320)) and scenes.image_sizes(0.2, 0) == scenes.image_sizes(0.2)
+    for bad in (-1, 180, 2.5, True):
+        with pytest.raises(ValueError, match='crop_top'):
+            scenes.image_sizes(0.2, bad)
+    pts = np.array([[0.0, 20.0, -0.94], [5.0, 12.0, 1.0], [-3.0, -15.0, 0.0]])
+    (uv0, d0), (uv1, d1) = (scenes.project_points(pts, scenes.build_lidar2img(0.2, k)) for k in (0, 20))
+    np.testing.assert_allclose(d1, d0, atol=1e-9)
+    np.testing.assert_allclose(uv1, uv0 - np.array([0.0, 20.0]), atol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(scenes.intrinsics(0.2, 20)[:, 1, 2], scenes.intrinsics(0.2)[:, 1, 2] - 20, atol=1e-12)
+    full, cut = scenes.SyntheticScenes('train', 1, 2, scale=0.2), scenes.SyntheticScenes('train', 1, 2, scale=0.2,
+                                                                                            crop_top=20)
+    world = full.world(0)
+    ids0, _, _ = full.renderer.raycast(world, 1)
+    ids1, _, _ = cut.renderer.raycast(world, 1)
+    assert ids1.shape[1:3] == (160, 320) and (ids1 != ids0[:, 20:]).mean() < 1e-3   # float rounding at edges
+    img = cut.sample(1, normalize=False)['img']
+    assert tuple(img.shape) == (6, 3, 160, 320) and cut.valid_shape == (160, 320)
+    np.testing.assert_array_equal(cut.sample(1, render=False)['lidar2img'].numpy(), scenes.build_lidar2img(0.2, 20))
+
+
 def test_lidar2img_matches_spec_table():
     L = scenes.build_lidar2img(1.0)
     for i, name in enumerate(scenes.CAMERA_NAMES):
