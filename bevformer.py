@@ -685,9 +685,8 @@ class ResNet(nn.Module):
 
 
 class TinyCNN(nn.Module):
-    """CPU backbone of the `tiny` preset: per entry of `channels` one stride-2 3×3 conv + BN + ReLU, the first a
-    stem×stem conv of stride `stem` when stem > 2 (a patchify stem), trained from scratch -> [last stage] at stride
-    stem·2^(len(channels) - 1)."""
+    """CPU backbone of the `tiny` preset: per entry of `channels` a stride-2 3×3 conv + BN + ReLU, the first a
+    stem×stem conv of stride stem if stem > 2 (patchify), from scratch -> [last stage] at stride stem·2^(L-1)."""
 
     def __init__(self, channels=(16, 32, 64, 128), stem=2):
         super().__init__()
@@ -695,13 +694,10 @@ class TinyCNN(nn.Module):
         for k, c in enumerate(channels):
             conv = nn.Conv2d(cin, c, stem, stem, bias=False) if k == 0 and stem > 2 else \
                 nn.Conv2d(cin, c, 3, 2, 1, bias=False)
-            mods += [conv, nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
-            cin = c
+            nn.init.kaiming_normal_(conv.weight, mode='fan_out', nonlinearity='relu')
+            mods, cin = mods + [conv, nn.BatchNorm2d(c), nn.ReLU(inplace=True)], c
         self.body = nn.Sequential(*mods)
         self.out_channels, self.stride = [cin], stem * 2 ** (len(channels) - 1)
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode='fan_out', nonlinearity='relu')
 
     def forward(self, x):
         return [self.body(x)]
@@ -718,10 +714,9 @@ class FPN(nn.Module):
         self.fpn_convs = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, 1, 1) for _ in in_channels)
         self.extra_convs = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, 2, 1)
                                          for _ in range(num_outs - len(in_channels)))
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.xavier_uniform_(m.weight)
-                nn.init.zeros_(m.bias)
+        for m in [*self.lateral_convs, *self.fpn_convs, *self.extra_convs]:
+            nn.init.xavier_uniform_(m.weight)
+            nn.init.zeros_(m.bias)
 
     def forward(self, feats):
         lat = [conv(f) for conv, f in zip(self.lateral_convs, feats)]

@@ -75,7 +75,7 @@ from nuscenes_metrics import MOVING_SPEED
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
 # (tests/test_train.py)
 from bench import build_trainer, machine_info, measure_efficiency, step0_batch  # noqa: F401
-from utils import Parser, write_json
+from utils import Parser, read_losses, write_json
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
 TRAIN_PY = os.path.join(ROOT, 'train.py')
@@ -176,7 +176,7 @@ def collect(out_dir, seeds):
             runs[(variant, seed)] = {
                 'summary': summary, 'metrics': read_json(os.path.join(d, 'metrics_val.json')),
                 'mask': read_json(os.path.join(d, f'metrics_val{MASK_TAG}.json')) if mask_action(d) == 'skip' else None,
-                'losses': train.read_losses(os.path.join(d, 'losses.jsonl'))}
+                'losses': read_losses(os.path.join(d, 'losses.jsonl'))}
     return runs
 
 

@@ -48,7 +48,7 @@ from config import (BOOKKEEPING, HISTORIES, MODEL_FIELDS, TRAIN_FIELDS, TRAIN_PR
 from gt_bev import GTBEV, LMGTEncoder, build_gt_encoder
 from gt_qi import GTQueries, build_self_attn_mask, gt_qi_loss, split_outputs
 from matcher import HungarianMatcher, detection_losses
-from utils import Parser, peak_rss_mb, write_atomic, write_json
+from utils import Parser, keep_losses, peak_rss_mb, write_json
 
 
 #### Data: the training queue (BF CustomNuScenesDataset.prepare_train_data + union2one) ####
@@ -585,27 +585,6 @@ def log_start(s, trainer, train_ds, ckpt, start):
             os.remove(tmp)
             log(f'removed {tmp}: a write cut off by a kill')
         keep_losses(os.path.join(s.out_dir, 'losses.jsonl'), start)
-
-
-def keep_losses(path, step):
-    """losses.jsonl keeps the rows up to `step` (the checkpoint a run continues; 0: a fresh start), so that rows
-    logged after a run's last checkpoint are not there twice once it continues."""
-    rows = [r for r in read_losses(path) if r['step'] <= step]
-    if os.path.isfile(path):
-        write_atomic(path, ''.join(json.dumps(r) + '\n' for r in rows))
-
-
-def read_losses(path):
-    """losses.jsonl -> list of dicts (an unfinished last line is ignored)."""
-    out = []
-    if os.path.isfile(path):
-        with open(path) as f:
-            for line in f:
-                try:
-                    out.append(json.loads(line))
-                except json.JSONDecodeError:
-                    pass
-    return out
 
 
 def summary_dict(s, steps, median_step, inference_params, metrics, moving):

@@ -1,7 +1,8 @@
 """Small plumbing that several files share, kept in one place so that none of them holds a copy.
 
     PC_RANGE                      the BEV range (x0, y0, z0, x1, y1, z1) in metres, LIDAR_TOP frame
-    write_atomic(path, data)      str or bytes -> a file no reader ever sees half-written
+    write_atomic(path, data)      str or bytes -> a file no reader ever sees half-written; write_json alike
+    read_losses, keep_losses      a run's losses.jsonl: its rows, and the rows up to a step kept
     Parser(prog=..., ...)         argparse.ArgumentParser whose errors are one line on stderr, exit 2
     config_value(key, value, old) a config override checked against the field's current value (the one checker)
     literal(text)                 the value of a --key=value text: a Python literal, or the bare word as a str
@@ -49,6 +50,27 @@ def write_atomic(path, data):
 def write_json(path, obj):
     """Atomic JSON write (NaN written as the literal NaN, as the devkit's json.dump does)."""
     write_atomic(path, json.dumps(obj, indent=2))
+
+
+def keep_losses(path, step):
+    """losses.jsonl keeps the rows up to `step` (the checkpoint a run continues; 0: a fresh start), so that rows
+    logged after a run's last checkpoint are not there twice once it continues."""
+    rows = [r for r in read_losses(path) if r['step'] <= step]
+    if os.path.isfile(path):
+        write_atomic(path, ''.join(json.dumps(r) + '\n' for r in rows))
+
+
+def read_losses(path):
+    """losses.jsonl -> list of dicts (an unfinished last line is ignored)."""
+    out = []
+    if os.path.isfile(path):
+        with open(path) as f:
+            for line in f:
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:
+                    pass
+    return out
 
 
 class Parser(argparse.ArgumentParser):

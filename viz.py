@@ -66,7 +66,7 @@ import render  # noqa: E402
 import scenes  # noqa: E402
 import train  # noqa: E402
 from gt_bev import box_pool  # noqa: E402
-from utils import Parser, write_atomic  # noqa: E402
+from utils import Parser, read_losses, write_atomic  # noqa: E402
 
 CLASS_RGB = render.CLASS_COLORS / 255.0                                # (K, 3) in [0, 1]
 # The surround layout, by camera name (scenes.CAMERA_NAMES gives the index of each).
@@ -726,7 +726,7 @@ def comparison_pngs(runs, ds, indices, out_dir, name='sample{:04d}_compare.png',
 
 def losses_png(run_dir, out_path, cfg=None):
     """The training-curves figure of a run directory (its losses.jsonl) -> out_path, or None without a log."""
-    records = train.read_losses(os.path.join(run_dir, 'losses.jsonl'))
+    records = read_losses(os.path.join(run_dir, 'losses.jsonl'))
     if not records:
         return None
     evaluations = run_evaluations(run_dir)
