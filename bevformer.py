@@ -113,11 +113,12 @@ POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)  # decoded centres k
 
 PRESETS = {
     # The CPU run's BEVFormer (DESIGN.md H, TUNING.md): the paper's BEV geometry at 64-d, 1 + 3 layers, 100 queries,
-    # 480×288 images, a stride-16 CNN, one history frame 1 s back rotated bilinearly, velocity weight 1 in the loss.
+    # 480×192 images (the sky cut), a stride-16 CNN with a patchify stem, one history frame 1 s back rotated
+    # bilinearly, velocity weight 1 in the loss.
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
                             num_query=100, dropout=0.0, queue_length=2, history_gap=2, prev_bev_interp='bilinear',
-                            img_size=(288, 480), backbone='tiny_cnn', frozen_stages=0, frozen_bn=False,
-                            code_weights=(1.0,) * 10),
+                            img_size=(192, 480), backbone='tiny_cnn', tiny_cnn_channels=(32, 64, 128), tiny_cnn_stem=4,
+                            frozen_stages=0, frozen_bn=False, code_weights=(1.0,) * 10),
     # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).
     'bevformer-tiny': BEVFormerConfig(),
     # BF bevformer_base.py without DCN (DESIGN.md G): 200×200 BEV, 6 encoder layers, FPN C3-C5 + 1 = 4 levels.

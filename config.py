@@ -112,15 +112,15 @@ BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb')
 CPU_RECIPE = dict(lr=1e-3, backbone_lr_mult=1.0, warmup_steps=150)
 
 TRAIN_PRESETS = {
-    # The CPU run of the README: 40 scenes x 20 frames at 480x288, 2400 steps at batch 1, ≈ 10 min on 2 cores.
-    # history='last': the history frame is always the one history_gap keyframes back, as at inference
-    # (DESIGN.md H).
-    'tiny': TrainConfig(model='tiny', **CPU_RECIPE, history='last'),
-    # Seconds, for tests: the tiny preset narrowed to 160x96 images and a handful of frames.
+    # The CPU run of the README: 40 scenes x 20 frames at 480x192 (480x270 less its top 78 rows, the sky), 2400 steps
+    # at batch 1, ≈ 7 min on 2 cores. history='last': the history frame is always the one history_gap keyframes
+    # back, as at inference (DESIGN.md H).
+    'tiny': TrainConfig(model='tiny', **CPU_RECIPE, history='last', image_crop_top=78),
+    # Seconds, for tests: the tiny preset narrowed to 160x64 images (160x90 less the sky) and a handful of frames.
     'smoke': TrainConfig(
         model='tiny', model_overrides=dict(embed_dims=32, num_heads=2, ffn_dims=64, num_encoder_layers=1, num_decoder_layers=2,
-                             num_query=20, max_num=20, tiny_cnn_channels=(8, 16, 32, 32)),
-        train_scenes=2, val_scenes=1, frames_per_scene=3, image_scale=0.1, steps=4, schedule_steps=8,
+                             num_query=20, max_num=20, tiny_cnn_channels=(8, 16, 32)),
+        train_scenes=2, val_scenes=1, frames_per_scene=3, image_scale=0.1, image_crop_top=26, steps=4, schedule_steps=8,
         log_every=1, ckpt_every=2, history='last', **{**CPU_RECIPE, 'warmup_steps': 2}),
     # The paper's schedules (GPU): 24 epochs of 28k samples at a global batch of 8 (BF bevformer_tiny.py /
     # bevformer_base.py), here on synthetic scenes of the nuScenes size.
