@@ -703,7 +703,7 @@ def test_config_errors_and_overrides():
     with pytest.raises(ValueError, match='sca_points'):
         bf.get_config('tiny', sca_points=6)
     cfg = bf.get_config('tiny', dropout=0, img_size=[96, 160])
-    assert cfg.dropout == 0 and cfg.img_size == (96, 160) and bf.PRESETS['tiny'].img_size == (288, 480)
+    assert cfg.dropout == 0 and cfg.img_size == (96, 160) and bf.PRESETS['tiny'].img_size == (192, 480)
     m = bf.BEVFormer(small_cfg())
     with pytest.raises(ValueError, match='img'):
         m.extract_feats(torch.zeros(1, 6, 3, 60, 96))

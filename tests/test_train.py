@@ -351,7 +351,8 @@ def test_config_code_weights_reach_the_loss():
 
 def test_tiny_preset_is_the_measured_one():
     """`--tiny`: BEVFormer at the CPU size with one history frame two keyframes back, bilinear rotation, velocity
-    weighed 1 in the box loss, BEVFormer's own head; BEVFormer's optimization with the CPU recipe."""
+    weighed 1 in the box loss, BEVFormer's own head, 480x192 images (the sky cut) into a patchify-stem CNN of
+    stride 16 (TUNING.md L3); BEVFormer's optimization with the CPU recipe."""
     _, cfg, _ = train.parse_args(['--tiny'])
     assert cfg.history == 'last' and cfg.model == 'tiny' and not cfg.model_overrides
     assert (cfg.lr, cfg.backbone_lr_mult, cfg.warmup_steps, cfg.steps) == (1e-3, 1.0, 150, 2400)
@@ -359,7 +360,9 @@ def test_tiny_preset_is_the_measured_one():
     assert (m.embed_dims, m.num_heads, m.ffn_dims, m.num_encoder_layers, m.num_decoder_layers, m.num_query) == \
         (64, 4, 128, 1, 3, 100)
     assert (m.queue_length, m.history_gap, m.prev_bev_interp, m.code_weights) == (2, 2, 'bilinear', (1.0,) * 10)
-    assert (m.img_size, m.backbone, m.dropout, m.frozen_stages, m.frozen_bn) == ((288, 480), 'tiny_cnn', 0.0, 0, False)
+    assert (m.img_size, m.backbone, m.dropout, m.frozen_stages, m.frozen_bn) == ((192, 480), 'tiny_cnn', 0.0, 0, False)
+    assert (cfg.image_scale, cfg.image_crop_top, m.tiny_cnn_channels, m.tiny_cnn_stem) == (0.3, 78, (32, 64, 128), 4)
+    assert bevformer.BEVFormer(m).stride == 16
     assert type(config.build_model(cfg)) is bevformer.BEVFormer
     _, paper, _ = train.parse_args(['--preset', 'bevformer-tiny'])
     assert paper.history == 'random' and type(config.build_model(paper)) is bevformer.BEVFormer
