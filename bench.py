@@ -1,4 +1,5 @@
-"""Benchmarks: `python bench.py [NAME ...]` runs the named benchmarks (all by default).
+"""Benchmarks: `python bench.py [NAME ...]` runs the named benchmarks (all by default); `python bench.py train_step
+--key=value ...` times the training step of `--tiny` with train.py's overrides.
 
 Timings are medians over repeats in one run; ratios compare numbers taken in the same run.
 """
@@ -595,14 +596,15 @@ def onnx_inference(presets=('tiny', 'bevformer-tiny'), repeats=10, threads=2):
 
 
 @bench
-def train_step(preset='tiny', frames=12, repeats=15):
+def train_step(preset='tiny', frames=12, repeats=15, overrides=()):
     """train.py's real optimization step (train.train_step: history BEV, forward, matching, GT flow, losses,
     backward, clipping, AdamW) on frames rendered beforehand, as in the second epoch of `python train.py
-    --tiny`, at train.py's thread count. Prints the median ms and the share of each part of one step."""
+    --tiny`, at train.py's thread count; overrides: train.py's --key=value (`python bench.py train_step
+    --image_crop_top=0`). Prints the median ms and the share of each part of one step."""
     import os
     import torch
     import train
-    args, cfg, _ = train.parse_args([f'--{preset}'])
+    args, cfg, _ = train.parse_args([f'--{preset}', *overrides])
     torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
     torch.set_flush_denormal(True)
     trainer, optimizer = build_trainer(cfg)
@@ -618,8 +620,8 @@ def train_step(preset='tiny', frames=12, repeats=15):
         batch = train.make_batch([queues[next(k) % frames]], 'cpu')
         train.train_step(trainer, optimizer, scheduler, batch, cfg)
     step()  # warm-up
-    print(f'  {preset}: torch threads {torch.get_num_threads()}, median step {median_time(step, repeats) * 1e3:.1f} ms '
-          f'over {repeats} steps on {frames} cached frames')
+    print(f'  {preset}{"".join(" " + o for o in overrides)}: torch threads {torch.get_num_threads()}, median step '
+          f'{median_time(step, repeats) * 1e3:.1f} ms over {repeats} steps on {frames} cached frames')
     # where the time goes: wall time inside each part, one instrumented pass over the same number of steps
     parts = {}
     inside_forward = ('history BEV (no grad)', 'encoder, current frame', 'decoder + head (all queries)',
@@ -658,11 +660,25 @@ def train_step(preset='tiny', frames=12, repeats=15):
 
 
 def main(argv):
-    names = argv or list(BENCHES)
+    """python bench.py [NAME ...] [--key=value ...]: the overrides go to train_step (train.py's config fields)."""
+    overrides = [a for a in argv if a.startswith('--')]
+    names = [a for a in argv if not a.startswith('--')] or list(BENCHES)
     unknown = [n for n in names if n not in BENCHES]
     if unknown:
         print(f'bench.py: unknown benchmark {unknown[0]!r}; choose from {", ".join(BENCHES)}', file=sys.stderr)
         return 2
+    if overrides:
+        if names != ['train_step']:
+            print('bench.py: --key=value overrides are for train_step alone', file=sys.stderr)
+            return 2
+        from config import UsageError
+        print('== train_step')
+        try:
+            BENCHES['train_step'](overrides=overrides)
+        except UsageError as e:
+            print(f'bench.py: {e}', file=sys.stderr)
+            return 2
+        return 0
     for n in names:
         print(f'== {n}')
         BENCHES[n]()

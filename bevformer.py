@@ -92,7 +92,7 @@ class BEVFormerConfig:
         need(self.embed_dims % self.num_heads == 0 and self.embed_dims % 2 == 0, 'embed_dims',
              'must be divisible by num_heads and by 2 (half x, half y positional embedding)')
         need(self.sca_points % self.num_z_anchors == 0, 'sca_points', 'must be a multiple of num_z_anchors')
-        need(self.backbone in ('tiny_cnn', 'resnet50', 'resnet101'), 'backbone', 'must be tiny_cnn, resnet50, resnet101')
+        need(self.backbone in ('tiny_cnn', 'resnet50', 'resnet101'), 'backbone', 'must be tiny_cnn or resnet50/101')
         need(len(self.tiny_cnn_channels) >= 1, 'tiny_cnn_channels', 'must not be empty')
         need(self.tiny_cnn_stem >= 2, 'tiny_cnn_stem', 'must be >= 2 (2: a 3×3 conv of stride 2)')
         need(len(self.out_indices) == 1 if self.backbone == 'tiny_cnn' else len(self.out_indices) >= 1 and all(

@@ -313,8 +313,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
 
     dataroot: the folder holding VERSION/ and samples/; version: 'v1.0-mini', 'v1.0-trainval' (any name ending
     in 'mini' or 'trainval'); split: one of the version's (mini_train, mini_val / train, val); scale, crop_top: the
-    image size = 1600x900 x scale less crop_top rows at the top, as SyntheticScenes; can_bus_root: the CAN-bus folder (None: DATAROOT/can_bus or
-    a can_bus folder beside DATAROOT if one exists; '': never read CAN data).
+    image size = 1600x900 x scale less crop_top rows at the top, as SyntheticScenes; can_bus_root: the CAN-bus
+    folder (None: DATAROOT/can_bus or a can_bus folder beside DATAROOT if one exists; '': never read CAN data).
     """
 
     def __init__(self, dataroot, version='v1.0-mini', split='mini_train', *, scale=scenes.DEFAULT_SCALE,
@@ -530,10 +530,10 @@ class NuScenesDataset(torch.utils.data.Dataset):
 
     def images(self, i, normalize=True):
         """(N, 3, H, W) images of sample i as the official test pipeline makes them (DESIGN.md: Official weights):
-        each JPEG decoded to float32 RGB, normalized (scenes.IMG_MEAN / IMG_STD), resized to (h, w) where its size
-        differs, bilinearly without antialiasing (mmcv.imresize's cv2.INTER_LINEAR: at 0.5, the mean of each
-        2×2 block), the crop_top rows cut, zero-padded to (H, W) -> float32. normalize=False: the same resize of the raw values, rounded
-        to uint8 and padded with scenes.PAD_U8 (the training cache, normalized per step by scenes.normalize_images;
+        each JPEG decoded to float32 RGB, normalized (scenes.IMG_MEAN / IMG_STD), resized to (h + crop_top, w) where
+        its size differs, bilinearly without antialiasing (mmcv.imresize's cv2.INTER_LINEAR: at 0.5, the mean of
+        each 2×2 block), its top crop_top rows cut, zero-padded to (H, W) -> float32. normalize=False: the same
+        resize of the raw values, rounded to uint8 and padded with scenes.PAD_U8 (the training cache, normalized per step by scenes.normalize_images;
         bilinear weights sum to one, so that order gives the same values up to the uint8 rounding)."""
         s = self.samples[self._index(i)]
         N, (h, w), top = len(CAMERA_NAMES), (self.h, self.w), self.crop_top

@@ -61,3 +61,16 @@ def test_benchmark_runs_at_smoke_size_and_prints_its_figures(name, capsys):
 def test_main_runs_the_named_benchmarks_and_rejects_unknown_ones(call_main):
     rc, _, err = call_main(bench.main, 'no_such_benchmark')
     assert rc == 2 and 'unknown benchmark' in err and err.count('\n') == 1
+
+
+def test_overrides_reach_train_step_and_bad_ones_are_one_line(capsys, monkeypatch):
+    """`python bench.py train_step --key=value`: the overrides go to train_step; for another benchmark, or a key
+    train.py does not know, one line on stderr and exit 2."""
+    seen = []
+    monkeypatch.setitem(bench.BENCHES, 'train_step', lambda overrides=(): seen.append(list(overrides)))
+    assert bench.main(['train_step', '--image_crop_top=0']) == 0 and seen == [['--image_crop_top=0']]
+    assert bench.main(['metrics_eval', '--lr=1']) == 2
+    monkeypatch.undo()
+    assert bench.main(['train_step', '--no_such_key=1']) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and 'alone' in err[0] and 'no_such_key' in err[1]

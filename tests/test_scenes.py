@@ -83,7 +83,8 @@ def test_a_crop_cuts_the_top_rows_and_moves_the_projection_with_them():
     point's pixel row drops by k, its column stays); the cropped render shows the uncropped one's rows k.. (the
     ray caster's object ids; the shading noise is drawn for the smaller image); bad crops are one ValueError."""
     assert scenes.image_sizes(0.3, 78) == ((192, 480), (192, 480))
-    assert scenes.image_sizes(0.2, 20) == ((160, 320), (160, 320)) and scenes.image_sizes(0.2, 0) == scenes.image_sizes(0.2)
+    assert scenes.image_sizes(0.2, 20) == ((160, 320), (160, 320))
+    assert scenes.image_sizes(0.2, 0) == scenes.image_sizes(0.2)
     for bad in (-1, 180, 2.5, True):
         with pytest.raises(ValueError, match='crop_top'):
             scenes.image_sizes(0.2, bad)
