@@ -648,7 +648,7 @@ def test_presets_forward_shapes():
     torch.manual_seed(0)
     assert sum(p.numel() for p in bf.BEVFormer(bf.get_config('bevformer-base')).parameters()) == 67_230_203
     for name, img_size, feat_shapes, kw in [
-            ('tiny', None, [(18, 30)], {}), ('bevformer-tiny', (64, 96), [(2, 3)], {}),
+            ('tiny', None, [(12, 30)], {}), ('bevformer-tiny', (64, 96), [(2, 3)], {}),
             ('bevformer-base', (128, 160), [(16, 20), (8, 10), (4, 5), (2, 3)], dict(bev_h=50, bev_w=50))]:
         torch.manual_seed(0)
         cfg = bf.get_config(name, **kw)
