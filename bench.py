@@ -419,8 +419,8 @@ def sca_tsa_scaling(sides=(25, 50, 100), repeats=15):
 
 @bench
 def tiny_step(overrides=None, repeats=5):
-    """The `tiny` preset on random normalized images with the nuScenes rig at the preset's size (480×288,
-    scale 0.3): inference forward (eval, no grad) and training forward+backward (train mode) in ms per sample
+    """The `tiny` preset on random normalized images with the nuScenes rig at the preset's size (480×192: scale
+    0.3 less the sky's 78 rows): inference forward (eval, no grad) and training forward+backward (train mode) in ms per sample
     at B = 1 and 2, and a training-like step at B = 1: history_bev over the preset's queue_length - 1 frames
     + forward + backward of the current frame. The loss is a stand-in (mean of the outputs); Hungarian
     matching is timed in matcher_gt_flow, the whole train.py step in train_step. overrides: BEVFormerConfig fields."""
@@ -431,9 +431,10 @@ def tiny_step(overrides=None, repeats=5):
     cfg = bf.get_config('tiny', **(overrides or {}))
     model = bf.BEVFormer(cfg)
     scale = cfg.img_size[1] / scenes.FULL_SIZE[1]
+    crop = max(0, scenes.image_sizes(scale)[0][0] - cfg.img_size[0])  # the rows above img_size's: cut at the top
     print(f'  torch threads {torch.get_num_threads()}, parameters {sum(p.numel() for p in model.parameters()):,d}, '
-          f'images {cfg.img_size[1]}x{cfg.img_size[0]} (scale {scale:g})')
-    rig = torch.tensor(scenes.build_lidar2img(scale), dtype=torch.float32)
+          f'images {cfg.img_size[1]}x{cfg.img_size[0]} (scale {scale:g}' + (f', top {crop} rows cut)' if crop else ')'))
+    rig = torch.tensor(scenes.build_lidar2img(scale, crop), dtype=torch.float32)
     for B in (1, 2):
         img, _, can_bus = bf.random_inputs(cfg, B)
         l2i = rig[None].repeat(B, 1, 1, 1)
