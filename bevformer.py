@@ -112,9 +112,8 @@ NUM_LEVEL_EMBEDS = 4  # level_embeds rows: the official 4 even with one level (D
 POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)  # decoded centres kept inside (BF NMSFreeCoder, O19)
 
 PRESETS = {
-    # The CPU run's BEVFormer (DESIGN.md H, TUNING.md): the paper's BEV geometry at 64-d, 1 + 3 layers, 100 queries,
-    # 480×192 images (the sky cut), a stride-16 CNN with a patchify stem, one history frame 1 s back rotated
-    # bilinearly, velocity weight 1 in the loss.
+    # The CPU run's BEVFormer (DESIGN.md H): the paper's BEV geometry at 64-d, 1 + 3 layers, 100 queries, 480×192
+    # (the sky cut), a patchify-stem CNN of stride 16, a history frame 1 s back rotated bilinearly, velocity weight 1.
     'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
                             num_query=100, dropout=0.0, queue_length=2, history_gap=2, prev_bev_interp='bilinear',
                             img_size=(192, 480), backbone='tiny_cnn', tiny_cnn_channels=(32, 64, 128), tiny_cnn_stem=4,
