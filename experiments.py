@@ -71,7 +71,7 @@ import scenes
 import tables
 import train
 from tables import ALL_VARIANTS, DEFAULT_VARIANTS, LM_VARIANTS, MASK_VARIANTS, TEMPORAL_VARIANTS, VARIANTS
-from nuscenes_metrics import MOVING_SPEED
+from evaluate import MOVING_SPEED
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
 # (tests/test_train.py)
 from bench import build_trainer, machine_info, measure_efficiency, step0_batch  # noqa: F401

@@ -6,8 +6,7 @@ rules (DESIGN.md N1-N17): score ties processed later-in-file first, greedy neare
 strict thresholds, the 101-point recall grid of np.linspace with no precision envelope, TP errors as the
 NaN-aware running mean interpolated in confidence, the cone/barrier NaNs, and classes without GT or
 matches counted as AP 0 / error 1. It also holds the constants and the frame conversions (lidar-frame boxes
-<-> global-frame result/GT dicts) that scenes.py and train.py use, and, beyond the devkit, a diagnostic of
-how fast matched moving objects are predicted (moving_speed, velocity_by_class: train.py logs both).
+<-> global-frame result/GT dicts) that scenes.py and train.py use.
 
     python nuscenes_metrics.py RESULTS.json --gt GT.json [--no-filter] [--out METRICS.json]
     evaluate(gt, results, filter=True) -> dict in the devkit's metrics_summary.json layout
@@ -779,102 +778,6 @@ def format_summary(metrics):
 def write_metrics(metrics, path):
     """Write a metrics dict as JSON (indent 2, NaN as the literal NaN, as the devkit), atomically."""
     write_atomic(path, json.dumps(metrics, indent=2))
-
-
-#### Diagnostics beyond the devkit: do moving objects get their speed? ####
-
-MOVING_SPEED = 1.0  # m/s: a GT at least this fast counts as moving; one at most STATIC_SPEED as static
-
-
-def _gt_boxes(entry):
-    return entry['boxes'] if isinstance(entry, dict) else entry
-
-
-def centre_matches(gt_boxes, dets, dist=2.0):
-    """The devkit's greedy rule at one threshold, for one sample and class: the predictions `dets` in descending
-    score each take the nearest GT of `gt_boxes` not yet taken within `dist` m (centre distance in x, y) ->
-    [(index in dets, index in gt_boxes)] (official box dicts)."""
-    if not gt_boxes:
-        return []
-    g_xy = np.array([b['translation'][:2] for b in gt_boxes], np.float64)
-    taken = np.zeros(len(gt_boxes), bool)
-    pairs = []
-    for i in sorted(range(len(dets)), key=lambda i: -dets[i]['detection_score']):
-        gap = np.hypot(*(g_xy - np.asarray(dets[i]['translation'][:2])).T)
-        gap[taken] = np.inf
-        k = int(np.argmin(gap))
-        if gap[k] < dist:
-            taken[k] = True
-            pairs.append((i, k))
-    return pairs
-
-
-def moving_speed(gt, results, name='car', moving=MOVING_SPEED, dist=2.0):
-    """How fast the detector thinks matched moving objects go.
-
-    gt: {token: {'boxes': [...]}} (or {token: [...]}), results: {token: [...]} (or {'results': ...}), both in the
-    official box dicts. Per sample, predictions of class `name` take GT of that class by centre_matches (the
-    devkit's greedy rule at its 2 m TP threshold). Over the matched GT with speed >= `moving` m/s -> dict(n,
-    gt_speed, pred_speed: medians in m/s, ratio: median |v_pred| / |v_gt|, aligned: share with a positive cosine
-    between v_pred and v_gt); NaN if n = 0;
-    over the matched GT with speed <= STATIC_SPEED: static_n, static_speed (the median predicted speed), and
-    static_moving (the share predicted faster than STATIC_SPEED, i.e. given a moving attribute); and of the
-    moving ones, stopped (the share predicted at most STATIC_SPEED: the gate's misses) and passed_ratio
-    (the median ratio over the others).
-    """
-    results = results.get('results', results) if isinstance(results, dict) else results
-    ratios, gts, preds, cosines, still = [], [], [], [], []
-    for token, entry in gt.items():
-        boxes = [b for b in _gt_boxes(entry) if b['detection_name'] == name]
-        dets = [d for d in results.get(token, []) if d['detection_name'] == name]
-        for i, k in centre_matches(boxes, dets, dist):
-            g_v = np.asarray(boxes[k]['velocity'][:2], np.float64)
-            speed = float(np.hypot(*g_v))
-            v = np.asarray(dets[i]['velocity'][:2], np.float64)
-            if speed <= STATIC_SPEED:
-                still.append(float(np.hypot(*v)))
-            if not speed >= moving:  # NaN velocity (annotated once) is neither
-                continue
-            gts.append(speed)
-            preds.append(float(np.hypot(*v)))
-            ratios.append(preds[-1] / speed)
-            cosines.append(float(v @ g_v) / (speed * max(preds[-1], 1e-12)))
-    out = dict(name=name, moving=moving, n=len(ratios), static_n=len(still),
-               static_speed=float(np.median(still)) if still else math.nan,
-               static_moving=float(np.mean(np.array(still) > STATIC_SPEED)) if still else math.nan)
-    if not ratios:
-        return dict(out, gt_speed=math.nan, pred_speed=math.nan, ratio=math.nan, aligned=math.nan, stopped=math.nan,
-                    passed_ratio=math.nan)
-    passed = [r for r, p in zip(ratios, preds) if p > STATIC_SPEED]
-    return dict(out, gt_speed=float(np.median(gts)), pred_speed=float(np.median(preds)),
-                ratio=float(np.median(ratios)), aligned=float(np.mean(np.array(cosines) > 0)),
-                stopped=1.0 - len(passed) / len(ratios), passed_ratio=float(np.median(passed)) if passed else math.nan)
-
-
-def velocity_by_class(metrics, gt, results):
-    """Where mAVE comes from: {class: dict(ave=the devkit's AVE of the class, **moving_speed(gt, results, class))}
-    for the classes that have a velocity error (all but barrier and traffic_cone)."""
-    return {c: dict(ave=metrics['label_tp_errors'][c]['vel_err'], **moving_speed(gt, results, c))
-            for c in CLASS_NAMES if 'vel_err' not in NAN_ERRORS.get(c, ())}
-
-
-def format_velocity_by_class(rows):
-    """velocity_by_class as a table: AVE, then the matched moving GT (n, median GT speed, median ratio, share
-    predicted static) and the matched static GT (n, share predicted moving)."""
-    lines = [f'{"velocity by class":21s} {"AVE":>5s} | {"moving n":>8s} {"GT m/s":>6s} {"ratio":>5s} {"static":>6s} '
-             f'| {"static n":>8s} {"moving":>6s}']
-    for c, r in rows.items():
-        lines.append(f'{c:21s} {r["ave"]:5.2f} | {r["n"]:8d} {r["gt_speed"]:6.2f} {r["ratio"]:5.2f} {r["stopped"]:6.2f} '
-                     f'| {r["static_n"]:8d} {r["static_moving"]:6.2f}')
-    return '\n'.join(lines)
-
-
-def format_moving_speed(r):
-    return (f'moving {r["name"]} (matched, >= {r["moving"]:g} m/s): n {r["n"]}, median speed GT {r["gt_speed"]:.2f} '
-            f'm/s, predicted {r["pred_speed"]:.2f} m/s, median ratio {r["ratio"]:.3f}, direction right '
-            f'{r["aligned"]:.3f}, {r["stopped"]:.3f} predicted static, the rest at {r["passed_ratio"]:.3f}; static '
-            f'(<= {STATIC_SPEED:g} m/s): n {r["static_n"]}, predicted {r["static_speed"]:.2f} m/s, '
-            f'{r["static_moving"]:.3f} of them moving')
 
 
 #### Command line ####

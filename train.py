@@ -356,7 +356,7 @@ def synthetic_split(cfg, split, official_weights=False):
 
 def run_eval(s, model):
     """A session's evaluation of the val split: results, GT and metrics written to OUT, the summary and the
-    velocity diagnostics (nuscenes_metrics.moving_speed: does the temporal half show?) logged -> (metrics, the
+    velocity diagnostics (evaluate.moving_speed: does the temporal half show?) logged -> (metrics, the
     matched moving cars' speeds)."""
     val = synthetic_split(s.cfg, 'val', s.official)
     if s.cfg.dataroot:
@@ -366,9 +366,9 @@ def run_eval(s, model):
     for name, obj in ((f'results_val{tag}', results), ('gt_val', gt), (f'metrics_val{tag}', metrics)):
         write_json(os.path.join(s.out_dir, f'{name}.json'), obj)
     s.log(nuscenes_metrics.format_summary(metrics))
-    by_class = nuscenes_metrics.velocity_by_class(metrics, gt, results)
+    by_class = evaluate.velocity_by_class(metrics, gt, results)
     moving = {k: v for k, v in by_class['car'].items() if k != 'ave'}    # = moving_speed(gt, results), cars
-    s.log(nuscenes_metrics.format_moving_speed(moving) + '\n' + nuscenes_metrics.format_velocity_by_class(by_class))
+    s.log(evaluate.format_moving_speed(moving) + '\n' + evaluate.format_velocity_by_class(by_class))
     return metrics, moving
 
 
