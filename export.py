@@ -130,7 +130,8 @@ class OnnxInference(evaluate.VideoInference):
     of get_bboxes applied here."""
 
     def __init__(self, path, cfg, threads=0, official_weights=False):
-        super().__init__(None, cfg, official.official_can_bus_deltas if official_weights else bevformer.can_bus_deltas)
+        model_class = official.OfficialBEVFormer if official_weights else bevformer.BEVFormer
+        super().__init__(None, cfg, model_class.history_deltas)  # the can_bus rule of the model the graph holds
         self.session = onnx_session(path, threads)
         inputs = self.session.get_inputs()
         self.names, self.img_shape = [i.name for i in inputs], tuple(inputs[0].shape)

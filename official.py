@@ -63,9 +63,7 @@ def official_theta(angle_deg, bev_h, bev_w, center=ROTATE_CENTER):
 def official_hybrid_reference(ref_2d, shift, exists):
     """TSA references (2B, Q, 1, 2) as the released weights were trained: [ref + shift, ref + shift] (BF's
     shift_ref_2d aliases ref_2d, so both halves move; undoes DESIGN.md B); [ref, ref] without history."""
-    B, Q = ref_2d.shape[:2]
-    moved = ref_2d + (shift * exists[:, None].to(shift.dtype))[:, None, None, :]
-    return torch.stack([moved, moved], 1).reshape(2 * B, Q, *ref_2d.shape[2:])
+    return bevformer.hybrid_reference(ref_2d, shift, exists)[0::2].repeat_interleave(2, 0)  # the previous halves, twice
 
 
 def official_can_bus_deltas(can_bus, prev, exists):
