@@ -533,8 +533,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
         each JPEG decoded to float32 RGB, normalized (scenes.IMG_MEAN / IMG_STD), resized to (h + crop_top, w) where
         its size differs, bilinearly without antialiasing (mmcv.imresize's cv2.INTER_LINEAR: at 0.5, the mean of
         each 2×2 block), its top crop_top rows cut, zero-padded to (H, W) -> float32. normalize=False: the same
-        resize of the raw values, rounded to uint8 and padded with scenes.PAD_U8 (the training cache, normalized per step by scenes.normalize_images;
-        bilinear weights sum to one, so that order gives the same values up to the uint8 rounding)."""
+        resize of the raw values, rounded to uint8 and padded with scenes.PAD_U8 (the training cache, normalized per
+        step by scenes.normalize_images; bilinear weights sum to one: the same values up to the uint8 rounding)."""
         s = self.samples[self._index(i)]
         N, (h, w), top = len(CAMERA_NAMES), (self.h, self.w), self.crop_top
         out = torch.zeros(N, 3, self.H, self.W) if normalize else \
@@ -553,8 +553,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
             if normalize:
                 x.sub_(mean).div_(std)  # in place, as scenes.normalize_images: the same values
             if x.shape[1:] != (h + top, w):
-                x = F.interpolate(x[None], size=(h + top, w), mode='bilinear', align_corners=False,
-                                  antialias=False)[0]
+                x = F.interpolate(x[None], size=(h + top, w), mode='bilinear', align_corners=False, antialias=False)[0]
             x = x[:, top:]                                                       # the crop (crop_top rows)
             out[c, :, :h, :w] = x if normalize else x.round().clamp(0, 255).to(torch.uint8)
         return out

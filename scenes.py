@@ -159,8 +159,7 @@ def image_sizes(scale=DEFAULT_SCALE, crop_top=0):
 
 
 def intrinsics(scale=1.0, crop_top=0):
-    """(N, 4, 4) K4 = [[fx, 0, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]], rows 0-1 times scale, then the
-    crop (crop_matrix)."""
+    """(N, 4, 4) K4 = [[fx, 0, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]], rows 0-1 times scale, cropped."""
     K = np.tile(np.eye(4), (len(CAMERAS), 1, 1))
     for i, c in enumerate(CAMERAS):
         K[i, 0, 0] = K[i, 1, 1] = c.f
@@ -169,11 +168,8 @@ def intrinsics(scale=1.0, crop_top=0):
 
 
 def crop_matrix(crop_top):
-    """(4, 4): pixel rows moved up by crop_top, v' = v - crop_top (the rows above are cut), as a left factor of K4
-    or lidar2img (mmdet3d's image crop: the same translation of the projection)."""
-    m = np.eye(4)
-    m[1, 2] = -float(crop_top)
-    return m
+    """(4, 4) v' = v - crop_top (the top rows cut), a left factor of K4 or lidar2img (mmdet3d's image crop)."""
+    return np.array([[1.0, 0, 0, 0], [0, 1, -float(crop_top), 0], [0, 0, 1, 0], [0, 0, 0, 1]])
 
 
 def build_lidar2img(scale=DEFAULT_SCALE, crop_top=0):
@@ -184,7 +180,7 @@ def build_lidar2img(scale=DEFAULT_SCALE, crop_top=0):
     R_l2c = inv(R_s2l), t = R_l2c·T_s2l, lidar2cam = [[R_l2c, -t], [0, 1]], lidar2img = K4·lidar2cam;
     then RandomScaleImageMultiViewImage: lidar2img <- diag(s, s, 1, 1)·lidar2img. The images are rendered
     directly at the scaled size with K scaled by s, so the 0.25 px offset of a bilinear resize does not
-    exist here. The crop: crop_matrix on the left.
+    exist here. The crop: crop_matrix on the left (intrinsics(scale, crop_top) holds both).
     """
     image_sizes(scale, crop_top)  # validates scale and crop_top
     sensor2lidar = np.linalg.inv(LIDAR2EGO) @ CAM2EGO  # (N, 4, 4)
@@ -193,7 +189,7 @@ def build_lidar2img(scale=DEFAULT_SCALE, crop_top=0):
         R_l2c = np.linalg.inv(sensor2lidar[i, :3, :3])
         lidar2cam[i, :3, :3] = R_l2c
         lidar2cam[i, :3, 3] = -(R_l2c @ sensor2lidar[i, :3, 3])
-    return crop_matrix(crop_top) @ np.diag([scale, scale, 1.0, 1.0]) @ intrinsics(1.0) @ lidar2cam
+    return intrinsics(scale, crop_top) @ lidar2cam
 
 
 def project_points(points, lidar2img, img_shape=None):
@@ -624,8 +620,7 @@ def describe_scene(world):
 
 
 def renderer(scale=DEFAULT_SCALE, crop_top=0):
-    """render.Renderer of the rig at `scale`: the camera matrices scaled by s (and cropped), the rendered and padded
-    sizes; a cropped image is rendered as the rows it keeps (the principal point moved up)."""
+    """render.Renderer of the rig at `scale`, cropped: camera matrices, the rendered (kept rows) and padded sizes."""
     return Renderer(intrinsics(scale, crop_top), CAM2EGO, *image_sizes(scale, crop_top), PAD_U8)
 
 
