@@ -420,8 +420,8 @@ def sca_tsa_scaling(sides=(25, 50, 100), repeats=15):
 @bench
 def tiny_step(overrides=None, repeats=5):
     """The `tiny` preset on random normalized images with the nuScenes rig at the preset's size (480×192: scale
-    0.3 less the sky's 78 rows): inference forward (eval, no grad) and training forward+backward (train mode) in ms per sample
-    at B = 1 and 2, and a training-like step at B = 1: history_bev over the preset's queue_length - 1 frames
+    0.3 less the sky's 78 rows): inference forward (eval, no grad) and training forward+backward (train mode) in ms
+    per sample at B = 1 and 2, and a training-like step at B = 1: history_bev over the preset's queue_length - 1 frames
     + forward + backward of the current frame. The loss is a stand-in (mean of the outputs); Hungarian
     matching is timed in matcher_gt_flow, the whole train.py step in train_step. overrides: BEVFormerConfig fields."""
     import torch

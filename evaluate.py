@@ -193,8 +193,8 @@ def format_velocity_by_class(rows):
     lines = [f'{"velocity by class":21s} {"AVE":>5s} | {"moving n":>8s} {"GT m/s":>6s} {"ratio":>5s} {"static":>6s} '
              f'| {"static n":>8s} {"moving":>6s}']
     for c, r in rows.items():
-        lines.append(f'{c:21s} {r["ave"]:5.2f} | {r["n"]:8d} {r["gt_speed"]:6.2f} {r["ratio"]:5.2f} {r["stopped"]:6.2f} '
-                     f'| {r["static_n"]:8d} {r["static_moving"]:6.2f}')
+        lines.append(f'{c:21s} {r["ave"]:5.2f} | {r["n"]:8d} {r["gt_speed"]:6.2f} {r["ratio"]:5.2f} '
+                     f'{r["stopped"]:6.2f} | {r["static_n"]:8d} {r["static_moving"]:6.2f}')
     return '\n'.join(lines)
 
 

@@ -87,7 +87,6 @@ class OfficialBEVFormer(bevformer.BEVFormer):
     history_deltas = staticmethod(official_can_bus_deltas)
 
 
-
 def official_name(name):
     """bevformer.py's state_dict name -> the official checkpoint's name, or None if the official layout has none."""
     for pattern, template in _OFFICIAL_NAMES:

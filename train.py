@@ -648,6 +648,7 @@ def nonneg_int(text):
         raise ValueError
     return v
 
+
 nonneg_int.__name__ = 'non-negative integer'
 
 
@@ -659,6 +660,7 @@ def camera_arg(text):
     if text.isdigit() and int(text) < 6:
         return text
     raise ValueError
+
 
 camera_arg.__name__ = "camera ('none', 'random', 0-5 or a camera name)"
 

@@ -14,7 +14,8 @@ def gbox(x, y, v=(0.0, 0.0), name='car', score=None):
 
 
 def test_moving_speed_hand_computed():
-    """evaluate.moving_speed, train.py's 'moving car' line: greedy by score within 2 m, class-wise, moving GT only (hand-computed)."""
+    """evaluate.moving_speed, train.py's 'moving car' line: greedy by score within 2 m, class-wise, moving GT only
+    (hand-computed)."""
     gt = {'s0': {'boxes': [gbox(0, 0, (10, 0)), gbox(10, 0, (0, 5)), gbox(20, 0, (0.2, 0)),
                            gbox(30, 0, (3, 0), 'pedestrian'), gbox(40, 0, (float('nan'), float('nan'))),
                            gbox(50, 0, (0, 0))]},
