@@ -257,6 +257,10 @@ def test_official_model_is_wired_to_the_three_behaviours(monkeypatch):
     with torch.no_grad():
         bevs = [m.encode(img, l2i, cb, prev_bev=prev) for m in (plain, mine)]
         assert not torch.allclose(bevs[0], bevs[1])
+        for name in ('rotate_prev', 'tsa_reference'):  # each override on its own changes the BEV
+            with monkeypatch.context() as m:
+                m.setattr(mine, name, getattr(plain, name))
+                assert not torch.allclose(mine.encode(img, l2i, cb, prev_bev=prev), bevs[0]), name
         monkeypatch.setattr(mine, 'rotate_prev', plain.rotate_prev)
         monkeypatch.setattr(mine, 'tsa_reference', plain.tsa_reference)
         assert torch.equal(mine.encode(img, l2i, cb, prev_bev=prev), bevs[0])
