@@ -504,7 +504,9 @@ def test_a_crop_cuts_the_resized_images_top_rows_and_moves_lidar2img(hand_root):
     assert cut.valid_shape == (h - 10, w) and cut.img_shape == scenes.image_sizes(SCALE, 10)[1]
     a, b = full.sample(3), cut.sample(3)
     torch.testing.assert_close(b['img'][:, :, :h - 10, :w], a['img'][:, :, 10:h, :w], rtol=0, atol=0)
-    np.testing.assert_allclose(b['lidar2img'].numpy(), scenes.crop_matrix(10) @ a['lidar2img'].numpy(), atol=1e-9)
+    want = a['lidar2img'].numpy().copy()
+    want[:, 1] -= 10 * want[:, 2]                                              # v' = v - 10: row 1 minus 10 × depth
+    np.testing.assert_allclose(b['lidar2img'].numpy(), want, atol=1e-9)
 
 
 def test_official_can_bus_rule_reads_the_message_after_the_sample(hand_root, tmp_path):
