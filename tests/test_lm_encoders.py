@@ -40,7 +40,7 @@ def tiny_clip(max_length=77, dims=32):
                                       bos_token_id=len(vocab) - 2, eos_token_id=len(vocab) - 1,
                                       pad_token_id=len(vocab) - 1)
     model = transformers.CLIPTextModelWithProjection(cfg)
-    return gt_bev.LMTextBackend('clip', model, tok, 'clip_eos', max_length)
+    return gt_bev.LMTextBackend('clip', model, tok, 'eos', max_length)
 
 
 def tiny_gpt2_folder(path):
@@ -101,18 +101,37 @@ def test_shapes_and_only_the_projection_trains(tmp_path):
     clip = tiny_clip()
     gpt2 = gt_bev.build_text_backend('gpt2', tiny_gpt2_folder(tmp_path / 'gpt2'))
     assert gpt2.pooling == 'last' and gpt2.max_length == 300
-    for backend in (clip, gpt2):
+    for backend, trained in ((clip, ['logit_scale', 'encoder.proj.weight']),  # text_projection: no bias
+                             (gpt2, ['logit_scale', 'encoder.proj.weight', 'encoder.proj.bias'])):
         enc = gt_bev.LMGTEncoder(backend, 'scene', embed_dims=8)
         bev = gt_bev.GTBEV(embed_dims=8, encoder=enc)
-        assert set(bev.state_dict()) == {'logit_scale', 'encoder.proj.weight', 'encoder.proj.bias'}  # no LM
+        assert list(bev.state_dict()) == trained  # no LM
         beta, idx, _, _ = bev.encode([LABELS, LABELS[:1]], [BOXES, BOXES[:1]], ['Low speed', 'High speed'])
         assert beta.shape == (3, 8) and idx.tolist() == [0, 0, 1]
         beta.square().sum().backward()
-        assert [n for n, p in bev.named_parameters() if p.requires_grad] == \
-            ['logit_scale', 'encoder.proj.weight', 'encoder.proj.bias']
+        assert [n for n, p in bev.named_parameters() if p.requires_grad] == trained
         assert enc.proj.weight.grad is not None and enc.proj.weight.grad.abs().sum() > 0
         assert not backend.model.training
         assert all(not p.requires_grad and p.grad is None for p in backend.model.parameters())
+
+
+def test_clip_retrains_its_own_last_projection_layer():
+    """The paper trains CLIP's last projection layer: the pooled feature is text_projection's input (the
+    final-LayerNorm state at end-of-text), and `proj` starts as CLIP's text_projection where the widths agree,
+    so the untrained encoder gives CLIP's own text_embeds; at another width it is a fresh bias-free Linear."""
+    clip = tiny_clip()                                  # hidden 32, projection_dim 16
+    assert clip.dim == 32 and clip.projection is clip.model.text_projection
+    enc = gt_bev.LMGTEncoder(clip, 'semantic', embed_dims=16)
+    assert enc.proj.bias is None and torch.equal(enc.proj.weight, clip.model.text_projection.weight)
+    assert enc.proj.weight.data_ptr() != clip.model.text_projection.weight.data_ptr()  # a copy: CLIP stays frozen
+    sentences = enc.sentences(LABELS, BOXES)
+    with torch.no_grad():
+        beta = enc(LABELS, BOXES)
+        tokens = [clip.tokenizer(t, truncation=True, max_length=77, return_tensors='pt') for t in sentences]
+        ref = torch.cat([clip.model(**t).text_embeds for t in tokens])
+    torch.testing.assert_close(beta, ref, rtol=1e-5, atol=1e-5)
+    other = gt_bev.LMGTEncoder(clip, 'semantic', embed_dims=8)
+    assert other.proj.bias is None and other.proj.weight.shape == (8, 32)
 
 
 def test_gpt2_pools_the_last_real_token(tmp_path):
@@ -141,7 +160,7 @@ def test_token_limit_cuts_the_tail_never_the_class():
     kept = clip.tokenizer.decode(ids, skip_special_tokens=True).replace(' ', '')
     assert kept.startswith(head.replace(' ', '').lower())  # CLIP lower-cases
     with torch.no_grad():  # == the model on exactly those 40 ids
-        ref = clip.model(input_ids=torch.tensor([ids])).text_embeds[0]
+        ref = clip.model.text_model(input_ids=torch.tensor([ids])).pooler_output[0]
     torch.testing.assert_close(f[0], ref, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match='cannot hold the class part'):
         gt_bev.LMGTEncoder(tiny_clip(max_length=20), 'semantic', embed_dims=8)  # 'construction vehicle' > 18
@@ -189,7 +208,8 @@ def fake_openai_state(width=128, layers=2, ctx=77, vocab=49408, embed=24):
 
 def reference_openai_text(sd, ids, heads):
     """OpenAI's encode_text written out: token + position embedding, pre-LN blocks with causal multi-head
-    attention (explicit per-head loop) and a QuickGELU MLP, ln_final, the state at the argmax token (EOT) @ P."""
+    attention (explicit per-head loop) and a QuickGELU MLP, ln_final, the state at the argmax token (EOT), before
+    its text_projection."""
     T = len(ids)
     x = sd['token_embedding.weight'][ids] + sd['positional_embedding'][:T]
     width = x.shape[1]
@@ -211,7 +231,7 @@ def reference_openai_text(sd, ids, heads):
         h = ln(x, p + 'ln_2') @ sd[p + 'mlp.c_fc.weight'].t() + sd[p + 'mlp.c_fc.bias']
         x = x + (h * torch.sigmoid(1.702 * h)) @ sd[p + 'mlp.c_proj.weight'].t() + sd[p + 'mlp.c_proj.bias']
     x = ln(x, 'ln_final')
-    return x[int(torch.tensor(ids).argmax())] @ sd['text_projection']
+    return x[int(torch.tensor(ids).argmax())]
 
 
 def test_openai_checkpoint_mapping(tmp_path):
@@ -222,12 +242,16 @@ def test_openai_checkpoint_mapping(tmp_path):
     sd = fake_openai_state()
     torch.save(sd, tmp_path / 'RN101.pt')
     clip = gt_bev.build_text_backend('clip', str(tmp_path / 'RN101.pt'))
-    assert (clip.dim, clip.max_length, clip.model.config.num_attention_heads) == (24, 77, 2)
+    assert (clip.dim, clip.max_length, clip.model.config.num_attention_heads) == (128, 77, 2)
     text = 'a photo of a cat'
     ids = clip.tokenizer(text)['input_ids']
     assert ids == [49406, 320, 1125, 539, 320, 2368, 49407]  # OpenAI's BPE ids of these words
     got = clip.encode([text, 'This is a traffic cone.'])[0]
-    torch.testing.assert_close(got, reference_openai_text(sd, ids, heads=2), rtol=1e-4, atol=1e-5)
+    state = reference_openai_text(sd, ids, heads=2)
+    torch.testing.assert_close(got, state, rtol=1e-4, atol=1e-5)
+    proj = gt_bev.LMGTEncoder(clip, 'semantic', embed_dims=24).proj  # starts as RN101's own text_projection
+    with torch.no_grad():
+        torch.testing.assert_close(proj(got), state @ sd['text_projection'], rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match='not an OpenAI CLIP state dict'):
         gt_bev.openai_clip_text_state({'token_embedding.weight': torch.zeros(3, 4)})
 
