@@ -492,7 +492,7 @@ def matcher_gt_flow(queries=900, gt=40, width=256, repeats=5):
         gtb.loss(bev, bcat, bidx, beta).backward(retain_graph=True)
     t = median_time(gt_bev_step, repeats)
     print(f'GT-BEV loss forward+backward (N={B * G}, grid 4): {t * 1e3:.2f} ms')
-    valid = gt_qi.GTQueries(C)(beta, bidx, bcat, B)['valid']
+    valid = gt_qi.GTQueries(C, reference='centre')(beta, bidx, bcat, B)['valid']  # only the slots
     t = median_time(lambda: gt_qi.build_self_attn_mask(Q, valid), repeats)
     print(f'GT-QI self-attention mask of the [learned ‖ GT] pass (B={B}, Q={Q}, G={G}): {t * 1e3:.2f} ms')
 
@@ -530,7 +530,7 @@ def lm_gt_encoders(sentences=64, preset='tiny', small=False, rounds=4):
                                                max_position_embeddings=77, hidden_act='quick_gelu',
                                                bos_token_id=49406, eos_token_id=49407, pad_token_id=49407)
         backends['clip'] = gt_bev.LMTextBackend('clip', transformers.CLIPTextModelWithProjection(clip_cfg),
-                                                tok, 'clip_eos', 77)
+                                                tok, 'eos', 77)
         gpt_tok = gt_bev.clip_tokenizer_from_bpe(gt_bev.openclip_bpe_file(), 1024)
         gpt_size = dict(n_embd=64, n_layer=2, n_head=4) if small else {}
         backends['gpt2'] = gt_bev.LMTextBackend('gpt2', transformers.GPT2Model(transformers.GPT2Config(

@@ -873,7 +873,12 @@ class BEVFormer(nn.Module):
         C, Nq = self.cfg.embed_dims, self.cfg.num_query
         query_pos, query = self.query_embedding.weight.split(C, dim=1)                          # (Nq, C) each
         query_pos, query = query_pos[None].expand(batch_size, Nq, C), query[None].expand(batch_size, Nq, C)
-        return query, query_pos, self.reference_points(query_pos).sigmoid()                    # ref (B, Nq, 3)
+        return query, query_pos, self.query_reference(query_pos)                               # ref (B, Nq, 3)
+
+    def query_reference(self, query_pos):
+        """A decoder query's reference point from its positional part: σ(Linear(query_pos)), (..., C) -> (..., 3)
+        in (0, 1) (BF); the learned queries' and, in training, GT-QI's (DESIGN.md S)."""
+        return self.reference_points(query_pos).sigmoid()
 
     def decode(self, bev):
         """Decoder + head over the BEV (B, Q, C) -> dict(cls_logits (Ld, B, Nq, K), box_code (Ld, B, Nq, 10)): the Nq

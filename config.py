@@ -61,6 +61,8 @@ class TrainConfig:
     gt_bev_weight: float = 1.0
     gt_qi_weight: float = 1.0
     gt_pool_grid: int = 4               # K x K bilinear reads inside each rotated GT footprint (Eq. 3)
+    gt_qi_reference: str = 'learned'    # GT queries' reference points (DESIGN.md S): 'learned' (the paper: the
+                                        # learned queries' reference layer on their position) or 'centre' (GT's)
     history: str = 'random'             # training queue: 'random' (BF: queue_length - 1 of the last queue_length
                                         # frames) or 'last' (every history_gap-th frame before, as at inference)
     gt_encoder: str = 'mlp'             # GTEnc (Eq. 2): 'mlp', or a frozen LM + trained projection (gt_bev.py):
@@ -89,6 +91,8 @@ class TrainConfig:
                      'threads', 'cache_mb', 'steps', 'seed', 'data_seed', 'image_crop_top'):
             need(getattr(self, name) >= 0, name, 'must be >= 0')
         need(self.history in HISTORIES, 'history', f'must be one of {", ".join(HISTORIES)}')
+        need(self.gt_qi_reference in GT_QI_REFERENCES, 'gt_qi_reference',
+             f'must be one of {", ".join(GT_QI_REFERENCES)}')
         need(self.model in bevformer.PRESETS, 'model', f'must be a model preset ({", ".join(bevformer.PRESETS)})')
         gap = bevformer.get_config(self.model, **self.model_overrides).history_gap
         if gap > 1 and self.history != 'last':
@@ -104,6 +108,7 @@ class TrainConfig:
 
 
 HISTORIES = ('random', 'last')  # TrainConfig.history
+GT_QI_REFERENCES = ('learned', 'centre')  # TrainConfig.gt_qi_reference
 BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb')
 
 # What the CPU preset changes from BEVFormer's recipe, and why (measured, see TUNING.md):

@@ -11,6 +11,7 @@ Protocol
        gtbev         `--no-gt-qi`          GT-BEV only (paper Table 5, "BEV" guidance)
        clip-single   `--queue_length=1`    CLIP-BEVFormer without its history frame (the temporal ablation)
        clip-rounded  `--gt_round=True`     the MLP on the box at the sentences' precision (Table 4)
+       clip-centre   `--gt_qi_reference=centre`  GT queries referenced at their GT centre (Table 5, DESIGN.md S)
      and, when named, the MiniLM rows (lm-digit, lm-semantic, lm-scene, lm-gtbev). Same data (the scenes
      depend on data_seed only), same steps, same hyperparameters, and the seed gives the same BEVFormer
      initialization, data order and dropout stream to every variant (train.py). No variant is tuned: every

@@ -25,21 +25,29 @@ from utils import PC_RANGE
 
 
 class GTQueries(nn.Module):
-    """GT queries from β: content = β, positional part = pos_proj(β), reference point = normalized GT centre.
+    """GT queries from β through the learned queries' processes and modules (Eq. 5: q_gt = β): content β,
+    positional part pos_proj(β) (a learned query's embedding carries both, 2C wide; β is C wide, so one
+    Linear makes the second half), reference point the model's own reference layer on that positional part
+    (reference='learned', the paper: BEVFormer.query_reference, passed in) or the normalized GT centre
+    ('centre', DESIGN.md S).
 
     Slot i of sample b holds sample b's i-th GT (list order); slots beyond a sample's count are padding
-    (zero content and position, reference point at the map centre, valid = False).
+    (zero content and position, valid = False; 'centre' puts their reference at the map centre).
     """
 
-    def __init__(self, embed_dims=256, pc_range=PC_RANGE, eps=1e-5):
+    def __init__(self, embed_dims=256, pc_range=PC_RANGE, reference='learned', eps=1e-5):
         super().__init__()
-        self.pc_range, self.eps = _check_pc_range(pc_range), eps
+        if reference not in ('learned', 'centre'):
+            raise ValueError(f"reference must be 'learned' or 'centre', got {reference!r}")
+        self.pc_range, self.reference, self.eps = _check_pc_range(pc_range), reference, eps
         self.pos_proj = nn.Linear(embed_dims, embed_dims)  # training-only: not in the inference model
 
-    def forward(self, beta, batch_index, boxes_cat, batch_size):
+    def forward(self, beta, batch_index, boxes_cat, batch_size, query_reference=None):
         """β (N, C), batch_index (N,) in [0, B), boxes_cat (N, ≥3), batch_size B, as GTBEV.encode returns them
-        (checked there) -> dict(query (B, G, C), query_pos (B, G, C), reference_points (B, G, 3) inside (0, 1),
-        valid (B, G) bool)."""
+        (checked there); query_reference: the model's (query_pos (B, G, C) -> (B, G, 3)), needed for 'learned'
+        -> dict(query (B, G, C), query_pos (B, G, C), reference_points (B, G, 3) inside (0, 1), valid (B, G) bool)."""
+        if self.reference == 'learned' and query_reference is None:
+            raise ValueError("query_reference (BEVFormer.query_reference) is needed for reference='learned'")
         (N, C), B, dev = beta.shape, batch_size, beta.device
         batch_index = batch_index.to(dev, torch.int64)
 
@@ -49,11 +57,13 @@ class GTQueries(nn.Module):
         counts = onehot.sum(0)                                                                    # (B,)
         G = int(counts.max()) if N else 0
 
-        ref = to_unit(boxes_cat[:, :3].to(beta.dtype), self.pc_range).clamp(self.eps, 1 - self.eps)  # (N, 3)
-
         query = beta.new_zeros(B, G, C).index_put((batch_index, slot), beta)
         query_pos = beta.new_zeros(B, G, C).index_put((batch_index, slot), self.pos_proj(beta))
-        reference_points = beta.new_full((B, G, 3), 0.5).index_put((batch_index, slot), ref)
+        if self.reference == 'learned':
+            reference_points = query_reference(query_pos)
+        else:
+            ref = to_unit(boxes_cat[:, :3].to(beta.dtype), self.pc_range).clamp(self.eps, 1 - self.eps)  # (N, 3)
+            reference_points = beta.new_full((B, G, 3), 0.5).index_put((batch_index, slot), ref)
         valid = torch.arange(G, device=dev)[None, :] < counts.to(dev)[:, None]                    # (B, G)
         return dict(query=query, query_pos=query_pos, reference_points=reference_points, valid=valid)
 

@@ -37,13 +37,17 @@ LM_VARIANTS = {
                  'LM (MiniLM)', 'BEV'),
 }
 # The temporal ablation (BEVFormer's own paper has one): CLIP-BEVFormer without its history frame, vs 'clip';
-# and Table 4's precision row: the MLP on the box rounded as the sentences carry it (0.1 m, 1°), vs 'clip'.
+# Table 4's precision row: the MLP on the box rounded as the sentences carry it (0.1 m, 1°), vs 'clip'; and
+# Table 5's GT-query reading: GT queries referenced at their GT centre instead of the learned layer (DESIGN.md S).
 TEMPORAL_VARIANTS = {
     'clip-single': (['--queue_length=1'], 'CLIP-BEVFormer, no history (queue 1)', 'MLP', 'BEV & Dec'),
     'clip-rounded': (['--gt_round=True'], 'CLIP-BEVFormer, MLP on the rounded box', 'MLP', 'BEV & Dec'),
+    'clip-centre': (['--gt_qi_reference=centre'], 'CLIP-BEVFormer, GT queries at the GT centre', 'MLP',
+                    'BEV & Dec (GT queries at the GT centre)'),
 }
 DEFAULT_VARIANTS = {**VARIANTS, **TEMPORAL_VARIANTS}  # the default set
 ALL_VARIANTS = {**DEFAULT_VARIANTS, **LM_VARIANTS}
+OPTIONAL_ROWS = {*LM_VARIANTS, 'clip-centre'}  # Table 5 rows shown only once their runs are evaluated
 MASK_VARIANTS = ('baseline', 'clip', 'lm-semantic')       # Table 3 (its LM row once lm-semantic has run)
 LABEL = {v: spec[1] for v, spec in ALL_VARIANTS.items()}
 ANALYSIS_BEGIN, ANALYSIS_END = '<!-- analysis:begin -->', '<!-- analysis:end -->'
@@ -231,7 +235,8 @@ def not_reproduced(ctx):
             'backbone on this machine, and nothing is downloaded. The comparisons are the method check; the '
             'magnitudes are not the paper\'s. The same train.py reads a nuScenes dataroot (`--dataroot`, '
             'nuscenes_data.py) and runs the paper\'s schedules under torchrun (`--preset bevformer-tiny`).',
-            '- **The Base columns** (BEVFormer-base: ResNet-101-DCN, 900x1600 images, 200x200 BEV): the preset '
+            '- **The Base columns** (BEVFormer-base: ResNet-101 (the official DCN is not reproduced: DESIGN.md '
+            'G), 900x1600 images, 200x200 BEV): the preset '
             'exists (`--preset bevformer-base`) but takes GPU-days; it has not run.',
             '- **Table 6** (the nuScenes test set, the GT flow on other detectors): needs the test server and '
             'other detectors; this repository is BEVFormer only.',
@@ -325,7 +330,8 @@ def table4(ctx):
            'MLP digit is CLIP-BEVFormer of Table 1 (the exact box); MLP digit, rounded box is the same run with '
            'the box rounded as every text format carries it (0.1 m, 1°: gt_bev.round_box), the precision the LM '
            'rows have. The LM rows encode each GT with all-MiniLM-L6-v2 (a 22 M-parameter sentence encoder, '
-           'frozen; only its last projection to C trains), standing in for the paper\'s CLIP-LM. Formats: digit = '
+           'frozen; it has no projection layer of its own, so one new Linear to C trains), standing in for the '
+           'paper\'s CLIP-LM. Formats: digit = '
            'the MLP\'s numbers of the rounded box written as text, 4 decimals; semantic = "This is a {class}. Its '
            '3D bounding box is {box}."; scene = semantic + " Its scene description is {scene}." (gt_bev.py). '
            'Δ = row − MLP digit, paired by seed.', '']
@@ -344,8 +350,8 @@ def table4(ctx):
 
 def table5(ctx):
     runs, shown = ctx['runs'], evaluated(ctx['runs'])
-    variants = [v for v in ('baseline', 'gtbev', 'lm-gtbev', 'clip', 'lm-semantic')
-                if v not in LM_VARIANTS or v in shown]
+    variants = [v for v in ('baseline', 'gtbev', 'lm-gtbev', 'clip', 'clip-centre', 'lm-semantic')
+                if v not in OPTIONAL_ROWS or v in shown]
     rows = [[ALL_VARIANTS[v][2], ALL_VARIANTS[v][3], len(by_seed(runs, v, 'NDS'))]
             + [fmt_mean_std(by_seed(runs, v, k).values()) for k in ('NDS', 'mAP', 'LT mAP')] for v in variants]
     return ['## Table 5: ablation, GT-BEV only vs GT-BEV + GT-QI', '', command_block(ctx['commands']['table5']), '',
@@ -498,9 +504,10 @@ def facts_tables_4_5(ctx):
     for a, b, what in (('gtbev', 'baseline', 'GT-BEV only − baseline'),
                        ('clip', 'gtbev', 'GT-BEV + GT-QI − GT-BEV only'),
                        ('clip', 'baseline', 'GT-BEV + GT-QI − baseline'),
+                       ('clip-centre', 'clip', 'GT queries at the GT centre − at the learned reference'),
                        ('lm-gtbev', 'baseline', 'LM, GT-BEV only − baseline'),
                        ('lm-semantic', 'lm-gtbev', 'LM, GT-BEV + GT-QI − LM, GT-BEV only')):
-        if a not in LM_VARIANTS or {a, b} <= shown:
+        if a not in OPTIONAL_ROWS or {a, b} <= shown:
             lines += [fact(f'{what}, {k}', diff(runs, a, b, k)) for k in ('NDS', 'mAP')]
     return lines
 

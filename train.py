@@ -181,7 +181,7 @@ class CLIPBEVFormer(nn.Module):
                             encoder) if use_enc else None
         if self.gt_bev is not None and cfg.gt_bev_weight == 0:
             self.gt_bev.logit_scale.requires_grad_(False)  # GT-QI only: λ unused
-        self.gt_qi = GTQueries(mcfg.embed_dims, mcfg.pc_range) if cfg.gt_qi_weight > 0 else None
+        self.gt_qi = GTQueries(mcfg.embed_dims, mcfg.pc_range, cfg.gt_qi_reference) if cfg.gt_qi_weight > 0 else None
 
     def gt_modules(self):
         return {name: m for name, m in (('gt_bev', self.gt_bev), ('gt_qi', self.gt_qi)) if m is not None}
@@ -199,7 +199,7 @@ class CLIPBEVFormer(nn.Module):
             out = m.decode(bev)                                                                  # learned queries
             outs = [out]
         else:  # Eq. (5): [learned ‖ GT] queries in one pass; the mask keeps them apart (DESIGN.md U)
-            gtq = self.gt_qi(beta, batch_index, boxes_cat, B)
+            gtq = self.gt_qi(beta, batch_index, boxes_cat, B, m.query_reference)
             queries = [torch.cat(pair, 1) for pair in zip(m.learned_queries(B), (gtq['query'], gtq['query_pos'],
                                                                                   gtq['reference_points']))]
             Nq = m.cfg.num_query

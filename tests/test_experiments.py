@@ -247,8 +247,8 @@ def test_resume_decisions_from_the_directory_state(tmp_path):
     assert ex.mask_action(masked) == 'skip'  # no checkpoint (committed results, clone times): nothing to redo
     os.utime(os.path.join(masked, 'metrics_val_maskrandom.json'), (t, t))
     assert [t.name for t in ex.plan_tasks(root, [0, 1], ['train'], list(tables.DEFAULT_VARIANTS))][4:] == [
-        'train gtbev-s0', 'train clip-single-s0', 'train clip-rounded-s0', 'train gtbev-s1', 'train clip-single-s1',
-        'train clip-rounded-s1']  # after Table 1's
+        'train gtbev-s0', 'train clip-single-s0', 'train clip-rounded-s0', 'train clip-centre-s0', 'train gtbev-s1',
+        'train clip-single-s1', 'train clip-rounded-s1', 'train clip-centre-s1']  # after Table 1's
     tasks = ex.plan_tasks(root, [0, 1], ['train', 'mask'], list(tables.VARIANTS))
     assert [t.name for t in tasks] == [
         'train baseline-s0', 'train clip-s0', 'train baseline-s1', 'train clip-s1', 'train gtbev-s0',

@@ -221,16 +221,27 @@ def test_contrastive_loss_fewer_than_two_rows_is_a_zero_in_the_graph():
 
 def test_gt_queries_slots_padding_and_reference_points():
     torch.manual_seed(3)
-    q = GTQueries(8, PC)
+    layer = torch.nn.Linear(8, 3)  # a model's reference layer: BEVFormer.query_reference = σ(Linear(query_pos))
+    learned = GTQueries(8, PC)
+    q = GTQueries(8, PC, reference='centre')
+    q.load_state_dict(learned.state_dict())
     beta = torch.randn(4, 8)
     bidx = torch.tensor([0, 0, 2, 0])  # slots 0, 1, 0, 2; sample 1 has none
     boxes = torch.tensor([[0.0, 0.0, -1.0], [51.2, -51.2, 10.0], [-25.6, 12.8, -5.0], [1.0, 2.0, 3.0]])
     out = q(beta, bidx, boxes, batch_size=3)
+    paper = learned(beta, bidx, boxes, batch_size=3, query_reference=lambda pos: layer(pos).sigmoid())
     assert out['query'].shape == out['query_pos'].shape == (3, 3, 8) and out['reference_points'].shape == (3, 3, 3)
     assert out['valid'].tolist() == [[True] * 3, [False] * 3, [True, False, False]]
     for n, (b, s) in enumerate([(0, 0), (0, 1), (2, 0), (0, 2)]):
         assert torch.equal(out['query'][b, s], beta[n])
         assert torch.allclose(out['query_pos'][b, s], q.pos_proj(beta[n]))
+        # the paper's reading: the learned queries' reference layer on the GT query's positional part
+        assert torch.allclose(paper['reference_points'][b, s], layer(q.pos_proj(beta[n])).sigmoid())
+    assert all(torch.equal(paper[k], out[k]) for k in ('query', 'query_pos', 'valid'))
+    with pytest.raises(ValueError, match='query_reference'):
+        learned(beta, bidx, boxes, batch_size=3)
+    with pytest.raises(ValueError, match="reference must be 'learned' or 'centre'"):
+        GTQueries(8, PC, reference='gt')
     ref = out['reference_points']
     assert torch.allclose(ref[0, 0], torch.tensor([0.5, 0.5, 0.5])) and torch.allclose(ref[2, 0], torch.tensor([0.25, 0.625, 1e-5]))
     assert (ref > 0).all() and (ref < 1).all()  # clamped into (0, 1)
@@ -347,7 +358,7 @@ def decode_with_gt(model, gtb, gtq, bev, labels, boxes, joint=False):
     over [learned ‖ GT] under the block mask build_self_attn_mask (train.CLIPBEVFormer.forward); joint=False: the
     reference, decode(bev) beside the GT queries' own pass under build_gt_self_attn_mask."""
     beta, bidx, bcat, _ = gtb.encode(labels, boxes)
-    extra = gtq(beta, bidx, bcat, batch_size=bev.shape[0])
+    extra = gtq(beta, bidx, bcat, batch_size=bev.shape[0], query_reference=model.query_reference)
     queries = [extra[k] for k in ('query', 'query_pos', 'reference_points')]
     if joint:
         both = [torch.cat(pair, 1) for pair in zip(model.learned_queries(bev.shape[0]), queries)]
