@@ -68,6 +68,17 @@ class VideoInference:
 META = {'use_camera': True, 'use_lidar': False, 'use_radar': False, 'use_map': False, 'use_external': False}
 
 
+def masked_camera(mask_camera, seed, index):
+    """The camera blanked for sample `index` (paper Table 3), or None: mask_camera 'none' -> None; 'random' -> one
+    of the six drawn uniformly from (seed, index) (the same seed: the same cameras, whatever the order of
+    evaluation); a camera index 0-5 -> that camera."""
+    if mask_camera == 'none':
+        return None
+    if mask_camera == 'random':
+        return int(np.random.default_rng([seed, index]).integers(6))
+    return int(mask_camera)
+
+
 @torch.no_grad()
 def infer_video(model, ds, indices, device, mask_camera='none', seed=0):
     """Test-time inference over samples `indices` of ds in the given order, the previous BEV carried through
@@ -82,8 +93,8 @@ def infer_video(model, ds, indices, device, mask_camera='none', seed=0):
     for i in indices:
         s = ds[i]
         img = torch.as_tensor(s['img'])[None].to(device)                                        # (1, N, 3, H, W)
-        if mask_camera != 'none':
-            k = int(np.random.default_rng([seed, i]).integers(6)) if mask_camera == 'random' else int(mask_camera)
+        k = masked_camera(mask_camera, seed, i)
+        if k is not None:
             img[:, k] = 0
         l2i = torch.as_tensor(s['lidar2img'], dtype=torch.float32)[None].to(device)
         dets, bev = infer(img, l2i, torch.as_tensor(s['can_bus'], dtype=torch.float64)[None], [s['scene_token']])

@@ -150,17 +150,20 @@ def test_gt_bev_loss_trains_the_bev_encoder_and_the_gt_encoder_not_the_decoder(b
     assert not any(nonzero(v) for n, v in g.items() if n.startswith(('model.decoder.', 'gt_qi.')))
 
 
-def test_gt_qi_loss_trains_the_decoder_not_the_learned_queries(batch):
+@pytest.mark.parametrize('reference', ['learned', 'centre'])
+def test_gt_qi_loss_trains_the_decoder_not_the_learned_queries(batch, reference):
     """Eq. (5): L_GT-QI reaches every decoder layer, the branches, the GT-query projection and the GT encoder;
-    never the learned queries or their reference-point layer (the GT queries start at the GT centres)."""
-    trainer, _ = trainer_of()
+    never the learned query embeddings. The reference-point layer: the GT queries go through it in the paper's
+    reading ('learned'), not when they start at the GT centres ('centre')."""
+    trainer, _ = trainer_of(replace(SMOKE, gt_qi_reference=reference))
     losses = trainer(batch, num_norm(batch))
     g = grads(sum(v for k, v in losses.items() if k.startswith('gt_qi.')), trainer)
     dec = [n for n in g if n.startswith('model.decoder.layers.') and n.endswith('weight')]
     assert dec and all(nonzero(g[n]) for n in dec), [n for n in dec if not nonzero(g[n])]
     assert nonzero(g['model.cls_branches.0.0.weight']) and nonzero(g['model.reg_branches.1.0.weight'])
     assert nonzero(g['gt_qi.pos_proj.weight']) and nonzero(g['gt_bev.encoder.mlp.2.weight'])
-    assert not nonzero(g['model.query_embedding.weight']) and not nonzero(g['model.reference_points.weight'])
+    assert not nonzero(g['model.query_embedding.weight'])
+    assert nonzero(g['model.reference_points.weight']) == (reference == 'learned')
 
 
 def test_gt_queries_are_decoded_under_the_leak_free_mask(batch):
@@ -305,6 +308,21 @@ def test_a_masked_camera_reaches_the_model_as_zeros(mask):
         assert cams[0] == cams[1] == [2, 2, 2]
     else:
         assert len(set(cams[0] + cams[1])) > 1  # the draw depends on the sample and the seed
+
+
+def test_table_3_masks_each_camera_about_equally_often_and_reproducibly():
+    """'random' over the val split (10 scenes x 20 frames): each of the six cameras is blanked about a sixth of
+    the time (a binomial 200 x 1/6 lies in [18, 50] with probability 0.998 per camera), the same seed gives
+    the same cameras in any order, another seed other cameras."""
+    tiny = config.TRAIN_PRESETS['tiny']
+    n = tiny.val_scenes * tiny.frames_per_scene
+    draw = {seed: [evaluate.masked_camera('random', seed, i) for i in range(n)] for seed in (0, 1)}
+    for seed, cams in draw.items():
+        counts = np.bincount(cams, minlength=6)
+        assert len(counts) == 6 and all(18 <= c <= 50 for c in counts), (seed, counts)
+    assert [evaluate.masked_camera('random', 0, i) for i in reversed(range(n))] == draw[0][::-1]
+    assert sum(a != b for a, b in zip(draw[0], draw[1])) > n / 2  # independent draws differ 5/6 of the time
+    assert evaluate.masked_camera('none', 0, 7) is None and evaluate.masked_camera('4', 0, 7) == 4
 
 
 def test_training_gt_keeps_the_seen_boxes_with_a_finite_velocity():
