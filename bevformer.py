@@ -112,10 +112,12 @@ NUM_LEVEL_EMBEDS = 4  # level_embeds rows: the official 4 even with one level (D
 POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)  # decoded centres kept inside (BF NMSFreeCoder, O19)
 
 PRESETS = {
-    # The CPU run's BEVFormer (DESIGN.md H): the paper's BEV geometry at 64-d, 1 + 3 layers, 100 queries, 480×192
-    # (the sky cut), a patchify-stem CNN of stride 16, a history frame 1 s back rotated bilinearly, velocity weight 1.
-    'tiny': BEVFormerConfig(embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1, num_decoder_layers=3,
-                            num_query=100, dropout=0.0, queue_length=2, history_gap=2, prev_bev_interp='bilinear',
+    # The CPU run's BEVFormer (DESIGN.md H): the paper's ±51.2 m BEV on a 32×32 grid (3.2 m cells) at 64-d, 1 + 3
+    # layers, 100 queries, 480×192 (the sky cut), a patchify-stem CNN of stride 16, a history frame 1 s back
+    # rotated bilinearly, velocity weight 1.
+    'tiny': BEVFormerConfig(bev_h=32, bev_w=32, embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1,
+                            num_decoder_layers=3, num_query=100, dropout=0.0, queue_length=2, history_gap=2,
+                            prev_bev_interp='bilinear',
                             img_size=(192, 480), backbone='tiny_cnn', tiny_cnn_channels=(32, 64, 128), tiny_cnn_stem=4,
                             frozen_stages=0, frozen_bn=False, code_weights=(1.0,) * 10),
     # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).

@@ -118,7 +118,7 @@ CPU_RECIPE = dict(lr=1e-3, backbone_lr_mult=1.0, warmup_steps=150)
 
 TRAIN_PRESETS = {
     # The CPU run of the README: 40 scenes x 20 frames at 480x192 (480x270 less its top 78 rows, the sky), 2400 steps
-    # at batch 1, ≈ 8 min on 2 cores. history='last': the history frame is always the one history_gap keyframes
+    # at batch 1, ≈ 5 min on 2 cores. history='last': the history frame is always the one history_gap keyframes
     # back, as at inference (DESIGN.md H).
     'tiny': TrainConfig(model='tiny', **CPU_RECIPE, history='last', image_crop_top=78),
     # Seconds, for tests: the tiny preset narrowed to 160x64 images (160x90 less the sky) and a handful of frames.

@@ -669,7 +669,7 @@ def build_parser():
     p = Parser(prog='train.py', description='Train and evaluate CLIP-BEVFormer on synthetic nuScenes-shaped scenes.',
                epilog='Any TrainConfig or BEVFormerConfig field can be set with --key=value (type-checked).')
     # * What to run
-    p.add_argument('--tiny', action='store_true', help='the CPU preset (= --preset tiny), ≈ 8 min on 2 cores')
+    p.add_argument('--tiny', action='store_true', help='the CPU preset (= --preset tiny), ≈ 5 min on 2 cores')
     p.add_argument('--smoke', action='store_true', help='tiny shapes, a few steps: seconds (= --preset smoke)')
     p.add_argument('--preset', choices=sorted(TRAIN_PRESETS), help='train preset (default tiny)')
     p.add_argument('--steps', type=nonneg_int, help='train until this step (the lr schedule is the preset\'s)')

@@ -586,8 +586,8 @@ def test_box_code_round_trip_and_head_centres(small_model):
 
 
 def test_elongated_rotated_box_footprint_on_bev_map(small_model):
-    """Devkit convention on the BEV layout: l along (cos yaw, sin yaw), rows <-> y, columns <-> x."""
-    cfg = bf.get_config('tiny')
+    """Devkit convention on the BEV layout: l along (cos yaw, sin yaw), rows <-> y, columns <-> x (a 50×50 grid)."""
+    cfg = bf.get_config('tiny', bev_h=50, bev_w=50)
     model_like = bf.BEVFormer.bev_map.__get__(type('M', (), {'cfg': cfg})())
     box = torch.tensor([[10.0, -4.0, 0.0, 4.0, 30.0, 1.5, math.radians(30.0), 0.0, 0.0]], dtype=torch.float64)
     box = bf.decode_boxes(bf.encode_boxes(box))[0]
@@ -723,7 +723,7 @@ def test_command_line():
     assert ok.returncode == 0, ok.stderr
     lines = ok.stdout.strip().splitlines()
     assert lines[-1].startswith('total parameters: ') and int(lines[-1].split(': ')[1]) > 0
-    assert any('bev (1, 2500, 64)' in ln for ln in lines) and any('(3, 1, 50, 10)' in ln for ln in lines)
+    assert any('bev (1, 1024, 64)' in ln for ln in lines) and any('(3, 1, 50, 10)' in ln for ln in lines)
     bad = subprocess.run([sys.executable, 'bevformer.py', '--preset', 'nope'], capture_output=True, text=True,
                          timeout=120)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and 'nope' in bad.stderr

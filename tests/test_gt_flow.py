@@ -327,7 +327,7 @@ def test_gt_qi_loss_equals_loop_over_valid_queries():
 
 
 def small_config(**kw):
-    """The 'tiny' preset's layout (50×50 BEV over ±51.2 m, 3 decoder layers) with narrow widths for speed."""
+    """The 'tiny' preset's layout (32×32 BEV over ±51.2 m, 3 decoder layers) with narrow widths for speed."""
     base = dict(embed_dims=32, num_heads=4, ffn_dims=64, num_encoder_layers=1, num_query=20, img_size=(32, 64))
     base.update(kw)
     return bevformer.get_config('tiny', **base)
