@@ -146,9 +146,9 @@ def memory_probe(variant, argv):
             'step_peak_mb': step_peak, 'step_growth_mb': step_peak - before, 'peak_reset': reset}
 
 
-def measure_efficiency(argvs, threads, repeats, warmup=2, log=print):
+def measure_efficiency(argvs, threads, repeats, warmup=2, log=print, memory=True):
     """Baseline vs CLIP-BEVFormer -> dict: parameter counts, inference ms per sample and training ms per step
-    (medians, the two models alternating) and peak memory (one `memory_probe` subprocess per variant).
+    (medians, the two models alternating) and, with memory, peak memory (one `memory_probe` subprocess per variant).
 
     argvs: {'baseline': train.py argv, 'clip': train.py argv}, the two command lines (same preset, seed and
     overrides) whose configs are measured; threads: torch threads here and in the probes."""
@@ -193,7 +193,7 @@ def measure_efficiency(argvs, threads, repeats, warmup=2, log=print):
         res[v]['train_ms'] = sec * 1e3
     # memory: one fresh process per variant
     probe = 'import bench, json, sys; print(json.dumps(bench.memory_probe(sys.argv[1], sys.argv[2:])))'
-    for v, argv in argvs.items():
+    for v, argv in (argvs if memory else {}).items():
         log(f'efficiency: peak memory of {v} (subprocess)')
         proc = subprocess.run([sys.executable, '-c', probe, v, *argv, f'--threads={threads}'], capture_output=True,
                               text=True, cwd=os.path.dirname(os.path.abspath(__file__)))
@@ -207,6 +207,18 @@ def measure_efficiency(argvs, threads, repeats, warmup=2, log=print):
                 'equal_inference_params': res['baseline']['inference_params'] == res['clip']['inference_params'],
                 'machine': machine_info(), 'when': time.strftime('%Y-%m-%d %H:%M')})
     return res
+
+
+PAPER_PRESETS = ('bevformer-tiny', 'bevformer-base')  # the efficiency table's rows of the paper's models (Table 7)
+PAPER_REPEATS, PAPER_WARMUP = 2, 1                    # a bevformer-base training step takes minutes on a CPU
+
+
+def paper_efficiency(preset, threads, repeats=PAPER_REPEATS, warmup=PAPER_WARMUP, log=print):
+    """One row of the paper's models for the efficiency table: measure_efficiency of `--preset preset --baseline`
+    vs `--preset preset` (seed 0, batch 1, the preset's own image size and history) without the memory probes ->
+    inference parameters, CPU ms per frame, training ms per step of each (the GT flow's overhead is their ratio)."""
+    argvs = {'baseline': ['--preset', preset, '--baseline'], 'clip': ['--preset', preset]}
+    return {**measure_efficiency(argvs, threads, repeats, warmup, log=log, memory=False), 'preset': preset}
 
 
 #### Metrics (nuscenes_metrics.py) ####

@@ -75,7 +75,7 @@ from tables import ALL_VARIANTS, DEFAULT_VARIANTS, LM_VARIANTS, MASK_VARIANTS, T
 from evaluate import MOVING_SPEED
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
 # (tests/test_train.py)
-from bench import build_trainer, machine_info, measure_efficiency, step0_batch  # noqa: F401
+from bench import PAPER_PRESETS, build_trainer, machine_info, measure_efficiency, step0_batch  # noqa: F401
 from utils import Parser, read_losses, write_json
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
@@ -713,6 +713,8 @@ def efficiency_stage(args, overrides, threads, log):
     except (RuntimeError, config.UsageError) as e:
         log(f'efficiency FAILED: {e}')
         return 1
+    if args.preset == 'tiny':
+        eff['paper'] = {p: paper_efficiency_row(p, threads, log) for p in PAPER_PRESETS}
     write_json(os.path.join(args.out, STAGE_FILES['efficiency']), eff)
     b, c = eff['baseline'], eff['clip']
     log(f'efficiency           done {time.time() - t0:8.0f} s  CLIP/baseline: inference '
@@ -720,6 +722,19 @@ def efficiency_stage(args, overrides, threads, log):
         f'{c["memory"]["step_peak_mb"] / b["memory"]["step_peak_mb"]:.3f}; inference parameters '
         f'{"equal" if eff["equal_inference_params"] else "DIFFERENT"}')
     return 0
+
+
+def paper_efficiency_row(preset, threads, log):
+    """bench.paper_efficiency of one paper preset in a subprocess (a model that does not fit this machine's
+    memory ends that process, not this one) -> its dict, or {'failed': the reason}."""
+    log(f'efficiency: the {preset} row (subprocess)')
+    code = 'import bench, json, sys; print(json.dumps(bench.paper_efficiency(sys.argv[1], int(sys.argv[2]))))'
+    proc = subprocess.run([sys.executable, '-c', code, preset, str(threads)], capture_output=True, text=True, cwd=ROOT)
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip().splitlines() or [f'no output (exit {proc.returncode})'])[-1]
+        log(f'efficiency: the {preset} row FAILED: {tail}')
+        return {'failed': tail}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def probe_stage(args, overrides, log):

@@ -421,7 +421,30 @@ def efficiency(ctx):
         + ('with the peak reset just before the steps (/proc/self/clear_refs) and read as VmHWM after them; growth '
            '= step peak − RSS before the steps' if reset else 'without a peak reset (not available here): the step '
            'peak is the whole-process peak and the growth a lower bound')
-        + f'; no tracemalloc. Inference parameters equal: {"yes" if eff["equal_inference_params"] else "NO"}.', '']
+        + f'; no tracemalloc. Inference parameters equal: {"yes" if eff["equal_inference_params"] else "NO"}.', '',
+        *paper_efficiency(eff.get('paper'))]
+
+
+def paper_efficiency(paper):
+    """The paper's models in the same measurement (paper Table 7's rows), or nothing before it ran."""
+    if not paper:
+        return []
+    rows = []
+    for preset, r in paper.items():
+        if 'failed' in r:
+            rows.append([f'`{preset}`', f'not measured: {r["failed"]}', '', '', '', ''])
+            continue
+        b, c = r['baseline'], r['clip']
+        rows.append([f'`{preset}`', f'{b["inference_params"]:,}', f'{b["infer_ms"]:,.0f}', f'{b["train_ms"]:,.0f}',
+                     f'{c["train_ms"]:,.0f}', f'{c["train_ms"] / b["train_ms"]:.3f}'])
+    some = next((r for r in paper.values() if 'failed' not in r), None)
+    how = (f'Median of {some["repeats"]} repeats after {some["warmup"]} warm-up, {some["threads"]} thread(s), '
+           f'{some["machine"]}, {some["when"]}; ' if some else '')
+    return ['The paper\'s models, the same measurement without the memory probes, at batch 1 on this CPU '
+            '(its own image size, BEV and history; synthetic frames):', '',
+            md_table(['preset', 'inference parameters', 'inference ms / frame', 'training ms / step, BEVFormer',
+                      'training ms / step, CLIP-BEVFormer', 'GT-flow overhead (CLIP / baseline)'], rows), '',
+            how + 'a failed row names what stopped it (e.g. memory).', '']
 
 
 def analysis(ctx, kept):

@@ -390,3 +390,30 @@ def test_time_reversal_probe_end_to_end_on_smoke_frames():
     r = ex.time_reversal_probe(argv, steps=1, n_samples=1)
     assert len(r['samples']) == 1 and r['samples'][0] in picks and r['steps'] == 1 and r['moving_gt'] > 0
     assert math.isfinite(r['flip']) and -1 <= r['cos_forward'] <= 1 and -1 <= r['cos_reversed'] <= 1
+
+
+def test_efficiency_rows_of_the_paper_presets_hold_the_hand_computed_overhead():
+    """The paper's models under the CPU table: parameters, ms with thousands separators, CLIP / baseline of the
+    training step (1,500 / 1,200 = 1.250), a failed preset named with its reason."""
+    row = {'baseline': {'inference_params': 33521147, 'infer_ms': 2345.6, 'train_ms': 1200.0},
+           'clip': {'inference_params': 33521147, 'infer_ms': 2350.0, 'train_ms': 1500.0},
+           'repeats': 2, 'warmup': 1, 'threads': 2, 'machine': '2 CPU(s)', 'when': '2026-12-25 12:00'}
+    lines = tables.paper_efficiency({'bevformer-tiny': row, 'bevformer-base': {'failed': 'MemoryError'}})
+    table = [ln for block in lines for ln in block.split('\n') if ln.startswith('| `')]
+    assert table[0].split(' | ') == ['| `bevformer-tiny`', '33,521,147', '2,346', '1,200', '1,500', '1.250 |']
+    assert 'not measured: MemoryError' in table[1]
+    assert tables.paper_efficiency(None) == []
+
+
+def test_paper_efficiency_measures_a_preset_and_reports_a_failure_in_its_subprocess():
+    """bench.paper_efficiency on the smoke preset (standing in for a paper preset): equal inference parameters,
+    the GT flow's own parameters on the CLIP side only, positive times; a preset train.py refuses comes back as
+    {'failed': its one-line reason}, the caller alive."""
+    import bench
+    r = bench.paper_efficiency('smoke', 1, repeats=1, warmup=0, log=lambda *a: None)
+    b, c = r['baseline'], r['clip']
+    assert r['preset'] == 'smoke' and r['equal_inference_params'] and 'memory' not in b
+    assert b['training_only_params'] == 0 < c['training_only_params']
+    assert min(b['infer_ms'], c['infer_ms'], b['train_ms'], c['train_ms']) > 0
+    failed = ex.paper_efficiency_row('no-such-preset', 1, log=lambda *a: None)
+    assert list(failed) == ['failed'] and 'no-such-preset' in failed['failed']
