@@ -12,7 +12,8 @@ Protocol
        clip-single   `--queue_length=1`    CLIP-BEVFormer without its history frame (the temporal ablation)
        clip-rounded  `--gt_round=True`     the MLP on the box at the sentences' precision (Table 4)
        clip-centre   `--gt_qi_reference=centre`  GT queries referenced at their GT centre (Table 5, DESIGN.md S)
-     and, when named, the MiniLM rows (lm-digit, lm-semantic, lm-scene, lm-gtbev). Same data (the scenes
+     and, when named, the MiniLM rows (lm-digit, lm-semantic, lm-scene, lm-gtbev) and the longer budget's
+     long-baseline, long-gtbev, long-clip (`--steps=7200 --schedule_steps=7200`). Same data (the scenes
      depend on data_seed only), same steps, same hyperparameters, and the seed gives the same BEVFormer
      initialization, data order and dropout stream to every variant (train.py). No variant is tuned: every
      `--key=value` given here goes to every run unchanged.
@@ -49,6 +50,7 @@ are refused, so tables never mix runs of different configs.
     python experiments.py --jobs 2                         # two trainings at a time, 1 thread each
     python experiments.py --only efficiency                # re-measure the efficiency table only
     python experiments.py --only probe                     # the time-reversal probe only (minutes)
+    python experiments.py --only long-baseline long-gtbev long-clip   # the longer budget (3x the steps: hours)
     python experiments.py --preset smoke --seeds 0 1       # seconds per run: the pipeline end to end
     python experiments.py --dry-run                        # what would run, nothing written
 
@@ -71,7 +73,8 @@ import config
 import scenes
 import tables
 import train
-from tables import ALL_VARIANTS, DEFAULT_VARIANTS, LM_VARIANTS, MASK_VARIANTS, TEMPORAL_VARIANTS, VARIANTS
+from tables import (ALL_VARIANTS, DEFAULT_VARIANTS, LM_VARIANTS, LONG_VARIANTS, MASK_VARIANTS, TEMPORAL_VARIANTS,
+                    VARIANTS)
 from evaluate import MOVING_SPEED
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
 # (tests/test_train.py)
@@ -352,7 +355,8 @@ def plan_tasks(out_dir, seeds, stages, variants):
     masked evaluations."""
     order = [(v, s) for s in seeds for v in ('baseline', 'clip') if v in variants] + \
             [(v, s) for s in seeds for v in ('gtbev', *TEMPORAL_VARIANTS) if v in variants] + \
-            [(v, s) for s in seeds for v in LM_VARIANTS if v in variants]
+            [(v, s) for s in seeds for v in LM_VARIANTS if v in variants] + \
+            [(v, s) for s in seeds for v in LONG_VARIANTS if v in variants]
     trains = {(v, s): Task('train', v, s, os.path.join(out_dir, run_name(v, s))) for v, s in order}
     tasks = list(trains.values()) if 'train' in stages else []
     if 'mask' in stages:
@@ -462,7 +466,8 @@ def build_parser():
     p.add_argument('--only', nargs='+', metavar='NAME',
                    help='stages (train, mask, efficiency, probe) and/or variants (baseline, clip, gtbev, '
                         'clip-single; the LM GT '
-                        'encoder rows lm-digit, lm-semantic, lm-scene, lm-gtbev only when named) to run; '
+                        'encoder rows lm-digit, lm-semantic, lm-scene, lm-gtbev and the longer budget\'s '
+                        'long-baseline, long-gtbev, long-clip only when named) to run; '
                         'variants alone mean their train and mask stages; "--only efficiency" re-measures. '
                         'The report is always rewritten.')
     p.add_argument('--dry-run', action='store_true', help='print what would run; write nothing')
@@ -500,6 +505,8 @@ def parse_args(argv):
     if unknown:
         raise config.UsageError(f'--only: unknown name {sorted(unknown)[0]!r} (choose from '
                                f'{", ".join(STAGES + tuple(ALL_VARIANTS))})')
+    if names & set(LONG_VARIANTS) and {t[2:].partition('=')[0] for t in rest} & {'steps', 'schedule_steps'}:
+        raise config.UsageError('--steps/--schedule_steps would replace the long-* runs\' own step count')
     for variant in VARIANTS:  # resolve every config now: a bad override fails before anything runs
         variant_config(args.preset, variant, args.seeds[0], rest)
     return args, rest
@@ -558,7 +565,7 @@ def commands(args, overrides, default_out):
             'table3': cmd('train', 'mask', 'baseline', 'clip'), 'table5': cmd('train', 'baseline', 'gtbev', 'clip'),
             'temporal': cmd('train', 'clip', 'clip-single'), 'efficiency': cmd('efficiency'), 'probe': cmd('probe'),
             'table4': cmd('train', 'baseline', 'clip', 'lm-digit', 'lm-semantic', 'lm-scene'),
-            'lm': cmd('train', *LM_VARIANTS)}
+            'lm': cmd('train', *LM_VARIANTS), 'long': cmd('train', *LONG_VARIANTS)}
 
 
 def setup_lines(args, overrides, plan, runs):
@@ -569,7 +576,8 @@ def setup_lines(args, overrides, plan, runs):
     example = {}
     for (v, s), r in sorted(runs.items(), key=lambda kv: kv[0][1]):
         example.setdefault(v, r['summary'].get('command', ''))
-    wrong = sorted(run_name(v, s) for (v, s), r in runs.items() if r['summary'].get('steps') != cfg.steps)
+    steps = {v: variant_config(args.preset, v, args.seeds[0], overrides).steps for v in {v for v, _ in runs}}
+    wrong = sorted(run_name(v, s) for (v, s), r in runs.items() if r['summary'].get('steps') != steps[v])
     lines = {
         'Preset': f'`{args.preset}`' + (f' with {" ".join(overrides)}' if overrides else ''),
         'Seeds': f'{", ".join(map(str, args.seeds))} (initialization, data order and dropout; the data is '
@@ -596,7 +604,7 @@ def setup_lines(args, overrides, plan, runs):
     for v, c in example.items():
         lines[f'train.py command ({v}, as recorded)'] = f'`{c}`'
     if wrong:
-        lines['WARNING'] = f'runs with another step count than {cfg.steps}: {", ".join(wrong)}'
+        lines['WARNING'] = f'runs with another step count than their command\'s: {", ".join(wrong)}'
     return lines
 
 

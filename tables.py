@@ -46,7 +46,14 @@ TEMPORAL_VARIANTS = {
                     'BEV & Dec (GT queries at the GT centre)'),
 }
 DEFAULT_VARIANTS = {**VARIANTS, **TEMPORAL_VARIANTS}  # the default set
-ALL_VARIANTS = {**DEFAULT_VARIANTS, **LM_VARIANTS}
+# The longer budget: Table 5's three arms at LONG_STEPS (3x the tiny preset's 2400, its cosine stretched to match),
+# where the baseline learns (TUNING.md WB5: about 3x the steps reaches mAP ≈ 0.2). Named like the LM rows (hours
+# more): `python experiments.py --only long-baseline long-gtbev long-clip`.
+LONG_STEPS = 7200
+LONG_OF = {'baseline': 'long-baseline', 'gtbev': 'long-gtbev', 'clip': 'long-clip'}  # tiny-budget arm -> its long run
+LONG_VARIANTS = {long: ([*VARIANTS[v][0], f'--steps={LONG_STEPS}', f'--schedule_steps={LONG_STEPS}'],
+                        f'{VARIANTS[v][1]}, {LONG_STEPS} steps', *VARIANTS[v][2:]) for v, long in LONG_OF.items()}
+ALL_VARIANTS = {**DEFAULT_VARIANTS, **LM_VARIANTS, **LONG_VARIANTS}
 OPTIONAL_ROWS = {*LM_VARIANTS, 'clip-centre'}  # Table 5 rows shown only once their runs are evaluated
 MASK_VARIANTS = ('baseline', 'clip', 'lm-semantic')       # Table 3 (its LM row once lm-semantic has run)
 LABEL = {v: spec[1] for v, spec in ALL_VARIANTS.items()}
@@ -231,7 +238,7 @@ def intro(ctx):
 def not_reproduced(ctx):
     return ['## What is not reproduced, and why', '',
             '- **nuScenes itself, and with it the paper\'s numbers.** Every run here trains 2400 steps of the '
-            'tiny preset from scratch on synthetic scenes on a CPU: there is no nuScenes data and no pretrained '
+            f'tiny preset (the longer budget: {LONG_STEPS}) from scratch on synthetic scenes on a CPU: there is no nuScenes data and no pretrained '
             'backbone on this machine, and nothing is downloaded. The comparisons are the method check; the '
             'magnitudes are not the paper\'s. The same train.py reads a nuScenes dataroot (`--dataroot`, '
             'nuscenes_data.py) and runs the paper\'s schedules under torchrun (`--preset bevformer-tiny`).',
@@ -387,6 +394,31 @@ def probe(ctx):
                            rows), '']
 
 
+LONG_KEYS = ('NDS', 'mAP', 'mATE', 'mAOE', 'LT mAP')
+
+
+def longer(ctx):
+    """The "Longer budget" section: the baseline, GT-BEV only and CLIP-BEVFormer at the tiny budget and at
+    LONG_STEPS, and the paired gains over the baseline at each budget."""
+    runs, seeds = ctx['runs'], ctx['seeds']
+    out = ['## Longer budget', '', command_block(ctx['commands']['long']), '',
+           f'The same three arms as Table 5 with `--steps={LONG_STEPS} --schedule_steps={LONG_STEPS}` (3x the steps, '
+           'the cosine stretched to match; all else equal): does the GT flow\'s gain survive when the baseline '
+           'learns? Gains are paired by seed, at each budget.', '']
+    rows = []
+    for budget, arm in (('tiny', lambda v: v), (f'{LONG_STEPS} steps', LONG_OF.get)):
+        for v in ('baseline', 'gtbev', 'clip'):
+            rows.append([budget, VARIANTS[v][1], len(by_seed(runs, arm(v), 'NDS'))]
+                        + [fmt_mean_std(by_seed(runs, arm(v), k).values()) for k in LONG_KEYS])
+        for v in ('gtbev', 'clip'):
+            d = {k: diff(runs, arm(v), arm('baseline'), k) for k in LONG_KEYS}
+            rows.append([budget, f'Δ {VARIANTS[v][1]} − baseline', d['NDS']['n']]
+                        + [fmt_difference(d[k]) for k in LONG_KEYS])
+    out += [md_table(['Budget', 'Run', 'n'] + [arrow(k) for k in LONG_KEYS], rows), '']
+    todo = [f'{long}-s{s}' for s in seeds for long in LONG_VARIANTS if (long, s) not in runs]
+    return out + ([f'Not run yet: {", ".join(todo)}.', ''] if todo else [])
+
+
 def efficiency(ctx):
     out = ['## Efficiency: baseline vs CLIP-BEVFormer, measured in one run', '',
            command_block(ctx['commands']['efficiency']), '']
@@ -457,7 +489,8 @@ def analysis(ctx, kept):
             ANALYSIS_BEGIN + (NO_INTERPRETATION if kept is None else kept) + ANALYSIS_END, '']
 
 
-SECTIONS = (intro, not_reproduced, setup, table1, figure, table2, table3, table4, table5, temporal, probe, efficiency)
+SECTIONS = (intro, not_reproduced, setup, table1, figure, table2, table3, table4, table5, temporal, probe, longer,
+            efficiency)
 
 
 def render_report(ctx, kept=None):

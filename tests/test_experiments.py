@@ -34,8 +34,8 @@ def fake_ctx(runs, seeds=(0, 1, 2)):
               for i, c in enumerate(nm.CLASS_NAMES)}
     return {'runs': runs, 'seeds': list(seeds), 'setup': {'Preset': '`smoke`', 'Training': '10 steps'},
             'commands': {k: f'python experiments.py #{k}' for k in
-                         ('all', 'lm', 'table1', 'table2', 'table3', 'table4', 'table5', 'temporal', 'probe',
-                          'efficiency')},
+                         ('all', 'lm', 'long', 'table1', 'table2', 'table3', 'table4', 'table5', 'temporal',
+                          'probe', 'efficiency')},
             'counts': counts, 'efficiency': None, 'missing': [], 'lm_missing': ex.missing_runs(runs, seeds)[1]}
 
 
@@ -417,3 +417,42 @@ def test_paper_efficiency_measures_a_preset_and_reports_a_failure_in_its_subproc
     assert min(b['infer_ms'], c['infer_ms'], b['train_ms'], c['train_ms']) > 0
     failed = ex.paper_efficiency_row('no-such-preset', 1, log=lambda *a: None)
     assert list(failed) == ['failed'] and 'no-such-preset' in failed['failed']
+
+
+def test_longer_budget_section_pairs_the_gains_at_each_budget():
+    """The "Longer budget" rows: each arm at both budgets and the paired gain over the baseline at each, hand
+    values (long baseline NDS 0.3/0.4/0.5, long clip 0.32/0.43/0.51: Δ 0.02/0.03/0.01); a run not done is named."""
+    runs = three_seed_runs()
+    for s, (b, c) in enumerate(((0.3, 0.32), (0.4, 0.43), (0.5, 0.51))):
+        runs[('long-baseline', s)] = fake_run(fake_metrics(b, b / 2), steps=tables.LONG_STEPS)
+        runs[('long-clip', s)] = fake_run(fake_metrics(c, c / 2), steps=tables.LONG_STEPS)
+        if s < 2:
+            runs[('long-gtbev', s)] = fake_run(fake_metrics(b + 0.01, b / 2), steps=tables.LONG_STEPS)
+    text = tables.render_report(fake_ctx(runs))
+    sec = text[text.index('## Longer budget'):text.index('## Efficiency')]
+    rows = [ln for ln in sec.splitlines() if ln.startswith('| ') and 'Budget' not in ln]
+    assert rows[0].startswith('| tiny | BEVFormer (baseline) | 3 | 0.200 ± 0.100 | 0.100 ± 0.050 | 0.500 ± 0.000 |')
+    assert rows[4].startswith('| tiny | Δ CLIP-BEVFormer − baseline | 3 | +0.020 ± 0.010 (n=3, paired) |')
+    assert rows[5].startswith(f'| {tables.LONG_STEPS} steps | BEVFormer (baseline) | 3 | 0.400 ± 0.100 |')
+    assert rows[8].startswith(f'| {tables.LONG_STEPS} steps | Δ CLIP-BEVFormer, GT-BEV only − baseline | 2 | '
+                              '+0.010 ± 0.000 (n=2, paired) |')
+    assert rows[9].startswith(f'| {tables.LONG_STEPS} steps | Δ CLIP-BEVFormer − baseline | 3 | '
+                              '+0.020 ± 0.010 (n=3, paired) | +0.010 ± 0.005 (n=3, paired) |')
+    assert 'Not run yet: long-gtbev-s2.' in sec
+
+
+def test_longer_budget_runs_only_when_named_at_their_own_step_count():
+    """long-* train at LONG_STEPS with the cosine stretched to match, after the default set and only when named;
+    a pass-through --steps, which would replace their step count, is refused."""
+    cfg = ex.variant_config('smoke', 'long-clip', 0, [])
+    assert cfg.steps == cfg.schedule_steps == tables.LONG_STEPS and cfg.gt_qi_weight > 0
+    assert ex.variant_config('smoke', 'long-gtbev', 0, []).gt_qi_weight == 0
+    assert ex.variant_config('smoke', 'long-baseline', 0, []).gt_bev_weight == 0
+    default = [t.variant for t in ex.plan_tasks('/tmp/x', [0], ['train'], ex.selection(None)[1])]
+    assert not any(v.startswith('long-') for v in default)
+    named = ex.plan_tasks('/tmp/x', [0, 1], ['train'], ex.selection(['long-baseline', 'long-clip', 'clip'])[1])
+    assert [(t.variant, t.seed) for t in named] == [('clip', 0), ('clip', 1), ('long-baseline', 0), ('long-clip', 0),
+                                                    ('long-baseline', 1), ('long-clip', 1)]
+    with pytest.raises(ex.config.UsageError, match='steps'):
+        ex.parse_args(['--preset', 'smoke', '--only', 'long-clip', '--steps=5'])
+    assert ex.parse_args(['--preset', 'smoke', '--steps=5'])[1] == ['--steps=5']
