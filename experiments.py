@@ -732,12 +732,20 @@ def efficiency_stage(args, overrides, threads, log):
     return 0
 
 
-def paper_efficiency_row(preset, threads, log):
+PAPER_TIMEOUT = 1200  # s per paper preset's row: bevformer-base's CPU training step takes minutes
+
+
+def paper_efficiency_row(preset, threads, log, timeout=PAPER_TIMEOUT):
     """bench.paper_efficiency of one paper preset in a subprocess (a model that does not fit this machine's
-    memory ends that process, not this one) -> its dict, or {'failed': the reason}."""
-    log(f'efficiency: the {preset} row (subprocess)')
+    memory ends that process, not this one) -> its dict, or {'failed': the reason} (also past timeout s)."""
+    log(f'efficiency: the {preset} row (subprocess, at most {timeout:g} s)')
     code = 'import bench, json, sys; print(json.dumps(bench.paper_efficiency(sys.argv[1], int(sys.argv[2]))))'
-    proc = subprocess.run([sys.executable, '-c', code, preset, str(threads)], capture_output=True, text=True, cwd=ROOT)
+    try:
+        proc = subprocess.run([sys.executable, '-c', code, preset, str(threads)], capture_output=True, text=True,
+                              cwd=ROOT, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        log(f'efficiency: the {preset} row FAILED: not done in {timeout:g} s')
+        return {'failed': f'not done in {timeout:g} s on this machine'}
     if proc.returncode != 0:
         tail = (proc.stderr.strip().splitlines() or [f'no output (exit {proc.returncode})'])[-1]
         log(f'efficiency: the {preset} row FAILED: {tail}')

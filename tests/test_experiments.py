@@ -417,6 +417,8 @@ def test_paper_efficiency_measures_a_preset_and_reports_a_failure_in_its_subproc
     assert min(b['infer_ms'], c['infer_ms'], b['train_ms'], c['train_ms']) > 0
     failed = ex.paper_efficiency_row('no-such-preset', 1, log=lambda *a: None)
     assert list(failed) == ['failed'] and 'no-such-preset' in failed['failed']
+    slow = ex.paper_efficiency_row('smoke', 1, log=lambda *a: None, timeout=0.01)
+    assert slow == {'failed': 'not done in 0.01 s on this machine'}
 
 
 def test_longer_budget_section_pairs_the_gains_at_each_budget():
