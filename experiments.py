@@ -732,7 +732,7 @@ def efficiency_stage(args, overrides, threads, log):
     return 0
 
 
-PAPER_TIMEOUT = 900  # s per paper preset's row: bevformer-base's CPU training step takes minutes
+PAPER_TIMEOUT = 600  # s per paper preset's row: bevformer-base's CPU training step takes minutes
 
 
 def paper_efficiency_row(preset, threads, log, timeout=PAPER_TIMEOUT):
