@@ -238,8 +238,8 @@ def intro(ctx):
 def not_reproduced(ctx):
     return ['## What is not reproduced, and why', '',
             '- **nuScenes itself, and with it the paper\'s numbers.** Every run here trains 2400 steps of the '
-            f'tiny preset (the longer budget: {LONG_STEPS}) from scratch on synthetic scenes on a CPU: there is no nuScenes data and no pretrained '
-            'backbone on this machine, and nothing is downloaded. The comparisons are the method check; the '
+            f'tiny preset (the longer budget: {LONG_STEPS}) from scratch on synthetic scenes on a CPU: there is no '
+            'nuScenes data and no pretrained backbone on this machine, and nothing is downloaded. The comparisons are the method check; the '
             'magnitudes are not the paper\'s. The same train.py reads a nuScenes dataroot (`--dataroot`, '
             'nuscenes_data.py) and runs the paper\'s schedules under torchrun (`--preset bevformer-tiny`).',
             '- **The Base columns** (BEVFormer-base: ResNet-101 (the official DCN is not reproduced: DESIGN.md '
