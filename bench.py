@@ -153,9 +153,6 @@ def measure_efficiency(argvs, threads, repeats, warmup=2, log=print, memory=True
     argvs: {'baseline': train.py argv, 'clip': train.py argv}, the two command lines (same preset, seed and
     overrides) whose configs are measured; threads: torch threads here and in the probes."""
     import config
-    import json
-    import os
-    import subprocess
     import torch
     import train
     torch.set_num_threads(threads)
@@ -191,22 +188,34 @@ def measure_efficiency(argvs, threads, repeats, warmup=2, log=print, memory=True
     log(f'efficiency: training steps, {repeats} repeats per model')
     for v, sec in alternating_medians(steps, repeats, warmup).items():
         res[v]['train_ms'] = sec * 1e3
-    # memory: one fresh process per variant
-    probe = 'import bench, json, sys; print(json.dumps(bench.memory_probe(sys.argv[1], sys.argv[2:])))'
-    for v, argv in (argvs if memory else {}).items():
-        log(f'efficiency: peak memory of {v} (subprocess)')
-        proc = subprocess.run([sys.executable, '-c', probe, v, *argv, f'--threads={threads}'], capture_output=True,
-                              text=True, cwd=os.path.dirname(os.path.abspath(__file__)))
-        if proc.returncode != 0:
-            tail = (proc.stderr.strip().splitlines() or ['no output'])[-1]
-            raise RuntimeError(f'memory probe of {v} failed (exit {proc.returncode}): {tail}')
-        res[v]['memory'] = json.loads(proc.stdout.strip().splitlines()[-1])
+    if memory:  # one fresh process per variant
+        for v, argv in argvs.items():
+            log(f'efficiency: peak memory of {v} (subprocess)')
+            try:
+                res[v]['memory'] = in_subprocess('memory_probe', v, [*argv, f'--threads={threads}'])
+            except RuntimeError as e:
+                raise RuntimeError(f'memory probe of {v} failed ({e})') from None
     res.update({'threads': threads, 'repeats': repeats, 'warmup': warmup,
                 'history_frames': config.model_config(cfgs['clip']).queue_length - 1,
                 'gt_boxes': int(sum(len(b) for b in batch['gt_labels'])), 'probe_steps': PROBE_STEPS,
                 'equal_inference_params': res['baseline']['inference_params'] == res['clip']['inference_params'],
                 'machine': machine_info(), 'when': time.strftime('%Y-%m-%d %H:%M')})
     return res
+
+
+def in_subprocess(name, *args, timeout=None):
+    """bench.<name>(*args) in a fresh Python process (its own memory peak; a model too large for this machine ends
+    that process, not this one) -> what it returns, through JSON. RuntimeError('exit N: the last line of its
+    stderr') when it fails; subprocess.TimeoutExpired past timeout s."""
+    import json
+    import os
+    import subprocess
+    code = f'import bench, json, sys; print(json.dumps(bench.{name}(*json.loads(sys.argv[1]))))'
+    proc = subprocess.run([sys.executable, '-c', code, json.dumps(args)], capture_output=True, text=True,
+                          cwd=os.path.dirname(os.path.abspath(__file__)), timeout=timeout)
+    if proc.returncode != 0:
+        raise RuntimeError(f'exit {proc.returncode}: ' + (proc.stderr.strip().splitlines() or ['no output'])[-1])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 PAPER_PRESETS = ('bevformer-tiny', 'bevformer-base')  # the efficiency table's rows of the paper's models (Table 7)

@@ -78,7 +78,8 @@ from tables import (ALL_VARIANTS, DEFAULT_VARIANTS, LM_VARIANTS, LONG_VARIANTS, 
 from evaluate import MOVING_SPEED
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
 # (tests/test_train.py)
-from bench import PAPER_PRESETS, build_trainer, machine_info, measure_efficiency, step0_batch  # noqa: F401
+from bench import (PAPER_PRESETS, build_trainer, in_subprocess, machine_info, measure_efficiency,  # noqa: F401
+                   step0_batch)
 from utils import Parser, read_losses, write_json
 
 ROOT = os.path.dirname(os.path.abspath(__file__))
@@ -739,18 +740,14 @@ def paper_efficiency_row(preset, threads, log, timeout=PAPER_TIMEOUT):
     """bench.paper_efficiency of one paper preset in a subprocess (a model that does not fit this machine's
     memory ends that process, not this one) -> its dict, or {'failed': the reason} (also past timeout s)."""
     log(f'efficiency: the {preset} row (subprocess, at most {timeout:g} s)')
-    code = 'import bench, json, sys; print(json.dumps(bench.paper_efficiency(sys.argv[1], int(sys.argv[2]))))'
     try:
-        proc = subprocess.run([sys.executable, '-c', code, preset, str(threads)], capture_output=True, text=True,
-                              cwd=ROOT, timeout=timeout)
+        return in_subprocess('paper_efficiency', preset, threads, timeout=timeout)
     except subprocess.TimeoutExpired:
-        log(f'efficiency: the {preset} row FAILED: not done in {timeout:g} s')
-        return {'failed': f'not done in {timeout:g} s on this machine'}
-    if proc.returncode != 0:
-        tail = (proc.stderr.strip().splitlines() or [f'no output (exit {proc.returncode})'])[-1]
-        log(f'efficiency: the {preset} row FAILED: {tail}')
-        return {'failed': tail}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+        failed = f'not done in {timeout:g} s on this machine'
+    except RuntimeError as e:
+        failed = str(e)
+    log(f'efficiency: the {preset} row FAILED: {failed}')
+    return {'failed': failed}
 
 
 def probe_stage(args, overrides, log):

@@ -458,3 +458,15 @@ def test_longer_budget_runs_only_when_named_at_their_own_step_count():
     with pytest.raises(ex.config.UsageError, match='steps'):
         ex.parse_args(['--preset', 'smoke', '--only', 'long-clip', '--steps=5'])
     assert ex.parse_args(['--preset', 'smoke', '--steps=5'])[1] == ['--steps=5']
+
+
+def test_measure_efficiency_runs_one_memory_probe_process_per_variant():
+    """The memory probes go through bench.in_subprocess: each variant's own probe, a positive peak; a failing
+    call comes back as RuntimeError with its exit status and the last line of its stderr."""
+    import bench
+    r = bench.measure_efficiency({'baseline': ['--smoke', '--baseline'], 'clip': ['--smoke']}, 1, 1, 0,
+                                 log=lambda *a: None)
+    assert [r[v]['memory']['variant'] for v in ('baseline', 'clip')] == ['baseline', 'clip']
+    assert min(r[v]['memory']['step_peak_mb'] for v in ('baseline', 'clip')) > 0
+    with pytest.raises(RuntimeError, match=r"^exit 2: .*'nope'"):
+        bench.in_subprocess('memory_probe', 'clip', ['--preset', 'nope'])
