@@ -74,7 +74,7 @@ import scenes
 import tables
 import train
 from tables import (ALL_VARIANTS, DEFAULT_VARIANTS, LM_VARIANTS, LONG_VARIANTS, MASK_VARIANTS, TEMPORAL_VARIANTS,
-                    VARIANTS)
+                    VARIANTS, run_name)
 from evaluate import MOVING_SPEED
 # the efficiency measurement lives beside the other timings; step0_batch is also reached through this module
 # (tests/test_train.py)
@@ -97,10 +97,6 @@ RESERVED_KEYS = {'seed': '--seeds', 'gt_bev_weight': 'the variant', 'gt_qi_weigh
                  'threads': '--threads'}
 # TrainConfig fields that do not change results (left out of the plan.json fingerprint).
 NOT_FINGERPRINTED = ('seed', 'threads', 'cache_mb', 'log_every', 'ckpt_every')
-
-
-def run_name(variant, seed):
-    return f'{variant}-s{seed}'
 
 
 def train_action(run_dir):

@@ -57,6 +57,12 @@ ALL_VARIANTS = {**DEFAULT_VARIANTS, **LM_VARIANTS, **LONG_VARIANTS}
 OPTIONAL_ROWS = {*LM_VARIANTS, 'clip-centre'}  # Table 5 rows shown only once their runs are evaluated
 MASK_VARIANTS = ('baseline', 'clip', 'lm-semantic')       # Table 3 (its LM row once lm-semantic has run)
 LABEL = {v: spec[1] for v, spec in ALL_VARIANTS.items()}
+
+
+def run_name(variant, seed):
+    """A run's directory name in the set: 'clip-s0'."""
+    return f'{variant}-s{seed}'
+
 ANALYSIS_BEGIN, ANALYSIS_END = '<!-- analysis:begin -->', '<!-- analysis:end -->'
 NO_INTERPRETATION = '\n_(No interpretation written yet: write it here by hand; it is kept on regeneration.)_\n'
 FIGURE_SCORE_THRESHOLD = 0.3  # the comparison figure draws predictions at or above it
@@ -239,9 +245,10 @@ def not_reproduced(ctx):
     return ['## What is not reproduced, and why', '',
             '- **nuScenes itself, and with it the paper\'s numbers.** Every run here trains 2400 steps of the '
             f'tiny preset (the longer budget: {LONG_STEPS}) from scratch on synthetic scenes on a CPU: there is no '
-            'nuScenes data and no pretrained backbone on this machine, and nothing is downloaded. The comparisons are the method check; the '
-            'magnitudes are not the paper\'s. The same train.py reads a nuScenes dataroot (`--dataroot`, '
-            'nuscenes_data.py) and runs the paper\'s schedules under torchrun (`--preset bevformer-tiny`).',
+            'nuScenes data and no pretrained backbone on this machine, and nothing is downloaded. The comparisons '
+            'are the method check; the magnitudes are not the paper\'s. The same train.py reads a nuScenes '
+            'dataroot (`--dataroot`, nuscenes_data.py) and runs the paper\'s schedules under torchrun (`--preset '
+            'bevformer-tiny`).',
             '- **The Base columns** (BEVFormer-base: ResNet-101 (the official DCN is not reproduced: DESIGN.md '
             'G), 900x1600 images, 200x200 BEV): the preset '
             'exists (`--preset bevformer-base`) but takes GPU-days; it has not run.',
@@ -415,7 +422,7 @@ def longer(ctx):
             rows.append([budget, f'Δ {VARIANTS[v][1]} − baseline', d['NDS']['n']]
                         + [fmt_difference(d[k]) for k in LONG_KEYS])
     out += [md_table(['Budget', 'Run', 'n'] + [arrow(k) for k in LONG_KEYS], rows), '']
-    todo = [f'{long}-s{s}' for s in seeds for long in LONG_VARIANTS if (long, s) not in runs]
+    todo = [run_name(long, s) for s in seeds for long in LONG_VARIANTS if (long, s) not in runs]
     return out + ([f'Not run yet: {", ".join(todo)}.', ''] if todo else [])
 
 
