@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import torch
 
 import bevformer
+import gt_qi
 import official
 import scenes
 from gt_bev import FORMATS, LM_BACKENDS
@@ -91,8 +92,8 @@ class TrainConfig:
                      'threads', 'cache_mb', 'steps', 'seed', 'data_seed', 'image_crop_top'):
             need(getattr(self, name) >= 0, name, 'must be >= 0')
         need(self.history in HISTORIES, 'history', f'must be one of {", ".join(HISTORIES)}')
-        need(self.gt_qi_reference in GT_QI_REFERENCES, 'gt_qi_reference',
-             f'must be one of {", ".join(GT_QI_REFERENCES)}')
+        need(self.gt_qi_reference in gt_qi.REFERENCES, 'gt_qi_reference',
+             f'must be one of {", ".join(gt_qi.REFERENCES)}')
         need(self.model in bevformer.PRESETS, 'model', f'must be a model preset ({", ".join(bevformer.PRESETS)})')
         gap = bevformer.get_config(self.model, **self.model_overrides).history_gap
         if gap > 1 and self.history != 'last':
@@ -108,7 +109,6 @@ class TrainConfig:
 
 
 HISTORIES = ('random', 'last')  # TrainConfig.history
-GT_QI_REFERENCES = ('learned', 'centre')  # TrainConfig.gt_qi_reference
 BOOKKEEPING = ('steps', 'log_every', 'ckpt_every', 'threads', 'cache_mb')
 
 # What the CPU preset changes from BEVFormer's recipe, and why (measured, see TUNING.md):

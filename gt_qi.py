@@ -24,6 +24,9 @@ from utils import PC_RANGE
 #### GT queries ####
 
 
+REFERENCES = ('learned', 'centre')  # GTQueries(reference=), TrainConfig.gt_qi_reference
+
+
 class GTQueries(nn.Module):
     """GT queries from β through the learned queries' processes and modules (Eq. 5: q_gt = β): content β,
     positional part pos_proj(β) (a learned query's embedding carries both, 2C wide; β is C wide, so one
@@ -37,7 +40,7 @@ class GTQueries(nn.Module):
 
     def __init__(self, embed_dims=256, pc_range=PC_RANGE, reference='learned', eps=1e-5):
         super().__init__()
-        if reference not in ('learned', 'centre'):
+        if reference not in REFERENCES:
             raise ValueError(f"reference must be 'learned' or 'centre', got {reference!r}")
         self.pc_range, self.reference, self.eps = _check_pc_range(pc_range), reference, eps
         self.pos_proj = nn.Linear(embed_dims, embed_dims)  # training-only: not in the inference model
