@@ -46,10 +46,10 @@ TEMPORAL_VARIANTS = {
                     'BEV & Dec (GT queries at the GT centre)'),
 }
 DEFAULT_VARIANTS = {**VARIANTS, **TEMPORAL_VARIANTS}  # the default set
-# The longer budget: Table 5's three arms at LONG_STEPS (3x the tiny preset's 2400, its cosine stretched to match),
-# where the baseline learns (TUNING.md WB5: about 3x the steps reaches mAP ≈ 0.2). Named like the LM rows (hours
-# more): `python experiments.py --only long-baseline long-gtbev long-clip`.
-LONG_STEPS = 7200
+# The longer budget: Table 5's three arms at LONG_STEPS (6x the tiny preset's 2400, its cosine stretched to match),
+# where the baseline learns: at 3x (7200) this preset's baseline reached only mAP 0.117 / NDS 0.189 (seed 0, loss
+# still falling). Named like the LM rows (hours more): `python experiments.py --only long-baseline long-gtbev long-clip`.
+LONG_STEPS = 14400
 LONG_OF = {'baseline': 'long-baseline', 'gtbev': 'long-gtbev', 'clip': 'long-clip'}  # tiny-budget arm -> its long run
 LONG_VARIANTS = {long: ([*VARIANTS[v][0], f'--steps={LONG_STEPS}', f'--schedule_steps={LONG_STEPS}'],
                         f'{VARIANTS[v][1]}, {LONG_STEPS} steps', *VARIANTS[v][2:]) for v, long in LONG_OF.items()}
@@ -409,7 +409,7 @@ def longer(ctx):
     LONG_STEPS, and the paired gains over the baseline at each budget."""
     runs, seeds = ctx['runs'], ctx['seeds']
     out = ['## Longer budget', '', command_block(ctx['commands']['long']), '',
-           f'The same three arms as Table 5 with `--steps={LONG_STEPS} --schedule_steps={LONG_STEPS}` (3x the steps, '
+           f'The same three arms as Table 5 with `--steps={LONG_STEPS} --schedule_steps={LONG_STEPS}` (6x the steps, '
            'the cosine stretched to match; all else equal): does the GT flow\'s gain survive when the baseline '
            'learns? Gains are paired by seed, at each budget.', '']
     rows = []
