@@ -117,9 +117,9 @@ PRESETS = {
     # rotated bilinearly, velocity weight 1.
     'tiny': BEVFormerConfig(bev_h=32, bev_w=32, embed_dims=64, num_heads=4, ffn_dims=128, num_encoder_layers=1,
                             num_decoder_layers=3, num_query=100, dropout=0.0, queue_length=2, history_gap=2,
-                            prev_bev_interp='bilinear',
-                            img_size=(192, 480), backbone='tiny_cnn', tiny_cnn_channels=(32, 64, 128), tiny_cnn_stem=4,
-                            frozen_stages=0, frozen_bn=False, code_weights=(1.0,) * 10),
+                            prev_bev_interp='bilinear', img_size=(192, 480), backbone='tiny_cnn',
+                            tiny_cnn_channels=(32, 64, 128), tiny_cnn_stem=4, frozen_stages=0, frozen_bn=False,
+                            code_weights=(1.0,) * 10),
     # BF bevformer_tiny.py: ResNet-50 C5, 256-d, 800×480, 3 encoder / 6 decoder layers, 900 queries (33,521,147).
     'bevformer-tiny': BEVFormerConfig(),
     # BF bevformer_base.py without DCN (DESIGN.md G): 200×200 BEV, 6 encoder layers, FPN C3-C5 + 1 = 4 levels.
@@ -285,9 +285,8 @@ def rotate_bev(bev, theta, bev_h, bev_w, mode='nearest'):
     """Rotate each sample's previous BEV (B, Q, C) by theta (B, 2, 3) (rotation_theta) -> (B, Q, C) (BF
     rotate_prev_bev); zero fill, `mode` nearest (BF) or bilinear."""
     B, Q, C = bev.shape
-    theta = theta.to(bev.dtype)
     m = bev.view(B, bev_h, bev_w, C).permute(0, 3, 1, 2)                                      # (B, C, H, W)
-    grid = F.affine_grid(theta, (B, C, bev_h, bev_w), align_corners=False)                    # (B, H, W, 2)
+    grid = F.affine_grid(theta.to(bev.dtype), (B, C, bev_h, bev_w), align_corners=False)      # (B, H, W, 2)
     out = F.grid_sample(m, grid, mode=mode, padding_mode='zeros', align_corners=False)
     return out.permute(0, 2, 3, 1).reshape(B, Q, C)
 
@@ -462,10 +461,9 @@ def point_sampling(ref_3d, pc_range, lidar2img, img_shape, eps=1e-5):
     m = lidar2img.to(dt)[:, :, None, None, :3, :]                                           # (B, N, 1, 1, 3, 4)
     cam = m[..., 3] + m[..., 0] * pts[..., 0] + m[..., 1] * pts[..., 1] + m[..., 2] * pts[..., 2]  # (B, N, D, Q, 3)
     depth = cam[..., 2:3]
-    mask = depth > eps
     uv = cam[..., 0:2] / torch.clamp(depth, min=eps)
     uv = uv / uv.new_tensor([img_shape[1], img_shape[0]])
-    mask = mask & (uv > 0).all(-1, keepdim=True) & (uv < 1).all(-1, keepdim=True)
+    mask = (depth > eps) & (uv > 0).all(-1, keepdim=True) & (uv < 1).all(-1, keepdim=True)
     uv = torch.nan_to_num(uv).clamp(-1e4, 1e4)  # anchors behind a camera: bounded pixel indices, still outside
     return uv.permute(1, 0, 3, 2, 4), mask[..., 0].permute(1, 0, 3, 2)                       # (N, B, Q, D, ·)
 
@@ -523,11 +521,10 @@ class Encoder(nn.Module):
         """bev_query, bev_pos (B, Q, C); prev (B, 2, Q, C) or None; exists (B,) bool; hybrid_ref (2B, Q, 1, 2)
         TSA's references (BEVFormer.tsa_reference); cams EncoderLayer's -> (B, Q, C)."""
         bev_shapes = [(self.bev_h, self.bev_w)]
-        x = bev_query
         for layer in self.layers:
-            x = layer(x, bev_pos=bev_pos, prev=prev, exists=exists, hybrid_ref=hybrid_ref, bev_shapes=bev_shapes,
-                      cams=cams)
-        return x
+            bev_query = layer(bev_query, bev_pos=bev_pos, prev=prev, exists=exists, hybrid_ref=hybrid_ref,
+                              bev_shapes=bev_shapes, cams=cams)
+        return bev_query
 
 
 #### Decoder (DESIGN.md O14, O15) ####
@@ -856,10 +853,7 @@ class BEVFormer(nn.Module):
         c = self.cfg
         return rotate_bev(prev_bev, rotation_theta(can_bus[:, 17], c.pc_range), c.bev_h, c.bev_w, c.prev_bev_interp)
 
-    @staticmethod
-    def tsa_reference(ref_2d, shift, exists):
-        """TSA's references (2B, Q, 1, 2): hybrid_reference, the previous half shifted (DESIGN.md B)."""
-        return hybrid_reference(ref_2d, shift, exists)
+    tsa_reference = staticmethod(hybrid_reference)  # TSA's references (2B, Q, 1, 2), the previous half shifted (B)
 
     history_deltas = staticmethod(can_bus_deltas)  # VideoInference's can_bus rule: Δyaw wrapped (DESIGN.md E)
 
@@ -929,8 +923,7 @@ class BEVFormer(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            feats = self.extract_feats(imgs.flatten(0, 1))                    # L × (B·T', N, C, h, w), one pass
-            feats = [f.view(B, Tp, *f.shape[1:]) for f in feats]
+            feats = [f.view(B, Tp, *f.shape[1:]) for f in self.extract_feats(imgs.flatten(0, 1))]  # one pass
             prev = None
             for i in range(Tp):
                 prev = self._encode_feats([f[:, i] for f in feats], lidar2imgs[:, i], can_buses[:, i],

@@ -658,8 +658,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
         self.cache_scenes = _check('cache_scenes', cache_scenes, 0)
         self.renderer = renderer(scale, crop_top)
         self.scale, self.crop_top = scale, crop_top
-        self.img_shape = (self.renderer.H, self.renderer.W)
-        self.valid_shape = (self.renderer.h, self.renderer.w)
+        self.img_shape, self.valid_shape = (self.renderer.H, self.renderer.W), (self.renderer.h, self.renderer.w)
         self.lidar2img = build_lidar2img(scale, crop_top)
         self._worlds = collections.OrderedDict()
         self._num_pts = {}  # index -> (M,) pixel counts of all scene objects (deterministic, so cacheable)
@@ -797,8 +796,7 @@ def class_counts(frames):
     how many objects a class's AVE rests on)."""
     seen = {c: set() for c in CLASS_NAMES}
     kept = {(c, m): set() for c in CLASS_NAMES for m in ('moving', 'static')}
-    boxes = dict.fromkeys(CLASS_NAMES, 0)
-    evaluated = dict.fromkeys(CLASS_NAMES, 0)
+    boxes, evaluated = dict.fromkeys(CLASS_NAMES, 0), dict.fromkeys(CLASS_NAMES, 0)
     max_dist = np.array([CLASS_RANGE[c] for c in CLASS_NAMES])
     for d in frames:
         labels = np.asarray(d['gt_labels'], np.int64)
@@ -827,9 +825,7 @@ def dataset_stats(ds, num_samples):
     class_counts."""
     frames = [ds.frame_data(i, render=False) for i in range(min(num_samples, len(ds)))]
     gt, vis, moving = [], [], []
-    by_class = np.zeros(len(CLASS_NAMES), np.int64)
-    pts_class = np.zeros(len(CLASS_NAMES), np.float64)
-    vis_class = np.zeros(len(CLASS_NAMES), np.int64)
+    by_class, pts_class, vis_class = np.zeros((3, len(CLASS_NAMES)))  # GT boxes, their pixels, visible boxes
     for d in frames:
         gt.append(len(d['gt_labels']))
         vis.append(int((d['num_pts'] > 0).sum()))
@@ -858,8 +854,7 @@ def preview(img_u8, valid_shape):
     """(N, 3, H, W) uint8 -> one (2h, 3w, 3) mosaic without the padding:
     FRONT_LEFT FRONT FRONT_RIGHT over BACK_LEFT BACK BACK_RIGHT."""
     x = np.asarray(img_u8)[:, :, :valid_shape[0], :valid_shape[1]].transpose(0, 2, 3, 1)
-    order = [[2, 0, 1], [4, 3, 5]]
-    return np.concatenate([np.concatenate([x[i] for i in row], 1) for row in order], 0)
+    return np.concatenate([np.concatenate([x[i] for i in row], 1) for row in ([2, 0, 1], [4, 3, 5])], 0)
 
 
 def print_sample(d):
