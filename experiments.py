@@ -13,7 +13,7 @@ Protocol
        clip-rounded  `--gt_round=True`     the MLP on the box at the sentences' precision (Table 4)
        clip-centre   `--gt_qi_reference=centre`  GT queries referenced at their GT centre (Table 5, DESIGN.md S)
      and, when named, the MiniLM rows (lm-digit, lm-semantic, lm-scene, lm-gtbev) and the longer budget's
-     long-baseline, long-gtbev, long-clip (6x the steps: tables.LONG_STEPS). Same data (the scenes
+     long-baseline, long-gtbev, long-clip, long-clip-centre (6x the steps: tables.LONG_STEPS). Same data (the scenes
      depend on data_seed only), same steps, same hyperparameters, and the seed gives the same BEVFormer
      initialization, data order and dropout stream to every variant (train.py). No variant is tuned: every
      `--key=value` given here goes to every run unchanged.
@@ -50,7 +50,7 @@ are refused, so tables never mix runs of different configs.
     python experiments.py --jobs 2                         # two trainings at a time, 1 thread each
     python experiments.py --only efficiency                # re-measure the efficiency table only
     python experiments.py --only probe                     # the time-reversal probe only (minutes)
-    python experiments.py --only long-baseline long-gtbev long-clip   # the longer budget (6x the steps: hours)
+    python experiments.py --only long-baseline long-gtbev long-clip long-clip-centre  # the longer budget (6x: hours)
     python experiments.py --preset smoke --seeds 0 1       # seconds per run: the pipeline end to end
     python experiments.py --dry-run                        # what would run, nothing written
 

@@ -48,11 +48,13 @@ TEMPORAL_VARIANTS = {
 DEFAULT_VARIANTS = {**VARIANTS, **TEMPORAL_VARIANTS}  # the default set
 # The longer budget: Table 5's three arms at LONG_STEPS (6x the tiny preset's 2400, its cosine stretched to match),
 # where the baseline learns: at 3x (7200) this preset's baseline reached only mAP 0.117 / NDS 0.189 (seed 0, loss
-# still falling). Named like the LM rows (hours more): `python experiments.py --only long-baseline long-gtbev long-clip`.
+# still falling); and GT-QI's two readings (DESIGN.md S), to be weighed at both budgets. Named like the LM rows
+# (hours more): `python experiments.py --only long-baseline long-gtbev long-clip long-clip-centre`.
 LONG_STEPS = 14400
-LONG_OF = {'baseline': 'long-baseline', 'gtbev': 'long-gtbev', 'clip': 'long-clip'}  # tiny-budget arm -> its long run
-LONG_VARIANTS = {long: ([*VARIANTS[v][0], f'--steps={LONG_STEPS}', f'--schedule_steps={LONG_STEPS}'],
-                        f'{VARIANTS[v][1]}, {LONG_STEPS} steps', *VARIANTS[v][2:]) for v, long in LONG_OF.items()}
+LONG_OF = {v: f'long-{v}' for v in ('baseline', 'gtbev', 'clip', 'clip-centre')}  # tiny-budget arm -> its long run
+LONG_VARIANTS = {long: ([*DEFAULT_VARIANTS[v][0], f'--steps={LONG_STEPS}', f'--schedule_steps={LONG_STEPS}'],
+                        f'{DEFAULT_VARIANTS[v][1]}, {LONG_STEPS} steps', *DEFAULT_VARIANTS[v][2:])
+                 for v, long in LONG_OF.items()}
 ALL_VARIANTS = {**DEFAULT_VARIANTS, **LM_VARIANTS, **LONG_VARIANTS}
 OPTIONAL_ROWS = {*LM_VARIANTS, 'clip-centre'}  # Table 5 rows shown only once their runs are evaluated
 MASK_VARIANTS = ('baseline', 'clip', 'lm-semantic')       # Table 3 (its LM row once lm-semantic has run)
@@ -405,21 +407,23 @@ LONG_KEYS = ('NDS', 'mAP', 'mATE', 'mAOE', 'LT mAP')
 
 
 def longer(ctx):
-    """The "Longer budget" section: the baseline, GT-BEV only and CLIP-BEVFormer at the tiny budget and at
-    LONG_STEPS, and the paired gains over the baseline at each budget."""
+    """The "Longer budget" section: the baseline, GT-BEV only, CLIP-BEVFormer and its GT queries at the GT centre
+    at the tiny budget and at LONG_STEPS, the paired gains over the baseline and centre − learned at each budget."""
     runs, seeds = ctx['runs'], ctx['seeds']
     out = ['## Longer budget', '', command_block(ctx['commands']['long']), '',
-           f'The same three arms as Table 5 with `--steps={LONG_STEPS} --schedule_steps={LONG_STEPS}` (6x the steps, '
-           'the cosine stretched to match; all else equal): does the GT flow\'s gain survive when the baseline '
-           'learns? Gains are paired by seed, at each budget.', '']
+           f'Table 5\'s arms with `--steps={LONG_STEPS} --schedule_steps={LONG_STEPS}` (6x the steps, the cosine '
+           'stretched to match; all else equal): does the GT flow\'s gain survive when the baseline learns, and '
+           'does either reading of the GT queries (DESIGN.md S) win at both budgets? Differences are paired by '
+           'seed, at each budget.', '']
     rows = []
     for budget, arm in (('tiny', lambda v: v), (f'{LONG_STEPS} steps', LONG_OF.get)):
-        for v in ('baseline', 'gtbev', 'clip'):
-            rows.append([budget, VARIANTS[v][1], len(by_seed(runs, arm(v), 'NDS'))]
+        for v in LONG_OF:
+            rows.append([budget, DEFAULT_VARIANTS[v][1], len(by_seed(runs, arm(v), 'NDS'))]
                         + [fmt_mean_std(by_seed(runs, arm(v), k).values()) for k in LONG_KEYS])
-        for v in ('gtbev', 'clip'):
-            d = {k: diff(runs, arm(v), arm('baseline'), k) for k in LONG_KEYS}
-            rows.append([budget, f'Δ {VARIANTS[v][1]} − baseline', d['NDS']['n']]
+        for v, ref, name in (('gtbev', 'baseline', 'baseline'), ('clip', 'baseline', 'baseline'),
+                             ('clip-centre', 'clip', 'learned reference')):
+            d = {k: diff(runs, arm(v), arm(ref), k) for k in LONG_KEYS}
+            rows.append([budget, f'Δ {DEFAULT_VARIANTS[v][1]} − {name}', d['NDS']['n']]
                         + [fmt_difference(d[k]) for k in LONG_KEYS])
     out += [md_table(['Budget', 'Run', 'n'] + [arrow(k) for k in LONG_KEYS], rows), '']
     todo = [run_name(long, s) for s in seeds for long in LONG_VARIANTS if (long, s) not in runs]

@@ -422,25 +422,34 @@ def test_paper_efficiency_measures_a_preset_and_reports_a_failure_in_its_subproc
 
 
 def test_longer_budget_section_pairs_the_gains_at_each_budget():
-    """The "Longer budget" rows: each arm at both budgets and the paired gain over the baseline at each, hand
-    values (long baseline NDS 0.3/0.4/0.5, long clip 0.32/0.43/0.51: Δ 0.02/0.03/0.01); a run not done is named."""
+    """The "Longer budget" rows: each arm at both budgets, the paired gains over the baseline and GT-QI's centre −
+    learned at each, hand values (long baseline NDS 0.3/0.4/0.5, long clip 0.32/0.43/0.51: Δ 0.02/0.03/0.01; long
+    centre 0.35 at seed 0: +0.03 over clip; tiny centre 0.12/0.24 at seeds 0/1: -0.01/+0.02); missing runs named."""
     runs = three_seed_runs()
     for s, (b, c) in enumerate(((0.3, 0.32), (0.4, 0.43), (0.5, 0.51))):
         runs[('long-baseline', s)] = fake_run(fake_metrics(b, b / 2), steps=tables.LONG_STEPS)
         runs[('long-clip', s)] = fake_run(fake_metrics(c, c / 2), steps=tables.LONG_STEPS)
         if s < 2:
             runs[('long-gtbev', s)] = fake_run(fake_metrics(b + 0.01, b / 2), steps=tables.LONG_STEPS)
+            runs[('clip-centre', s)] = fake_run(fake_metrics((0.12, 0.24)[s], 0.1))
+    runs[('long-clip-centre', 0)] = fake_run(fake_metrics(0.35, 0.2), steps=tables.LONG_STEPS)
     text = tables.render_report(fake_ctx(runs))
     sec = text[text.index('## Longer budget'):text.index('## Efficiency')]
     rows = [ln for ln in sec.splitlines() if ln.startswith('| ') and 'Budget' not in ln]
+    assert len(rows) == 14
     assert rows[0].startswith('| tiny | BEVFormer (baseline) | 3 | 0.200 ± 0.100 | 0.100 ± 0.050 | 0.500 ± 0.000 |')
-    assert rows[4].startswith('| tiny | Δ CLIP-BEVFormer − baseline | 3 | +0.020 ± 0.010 (n=3, paired) |')
-    assert rows[5].startswith(f'| {tables.LONG_STEPS} steps | BEVFormer (baseline) | 3 | 0.400 ± 0.100 |')
-    assert rows[8].startswith(f'| {tables.LONG_STEPS} steps | Δ CLIP-BEVFormer, GT-BEV only − baseline | 2 | '
-                              '+0.010 ± 0.000 (n=2, paired) |')
-    assert rows[9].startswith(f'| {tables.LONG_STEPS} steps | Δ CLIP-BEVFormer − baseline | 3 | '
-                              '+0.020 ± 0.010 (n=3, paired) | +0.010 ± 0.005 (n=3, paired) |')
-    assert 'Not run yet: long-gtbev-s2.' in sec
+    assert rows[3].startswith('| tiny | CLIP-BEVFormer, GT queries at the GT centre | 2 | 0.180 ± 0.085 |')
+    assert rows[5].startswith('| tiny | Δ CLIP-BEVFormer − baseline | 3 | +0.020 ± 0.010 (n=3, paired) |')
+    assert rows[6].startswith('| tiny | Δ CLIP-BEVFormer, GT queries at the GT centre − learned reference | 2 | '
+                              '+0.005 ± 0.021 (n=2, paired) |')
+    assert rows[7].startswith(f'| {tables.LONG_STEPS} steps | BEVFormer (baseline) | 3 | 0.400 ± 0.100 |')
+    assert rows[11].startswith(f'| {tables.LONG_STEPS} steps | Δ CLIP-BEVFormer, GT-BEV only − baseline | 2 | '
+                               '+0.010 ± 0.000 (n=2, paired) |')
+    assert rows[12].startswith(f'| {tables.LONG_STEPS} steps | Δ CLIP-BEVFormer − baseline | 3 | '
+                               '+0.020 ± 0.010 (n=3, paired) | +0.010 ± 0.005 (n=3, paired) |')
+    assert rows[13].startswith(f'| {tables.LONG_STEPS} steps | Δ CLIP-BEVFormer, GT queries at the GT centre − '
+                               'learned reference | 1 | +0.030 (n=1, paired) |')
+    assert 'Not run yet: long-clip-centre-s1, long-gtbev-s2, long-clip-centre-s2.' in sec
 
 
 def test_longer_budget_runs_only_when_named_at_their_own_step_count():
@@ -450,6 +459,8 @@ def test_longer_budget_runs_only_when_named_at_their_own_step_count():
     assert cfg.steps == cfg.schedule_steps == tables.LONG_STEPS and cfg.gt_qi_weight > 0
     assert ex.variant_config('smoke', 'long-gtbev', 0, []).gt_qi_weight == 0
     assert ex.variant_config('smoke', 'long-baseline', 0, []).gt_bev_weight == 0
+    centre = ex.variant_config('smoke', 'long-clip-centre', 0, [])
+    assert centre.gt_qi_reference == 'centre' and centre.steps == tables.LONG_STEPS
     default = [t.variant for t in ex.plan_tasks('/tmp/x', [0], ['train'], ex.selection(None)[1])]
     assert not any(v.startswith('long-') for v in default)
     named = ex.plan_tasks('/tmp/x', [0, 1], ['train'], ex.selection(['long-baseline', 'long-clip', 'clip'])[1])
