@@ -46,7 +46,7 @@ TEMPORAL_VARIANTS = {
                     'BEV & Dec (GT queries at the GT centre)'),
 }
 DEFAULT_VARIANTS = {**VARIANTS, **TEMPORAL_VARIANTS}  # the default set
-# The longer budget: Table 5's three arms at LONG_STEPS (6x the tiny preset's 2400, its cosine stretched to match),
+# The longer budget: Table 5's arms at LONG_STEPS (6x the tiny preset's 2400, its cosine stretched to match),
 # where the baseline learns: at 3x (7200) this preset's baseline reached only mAP 0.117 / NDS 0.189 (seed 0, loss
 # still falling); and GT-QI's two readings (DESIGN.md S), to be weighed at both budgets. Named like the LM rows
 # (hours more): `python experiments.py --only long-baseline long-gtbev long-clip long-clip-centre`.
