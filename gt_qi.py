@@ -41,7 +41,7 @@ class GTQueries(nn.Module):
     def __init__(self, embed_dims=256, pc_range=PC_RANGE, reference='learned', eps=1e-5):
         super().__init__()
         if reference not in REFERENCES:
-            raise ValueError(f"reference must be 'learned' or 'centre', got {reference!r}")
+            raise ValueError(f'reference must be {" or ".join(map(repr, REFERENCES))}, got {reference!r}')
         self.pc_range, self.reference, self.eps = _check_pc_range(pc_range), reference, eps
         self.pos_proj = nn.Linear(embed_dims, embed_dims)  # training-only: not in the inference model
 

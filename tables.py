@@ -418,12 +418,12 @@ def longer(ctx):
     rows = []
     for budget, arm in (('tiny', lambda v: v), (f'{LONG_STEPS} steps', LONG_OF.get)):
         for v in LONG_OF:
-            rows.append([budget, DEFAULT_VARIANTS[v][1], len(by_seed(runs, arm(v), 'NDS'))]
+            rows.append([budget, LABEL[v], len(by_seed(runs, arm(v), 'NDS'))]
                         + [fmt_mean_std(by_seed(runs, arm(v), k).values()) for k in LONG_KEYS])
         for v, ref, name in (('gtbev', 'baseline', 'baseline'), ('clip', 'baseline', 'baseline'),
                              ('clip-centre', 'clip', 'learned reference')):
             d = {k: diff(runs, arm(v), arm(ref), k) for k in LONG_KEYS}
-            rows.append([budget, f'Δ {DEFAULT_VARIANTS[v][1]} − {name}', d['NDS']['n']]
+            rows.append([budget, f'Δ {LABEL[v]} − {name}', d['NDS']['n']]
                         + [fmt_difference(d[k]) for k in LONG_KEYS])
     out += [md_table(['Budget', 'Run', 'n'] + [arrow(k) for k in LONG_KEYS], rows), '']
     todo = [run_name(long, s) for s in seeds for long in LONG_VARIANTS if (long, s) not in runs]
